@@ -1,0 +1,17 @@
+//! vlloc: find where a person is in a mapped building from what they say about it.
+//!
+//! Data flow (see `../shared/docs/design.md`):
+//!
+//! ```text
+//! dataset dir (Matterport3D layout) --dataset--> scans, views, edges, regions
+//!        --graph--> all-pairs shortest-path distances per scan
+//!        --store--> SQLite catalog (+ vector store, later)
+//! ```
+//!
+//! Modules depend one way: `dataset`, `graph` -> `store`; nothing imports `cli`.
+#![warn(missing_docs)]
+
+pub mod cli;
+pub mod dataset;
+pub mod graph;
+pub mod store;

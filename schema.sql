@@ -1,0 +1,94 @@
+-- The vlloc catalog (catalog.sqlite in an index directory).
+--
+-- Migrations are applied in order by the binary, inside one transaction each, and the
+-- number of the last one applied is stored in PRAGMA user_version. A released migration
+-- is never edited: changes go into a new `-- migration N` section at the end.
+--
+-- Units: metres, world frame z up (Matterport3D). Views are numbered per scan by `ord`,
+-- their position in the connectivity file among included views: this is catalog order,
+-- the order of the scan's rows in the vector store and of its distance matrix.
+
+-- migration 1
+CREATE TABLE region_labels (
+    code TEXT PRIMARY KEY,          -- Matterport one-character label code
+    name TEXT NOT NULL              -- room type in words
+) STRICT;
+
+CREATE TABLE scans (
+    scan TEXT PRIMARY KEY,
+    records INTEGER NOT NULL,       -- connectivity records, included or not
+    views INTEGER NOT NULL,         -- included views
+    edges INTEGER NOT NULL,         -- undirected navigable edges
+    components INTEGER NOT NULL,    -- connected components over included views
+    region_source TEXT,             -- the .house / panorama_to_region.txt read, NULL without
+    content_hash TEXT NOT NULL,     -- sha256 of the ingested content: re-ingesting is a no-op
+    ingested_at TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%SZ', 'now'))
+) STRICT;
+
+CREATE TABLE levels (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    level_index INTEGER NOT NULL,
+    label TEXT,
+    PRIMARY KEY (scan, level_index)
+) STRICT;
+
+CREATE TABLE regions (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    region_index INTEGER NOT NULL,  -- as in the .house file; "same room" compares these
+    level_index INTEGER,            -- NULL = no level
+    code TEXT NOT NULL,             -- label code, '-' = unlabeled
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    xlo REAL NOT NULL, ylo REAL NOT NULL, zlo REAL NOT NULL,
+    xhi REAL NOT NULL, yhi REAL NOT NULL, zhi REAL NOT NULL,
+    PRIMARY KEY (scan, region_index)
+) STRICT;
+
+CREATE TABLE views (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    ord INTEGER NOT NULL,           -- catalog order within the scan, 0-based
+    view TEXT NOT NULL,             -- view id (connectivity image_id)
+    record INTEGER NOT NULL,        -- index of its record in the connectivity file
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    height REAL,                    -- camera height above the floor, when known
+    region_index INTEGER,           -- NULL = no room
+    PRIMARY KEY (scan, ord),
+    UNIQUE (scan, view)
+) STRICT;
+
+CREATE TABLE edges (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    a INTEGER NOT NULL,             -- view ord, a < b
+    b INTEGER NOT NULL,
+    length REAL NOT NULL,           -- 3-D Euclidean metres
+    PRIMARY KEY (scan, a, b)
+) STRICT;
+
+-- All-pairs shortest-path distances, stored beside the rows they describe so that they
+-- commit atomically with them. matrix = n*n little-endian f32, row-major in `ord` order,
+-- +infinity = unreachable (different connected components).
+CREATE TABLE distances (
+    scan TEXT PRIMARY KEY REFERENCES scans(scan) ON DELETE CASCADE,
+    n INTEGER NOT NULL,
+    unreachable_pairs INTEGER NOT NULL,
+    matrix BLOB NOT NULL
+) STRICT;
+
+-- The CLIP model an index was built with; an index refuses vectors from another.
+CREATE TABLE models (
+    fingerprint TEXT PRIMARY KEY,   -- content hash of the model files
+    name TEXT NOT NULL,
+    dim INTEGER NOT NULL,
+    logit_scale REAL NOT NULL,
+    created_at TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%SZ', 'now'))
+) STRICT;
+
+-- Index generations: a run writes one and commits it atomically; readers use the last
+-- committed one.
+CREATE TABLE generations (
+    generation INTEGER PRIMARY KEY,
+    state TEXT NOT NULL CHECK (state IN ('building', 'committed', 'aborted')),
+    model TEXT REFERENCES models(fingerprint),
+    started_at TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%SZ', 'now')),
+    committed_at TEXT,
+    summary TEXT                    -- JSON summary of the run
+) STRICT;

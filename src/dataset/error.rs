@@ -1,0 +1,100 @@
+//! The one error type of the dataset readers: every variant names the file it is about.
+use std::path::{Path, PathBuf};
+
+/// A dataset file could not be read or is not what its format says it must be.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DatasetError {
+    /// The file could not be opened or read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the operating system said.
+        source: std::io::Error,
+    },
+    /// The file was read but its content breaks the format.
+    #[error("{}: {problem}", path.display())]
+    Malformed {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong and where (record, line, field).
+        problem: String,
+    },
+    /// Something the command needs is not in the dataset.
+    #[error("{}: {problem}", path.display())]
+    Missing {
+        /// Where it was looked for.
+        path: PathBuf,
+        /// What is missing.
+        problem: String,
+    },
+}
+
+impl DatasetError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        DatasetError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    pub(crate) fn malformed(path: &Path, problem: impl Into<String>) -> Self {
+        DatasetError::Malformed {
+            path: path.to_path_buf(),
+            problem: problem.into(),
+        }
+    }
+}
+
+/// Reads a whole text file, naming it in the error.
+pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+    String::from_utf8(bytes).map_err(|e| {
+        DatasetError::malformed(
+            path,
+            format!(
+                "not UTF-8 text (invalid byte at offset {})",
+                e.utf8_error().valid_up_to()
+            ),
+        )
+    })
+}
+
+/// Turns a serde_json error into a readable problem, pointing at non-finite numbers
+/// (`NaN`, `Infinity`, `1e999`), which Python's json module writes but JSON forbids.
+pub(crate) fn describe_json_error(text: &str, err: &serde_json::Error) -> String {
+    let (line, column) = (err.line(), err.column());
+    let offset = byte_offset(text, line, column);
+    let rest = offset.and_then(|o| text.get(o..)).unwrap_or("");
+    let token: String = rest
+        .trim_start_matches([',', ':', '[', ' '])
+        .chars()
+        .take_while(|c| !matches!(c, ',' | ']' | '}' | ' ' | '\n'))
+        .take(24)
+        .collect();
+    let non_finite = ["NaN", "Infinity", "-Infinity", "inf", "-inf", "nan"]
+        .iter()
+        .any(|t| token.starts_with(t))
+        || err.to_string().contains("number out of range");
+    if non_finite {
+        format!(
+            "non-finite number `{token}` at line {line} column {column} (JSON numbers must be finite)"
+        )
+    } else {
+        format!("invalid JSON: {err}")
+    }
+}
+
+fn byte_offset(text: &str, line: usize, column: usize) -> Option<usize> {
+    let mut start = 0;
+    for (i, l) in text.split_inclusive('\n').enumerate() {
+        if i + 1 == line {
+            // serde_json columns are 1-based and point at (or just past) the bad token.
+            let col = column.saturating_sub(1);
+            return Some(start + col.min(l.len()));
+        }
+        start += l.len();
+    }
+    None
+}

@@ -1,0 +1,410 @@
+//! Reader of Matterport3D `.house` files (`house_segmentations/<scan>.house`, ASCII 1.1).
+//!
+//! Produces levels, regions (room label code and name) and the panorama -> region map that
+//! gives every view its room. Also reads the simpler `panorama_to_region.txt`. Token
+//! positions follow formats.md §3 (the GAPS reader/writer), not the older documentation.
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use super::error::{DatasetError, read_text};
+use super::region_name;
+
+/// One floor of a building.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Level {
+    /// `level_index` of the L record.
+    pub index: i64,
+    /// Free-text label (`-` in the file becomes `None`).
+    pub label: Option<String>,
+}
+
+/// An annotated room.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// `region_index` of the R record, the id that panorama lines refer to.
+    pub index: i64,
+    /// Level the region is on, `None` for -1.
+    pub level: Option<i64>,
+    /// One-character Matterport label code (`a` bathroom, `k` kitchen, ...), `-` for none.
+    pub code: char,
+    /// Centre of the region, metres.
+    pub position: [f64; 3],
+    /// Bounding box, low corner then high corner.
+    pub bbox: [f64; 6],
+}
+
+impl Region {
+    /// Room type in words ("bathroom", "kitchen"); "unlabeled" for `-`.
+    pub fn name(&self) -> &'static str {
+        region_name(self.code).unwrap_or("unlabeled")
+    }
+}
+
+/// A panorama line: which region a view belongs to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PanoramaRegion {
+    /// View id (the `P` name, same string as connectivity's `image_id`).
+    pub view: String,
+    /// Region index, `None` when the file says -1.
+    pub region: Option<i64>,
+    /// Position written in the `.house` file (connectivity poses are used for distances).
+    pub position: [f64; 3],
+}
+
+/// What vlloc uses from a `.house` file.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct House {
+    /// Levels in file order.
+    pub levels: Vec<Level>,
+    /// Regions in file order.
+    pub regions: Vec<Region>,
+    /// Panorama -> region assignments in file order.
+    pub panoramas: Vec<PanoramaRegion>,
+}
+
+impl House {
+    /// Regions by index, for lookups.
+    pub fn region(&self, index: i64) -> Option<&Region> {
+        self.regions.iter().find(|r| r.index == index)
+    }
+}
+
+/// Reads and validates a `.house` file.
+pub fn read_house(path: &Path) -> Result<House, DatasetError> {
+    parse_house(&read_text(path)?, path)
+}
+
+struct Counts {
+    panoramas: usize,
+    regions: usize,
+    portals: usize,
+    levels: usize,
+}
+
+/// Parses a `.house` file; `path` only names the source in errors.
+pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
+    let bad = |line: usize, problem: String| {
+        DatasetError::malformed(path, format!("line {line}: {problem}"))
+    };
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l));
+    let version = lines.next().map(|(_, l)| l.trim()).unwrap_or("");
+    if version != "ASCII 1.1" && version != "ASCII 1.0" {
+        return Err(bad(
+            1,
+            format!("expected `ASCII 1.1` as the first line, found {version:?}"),
+        ));
+    }
+    let mut counts: Option<Counts> = None;
+    let mut house = House::default();
+    let mut p_lines_seen = 0usize;
+    for (n, line) in lines {
+        let tokens: Vec<&str> = line.split_whitespace().collect();
+        let Some(&tag) = tokens.first() else { continue };
+        let fields = Fields { tokens: &tokens };
+        match tag {
+            "H" => {
+                if tokens.len() < 13 {
+                    return Err(bad(
+                        n,
+                        format!("H record has {} tokens, expected at least 13", tokens.len()),
+                    ));
+                }
+                counts = Some(Counts {
+                    panoramas: fields.count(4).map_err(|p| bad(n, p))?,
+                    regions: fields.count(10).map_err(|p| bad(n, p))?,
+                    portals: fields.count(11).map_err(|p| bad(n, p))?,
+                    levels: fields.count(12).map_err(|p| bad(n, p))?,
+                });
+            }
+            "L" | "R" | "P" if counts.is_none() => {
+                return Err(bad(n, format!("{tag} record before the H header")));
+            }
+            "L" => {
+                fields.need(12, "L").map_err(|p| bad(n, p))?;
+                house.levels.push(Level {
+                    index: fields.int(1).map_err(|p| bad(n, p))?,
+                    label: fields.label(3),
+                });
+            }
+            "R" => {
+                fields.need(16, "R").map_err(|p| bad(n, p))?;
+                let code_token = tokens[5];
+                let code = parse_code(code_token).map_err(|p| bad(n, p))?;
+                let level = fields.int(2).map_err(|p| bad(n, p))?;
+                house.regions.push(Region {
+                    index: fields.int(1).map_err(|p| bad(n, p))?,
+                    level: (level >= 0).then_some(level),
+                    code,
+                    position: fields.floats::<3>(6).map_err(|p| bad(n, p))?,
+                    bbox: fields.floats::<6>(9).map_err(|p| bad(n, p))?,
+                });
+            }
+            "P" => {
+                p_lines_seen += 1;
+                let portals = counts.as_ref().map_or(0, |c| c.portals);
+                // The tag is shared by portals and panoramas: the first #portals P lines are
+                // portals, and a panorama has a non-numeric name as its second token.
+                let is_portal = p_lines_seen <= portals
+                    && tokens.get(1).is_some_and(|t| t.parse::<i64>().is_ok());
+                if is_portal {
+                    continue;
+                }
+                fields.need(8, "panorama P").map_err(|p| bad(n, p))?;
+                let region = fields.int(3).map_err(|p| bad(n, p))?;
+                house.panoramas.push(PanoramaRegion {
+                    view: tokens[1].to_string(),
+                    region: (region >= 0).then_some(region),
+                    position: fields.floats::<3>(5).map_err(|p| bad(n, p))?,
+                });
+            }
+            _ => {}
+        }
+    }
+    let Some(counts) = counts else {
+        return Err(DatasetError::malformed(path, "no H header record"));
+    };
+    let declared = [
+        ("levels", counts.levels, house.levels.len()),
+        ("regions", counts.regions, house.regions.len()),
+        ("panoramas", counts.panoramas, house.panoramas.len()),
+    ];
+    for (what, said, found) in declared {
+        if said != found {
+            return Err(DatasetError::malformed(
+                path,
+                format!("the H header declares {said} {what} but the file has {found}"),
+            ));
+        }
+    }
+    check_references(&house).map_err(|p| DatasetError::malformed(path, p))?;
+    Ok(house)
+}
+
+fn check_references(house: &House) -> Result<(), String> {
+    let mut regions = BTreeMap::new();
+    for r in &house.regions {
+        if regions.insert(r.index, r).is_some() {
+            return Err(format!("region index {} appears twice", r.index));
+        }
+        if let Some(level) = r.level
+            && !house.levels.iter().any(|l| l.index == level)
+        {
+            return Err(format!(
+                "region {} is on level {level}, which does not exist",
+                r.index
+            ));
+        }
+    }
+    let range = match (regions.keys().next(), regions.keys().next_back()) {
+        (Some(lo), Some(hi)) => format!("regions {lo}..={hi}"),
+        _ => "no regions".to_string(),
+    };
+    for p in &house.panoramas {
+        if let Some(region) = p.region
+            && !regions.contains_key(&region)
+        {
+            return Err(format!(
+                "panorama {} names region {region}, which does not exist (the file has {range})",
+                p.view
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn parse_code(token: &str) -> Result<char, String> {
+    let mut chars = token.chars();
+    match (chars.next(), chars.next()) {
+        (Some(c), None) if c == '-' || region_name(c).is_some() => Ok(c),
+        _ => Err(format!(
+            "unknown region label code {token:?} (expected one of the Matterport codes, e.g. a=bathroom, k=kitchen, or -)"
+        )),
+    }
+}
+
+struct Fields<'a> {
+    tokens: &'a [&'a str],
+}
+
+impl Fields<'_> {
+    fn need(&self, n: usize, what: &str) -> Result<(), String> {
+        if self.tokens.len() < n {
+            return Err(format!(
+                "{what} record has {} tokens, expected at least {n}",
+                self.tokens.len()
+            ));
+        }
+        Ok(())
+    }
+
+    fn int(&self, i: usize) -> Result<i64, String> {
+        let t = self
+            .tokens
+            .get(i)
+            .ok_or_else(|| format!("missing token {i}"))?;
+        t.parse()
+            .map_err(|_| format!("token {i} is {t:?}, expected an integer"))
+    }
+
+    fn count(&self, i: usize) -> Result<usize, String> {
+        let t = self
+            .tokens
+            .get(i)
+            .ok_or_else(|| format!("missing token {i}"))?;
+        t.parse()
+            .map_err(|_| format!("token {i} is {t:?}, expected a count"))
+    }
+
+    fn floats<const N: usize>(&self, start: usize) -> Result<[f64; N], String> {
+        let mut out = [0.0; N];
+        for (k, slot) in out.iter_mut().enumerate() {
+            let i = start + k;
+            let t = self
+                .tokens
+                .get(i)
+                .ok_or_else(|| format!("missing token {i}"))?;
+            let v: f64 = t
+                .parse()
+                .map_err(|_| format!("token {i} is {t:?}, expected a number"))?;
+            if !v.is_finite() {
+                return Err(format!("token {i} is {t:?}, a non-finite number"));
+            }
+            *slot = v;
+        }
+        Ok(out)
+    }
+
+    fn label(&self, i: usize) -> Option<String> {
+        match self.tokens.get(i) {
+            None | Some(&"-") => None,
+            Some(t) => Some(t.replace('#', " ")),
+        }
+    }
+}
+
+/// Reads `panorama_to_region.txt`: `<index> <view> <region_index> <label>` per line.
+///
+/// Gives regions without levels or geometry; used when a scan has no `.house` file.
+pub fn read_panorama_to_region(path: &Path) -> Result<House, DatasetError> {
+    let text = read_text(path)?;
+    let mut house = House::default();
+    for (i, line) in text.lines().enumerate() {
+        let tokens: Vec<&str> = line.split_whitespace().collect();
+        if tokens.is_empty() {
+            continue;
+        }
+        let bad = |p: String| DatasetError::malformed(path, format!("line {}: {p}", i + 1));
+        if tokens.len() < 4 {
+            return Err(bad(format!(
+                "{} tokens, expected `<index> <view> <region> <label>`",
+                tokens.len()
+            )));
+        }
+        let region: i64 = tokens[2]
+            .parse()
+            .map_err(|_| bad(format!("region {:?} is not an integer", tokens[2])))?;
+        let code = parse_code(tokens[3]).map_err(bad)?;
+        if region >= 0 && house.region(region).is_none() {
+            house.regions.push(Region {
+                index: region,
+                level: None,
+                code,
+                position: [0.0; 3],
+                bbox: [0.0; 6],
+            });
+        }
+        house.panoramas.push(PanoramaRegion {
+            view: tokens[1].to_string(),
+            region: (region >= 0).then_some(region),
+            position: [0.0; 3],
+        });
+    }
+    Ok(house)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EXAMPLE: &str = "ASCII 1.1
+H  -  -  0 3 0 0 0 0 0 2 0  1  0 0 0 0 0  -3.2 -4.1 -0.05  6.8 5.3 2.9  0 0 0 0 0
+L  0  2  -  1.6 0.6 0  -3.2 -4.1 -0.05  6.8 5.3 2.9  0 0 0 0 0
+R  0 0  0 0  k  0.6 -1.5 0.01  -0.9 -4 0.01  2 1 2.6  2.59  0 0 0 0
+R  1 0  0 0  h  4.4 0.6 0.02  2 -4 0.02  6.8 5.3 2.9  2.88  0 0 0 0
+P  0a1b2c3d4e5f60718293a4b5c6d7e8f9  0 0  0  0.5 -1.2 1.5  0 0 0 0 0
+P  ffeeddccbbaa99887766554433221100  1 1  0  2.5 -1.2 1.6  0 0 0 0 0
+P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
+";
+
+    fn err(text: &str) -> String {
+        parse_house(text, Path::new("s.house"))
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn formats_md_example() {
+        let h = parse_house(EXAMPLE, Path::new("s.house")).unwrap();
+        assert_eq!(h.levels.len(), 1);
+        assert_eq!(h.regions.len(), 2);
+        assert_eq!(h.regions[0].name(), "kitchen");
+        assert_eq!(h.regions[1].name(), "hallway");
+        assert_eq!(h.regions[1].bbox, [2.0, -4.0, 0.02, 6.8, 5.3, 2.9]);
+        let regions: Vec<_> = h.panoramas.iter().map(|p| p.region).collect();
+        assert_eq!(regions, vec![Some(0), Some(1), None]);
+    }
+
+    #[test]
+    fn portals_are_skipped_by_position_and_shape() {
+        let text = EXAMPLE
+            .replace("0 2 0  1  0 0 0 0 0", "0 2 1  1  0 0 0 0 0")
+            .replace("P  0a1b", "P  0 0 1 -  0 0 0 1 1 1  0 0 0 0\nP  0a1b");
+        let h = parse_house(&text, Path::new("s.house")).unwrap();
+        assert_eq!(h.panoramas.len(), 3);
+    }
+
+    #[test]
+    fn unknown_region_code() {
+        let e = err(&EXAMPLE.replace("  k  ", "  q  "));
+        assert!(
+            e.contains("s.house")
+                && e.contains("line 4")
+                && e.contains("unknown region label code \"q\""),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn panorama_naming_a_missing_region() {
+        let e = err(&EXAMPLE.replace("1 1  0  2.5", "1 7  0  2.5"));
+        assert!(
+            e.contains("names region 7, which does not exist") && e.contains("regions 0..=1"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn header_counts_must_match() {
+        let e = err(&EXAMPLE.replace("0 3 0 0 0 0 0 2 0", "0 4 0 0 0 0 0 2 0"));
+        assert!(e.contains("declares 4 panoramas but the file has 3"), "{e}");
+    }
+
+    #[test]
+    fn bad_version_and_numbers() {
+        assert!(err(&EXAMPLE.replace("ASCII 1.1", "PLY")).contains("ASCII 1.1"));
+        let e = err(&EXAMPLE.replace("0.6 -1.5 0.01", "0.6 nan 0.01"));
+        assert!(e.contains("line 4") && e.contains("non-finite"), "{e}");
+        let e = err(&EXAMPLE.replace("0.6 -1.5 0.01", "0.6 x 0.01"));
+        assert!(e.contains("expected a number"), "{e}");
+    }
+
+    #[test]
+    fn panorama_to_region_txt() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("panorama_to_region.txt");
+        std::fs::write(&p, "0 aaa 0 k\n1 bbb -1 -\n2 ccc 0 k\n").unwrap();
+        let h = read_panorama_to_region(&p).unwrap();
+        assert_eq!(h.regions.len(), 1);
+        assert_eq!(h.panoramas[1].region, None);
+    }
+}

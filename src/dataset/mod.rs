@@ -1,0 +1,257 @@
+//! Readers of the real dataset formats and the plain types they produce.
+//!
+//! A dataset directory (`--data DIR`) holds `connectivity/<scan>_connectivity.json` and,
+//! optionally, per-scan folders `DIR/<scan>/` (or the downloader's `DIR/v1/scans/<scan>/`)
+//! with `house_segmentations/<scan>.house` and panoramas. Graphs alone are a valid dataset;
+//! regions and images are optional, and commands that need them say which are missing.
+use std::path::{Path, PathBuf};
+
+pub mod connectivity;
+mod error;
+pub mod house;
+pub mod panorama;
+pub mod queries;
+
+pub use error::DatasetError;
+
+use connectivity::{ViewRecord, navigable_edges, read_connectivity};
+use house::{House, read_house, read_panorama_to_region};
+
+/// Matterport3D region label codes and their room names (formats.md §3).
+pub const REGION_LABELS: &[(char, &str)] = &[
+    ('a', "bathroom"),
+    ('b', "bedroom"),
+    ('c', "closet"),
+    ('d', "dining room"),
+    ('e', "entryway"),
+    ('f', "family room"),
+    ('g', "garage"),
+    ('h', "hallway"),
+    ('i', "library"),
+    ('j', "laundry room"),
+    ('k', "kitchen"),
+    ('l', "living room"),
+    ('m', "meeting room"),
+    ('n', "lounge"),
+    ('o', "office"),
+    ('p', "porch"),
+    ('r', "rec room"),
+    ('s', "stairs"),
+    ('t', "toilet"),
+    ('u', "utility room"),
+    ('v', "tv room"),
+    ('w', "gym"),
+    ('x', "outdoor"),
+    ('y', "balcony"),
+    ('z', "other room"),
+    ('B', "bar"),
+    ('C', "classroom"),
+    ('D', "dining booth"),
+    ('S', "spa"),
+    ('Z', "junk"),
+];
+
+/// The room name of a Matterport label code, `None` for `-` and unknown codes.
+pub fn region_name(code: char) -> Option<&'static str> {
+    REGION_LABELS
+        .iter()
+        .find(|(c, _)| *c == code)
+        .map(|(_, n)| *n)
+}
+
+/// A panorama position included in the navigation graph.
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    /// View id (`image_id`), unique within the scan.
+    pub id: String,
+    /// Index of its record in the connectivity file.
+    pub record: usize,
+    /// Camera centre in metres, z up.
+    pub position: [f64; 3],
+    /// Camera height above the floor, when the file gives it.
+    pub height: Option<f64>,
+    /// Index into [`Scan::regions`], when the scan has region data and the view a room.
+    pub region: Option<usize>,
+}
+
+/// A navigable edge between two views (indices into [`Scan::views`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Edge {
+    /// Lower view index.
+    pub a: usize,
+    /// Higher view index.
+    pub b: usize,
+    /// 3-D Euclidean length in metres.
+    pub length: f64,
+}
+
+/// One building: its included views in file order, navigable edges and rooms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scan {
+    /// Scan id (11 characters in Matterport3D).
+    pub id: String,
+    /// Number of records in the connectivity file, included or not.
+    pub records: usize,
+    /// Included views, in connectivity-file order: this is catalog order.
+    pub views: Vec<View>,
+    /// Undirected navigable edges between included views.
+    pub edges: Vec<Edge>,
+    /// Levels from the `.house` file (empty without one).
+    pub levels: Vec<house::Level>,
+    /// Regions from the `.house` file (empty without one).
+    pub regions: Vec<house::Region>,
+    /// Which region file was read, if any.
+    pub region_source: Option<PathBuf>,
+}
+
+impl Scan {
+    /// Records that are not part of the graph (`included: false`).
+    pub fn excluded(&self) -> usize {
+        self.records - self.views.len()
+    }
+
+    /// Index of a view by id.
+    pub fn view_index(&self, id: &str) -> Option<usize> {
+        self.views.iter().position(|v| v.id == id)
+    }
+
+    /// Builds a scan from connectivity records and optional region data.
+    pub fn from_records(id: &str, records: &[ViewRecord], house: Option<(House, PathBuf)>) -> Scan {
+        let mut view_of_record = vec![None; records.len()];
+        let mut views = Vec::new();
+        for (i, r) in records.iter().enumerate().filter(|(_, r)| r.included) {
+            view_of_record[i] = Some(views.len());
+            views.push(View {
+                id: r.image_id.clone(),
+                record: i,
+                position: r.position(),
+                height: r.height,
+                region: None,
+            });
+        }
+        let edges = navigable_edges(records)
+            .into_iter()
+            .filter_map(|(i, j, length)| {
+                Some(Edge {
+                    a: view_of_record[i]?,
+                    b: view_of_record[j]?,
+                    length,
+                })
+            })
+            .collect();
+        let (mut levels, mut regions, mut region_source) = (Vec::new(), Vec::new(), None);
+        if let Some((house, path)) = house {
+            for p in &house.panoramas {
+                let Some(region) = p.region else { continue };
+                if let Some(v) = views.iter_mut().find(|v| v.id == p.view) {
+                    v.region = house.regions.iter().position(|r| r.index == region);
+                }
+            }
+            levels = house.levels;
+            regions = house.regions;
+            region_source = Some(path);
+        }
+        Scan {
+            id: id.to_string(),
+            records: records.len(),
+            views,
+            edges,
+            levels,
+            regions,
+            region_source,
+        }
+    }
+}
+
+/// A dataset directory in the Matterport3D layout.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+}
+
+impl Dataset {
+    /// Opens a dataset directory; it must contain `connectivity/`.
+    pub fn open(root: &Path) -> Result<Dataset, DatasetError> {
+        let connectivity = root.join("connectivity");
+        if !connectivity.is_dir() {
+            return Err(DatasetError::Missing {
+                path: root.to_path_buf(),
+                problem: "not a dataset: it has no connectivity/ folder (expected connectivity/<scan>_connectivity.json)".into(),
+            });
+        }
+        Ok(Dataset {
+            root: root.to_path_buf(),
+        })
+    }
+
+    /// The dataset directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Scan ids with a connectivity file, sorted.
+    pub fn scan_ids(&self) -> Result<Vec<String>, DatasetError> {
+        let dir = self.root.join("connectivity");
+        let entries = std::fs::read_dir(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+        let mut ids = Vec::new();
+        for entry in entries {
+            let entry = entry.map_err(|e| DatasetError::io(&dir, e))?;
+            let name = entry.file_name();
+            if let Some(id) = name
+                .to_str()
+                .and_then(|n| n.strip_suffix("_connectivity.json"))
+            {
+                ids.push(id.to_string());
+            }
+        }
+        ids.sort();
+        Ok(ids)
+    }
+
+    /// Path of a scan's connectivity file.
+    pub fn connectivity_path(&self, scan: &str) -> PathBuf {
+        self.root
+            .join("connectivity")
+            .join(format!("{scan}_connectivity.json"))
+    }
+
+    /// The per-scan folder (`DIR/<scan>` or `DIR/v1/scans/<scan>`), if it exists.
+    pub fn scan_dir(&self, scan: &str) -> Option<PathBuf> {
+        [
+            self.root.join(scan),
+            self.root.join("v1").join("scans").join(scan),
+        ]
+        .into_iter()
+        .find(|p| p.is_dir())
+    }
+
+    /// Where region data for a scan would be, whichever exists: the `.house` file first,
+    /// then `panorama_to_region.txt`.
+    pub fn region_file(&self, scan: &str) -> Option<PathBuf> {
+        let seg = self.scan_dir(scan)?.join("house_segmentations");
+        [
+            seg.join(format!("{scan}.house")),
+            seg.join("panorama_to_region.txt"),
+        ]
+        .into_iter()
+        .find(|p| p.is_file())
+    }
+
+    /// Reads one scan: its graph and, when present, its regions.
+    pub fn load_scan(&self, scan: &str) -> Result<Scan, DatasetError> {
+        let path = self.connectivity_path(scan);
+        if !path.is_file() {
+            return Err(DatasetError::Missing {
+                path,
+                problem: format!("scan {scan} has no connectivity file"),
+            });
+        }
+        let records = read_connectivity(&path)?;
+        let house = match self.region_file(scan) {
+            Some(p) if p.extension().is_some_and(|e| e == "house") => Some((read_house(&p)?, p)),
+            Some(p) => Some((read_panorama_to_region(&p)?, p)),
+            None => None,
+        };
+        Ok(Scan::from_records(scan, &records, house))
+    }
+}

@@ -1,0 +1,564 @@
+//! The SQLite catalog: scans, views, regions, edges, distance matrices, models, generations.
+//!
+//! The schema lives in `schema.sql` at the repository root, compiled into the binary and
+//! applied as numbered migrations (`PRAGMA user_version`), in WAL mode so readers are never
+//! blocked by a writer. Ingesting a scan is idempotent: its content hash is stored, the same
+//! content is a no-op, and changed content replaces the scan's rows in one transaction.
+use std::path::{Path, PathBuf};
+
+use rusqlite::{Connection, OptionalExtension, params};
+use sha2::{Digest, Sha256};
+
+use crate::dataset::{Edge, REGION_LABELS, Scan, View, house};
+use crate::graph::{DistMatrix, components};
+
+const SCHEMA: &str = include_str!("../../schema.sql");
+
+/// A catalog operation failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CatalogError {
+    /// SQLite reported an error.
+    #[error("{}: {source}", path.display())]
+    Sqlite {
+        /// The catalog file.
+        path: PathBuf,
+        /// What SQLite said.
+        source: rusqlite::Error,
+    },
+    /// The file was written by a newer vlloc.
+    #[error("{}: catalog schema version {found} is newer than this vlloc supports ({supported}); upgrade vlloc", path.display())]
+    TooNew {
+        /// The catalog file.
+        path: PathBuf,
+        /// Version in the file.
+        found: i64,
+        /// Newest version this binary knows.
+        supported: i64,
+    },
+    /// Stored data does not have the shape the schema promises.
+    #[error("{}: corrupt catalog: {reason}", path.display())]
+    Corrupt {
+        /// The catalog file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// What ingesting a scan did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ingested {
+    /// The scan was new.
+    Inserted,
+    /// The scan was there with other content and was replaced.
+    Replaced,
+    /// The same content was already stored.
+    Unchanged,
+}
+
+/// An open catalog.
+pub struct Catalog {
+    conn: Connection,
+    path: PathBuf,
+}
+
+/// The migrations in `schema.sql`, as (number, SQL): each starts at a line that is exactly
+/// `-- migration N` and runs to the next one.
+fn migrations() -> Vec<(i64, String)> {
+    let mut out: Vec<(i64, String)> = Vec::new();
+    for line in SCHEMA.lines() {
+        if let Some(number) = line
+            .strip_prefix("-- migration ")
+            .and_then(|n| n.trim().parse().ok())
+        {
+            out.push((number, String::new()));
+        } else if let Some((_, sql)) = out.last_mut() {
+            sql.push_str(line);
+            sql.push('\n');
+        }
+    }
+    out
+}
+
+/// Schema version this binary writes.
+pub fn schema_version() -> i64 {
+    migrations().last().map_or(0, |m| m.0)
+}
+
+impl Catalog {
+    /// Opens (creating if needed) a catalog file and brings its schema up to date.
+    pub fn open(path: &Path) -> Result<Catalog, CatalogError> {
+        let conn = Connection::open(path).map_err(|e| sqlite(path, e))?;
+        Catalog::setup(conn, path)
+    }
+
+    /// An in-memory catalog, for tests and one-off computations.
+    pub fn open_in_memory() -> Result<Catalog, CatalogError> {
+        let conn = Connection::open_in_memory().map_err(|e| sqlite(Path::new(":memory:"), e))?;
+        Catalog::setup(conn, Path::new(":memory:"))
+    }
+
+    fn setup(conn: Connection, path: &Path) -> Result<Catalog, CatalogError> {
+        let mut catalog = Catalog {
+            conn,
+            path: path.to_path_buf(),
+        };
+        let s = |e| sqlite(path, e);
+        catalog
+            .conn
+            .busy_timeout(std::time::Duration::from_secs(30))
+            .map_err(s)?;
+        catalog
+            .conn
+            .pragma_update(None, "journal_mode", "WAL")
+            .map_err(s)?;
+        catalog
+            .conn
+            .pragma_update(None, "foreign_keys", "ON")
+            .map_err(s)?;
+        catalog.migrate()?;
+        Ok(catalog)
+    }
+
+    fn migrate(&mut self) -> Result<(), CatalogError> {
+        let path = self.path.clone();
+        let s = |e| sqlite(&path, e);
+        let current: i64 = self
+            .conn
+            .pragma_query_value(None, "user_version", |r| r.get(0))
+            .map_err(s)?;
+        let supported = schema_version();
+        if current > supported {
+            return Err(CatalogError::TooNew {
+                path,
+                found: current,
+                supported,
+            });
+        }
+        for (number, sql) in migrations().into_iter().filter(|m| m.0 > current) {
+            let tx = self.conn.transaction().map_err(s)?;
+            tx.execute_batch(&sql).map_err(s)?;
+            if number == 1 {
+                for (code, name) in REGION_LABELS {
+                    tx.execute(
+                        "INSERT INTO region_labels (code, name) VALUES (?1, ?2)",
+                        params![code.to_string(), name],
+                    )
+                    .map_err(s)?;
+                }
+            }
+            tx.pragma_update(None, "user_version", number).map_err(s)?;
+            tx.commit().map_err(s)?;
+        }
+        Ok(())
+    }
+
+    /// The schema version stored in the file.
+    pub fn user_version(&self) -> Result<i64, CatalogError> {
+        self.conn
+            .pragma_query_value(None, "user_version", |r| r.get(0))
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// The underlying connection, for modules that own other tables (index, generations).
+    pub fn connection(&self) -> &Connection {
+        &self.conn
+    }
+
+    /// Stores a scan with its distance matrix. Idempotent (see the module docs).
+    pub fn ingest_scan(
+        &mut self,
+        scan: &Scan,
+        distances: &DistMatrix,
+    ) -> Result<Ingested, CatalogError> {
+        let path = self.path.clone();
+        let s = |e| sqlite(&path, e);
+        let hash = content_hash(scan);
+        let tx = self.conn.transaction().map_err(s)?;
+        let stored: Option<String> = tx
+            .query_row(
+                "SELECT content_hash FROM scans WHERE scan = ?1",
+                [&scan.id],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(s)?;
+        let outcome = match stored {
+            Some(h) if h == hash => return Ok(Ingested::Unchanged),
+            Some(_) => {
+                tx.execute("DELETE FROM scans WHERE scan = ?1", [&scan.id])
+                    .map_err(s)?;
+                Ingested::Replaced
+            }
+            None => Ingested::Inserted,
+        };
+        insert_scan(&tx, scan, distances, &hash).map_err(s)?;
+        tx.commit().map_err(s)?;
+        Ok(outcome)
+    }
+
+    /// Scan ids in the catalog, sorted.
+    pub fn scan_ids(&self) -> Result<Vec<String>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT scan FROM scans ORDER BY scan")
+            .map_err(s)?;
+        let ids = stmt.query_map([], |r| r.get(0)).map_err(s)?;
+        ids.collect::<Result<_, _>>().map_err(s)
+    }
+
+    /// Reads a scan back (views in catalog order, edges, levels, regions).
+    pub fn load_scan(&self, id: &str) -> Result<Option<Scan>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let head: Option<(i64, Option<String>)> = self
+            .conn
+            .query_row(
+                "SELECT records, region_source FROM scans WHERE scan = ?1",
+                [id],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()
+            .map_err(s)?;
+        let Some((records, region_source)) = head else {
+            return Ok(None);
+        };
+        let mut stmt = self
+            .conn
+            .prepare("SELECT level_index, label FROM levels WHERE scan = ?1 ORDER BY rowid")
+            .map_err(s)?;
+        let levels = stmt
+            .query_map([id], |r| {
+                Ok(house::Level {
+                    index: r.get(0)?,
+                    label: r.get(1)?,
+                })
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?;
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT region_index, level_index, code, x, y, z, xlo, ylo, zlo, xhi, yhi, zhi
+                 FROM regions WHERE scan = ?1 ORDER BY rowid",
+            )
+            .map_err(s)?;
+        let regions = stmt
+            .query_map([id], |r| {
+                let code: String = r.get(2)?;
+                Ok(house::Region {
+                    index: r.get(0)?,
+                    level: r.get(1)?,
+                    code: code.chars().next().unwrap_or('-'),
+                    position: [r.get(3)?, r.get(4)?, r.get(5)?],
+                    bbox: [
+                        r.get(6)?,
+                        r.get(7)?,
+                        r.get(8)?,
+                        r.get(9)?,
+                        r.get(10)?,
+                        r.get(11)?,
+                    ],
+                })
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?;
+        let mut stmt = self
+            .conn
+            .prepare("SELECT view, record, x, y, z, height, region_index FROM views WHERE scan = ?1 ORDER BY ord")
+            .map_err(s)?;
+        let views = stmt
+            .query_map([id], |r| {
+                let region_index: Option<i64> = r.get(6)?;
+                Ok(View {
+                    id: r.get(0)?,
+                    record: r.get::<_, i64>(1)? as usize,
+                    position: [r.get(2)?, r.get(3)?, r.get(4)?],
+                    height: r.get(5)?,
+                    region: region_index.and_then(|ri| regions.iter().position(|g| g.index == ri)),
+                })
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?;
+        let mut stmt = self
+            .conn
+            .prepare("SELECT a, b, length FROM edges WHERE scan = ?1 ORDER BY a, b")
+            .map_err(s)?;
+        let edges = stmt
+            .query_map([id], |r| {
+                Ok(Edge {
+                    a: r.get::<_, i64>(0)? as usize,
+                    b: r.get::<_, i64>(1)? as usize,
+                    length: r.get(2)?,
+                })
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?;
+        Ok(Some(Scan {
+            id: id.to_string(),
+            records: records as usize,
+            views,
+            edges,
+            levels,
+            regions,
+            region_source: region_source.map(PathBuf::from),
+        }))
+    }
+
+    /// A scan's distance matrix.
+    pub fn distances(&self, id: &str) -> Result<Option<DistMatrix>, CatalogError> {
+        let row: Option<(i64, Vec<u8>)> = self
+            .conn
+            .query_row(
+                "SELECT n, matrix FROM distances WHERE scan = ?1",
+                [id],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()
+            .map_err(|e| sqlite(&self.path, e))?;
+        let Some((n, bytes)) = row else {
+            return Ok(None);
+        };
+        let n = n as usize;
+        let values: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        DistMatrix::from_raw(n, values)
+            .map(Some)
+            .ok_or_else(|| CatalogError::Corrupt {
+                path: self.path.clone(),
+                reason: format!(
+                    "distance matrix of scan {id} has {} bytes, expected {}",
+                    bytes.len(),
+                    n * n * 4
+                ),
+            })
+    }
+}
+
+fn insert_scan(
+    tx: &rusqlite::Transaction,
+    scan: &Scan,
+    distances: &DistMatrix,
+    hash: &str,
+) -> rusqlite::Result<()> {
+    tx.execute(
+        "INSERT INTO scans (scan, records, views, edges, components, region_source, content_hash)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        params![
+            scan.id,
+            scan.records as i64,
+            scan.views.len() as i64,
+            scan.edges.len() as i64,
+            components(scan.views.len(), &scan.edges) as i64,
+            scan.region_source.as_ref().map(|p| p.display().to_string()),
+            hash
+        ],
+    )?;
+    let mut stmt =
+        tx.prepare("INSERT INTO levels (scan, level_index, label) VALUES (?1, ?2, ?3)")?;
+    for l in &scan.levels {
+        stmt.execute(params![scan.id, l.index, l.label])?;
+    }
+    let mut stmt = tx.prepare(
+        "INSERT INTO regions (scan, region_index, level_index, code, x, y, z, xlo, ylo, zlo, xhi, yhi, zhi)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+    )?;
+    for r in &scan.regions {
+        let [x, y, z] = r.position;
+        let [a, b, c, d, e, f] = r.bbox;
+        stmt.execute(params![
+            scan.id,
+            r.index,
+            r.level,
+            r.code.to_string(),
+            x,
+            y,
+            z,
+            a,
+            b,
+            c,
+            d,
+            e,
+            f
+        ])?;
+    }
+    let mut stmt = tx.prepare(
+        "INSERT INTO views (scan, ord, view, record, x, y, z, height, region_index)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+    )?;
+    for (ord, v) in scan.views.iter().enumerate() {
+        let [x, y, z] = v.position;
+        let region = v.region.map(|i| scan.regions[i].index);
+        stmt.execute(params![
+            scan.id,
+            ord as i64,
+            v.id,
+            v.record as i64,
+            x,
+            y,
+            z,
+            v.height,
+            region
+        ])?;
+    }
+    let mut stmt = tx.prepare("INSERT INTO edges (scan, a, b, length) VALUES (?1, ?2, ?3, ?4)")?;
+    for e in &scan.edges {
+        stmt.execute(params![scan.id, e.a as i64, e.b as i64, e.length])?;
+    }
+    let blob: Vec<u8> = distances
+        .as_slice()
+        .iter()
+        .flat_map(|d| d.to_le_bytes())
+        .collect();
+    tx.execute(
+        "INSERT INTO distances (scan, n, unreachable_pairs, matrix) VALUES (?1, ?2, ?3, ?4)",
+        params![
+            scan.id,
+            distances.len() as i64,
+            distances.unreachable_pairs() as i64,
+            blob
+        ],
+    )?;
+    Ok(())
+}
+
+/// A digest of everything the catalog stores about a scan (not of file bytes, so
+/// reformatting a file does not force a re-ingest).
+pub fn content_hash(scan: &Scan) -> String {
+    let mut h = Sha256::new();
+    let mut put = |bytes: &[u8]| {
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    put(scan.id.as_bytes());
+    put(&(scan.records as u64).to_le_bytes());
+    for v in &scan.views {
+        put(v.id.as_bytes());
+        put(&(v.record as u64).to_le_bytes());
+        for x in v.position {
+            put(&x.to_bits().to_le_bytes());
+        }
+        put(&v.height.map_or(u64::MAX, f64::to_bits).to_le_bytes());
+        put(&v.region.map_or(u64::MAX, |r| r as u64).to_le_bytes());
+    }
+    for e in &scan.edges {
+        put(&(e.a as u64).to_le_bytes());
+        put(&(e.b as u64).to_le_bytes());
+        put(&e.length.to_bits().to_le_bytes());
+    }
+    for l in &scan.levels {
+        put(&l.index.to_le_bytes());
+        put(l.label.as_deref().unwrap_or("\0").as_bytes());
+    }
+    for r in &scan.regions {
+        put(&r.index.to_le_bytes());
+        put(&r.level.unwrap_or(i64::MIN).to_le_bytes());
+        put(r.code.to_string().as_bytes());
+        for x in r.position.iter().chain(&r.bbox) {
+            put(&x.to_bits().to_le_bytes());
+        }
+    }
+    hex::encode(h.finalize())
+}
+
+fn sqlite(path: &Path, source: rusqlite::Error) -> CatalogError {
+    CatalogError::Sqlite {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::connectivity::parse_connectivity;
+    use crate::dataset::house::parse_house;
+
+    const CONNECTIVITY: &str = r#"[{"image_id":"0a1b2c3d4e5f60718293a4b5c6d7e8f9","pose":[1,0,0,0.5,0,0,1,-1.2,0,-1,0,1.5,0,0,0,1],"included":true,"visible":[false,true,true],"unobstructed":[false,true,false],"height":1.52},
+ {"image_id":"ffeeddccbbaa99887766554433221100","pose":[0,0,1,2.5,-1,0,0,-1.2,0,-1,0,1.6,0,0,0,1],"included":true,"visible":[true,false,false],"unobstructed":[true,false,true],"height":1.55},
+ {"image_id":"123456789abcdef0123456789abcdef0","pose":[1,0,0,2.6,0,0,1,-1.1,0,-1,0,1.6,0,0,0,1],"included":false,"visible":[true,false,false],"unobstructed":[false,true,false],"height":1.50}]"#;
+    const HOUSE: &str = "ASCII 1.1
+H  -  -  0 3 0 0 0 0 0 2 0  1  0 0 0 0 0  -3.2 -4.1 -0.05  6.8 5.3 2.9  0 0 0 0 0
+L  0  2  -  1.6 0.6 0  -3.2 -4.1 -0.05  6.8 5.3 2.9  0 0 0 0 0
+R  0 0  0 0  k  0.6 -1.5 0.01  -0.9 -4 0.01  2 1 2.6  2.59  0 0 0 0
+R  1 0  0 0  h  4.4 0.6 0.02  2 -4 0.02  6.8 5.3 2.9  2.88  0 0 0 0
+P  0a1b2c3d4e5f60718293a4b5c6d7e8f9  0 0  0  0.5 -1.2 1.5  0 0 0 0 0
+P  ffeeddccbbaa99887766554433221100  1 1  0  2.5 -1.2 1.6  0 0 0 0 0
+P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
+";
+
+    fn example_scan() -> Scan {
+        let records = parse_connectivity(CONNECTIVITY, Path::new("c.json")).unwrap();
+        let house = parse_house(HOUSE, Path::new("s.house")).unwrap();
+        Scan::from_records(
+            "EXAMPLE0000",
+            &records,
+            Some((house, PathBuf::from("s.house"))),
+        )
+    }
+
+    #[test]
+    fn migrations_are_numbered_and_applied_once() {
+        let m = migrations();
+        assert_eq!(m[0].0, 1);
+        assert!(m.windows(2).all(|w| w[1].0 == w[0].0 + 1));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let c = Catalog::open(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        drop(c);
+        let c = Catalog::open(&path).unwrap();
+        let labels: i64 = c
+            .conn
+            .query_row("SELECT count(*) FROM region_labels", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(labels as usize, REGION_LABELS.len());
+        let mode: String = c
+            .conn
+            .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(mode, "wal");
+    }
+
+    #[test]
+    fn newer_schema_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        Catalog::open(&path)
+            .unwrap()
+            .conn
+            .pragma_update(None, "user_version", 99)
+            .unwrap();
+        let e = Catalog::open(&path).err().unwrap().to_string();
+        assert!(e.contains("schema version 99 is newer"), "{e}");
+    }
+
+    #[test]
+    fn ingest_is_idempotent_and_round_trips() {
+        let scan = example_scan();
+        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        let mut c = Catalog::open_in_memory().unwrap();
+        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Inserted);
+        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Unchanged);
+        let back = c.load_scan("EXAMPLE0000").unwrap().unwrap();
+        assert_eq!(back, scan);
+        assert_eq!(c.distances("EXAMPLE0000").unwrap().unwrap(), d);
+        let mut changed = scan.clone();
+        changed.views[0].position[0] += 1.0;
+        assert_eq!(c.ingest_scan(&changed, &d).unwrap(), Ingested::Replaced);
+        let views: i64 = c
+            .conn
+            .query_row("SELECT count(*) FROM views", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(views, 2, "replacing leaves no stale rows");
+        assert_eq!(c.scan_ids().unwrap(), vec!["EXAMPLE0000".to_string()]);
+        assert!(c.load_scan("nope").unwrap().is_none());
+    }
+}
