@@ -43,6 +43,11 @@ pub struct ScanInfo {
 }
 
 #[derive(Serialize)]
+struct InfoOut<'a> {
+    scans: &'a [ScanInfo],
+}
+
+#[derive(Serialize)]
 struct DistancesOut<'a> {
     scan: &'a str,
     views: Vec<&'a str>,
@@ -91,7 +96,7 @@ pub fn run(args: InfoArgs) -> Result<()> {
         });
     }
     if args.json {
-        serde_json::to_writer(&mut out, &serde_json::json!({ "scans": infos }))?;
+        serde_json::to_writer(&mut out, &InfoOut { scans: &infos })?;
         writeln!(out)?;
     } else {
         print_table(&mut out, &infos)?;
