@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
 use crate::dataset::Dataset;
+use crate::dataset::panorama::Lookup;
 use crate::graph::{DistMatrix, components};
 
 /// Arguments of `vlloc info`.
@@ -82,10 +83,18 @@ pub fn run(args: InfoArgs) -> Result<()> {
         return Ok(());
     }
     let mut infos = Vec::with_capacity(ids.len());
+    let mut images = Vec::with_capacity(ids.len());
     for id in &ids {
         let scan = dataset
             .load_scan(id)
             .with_context(|| format!("reading scan {id}"))?;
+        let lookups = dataset.panoramas(&scan)?;
+        images.push(
+            lookups
+                .iter()
+                .filter(|l| matches!(l, Lookup::Found(_)))
+                .count(),
+        );
         infos.push(ScanInfo {
             scan: scan.id.clone(),
             views: scan.views.len(),
@@ -99,33 +108,55 @@ pub fn run(args: InfoArgs) -> Result<()> {
         serde_json::to_writer(&mut out, &InfoOut { scans: &infos })?;
         writeln!(out)?;
     } else {
-        print_table(&mut out, &infos)?;
+        print_table(&mut out, &infos, &images)?;
     }
     Ok(())
 }
 
-fn print_table(out: &mut impl Write, infos: &[ScanInfo]) -> std::io::Result<()> {
-    writeln!(
+/// The table: the JSON's columns plus how many views have a panorama on disk, so a user
+/// sees at once what `index` would be missing.
+fn print_table(out: &mut impl Write, infos: &[ScanInfo], images: &[usize]) -> std::io::Result<()> {
+    fn row(out: &mut impl Write, cells: [String; 7]) -> std::io::Result<()> {
+        let [a, b, c, d, e, f, g] = cells;
+        writeln!(out, "{a:<14} {b:>6} {c:>8} {d:>6} {e:>7} {f:>10} {g:>7}")
+    }
+    let head = [
+        "scan",
+        "views",
+        "excluded",
+        "edges",
+        "regions",
+        "components",
+        "images",
+    ];
+    row(out, head.map(String::from))?;
+    for (i, imgs) in infos.iter().zip(images) {
+        let counts = [i.views, i.excluded, i.edges, i.regions, i.components, *imgs];
+        let [b, c, d, e, f, g] = counts.map(|n| n.to_string());
+        row(out, [i.scan.clone(), b, c, d, e, f, g])?;
+    }
+    let total = |f: fn(&ScanInfo) -> usize| infos.iter().map(f).sum::<usize>().to_string();
+    let all_images = images.iter().sum::<usize>().to_string();
+    row(
         out,
-        "{:<14} {:>6} {:>8} {:>6} {:>7} {:>10}",
-        "scan", "views", "excluded", "edges", "regions", "components"
+        [
+            format!("{} scans", infos.len()),
+            total(|i| i.views),
+            total(|i| i.excluded),
+            total(|i| i.edges),
+            total(|i| i.regions),
+            total(|i| i.components),
+            all_images,
+        ],
     )?;
-    for i in infos {
+    let without_images = images.iter().filter(|&&n| n == 0).count();
+    let without_regions = infos.iter().filter(|i| i.regions == 0).count();
+    if without_images > 0 || without_regions > 0 {
         writeln!(
             out,
-            "{:<14} {:>6} {:>8} {:>6} {:>7} {:>10}",
-            i.scan, i.views, i.excluded, i.edges, i.regions, i.components
+            "note: {without_images} scan(s) have no panoramas (needed by `index`), \
+             {without_regions} no region data (needed for same-room metrics)"
         )?;
     }
-    let total = |f: fn(&ScanInfo) -> usize| infos.iter().map(f).sum::<usize>();
-    writeln!(
-        out,
-        "{:<14} {:>6} {:>8} {:>6} {:>7} {:>10}",
-        format!("{} scans", infos.len()),
-        total(|i| i.views),
-        total(|i| i.excluded),
-        total(|i| i.edges),
-        total(|i| i.regions),
-        total(|i| i.components)
-    )
+    Ok(())
 }

@@ -237,6 +237,15 @@ impl Dataset {
         .find(|p| p.is_file())
     }
 
+    /// Looks up every view's panorama, in catalog order.
+    pub fn panoramas(&self, scan: &Scan) -> Result<Vec<panorama::Lookup>, DatasetError> {
+        let Some(dir) = self.scan_dir(&scan.id) else {
+            return Ok(vec![panorama::Lookup::Missing; scan.views.len()]);
+        };
+        let files = panorama::PanoramaFiles::list(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+        Ok(scan.views.iter().map(|v| files.find(&v.id)).collect())
+    }
+
     /// Reads one scan: its graph and, when present, its regions.
     pub fn load_scan(&self, scan: &str) -> Result<Scan, DatasetError> {
         let path = self.connectivity_path(scan);

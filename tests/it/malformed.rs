@@ -20,7 +20,11 @@ fn dataset(connectivity: &str, house: Option<&str>) -> (tempfile::TempDir, Strin
     let dir = tempdir();
     let root = dir.path();
     std::fs::create_dir_all(root.join("connectivity")).unwrap();
-    std::fs::write(root.join(format!("connectivity/{SCAN}_connectivity.json")), connectivity).unwrap();
+    std::fs::write(
+        root.join(format!("connectivity/{SCAN}_connectivity.json")),
+        connectivity,
+    )
+    .unwrap();
     if let Some(house) = house {
         let seg = root.join(SCAN).join("house_segmentations");
         std::fs::create_dir_all(&seg).unwrap();
@@ -58,47 +62,102 @@ fn invalid_json() {
 #[test]
 fn wrong_pose_length() {
     let e = info_err(&CONNECTIVITY.replacen("[1,0,0,0.5,", "[1,0,0.5,", 1), None);
-    assert!(names_connectivity(&e) && e.contains("record 0") && e.contains("pose has 15 numbers"), "{e}");
+    assert!(
+        names_connectivity(&e) && e.contains("record 0") && e.contains("pose has 15 numbers"),
+        "{e}"
+    );
 }
 
 #[test]
 fn non_finite_numbers() {
     for bad in ["NaN", "Infinity", "1e400"] {
         let e = info_err(&CONNECTIVITY.replacen("-1.2", bad, 1), None);
-        assert!(names_connectivity(&e) && e.contains("non-finite number"), "{bad}: {e}");
+        assert!(
+            names_connectivity(&e) && e.contains("non-finite number"),
+            "{bad}: {e}"
+        );
     }
-    let e = info_err(CONNECTIVITY, Some(&HOUSE.replace("4.4 0.6 0.02", "4.4 inf 0.02")));
-    assert!(e.contains(".house") && e.contains("line 5") && e.contains("non-finite"), "{e}");
+    let e = info_err(
+        CONNECTIVITY,
+        Some(&HOUSE.replace("4.4 0.6 0.02", "4.4 inf 0.02")),
+    );
+    assert!(
+        e.contains(".house") && e.contains("line 5") && e.contains("non-finite"),
+        "{e}"
+    );
 }
 
 #[test]
 fn unobstructed_of_wrong_length() {
-    let e = info_err(&CONNECTIVITY.replacen(r#""unobstructed":[true,false,true]"#, r#""unobstructed":[true,false,true,false]"#, 1), None);
-    assert!(names_connectivity(&e) && e.contains("`unobstructed` has 4 entries but the file has 3 records"), "{e}");
+    let e = info_err(
+        &CONNECTIVITY.replacen(
+            r#""unobstructed":[true,false,true]"#,
+            r#""unobstructed":[true,false,true,false]"#,
+            1,
+        ),
+        None,
+    );
+    assert!(
+        names_connectivity(&e)
+            && e.contains("`unobstructed` has 4 entries but the file has 3 records"),
+        "{e}"
+    );
 }
 
 #[test]
 fn asymmetric_unobstructed() {
-    let e = info_err(&CONNECTIVITY.replacen(r#""unobstructed":[true,false,true]"#, r#""unobstructed":[false,false,true]"#, 1), None);
-    assert!(names_connectivity(&e) && e.contains("asymmetric") && e.contains("record 0 -> 1"), "{e}");
+    let e = info_err(
+        &CONNECTIVITY.replacen(
+            r#""unobstructed":[true,false,true]"#,
+            r#""unobstructed":[false,false,true]"#,
+            1,
+        ),
+        None,
+    );
+    assert!(
+        names_connectivity(&e) && e.contains("asymmetric") && e.contains("record 0 -> 1"),
+        "{e}"
+    );
 }
 
 #[test]
 fn unknown_region_code() {
     let e = info_err(CONNECTIVITY, Some(&HOUSE.replace("  h  4.4", "  Q  4.4")));
-    assert!(e.contains(&format!("{SCAN}.house")) && e.contains("line 5") && e.contains("unknown region label code \"Q\""), "{e}");
+    assert!(
+        e.contains(&format!("{SCAN}.house"))
+            && e.contains("line 5")
+            && e.contains("unknown region label code \"Q\""),
+        "{e}"
+    );
 }
 
 #[test]
 fn panorama_line_naming_a_missing_region() {
-    let e = info_err(CONNECTIVITY, Some(&HOUSE.replace("  1 1  0  2.5", "  1 5  0  2.5")));
-    assert!(e.contains(&format!("{SCAN}.house")) && e.contains("names region 5, which does not exist"), "{e}");
+    let e = info_err(
+        CONNECTIVITY,
+        Some(&HOUSE.replace("  1 1  0  2.5", "  1 5  0  2.5")),
+    );
+    assert!(
+        e.contains(&format!("{SCAN}.house")) && e.contains("names region 5, which does not exist"),
+        "{e}"
+    );
 }
 
 #[test]
 fn duplicate_view_ids() {
-    let e = info_err(&CONNECTIVITY.replacen("123456789abcdef0123456789abcdef0", "ffeeddccbbaa99887766554433221100", 1), None);
-    assert!(names_connectivity(&e) && e.contains("duplicate view id ffeeddccbbaa99887766554433221100 in records 1 and 2"), "{e}");
+    let e = info_err(
+        &CONNECTIVITY.replacen(
+            "123456789abcdef0123456789abcdef0",
+            "ffeeddccbbaa99887766554433221100",
+            1,
+        ),
+        None,
+    );
+    assert!(
+        names_connectivity(&e)
+            && e.contains("duplicate view id ffeeddccbbaa99887766554433221100 in records 1 and 2"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -108,6 +167,9 @@ fn missing_dataset_and_scan() {
     assert!(e.contains("no connectivity/ folder"), "{e}");
     let (_d, data) = dataset(CONNECTIVITY, None);
     let e = run_err(&["info", "--data", &data, "--scan", "NOPE"]);
-    assert!(e.contains("NOPE_connectivity.json") && e.contains("no connectivity file"), "{e}");
+    assert!(
+        e.contains("NOPE_connectivity.json") && e.contains("no connectivity file"),
+        "{e}"
+    );
     assert!(Path::new(&data).exists());
 }

@@ -41,7 +41,11 @@ fn all_90_scans_match_networkx_distances_and_counts() {
             .filter(|&v| !scan.edges.iter().any(|e| e.a == v || e.b == v))
             .count();
         assert_eq!(isolated, r.isolated_included, "{id} isolated views");
-        assert_eq!(components(scan.views.len(), &scan.edges), r.components, "{id} components");
+        assert_eq!(
+            components(scan.views.len(), &scan.edges),
+            r.components,
+            "{id} components"
+        );
         let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
         for (a, b, expected) in &r.pairs {
             let (ia, ib) = (scan.view_index(a).unwrap(), scan.view_index(b).unwrap());
@@ -57,8 +61,13 @@ fn all_90_scans_match_networkx_distances_and_counts() {
             pairs += 1;
         }
     }
-    eprintln!("{pairs} reference pairs match ({unreachable} unreachable), worst error {worst:.2e} m");
-    assert!(unreachable > 0, "the reference has unreachable pairs; they must be exercised");
+    eprintln!(
+        "{pairs} reference pairs match ({unreachable} unreachable), worst error {worst:.2e} m"
+    );
+    assert!(
+        unreachable > 0,
+        "the reference has unreachable pairs; they must be exercised"
+    );
 }
 
 #[test]
@@ -68,7 +77,9 @@ fn formats_md_check_values() {
     assert_eq!((scan.views.len(), scan.edges.len()), (8, 14));
     let d = DistMatrix::shortest_paths(8, &scan.edges);
     assert_eq!(scan.views[0].id, "80929af5cf234ae38ac3a2a4e60e4342");
-    let expected = [1.393577, 5.317573, 2.631827, 4.059544, 2.941852, 5.087530, 3.780916];
+    let expected = [
+        1.393577, 5.317573, 2.631827, 4.059544, 2.941852, 5.087530, 3.780916,
+    ];
     for (v, want) in expected.iter().enumerate() {
         assert!((d.get(0, v + 1).unwrap() as f64 - want).abs() < 1e-5);
     }
@@ -76,7 +87,10 @@ fn formats_md_check_values() {
     let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
     let a = scan.view_index("74fa14159f9e4b33abfe3feff0505cbd").unwrap();
     let b = scan.view_index("05c99a0c0828453fb460132398d1f66a").unwrap();
-    assert!((d.get(a, b).unwrap() as f64 - 9.885186708026103).abs() < 1e-5, "3-D, not 2-D distance");
+    assert!(
+        (d.get(a, b).unwrap() as f64 - 9.885186708026103).abs() < 1e-5,
+        "3-D, not 2-D distance"
+    );
 }
 
 #[derive(Deserialize)]
@@ -106,11 +120,18 @@ fn info_json_reports_real_counts() {
     let (mut views, mut edges, mut excluded) = (0, 0, 0);
     for s in &info.scans {
         let r = &reference[&s.scan];
-        assert_eq!((s.views, s.excluded, s.edges, s.components), (r.included, r.records - r.included, r.edges, r.components));
+        assert_eq!(
+            (s.views, s.excluded, s.edges, s.components),
+            (r.included, r.records - r.included, r.edges, r.components)
+        );
         assert_eq!(s.regions, 0, "graphs-only dataset has no regions");
         (views, edges, excluded) = (views + s.views, edges + s.edges, excluded + s.excluded);
     }
-    assert_eq!((views, edges, excluded), (10_567, 21_468, 233), "formats.md totals");
+    assert_eq!(
+        (views, edges, excluded),
+        (10_567, 21_468, 233),
+        "formats.md totals"
+    );
 }
 
 #[derive(Deserialize)]
@@ -126,13 +147,25 @@ fn info_distances_json_includes_nulls_for_unreachable() {
     let reference = reference();
     let data = mp3d_dir();
     // B6ByNegPMKs has 3 isolated included views.
-    let out = run_ok(&["info", "--data", data.to_str().unwrap(), "--scan", "B6ByNegPMKs", "--distances"]);
+    let out = run_ok(&[
+        "info",
+        "--data",
+        data.to_str().unwrap(),
+        "--scan",
+        "B6ByNegPMKs",
+        "--distances",
+    ]);
     let doc: DistancesJson = serde_json::from_str(&out).unwrap();
     assert_eq!(doc.scan, "B6ByNegPMKs");
     let n = doc.views.len();
     assert_eq!(n, reference["B6ByNegPMKs"].included);
     assert!(doc.distances.iter().all(|row| row.len() == n));
-    let nulls = doc.distances.iter().flatten().filter(|d| d.is_none()).count();
+    let nulls = doc
+        .distances
+        .iter()
+        .flatten()
+        .filter(|d| d.is_none())
+        .count();
     assert!(nulls > 0);
     for (a, b, want) in &reference["B6ByNegPMKs"].pairs {
         let ia = doc.views.iter().position(|v| v == a).unwrap();
@@ -143,4 +176,36 @@ fn info_distances_json_includes_nulls_for_unreachable() {
             other => panic!("{a} -> {b}: {other:?}"),
         }
     }
+}
+
+#[test]
+fn ingesting_all_real_scans_is_idempotent() {
+    use vlloc::store::catalog::{Catalog, Ingested};
+    let dataset = Dataset::open(&mp3d_dir()).unwrap();
+    let dir = crate::util::tempdir();
+    let path = dir.path().join("catalog.sqlite");
+    let mut catalog = Catalog::open(&path).unwrap();
+    let ids = dataset.scan_ids().unwrap();
+    let scans: Vec<_> = ids
+        .iter()
+        .map(|id| dataset.load_scan(id).unwrap())
+        .collect();
+    for scan in &scans {
+        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        assert_eq!(catalog.ingest_scan(scan, &d).unwrap(), Ingested::Inserted);
+    }
+    drop(catalog);
+    let mut catalog = Catalog::open(&path).unwrap();
+    for scan in &scans {
+        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        assert_eq!(
+            catalog.ingest_scan(scan, &d).unwrap(),
+            Ingested::Unchanged,
+            "{}",
+            scan.id
+        );
+        assert_eq!(catalog.load_scan(&scan.id).unwrap().as_ref(), Some(scan));
+        assert_eq!(catalog.distances(&scan.id).unwrap(), Some(d));
+    }
+    assert_eq!(catalog.scan_ids().unwrap(), ids);
 }

@@ -47,8 +47,15 @@ pub fn run_ok(args: &[&str]) -> String {
 pub fn run_err(args: &[&str]) -> String {
     let out = run(args);
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(out.status.code(), Some(2), "vlloc {args:?}: expected exit 2, stderr:\n{stderr}");
-    assert!(!stderr.contains("panicked"), "vlloc {args:?} panicked:\n{stderr}");
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "vlloc {args:?}: expected exit 2, stderr:\n{stderr}"
+    );
+    assert!(
+        !stderr.contains("panicked"),
+        "vlloc {args:?} panicked:\n{stderr}"
+    );
     stderr
 }
 
