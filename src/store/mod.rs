@@ -1,4 +1,7 @@
-//! Persistent state of an index: the SQLite catalog (and, later, vectors and generations).
+//! Persistent state of an index directory: the SQLite catalog and memory-mapped vector files.
 pub mod catalog;
+mod error;
+pub mod vectors;
 
 pub use catalog::{Catalog, CatalogError};
+pub use error::StoreError;
