@@ -14,4 +14,5 @@
 pub mod cli;
 pub mod dataset;
 pub mod graph;
+pub mod rerank;
 pub mod store;
