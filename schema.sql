@@ -92,3 +92,51 @@ CREATE TABLE generations (
     committed_at TEXT,
     summary TEXT                    -- JSON summary of the run
 ) STRICT;
+
+-- migration 2
+-- Vectors. Each scan's vectors live in an immutable segment file under vectors/, written
+-- once and never modified. A generation maps every indexed scan to one segment; committing
+-- a generation is one transaction (scan metadata, mapping, state), so a reader, which reads
+-- everything it needs inside one read transaction, sees either the old or the new generation.
+CREATE TABLE index_config (
+    key TEXT PRIMARY KEY,           -- model, view_mode, vectors_per_view, dtype
+    value TEXT NOT NULL
+) STRICT;
+
+CREATE TABLE segments (
+    segment INTEGER PRIMARY KEY,
+    scan TEXT NOT NULL,
+    file TEXT NOT NULL UNIQUE,      -- relative to the index directory
+    generation INTEGER NOT NULL REFERENCES generations(generation),  -- the run that wrote it
+    rows INTEGER NOT NULL,
+    checksum INTEGER NOT NULL       -- CRC-32 of the body, as in the file header
+) STRICT;
+
+-- One line per view of the segment's scan, in catalog order; row_count = 0: no vector.
+CREATE TABLE segment_views (
+    segment INTEGER NOT NULL REFERENCES segments(segment) ON DELETE CASCADE,
+    ord INTEGER NOT NULL,
+    view TEXT NOT NULL,
+    content_hash TEXT,              -- sha256 of the view's image files; NULL = no image
+    row_start INTEGER NOT NULL,
+    row_count INTEGER NOT NULL,
+    PRIMARY KEY (segment, ord)
+) STRICT;
+CREATE INDEX segment_views_by_hash ON segment_views(content_hash);
+
+CREATE TABLE generation_scans (
+    generation INTEGER NOT NULL REFERENCES generations(generation),
+    scan TEXT NOT NULL,
+    segment INTEGER NOT NULL REFERENCES segments(segment),
+    PRIMARY KEY (generation, scan)
+) STRICT;
+
+-- Views a run could not give a vector (missing, corrupt or truncated image), per generation.
+CREATE TABLE failures (
+    generation INTEGER NOT NULL REFERENCES generations(generation),
+    scan TEXT NOT NULL,
+    view TEXT NOT NULL,
+    path TEXT,
+    reason TEXT NOT NULL,
+    PRIMARY KEY (generation, scan, view)
+) STRICT;

@@ -166,7 +166,35 @@ impl Catalog {
         &self.conn
     }
 
-    /// Stores a scan with its distance matrix. Idempotent (see the module docs).
+    /// The underlying connection, mutably (transactions).
+    pub fn connection_mut(&mut self) -> &mut Connection {
+        &mut self.conn
+    }
+
+    /// The catalog file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Runs `f` inside one read transaction: under WAL, everything it reads comes from the
+    /// same committed state, however many writers commit meanwhile.
+    pub fn read_snapshot<T, E: From<CatalogError>>(
+        &self,
+        f: impl FnOnce(&Catalog) -> Result<T, E>,
+    ) -> Result<T, E> {
+        self.conn
+            .execute_batch("BEGIN DEFERRED")
+            .map_err(|e| sqlite(&self.path, e))?;
+        let out = f(self);
+        // A read transaction has nothing to roll back; ending it releases the snapshot.
+        self.conn
+            .execute_batch("COMMIT")
+            .map_err(|e| sqlite(&self.path, e))?;
+        out
+    }
+
+    /// Stores a scan with its distance matrix. Idempotent (see the module docs). Runs in a
+    /// savepoint, so it joins an enclosing transaction (a generation commit) when there is one.
     pub fn ingest_scan(
         &mut self,
         scan: &Scan,
@@ -175,7 +203,7 @@ impl Catalog {
         let path = self.path.clone();
         let s = |e| sqlite(&path, e);
         let hash = content_hash(scan);
-        let tx = self.conn.transaction().map_err(s)?;
+        let tx = self.conn.savepoint().map_err(s)?;
         let stored: Option<String> = tx
             .query_row(
                 "SELECT content_hash FROM scans WHERE scan = ?1",
@@ -343,7 +371,7 @@ impl Catalog {
 }
 
 fn insert_scan(
-    tx: &rusqlite::Transaction,
+    tx: &Connection,
     scan: &Scan,
     distances: &DistMatrix,
     hash: &str,

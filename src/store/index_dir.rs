@@ -1,0 +1,1032 @@
+//! An index directory: the catalog, immutable per-scan segment files, one writer, many readers.
+//!
+//! ```text
+//! DIR/catalog.sqlite            scans, views, regions, edges, distances, models, generations
+//! DIR/LOCK                      held (flock) by the one `vlloc index` writing DIR
+//! DIR/vectors/<scan>-g<N>.vec   the vectors of one scan, written by generation N
+//! ```
+//!
+//! A run is a generation. Each scan it encodes is written to a new segment file (fsynced,
+//! renamed into place) and recorded in the catalog as soon as it is durable, so a killed run
+//! loses at most the scan it was on: the next run finds those rows by content hash and copies
+//! them instead of encoding again. Nothing a reader looks at changes until [`Writer::commit`],
+//! one SQLite transaction that stores the scans' metadata, maps every scan to its segment and
+//! marks the generation committed. Readers ([`IndexReader::snapshot`]) read inside one read
+//! transaction, so they see either the previous generation or the new one, never a mix.
+//! Old segments are removed after a commit, keeping those of the previous generation for
+//! readers still using it.
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fs::{File, OpenOptions};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use rusqlite::{OptionalExtension, params};
+use serde::Serialize;
+
+use super::catalog::Catalog;
+use super::error::StoreError;
+use super::vectors::{Dtype, VectorFile, VectorWriter};
+use crate::dataset::Scan;
+use crate::graph::DistMatrix;
+
+/// The catalog file inside an index directory.
+pub const CATALOG_FILE: &str = "catalog.sqlite";
+/// The writer's lock file.
+pub const LOCK_FILE: &str = "LOCK";
+/// The folder of segment files.
+pub const VECTORS_DIR: &str = "vectors";
+
+/// The model an index is built with.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelInfo {
+    /// Human-readable name (the model's `source`, or its directory name).
+    pub name: String,
+    /// Hex sha256 fingerprint of the model files.
+    pub fingerprint: String,
+    /// Embedding dimension.
+    pub dim: usize,
+    /// Softmax multiplier (exp of CLIP's trained logit scale).
+    pub logit_scale: f32,
+}
+
+/// What every vector of an index has in common; fixed by the first generation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IndexConfig {
+    /// The model.
+    pub model: ModelInfo,
+    /// How a panorama became vectors (`pano`, `squash`, `crops:K:FOV`).
+    pub view_mode: String,
+    /// Vectors per view (K for crops, else 1).
+    pub vectors_per_view: usize,
+    /// Storage type of the rows.
+    pub dtype: Dtype,
+}
+
+/// A view's vectors for [`Writer::write_scan`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum ViewVectors {
+    /// Freshly encoded: `vectors_per_view * dim` values.
+    Encoded(Vec<f32>),
+    /// Copied from an earlier segment (bytes in the index's dtype).
+    Stored(Vec<u8>),
+    /// No vector: the image is missing or unreadable.
+    Failed {
+        /// The file that failed, if there was one.
+        path: Option<PathBuf>,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// One view's entry for [`Writer::write_scan`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewEntry {
+    /// sha256 of the view's image files (None without an image).
+    pub content_hash: Option<String>,
+    /// Its vectors.
+    pub vectors: ViewVectors,
+}
+
+/// A view that has no vector in a generation.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Failure {
+    /// Scan id.
+    pub scan: String,
+    /// View id.
+    pub view: String,
+    /// The image file concerned, if any.
+    pub path: Option<String>,
+    /// What went wrong.
+    pub reason: String,
+}
+
+struct PendingScan {
+    scan: Scan,
+    distances: DistMatrix,
+    segment: i64,
+}
+
+/// The single writer of an index directory (holds `LOCK` until dropped).
+pub struct Writer {
+    root: PathBuf,
+    catalog: Catalog,
+    _lock: File,
+    generation: i64,
+    previous: Option<i64>,
+    config: IndexConfig,
+    fingerprint: [u8; 32],
+    pending: Vec<PendingScan>,
+    failures: Vec<Failure>,
+    open_files: HashMap<String, Option<Arc<VectorFile>>>,
+}
+
+fn catalog_err(e: rusqlite::Error, path: &Path) -> StoreError {
+    StoreError::Catalog(super::catalog::CatalogError::Sqlite {
+        path: path.to_path_buf(),
+        source: e,
+    })
+}
+
+/// Decodes a hex sha256 fingerprint.
+pub fn fingerprint_bytes(hex_digest: &str) -> Result<[u8; 32], StoreError> {
+    let bytes = hex::decode(hex_digest).map_err(|e| {
+        StoreError::Invalid(format!("model fingerprint {hex_digest:?} is not hex: {e}"))
+    })?;
+    bytes.try_into().map_err(|_| {
+        StoreError::Invalid(format!("model fingerprint {hex_digest:?} is not 32 bytes"))
+    })
+}
+
+impl Writer {
+    /// Takes the lock of `root` (creating the directory), checks `config` against the index,
+    /// and starts a new generation.
+    pub fn begin(root: &Path, config: IndexConfig) -> Result<Writer, StoreError> {
+        std::fs::create_dir_all(root.join(VECTORS_DIR)).map_err(|e| StoreError::io(root, e))?;
+        let lock_path = root.join(LOCK_FILE);
+        let lock = OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| StoreError::io(&lock_path, e))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(StoreError::Locked { path: lock_path });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(StoreError::io(&lock_path, e)),
+        }
+        let mut catalog = Catalog::open(&root.join(CATALOG_FILE))?;
+        if let Some(existing) = read_config(&catalog)? {
+            check_config(root, &existing, &config)?;
+        }
+        let fingerprint = fingerprint_bytes(&config.model.fingerprint)?;
+        let cpath = catalog.path().to_path_buf();
+        let e = |err| catalog_err(err, &cpath);
+        let tx = catalog.connection_mut().transaction().map_err(e)?;
+        // A generation left 'building' by a killed run is dead: we hold the lock now.
+        tx.execute(
+            "UPDATE generations SET state = 'aborted' WHERE state = 'building'",
+            [],
+        )
+        .map_err(e)?;
+        tx.execute(
+            "INSERT OR IGNORE INTO models (fingerprint, name, dim, logit_scale) VALUES (?1, ?2, ?3, ?4)",
+            params![config.model.fingerprint, config.model.name, config.model.dim as i64, config.model.logit_scale as f64],
+        )
+        .map_err(e)?;
+        let previous = live_generation(&tx).map_err(e)?;
+        tx.execute(
+            "INSERT INTO generations (state, model) VALUES ('building', ?1)",
+            [&config.model.fingerprint],
+        )
+        .map_err(e)?;
+        let generation = tx.last_insert_rowid();
+        tx.commit().map_err(e)?;
+        Ok(Writer {
+            root: root.to_path_buf(),
+            catalog,
+            _lock: lock,
+            generation,
+            previous,
+            config,
+            fingerprint,
+            pending: Vec::new(),
+            failures: Vec::new(),
+            open_files: HashMap::new(),
+        })
+    }
+
+    /// The generation this run writes.
+    pub fn generation(&self) -> i64 {
+        self.generation
+    }
+
+    /// The index's configuration.
+    pub fn config(&self) -> &IndexConfig {
+        &self.config
+    }
+
+    /// The vectors already stored (by this or an earlier, perhaps killed, run) for an image
+    /// with this content hash, as encoded bytes. A segment whose file fails its checksum is
+    /// never reused.
+    pub fn stored_vectors(&mut self, content_hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let cpath = self.catalog.path().to_path_buf();
+        let hit: Option<(String, i64, i64)> = self
+            .catalog
+            .connection()
+            .query_row(
+                "SELECT s.file, v.row_start, v.row_count FROM segment_views v JOIN segments s USING (segment)
+                 WHERE v.content_hash = ?1 AND v.row_count = ?2 ORDER BY s.segment DESC LIMIT 1",
+                params![content_hash, self.config.vectors_per_view as i64],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .optional()
+            .map_err(|e| catalog_err(e, &cpath))?;
+        let Some((file, start, count)) = hit else {
+            return Ok(None);
+        };
+        let root = self.root.clone();
+        let vectors = self.open_files.entry(file.clone()).or_insert_with(|| {
+            let f = VectorFile::open(&root.join(&file)).ok()?;
+            f.verify().ok()?;
+            Some(Arc::new(f))
+        });
+        Ok(vectors.as_ref().map(|f| {
+            let (start, end) = (start as usize, (start + count) as usize);
+            f.encoded_rows(start, end).to_vec()
+        }))
+    }
+
+    /// Writes one scan's vectors (one entry per view, catalog order) to a durable segment.
+    /// If the live generation already holds exactly these views with these contents, its
+    /// segment is reused and nothing is written.
+    pub fn write_scan(
+        &mut self,
+        scan: &Scan,
+        distances: DistMatrix,
+        views: Vec<ViewEntry>,
+    ) -> Result<(), StoreError> {
+        if views.len() != scan.views.len() {
+            return Err(StoreError::Invalid(format!(
+                "scan {}: {} view entries for {} views",
+                scan.id,
+                views.len(),
+                scan.views.len()
+            )));
+        }
+        let k = self.config.vectors_per_view;
+        let dim = self.config.model.dim;
+        let row_count = |v: &ViewEntry| match &v.vectors {
+            ViewVectors::Failed { .. } => 0,
+            _ => k,
+        };
+        for (view, entry) in scan.views.iter().zip(&views) {
+            if let ViewVectors::Failed { path, reason } = &entry.vectors {
+                self.failures.push(Failure {
+                    scan: scan.id.clone(),
+                    view: view.id.clone(),
+                    path: path.as_ref().map(|p| p.display().to_string()),
+                    reason: reason.clone(),
+                });
+            }
+        }
+        let layout: Vec<(String, Option<String>, usize)> = scan
+            .views
+            .iter()
+            .zip(&views)
+            .map(|(v, e)| (v.id.clone(), e.content_hash.clone(), row_count(e)))
+            .collect();
+        if let Some(segment) = self.live_segment_with_layout(&scan.id, &layout)? {
+            self.pending.push(PendingScan {
+                scan: scan.clone(),
+                distances,
+                segment,
+            });
+            return Ok(());
+        }
+        let rel = format!("{VECTORS_DIR}/{}-g{}.vec", scan.id, self.generation);
+        let path = self.root.join(&rel);
+        let mut w = VectorWriter::create(&path, dim, self.config.dtype, self.fingerprint)?;
+        for (view, entry) in scan.views.iter().zip(&views) {
+            let bad = |what: String| {
+                StoreError::Invalid(format!("scan {} view {}: {what}", scan.id, view.id))
+            };
+            match &entry.vectors {
+                ViewVectors::Encoded(values) => {
+                    if values.len() != k * dim {
+                        return Err(bad(format!(
+                            "{} values, expected {k} x {dim}",
+                            values.len()
+                        )));
+                    }
+                    for row in values.chunks_exact(dim) {
+                        w.push(row)?;
+                    }
+                }
+                ViewVectors::Stored(bytes) => {
+                    let width = dim * self.config.dtype.size();
+                    if bytes.len() != k * width {
+                        return Err(bad(format!(
+                            "{} stored bytes, expected {}",
+                            bytes.len(),
+                            k * width
+                        )));
+                    }
+                    for row in bytes.chunks_exact(width) {
+                        w.push_encoded(row)?;
+                    }
+                }
+                ViewVectors::Failed { .. } => {}
+            }
+        }
+        let header = w.finish()?;
+        let cpath = self.catalog.path().to_path_buf();
+        let e = |err| catalog_err(err, &cpath);
+        let tx = self.catalog.connection_mut().transaction().map_err(e)?;
+        tx.execute(
+            "INSERT INTO segments (scan, file, generation, rows, checksum) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![scan.id, rel, self.generation, header.rows as i64, header.checksum as i64],
+        )
+        .map_err(e)?;
+        let segment = tx.last_insert_rowid();
+        let mut row = 0usize;
+        for (ord, (view, hash, count)) in layout.iter().enumerate() {
+            tx.execute(
+                "INSERT INTO segment_views (segment, ord, view, content_hash, row_start, row_count)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![segment, ord as i64, view, hash, row as i64, *count as i64],
+            )
+            .map_err(e)?;
+            row += count;
+        }
+        tx.commit().map_err(e)?;
+        self.pending.push(PendingScan {
+            scan: scan.clone(),
+            distances,
+            segment,
+        });
+        Ok(())
+    }
+
+    fn live_segment_with_layout(
+        &self,
+        scan: &str,
+        layout: &[(String, Option<String>, usize)],
+    ) -> Result<Option<i64>, StoreError> {
+        let Some(previous) = self.previous else {
+            return Ok(None);
+        };
+        let conn = self.catalog.connection();
+        let e = |err| catalog_err(err, self.catalog.path());
+        let segment: Option<i64> = conn
+            .query_row(
+                "SELECT segment FROM generation_scans WHERE generation = ?1 AND scan = ?2",
+                params![previous, scan],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(e)?;
+        let Some(segment) = segment else {
+            return Ok(None);
+        };
+        let mut stmt = conn
+            .prepare("SELECT view, content_hash, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
+            .map_err(e)?;
+        let stored: Vec<(String, Option<String>, usize)> = stmt
+            .query_map([segment], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as usize))
+            })
+            .map_err(e)?
+            .collect::<Result<_, _>>()
+            .map_err(e)?;
+        // Failed views are retried every run, so a layout with failures is never reused.
+        let reusable = stored == layout && layout.iter().all(|(_, h, n)| h.is_some() && *n > 0);
+        Ok(reusable.then_some(segment))
+    }
+
+    /// Commits the generation: one transaction, after which readers see it. Returns its number.
+    pub fn commit(mut self, summary: &serde_json::Value) -> Result<i64, StoreError> {
+        let cpath = self.catalog.path().to_path_buf();
+        let e = |err| catalog_err(err, &cpath);
+        self.catalog
+            .connection()
+            .execute_batch("BEGIN IMMEDIATE")
+            .map_err(e)?;
+        let result = self.commit_inside(summary);
+        let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
+        self.catalog.connection().execute_batch(end).map_err(e)?;
+        result?;
+        if let Err(err) = self.collect_garbage() {
+            eprintln!(
+                "vlloc: warning: cleaning up old segments failed (will retry next run): {err}"
+            );
+        }
+        Ok(self.generation)
+    }
+
+    fn commit_inside(&mut self, summary: &serde_json::Value) -> Result<(), StoreError> {
+        let cpath = self.catalog.path().to_path_buf();
+        let e = |err| catalog_err(err, &cpath);
+        let generation = self.generation;
+        let pending = std::mem::take(&mut self.pending);
+        let mut written = BTreeSet::new();
+        for p in &pending {
+            self.catalog.ingest_scan(&p.scan, &p.distances)?;
+            self.catalog
+                .connection()
+                .execute(
+                    "INSERT OR REPLACE INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
+                    params![generation, p.scan.id, p.segment],
+                )
+                .map_err(e)?;
+            written.insert(p.scan.id.clone());
+        }
+        let conn = self.catalog.connection();
+        if let Some(previous) = self.previous {
+            let mut stmt = conn
+                .prepare("SELECT scan, segment FROM generation_scans WHERE generation = ?1")
+                .map_err(e)?;
+            let carried: Vec<(String, i64)> = stmt
+                .query_map([previous], |r| Ok((r.get(0)?, r.get(1)?)))
+                .map_err(e)?
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            for (scan, segment) in carried.into_iter().filter(|(s, _)| !written.contains(s)) {
+                conn.execute(
+                    "INSERT INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
+                    params![generation, scan, segment],
+                )
+                .map_err(e)?;
+                conn.execute(
+                    "INSERT INTO failures (generation, scan, view, path, reason)
+                     SELECT ?1, scan, view, path, reason FROM failures WHERE generation = ?2 AND scan = ?3",
+                    params![generation, previous, scan],
+                )
+                .map_err(e)?;
+            }
+        }
+        for f in &self.failures {
+            conn.execute(
+                "INSERT OR REPLACE INTO failures (generation, scan, view, path, reason) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![generation, f.scan, f.view, f.path, f.reason],
+            )
+            .map_err(e)?;
+        }
+        let c = &self.config;
+        for (key, value) in [
+            ("model", c.model.fingerprint.clone()),
+            ("view_mode", c.view_mode.clone()),
+            ("vectors_per_view", c.vectors_per_view.to_string()),
+            ("dtype", c.dtype.name().to_string()),
+        ] {
+            conn.execute(
+                "INSERT OR IGNORE INTO index_config (key, value) VALUES (?1, ?2)",
+                params![key, value],
+            )
+            .map_err(e)?;
+        }
+        conn.execute(
+            "UPDATE generations SET state = 'committed', committed_at = strftime('%Y-%m-%dT%H:%M:%SZ', 'now'),
+             summary = ?2 WHERE generation = ?1",
+            params![generation, summary.to_string()],
+        )
+        .map_err(e)?;
+        Ok(())
+    }
+
+    /// Ends the run without committing: readers keep the previous generation; segments
+    /// already written stay available to the next run.
+    pub fn abort(self) -> Result<(), StoreError> {
+        let cpath = self.catalog.path().to_path_buf();
+        self.catalog
+            .connection()
+            .execute(
+                "UPDATE generations SET state = 'aborted' WHERE generation = ?1",
+                [self.generation],
+            )
+            .map_err(|e| catalog_err(e, &cpath))?;
+        Ok(())
+    }
+
+    /// Removes segments that neither the live nor the previous committed generation uses,
+    /// and files in `vectors/` that no segment row names (leftovers of killed runs).
+    fn collect_garbage(&self) -> Result<(), StoreError> {
+        let conn = self.catalog.connection();
+        let e = |err| catalog_err(err, self.catalog.path());
+        let mut stmt = conn
+            .prepare("SELECT generation FROM generations WHERE state = 'committed' ORDER BY generation DESC LIMIT 2")
+            .map_err(e)?;
+        let keep: Vec<i64> = stmt
+            .query_map([], |r| r.get(0))
+            .map_err(e)?
+            .collect::<Result<_, _>>()
+            .map_err(e)?;
+        let oldest_kept = keep.last().copied().unwrap_or(self.generation);
+        conn.execute_batch("BEGIN IMMEDIATE").map_err(e)?;
+        let cleanup = (|| {
+            conn.execute(
+                "DELETE FROM generation_scans WHERE generation < ?1",
+                [oldest_kept],
+            )?;
+            conn.execute("DELETE FROM failures WHERE generation < ?1", [oldest_kept])?;
+            conn.execute(
+                "DELETE FROM segments WHERE segment NOT IN (SELECT segment FROM generation_scans)",
+                [],
+            )
+        })();
+        conn.execute_batch(if cleanup.is_ok() {
+            "COMMIT"
+        } else {
+            "ROLLBACK"
+        })
+        .map_err(e)?;
+        cleanup.map_err(e)?;
+        let mut stmt = conn.prepare("SELECT file FROM segments").map_err(e)?;
+        let live: BTreeSet<String> = stmt
+            .query_map([], |r| r.get(0))
+            .map_err(e)?
+            .collect::<Result<_, _>>()
+            .map_err(e)?;
+        let dir = self.root.join(VECTORS_DIR);
+        for entry in std::fs::read_dir(&dir).map_err(|err| StoreError::io(&dir, err))? {
+            let entry = entry.map_err(|err| StoreError::io(&dir, err))?;
+            let rel = format!("{VECTORS_DIR}/{}", entry.file_name().to_string_lossy());
+            if !live.contains(&rel) {
+                std::fs::remove_file(entry.path())
+                    .map_err(|err| StoreError::io(&entry.path(), err))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn live_generation(conn: &rusqlite::Connection) -> rusqlite::Result<Option<i64>> {
+    conn.query_row(
+        "SELECT max(generation) FROM generations WHERE state = 'committed'",
+        [],
+        |r| r.get(0),
+    )
+}
+
+fn read_config(catalog: &Catalog) -> Result<Option<IndexConfig>, StoreError> {
+    let conn = catalog.connection();
+    let e = |err| catalog_err(err, catalog.path());
+    let mut stmt = conn
+        .prepare("SELECT key, value FROM index_config")
+        .map_err(e)?;
+    let kv: BTreeMap<String, String> = stmt
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+        .map_err(e)?
+        .collect::<Result<_, _>>()
+        .map_err(e)?;
+    let Some(fingerprint) = kv.get("model") else {
+        return Ok(None);
+    };
+    let corrupt = |what: &str| {
+        StoreError::corrupt(
+            catalog.path(),
+            format!("index_config: bad or missing {what}"),
+        )
+    };
+    let model = conn
+        .query_row(
+            "SELECT name, dim, logit_scale FROM models WHERE fingerprint = ?1",
+            [fingerprint],
+            |r| {
+                Ok(ModelInfo {
+                    name: r.get(0)?,
+                    fingerprint: fingerprint.clone(),
+                    dim: r.get::<_, i64>(1)? as usize,
+                    logit_scale: r.get::<_, f64>(2)? as f32,
+                })
+            },
+        )
+        .optional()
+        .map_err(e)?
+        .ok_or_else(|| corrupt("model row"))?;
+    let dtype = match kv.get("dtype").map(String::as_str) {
+        Some("f32") => Dtype::F32,
+        Some("f16") => Dtype::F16,
+        _ => return Err(corrupt("dtype")),
+    };
+    Ok(Some(IndexConfig {
+        model,
+        view_mode: kv
+            .get("view_mode")
+            .cloned()
+            .ok_or_else(|| corrupt("view_mode"))?,
+        vectors_per_view: kv
+            .get("vectors_per_view")
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| corrupt("vectors_per_view"))?,
+        dtype,
+    }))
+}
+
+fn check_config(
+    root: &Path,
+    existing: &IndexConfig,
+    given: &IndexConfig,
+) -> Result<(), StoreError> {
+    if existing.model.fingerprint != given.model.fingerprint {
+        return Err(StoreError::ModelMismatch {
+            path: root.to_path_buf(),
+            index_model: existing.model.name.clone(),
+            index_fingerprint: existing.model.fingerprint.clone(),
+            given_model: given.model.name.clone(),
+            given_fingerprint: given.model.fingerprint.clone(),
+        });
+    }
+    let differ = |what: &str, a: String, b: String| {
+        StoreError::Invalid(format!(
+            "{}: this index stores {what} {a}, the run asks for {b}; use the same setting or another --index",
+            root.display()
+        ))
+    };
+    if existing.view_mode != given.view_mode || existing.vectors_per_view != given.vectors_per_view
+    {
+        return Err(differ(
+            "view mode",
+            existing.view_mode.clone(),
+            given.view_mode.clone(),
+        ));
+    }
+    if existing.dtype != given.dtype {
+        return Err(differ(
+            "dtype",
+            existing.dtype.name().into(),
+            given.dtype.name().into(),
+        ));
+    }
+    Ok(())
+}
+
+/// A scan as a snapshot sees it: metadata, distances and its slice of vectors.
+pub struct ScanSlice {
+    /// Views in catalog order, edges, regions.
+    pub scan: Scan,
+    /// All-pairs graph distances in catalog order.
+    pub distances: DistMatrix,
+    /// The scan's segment file.
+    pub vectors: Arc<VectorFile>,
+    /// Per view, its rows in `vectors` as `start..end` (empty: no vector).
+    pub rows: Vec<std::ops::Range<usize>>,
+}
+
+impl ScanSlice {
+    /// Views that have at least one vector.
+    pub fn views_with_vectors(&self) -> usize {
+        self.rows.iter().filter(|r| !r.is_empty()).count()
+    }
+}
+
+/// One committed generation, as read in a single read transaction.
+pub struct Snapshot {
+    /// The generation number.
+    pub generation: i64,
+    /// The index configuration.
+    pub config: IndexConfig,
+    /// The scans loaded, by id.
+    pub scans: BTreeMap<String, ScanSlice>,
+    /// Views without a vector in this generation.
+    pub failures: Vec<Failure>,
+    /// Every scan in the generation (loaded or not).
+    pub all_scans: Vec<String>,
+}
+
+/// Read access to an index directory.
+pub struct IndexReader {
+    root: PathBuf,
+    catalog: Catalog,
+}
+
+impl IndexReader {
+    /// Opens an existing index.
+    pub fn open(root: &Path) -> Result<IndexReader, StoreError> {
+        let path = root.join(CATALOG_FILE);
+        if !path.is_file() {
+            return Err(StoreError::Invalid(format!(
+                "{}: not a vlloc index (no {CATALOG_FILE}); build one with `vlloc index --index {}`",
+                root.display(),
+                root.display()
+            )));
+        }
+        Ok(IndexReader {
+            root: root.to_path_buf(),
+            catalog: Catalog::open(&path)?,
+        })
+    }
+
+    /// The index directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The catalog.
+    pub fn catalog(&self) -> &Catalog {
+        &self.catalog
+    }
+
+    /// Reads the live generation; `scans` limits which scans are loaded (None = all).
+    /// Retries once if a segment file vanished (garbage-collected between reading the
+    /// catalog and opening it).
+    pub fn snapshot(&self, scans: Option<&[String]>) -> Result<Snapshot, StoreError> {
+        match self.try_snapshot(scans) {
+            Err(StoreError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+                self.try_snapshot(scans)
+            }
+            other => other,
+        }
+    }
+
+    fn try_snapshot(&self, wanted: Option<&[String]>) -> Result<Snapshot, StoreError> {
+        self.catalog.read_snapshot(|catalog| {
+            let conn = catalog.connection();
+            let e = |err| catalog_err(err, catalog.path());
+            let generation = live_generation(conn).map_err(e)?.ok_or_else(|| {
+                StoreError::Invalid(format!("{}: the index has no committed generation yet", self.root.display()))
+            })?;
+            let config = read_config(catalog)?.ok_or_else(|| StoreError::corrupt(catalog.path(), "no index_config"))?;
+            let mut stmt = conn
+                .prepare(
+                    "SELECT g.scan, s.segment, s.file FROM generation_scans g JOIN segments s USING (segment)
+                     WHERE g.generation = ?1 ORDER BY g.scan",
+                )
+                .map_err(e)?;
+            let entries: Vec<(String, i64, String)> = stmt
+                .query_map([generation], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+                .map_err(e)?
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            let all_scans: Vec<String> = entries.iter().map(|(s, _, _)| s.clone()).collect();
+            if let Some(wanted) = wanted
+                && let Some(missing) = wanted.iter().find(|w| !all_scans.contains(w))
+            {
+                return Err(StoreError::Invalid(format!(
+                    "scan {missing} is not in the index {} (it has {} scans; `vlloc info --index` lists them)",
+                    self.root.display(),
+                    all_scans.len()
+                )));
+            }
+            let mut scans = BTreeMap::new();
+            for (scan_id, segment, file) in entries {
+                if wanted.is_some_and(|w| !w.contains(&scan_id)) {
+                    continue;
+                }
+                let scan = catalog
+                    .load_scan(&scan_id)?
+                    .ok_or_else(|| StoreError::corrupt(catalog.path(), format!("generation {generation} names scan {scan_id}, which has no rows")))?;
+                let distances = catalog
+                    .distances(&scan_id)?
+                    .ok_or_else(|| StoreError::corrupt(catalog.path(), format!("scan {scan_id} has no distance matrix")))?;
+                let mut stmt = conn
+                    .prepare("SELECT view, row_start, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
+                    .map_err(e)?;
+                let rows: Vec<(String, i64, i64)> = stmt
+                    .query_map([segment], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+                    .map_err(e)?
+                    .collect::<Result<_, _>>()
+                    .map_err(e)?;
+                let same_views = rows.len() == scan.views.len() && rows.iter().zip(&scan.views).all(|(r, v)| r.0 == v.id);
+                if !same_views {
+                    return Err(StoreError::corrupt(catalog.path(), format!("segment {file} does not list the views of scan {scan_id}")));
+                }
+                let vectors = VectorFile::open(&self.root.join(&file))?;
+                let rows: Vec<_> = rows.iter().map(|(_, s, n)| (*s as usize)..((s + n) as usize)).collect();
+                if rows.last().is_some_and(|r| r.end > vectors.rows()) || vectors.dim() != config.model.dim {
+                    return Err(StoreError::corrupt(vectors.path(), "rows or dimension do not match the catalog"));
+                }
+                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows });
+            }
+            let mut stmt = conn
+                .prepare("SELECT scan, view, path, reason FROM failures WHERE generation = ?1 ORDER BY scan, view")
+                .map_err(e)?;
+            let failures = stmt
+                .query_map([generation], |r| Ok(Failure { scan: r.get(0)?, view: r.get(1)?, path: r.get(2)?, reason: r.get(3)? }))
+                .map_err(e)?
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            Ok(Snapshot { generation, config, scans, failures, all_scans })
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{Edge, View};
+
+    fn scan(id: &str, n: usize) -> Scan {
+        Scan {
+            id: id.into(),
+            records: n,
+            views: (0..n)
+                .map(|i| View {
+                    id: format!("{id}v{i}"),
+                    record: i,
+                    position: [i as f64, 0.0, 1.5],
+                    height: None,
+                    region: None,
+                })
+                .collect(),
+            edges: (1..n)
+                .map(|i| Edge {
+                    a: i - 1,
+                    b: i,
+                    length: 1.0,
+                })
+                .collect(),
+            levels: vec![],
+            regions: vec![],
+            region_source: None,
+        }
+    }
+
+    fn config(fp: u8) -> IndexConfig {
+        IndexConfig {
+            model: ModelInfo {
+                name: format!("m{fp}"),
+                fingerprint: hex::encode([fp; 32]),
+                dim: 4,
+                logit_scale: 100.0,
+            },
+            view_mode: "pano".into(),
+            vectors_per_view: 1,
+            dtype: Dtype::F32,
+        }
+    }
+
+    fn entries(s: &Scan, salt: f32) -> Vec<ViewEntry> {
+        (0..s.views.len())
+            .map(|i| ViewEntry {
+                content_hash: Some(format!("{}-{i}-{salt}", s.id)),
+                vectors: ViewVectors::Encoded(vec![i as f32 + salt, 1.0, 0.0, 0.5]),
+            })
+            .collect()
+    }
+
+    fn write(w: &mut Writer, s: &Scan, salt: f32) {
+        let d = DistMatrix::shortest_paths(s.views.len(), &s.edges);
+        w.write_scan(s, d, entries(s, salt)).unwrap();
+    }
+
+    fn vec_files(root: &Path) -> Vec<String> {
+        let mut v: Vec<_> = std::fs::read_dir(root.join(VECTORS_DIR))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn commit_then_snapshot() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let (a, b) = (scan("A", 3), scan("B", 2));
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 0.0);
+        write(&mut w, &b, 0.0);
+        let g = w.commit(&serde_json::json!({"ok": true})).unwrap();
+        let r = IndexReader::open(root).unwrap();
+        let snap = r.snapshot(None).unwrap();
+        assert_eq!(snap.generation, g);
+        assert_eq!(snap.all_scans, vec!["A", "B"]);
+        let sa = &snap.scans["A"];
+        assert_eq!(sa.scan, a);
+        assert_eq!(sa.rows, vec![0..1, 1..2, 2..3]);
+        assert_eq!(sa.vectors.row(2), vec![2.0, 1.0, 0.0, 0.5]);
+        assert_eq!(sa.distances.get(0, 2), Some(2.0));
+        let only_b = r.snapshot(Some(&["B".to_string()])).unwrap();
+        assert_eq!(only_b.scans.len(), 1);
+        let e = r
+            .snapshot(Some(&["C".to_string()]))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("scan C is not in the index"), "{e}");
+    }
+
+    #[test]
+    fn an_uncommitted_run_is_invisible_and_its_work_is_reused() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let a = scan("A", 3);
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 0.0);
+        let g1 = w.commit(&serde_json::json!({})).unwrap();
+        // A second run writes a changed scan, then dies before committing.
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 10.0);
+        drop(w);
+        let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
+        assert_eq!(snap.generation, g1);
+        assert_eq!(
+            snap.scans["A"].vectors.row(0)[0],
+            0.0,
+            "readers keep the committed generation"
+        );
+        // The next run finds the dead run's rows by content hash.
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        let stored = w.stored_vectors("A-1-10").unwrap().unwrap();
+        assert_eq!(
+            bytemuck::cast_slice::<u8, f32>(&stored),
+            &[11.0, 1.0, 0.0, 0.5]
+        );
+        assert!(w.stored_vectors("nope").unwrap().is_none());
+        write(&mut w, &a, 10.0);
+        let g3 = w.commit(&serde_json::json!({})).unwrap();
+        let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
+        assert_eq!(snap.generation, g3);
+        assert_eq!(snap.scans["A"].vectors.row(0)[0], 10.0);
+        let gens: Vec<(i64, String)> = {
+            let c = Catalog::open(&root.join(CATALOG_FILE)).unwrap();
+            let mut st = c
+                .connection()
+                .prepare("SELECT generation, state FROM generations ORDER BY generation")
+                .unwrap();
+            st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+                .unwrap()
+                .map(|x| x.unwrap())
+                .collect()
+        };
+        assert_eq!(
+            gens,
+            vec![
+                (1, "committed".into()),
+                (2, "aborted".into()),
+                (3, "committed".into())
+            ]
+        );
+        // GC keeps the live and previous generations' segments only.
+        assert_eq!(vec_files(root), vec!["A-g1.vec", "A-g3.vec"]);
+    }
+
+    #[test]
+    fn unchanged_scans_reuse_their_segment_and_others_carry_over() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let (a, b) = (scan("A", 3), scan("B", 2));
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 0.0);
+        write(&mut w, &b, 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        assert_eq!(
+            vec_files(root),
+            vec!["A-g1.vec", "B-g1.vec"],
+            "nothing rewritten"
+        );
+        let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
+        assert_eq!(snap.all_scans, vec!["A", "B"], "B carried over");
+    }
+
+    #[test]
+    fn failures_are_recorded_and_carried() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let a = scan("A", 2);
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        let mut e = entries(&a, 0.0);
+        e[1] = ViewEntry {
+            content_hash: None,
+            vectors: ViewVectors::Failed {
+                path: Some("x.jpg".into()),
+                reason: "truncated".into(),
+            },
+        };
+        w.write_scan(&a, DistMatrix::shortest_paths(2, &a.edges), e)
+            .unwrap();
+        w.commit(&serde_json::json!({})).unwrap();
+        let b = scan("B", 1);
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &b, 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
+        assert_eq!(snap.failures.len(), 1);
+        assert_eq!(snap.failures[0].reason, "truncated");
+        assert_eq!(snap.scans["A"].rows, vec![0..1, 1..1]);
+        assert_eq!(snap.scans["A"].views_with_vectors(), 1);
+    }
+
+    #[test]
+    fn another_model_and_a_second_writer_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let a = scan("A", 2);
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        let e = Writer::begin(root, config(1)).err().unwrap().to_string();
+        assert!(e.contains("another `vlloc index` is writing"), "{e}");
+        write(&mut w, &a, 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        let e = Writer::begin(root, config(2)).err().unwrap().to_string();
+        assert!(
+            e.contains("built with model m1") && e.contains("the model given is m2"),
+            "{e}"
+        );
+        let mut other_mode = config(1);
+        other_mode.view_mode = "squash".into();
+        let e = Writer::begin(root, other_mode).err().unwrap().to_string();
+        assert!(e.contains("view mode pano"), "{e}");
+    }
+
+    #[test]
+    fn orphan_files_are_removed_after_a_commit() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let a = scan("A", 2);
+        std::fs::create_dir_all(root.join(VECTORS_DIR)).unwrap();
+        std::fs::write(
+            root.join(VECTORS_DIR).join(".A-g9.vec.tmp-1234"),
+            b"partial",
+        )
+        .unwrap();
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &a, 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        assert_eq!(vec_files(root), vec!["A-g1.vec"]);
+    }
+}
