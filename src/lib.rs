@@ -15,4 +15,5 @@ pub mod cli;
 pub mod dataset;
 pub mod graph;
 pub mod rerank;
+pub mod search;
 pub mod store;
