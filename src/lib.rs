@@ -14,6 +14,8 @@
 pub mod cli;
 pub mod dataset;
 pub mod graph;
+pub mod model;
+pub mod projection;
 pub mod rerank;
 pub mod search;
 pub mod store;
