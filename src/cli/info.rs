@@ -1,4 +1,5 @@
-//! `vlloc info`: what a dataset holds, per scan; or one scan's distance matrix.
+//! `vlloc info`: what a dataset (`--data`) or an index (`--index`) holds, per scan; or one
+//! scan's distance matrix.
 use std::io::Write;
 use std::path::PathBuf;
 
@@ -8,13 +9,18 @@ use serde::Serialize;
 use crate::dataset::Dataset;
 use crate::dataset::panorama::Lookup;
 use crate::graph::{DistMatrix, components};
+use crate::store::index_dir::{Failure, IndexReader};
 
 /// Arguments of `vlloc info`.
 #[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["data", "index"])))]
 pub struct InfoArgs {
     /// Dataset directory (holds connectivity/ and optional per-scan folders).
     #[arg(long, value_name = "DIR")]
-    pub data: PathBuf,
+    pub data: Option<PathBuf>,
+    /// Index directory: generation, model, view mode, vectors and failures per scan.
+    #[arg(long, value_name = "DIR", conflicts_with = "distances")]
+    pub index: Option<PathBuf>,
     /// Only this scan (repeatable).
     #[arg(long, value_name = "SCAN")]
     pub scan: Vec<String>,
@@ -57,7 +63,10 @@ struct DistancesOut<'a> {
 
 /// Runs `vlloc info`.
 pub fn run(args: InfoArgs) -> Result<()> {
-    let dataset = Dataset::open(&args.data)?;
+    let (Some(data), None) = (&args.data, &args.index) else {
+        return index_info(args);
+    };
+    let dataset = Dataset::open(data)?;
     let ids = if args.scan.is_empty() {
         dataset.scan_ids()?
     } else {
@@ -157,6 +166,128 @@ fn print_table(out: &mut impl Write, infos: &[ScanInfo], images: &[usize]) -> st
             "note: {without_images} scan(s) have no panoramas (needed by `index`), \
              {without_regions} no region data (needed for same-room metrics)"
         )?;
+    }
+    Ok(())
+}
+
+/// `vlloc info --index DIR --json`.
+#[derive(Serialize)]
+struct IndexInfo<'a> {
+    generation: i64,
+    view_mode: &'a str,
+    dtype: &'a str,
+    model: IndexModel<'a>,
+    scans: Vec<IndexScan<'a>>,
+    failed: &'a [Failure],
+}
+
+#[derive(Serialize)]
+struct IndexModel<'a> {
+    name: &'a str,
+    fingerprint: &'a str,
+    dim: usize,
+}
+
+#[derive(Serialize)]
+struct IndexScan<'a> {
+    scan: &'a str,
+    views: usize,
+    vectors: usize,
+    failed: usize,
+}
+
+fn index_info(args: InfoArgs) -> Result<()> {
+    let Some(root) = &args.index else {
+        bail!("give --data DIR or --index DIR");
+    };
+    let reader = IndexReader::open(root)?;
+    let wanted = (!args.scan.is_empty()).then_some(args.scan.as_slice());
+    let snap = reader.snapshot(wanted)?;
+    let failed: Vec<Failure> = snap
+        .failures
+        .iter()
+        .filter(|f| snap.scans.contains_key(&f.scan))
+        .cloned()
+        .collect();
+    let scans = snap
+        .scans
+        .iter()
+        .map(|(id, slice)| IndexScan {
+            scan: id,
+            views: slice.scan.views.len(),
+            vectors: slice.rows.iter().map(|r| r.len()).sum(),
+            failed: slice.rows.iter().filter(|r| r.is_empty()).count(),
+        })
+        .collect::<Vec<_>>();
+    let c = &snap.config;
+    let info = IndexInfo {
+        generation: snap.generation,
+        view_mode: &c.view_mode,
+        dtype: c.dtype.name(),
+        model: IndexModel {
+            name: &c.model.name,
+            fingerprint: &c.model.fingerprint,
+            dim: c.model.dim,
+        },
+        scans,
+        failed: &failed,
+    };
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer(&mut out, &info)?;
+        writeln!(out)?;
+        return Ok(());
+    }
+    writeln!(out, "index      {}", root.display())?;
+    writeln!(out, "generation {}", info.generation)?;
+    writeln!(
+        out,
+        "model      {} (dim {}, fingerprint {})",
+        c.model.name,
+        c.model.dim,
+        &c.model.fingerprint[..12.min(c.model.fingerprint.len())]
+    )?;
+    writeln!(
+        out,
+        "view mode  {} ({} vector(s) per view), {}",
+        c.view_mode,
+        c.vectors_per_view,
+        c.dtype.name()
+    )?;
+    writeln!(out)?;
+    writeln!(
+        out,
+        "{:<14} {:>6} {:>8} {:>7}",
+        "scan", "views", "vectors", "failed"
+    )?;
+    for s in &info.scans {
+        writeln!(
+            out,
+            "{:<14} {:>6} {:>8} {:>7}",
+            s.scan, s.views, s.vectors, s.failed
+        )?;
+    }
+    let total = |f: fn(&IndexScan) -> usize| info.scans.iter().map(f).sum::<usize>();
+    writeln!(
+        out,
+        "{:<14} {:>6} {:>8} {:>7}",
+        format!("{} scans", info.scans.len()),
+        total(|s| s.views),
+        total(|s| s.vectors),
+        total(|s| s.failed)
+    )?;
+    if !failed.is_empty() {
+        writeln!(out, "\n{} view(s) have no vector:", failed.len())?;
+        for f in &failed {
+            writeln!(
+                out,
+                "  {} {}  {}  {}",
+                f.scan,
+                f.view,
+                f.path.as_deref().unwrap_or("-"),
+                f.reason
+            )?;
+        }
     }
     Ok(())
 }
