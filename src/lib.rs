@@ -13,8 +13,10 @@
 
 pub mod cli;
 pub mod dataset;
+pub mod eval;
 pub mod graph;
 pub mod model;
+pub mod output;
 pub mod projection;
 pub mod rerank;
 pub mod search;
