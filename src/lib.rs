@@ -15,6 +15,7 @@ pub mod cli;
 pub mod dataset;
 pub mod eval;
 pub mod graph;
+pub mod index;
 pub mod model;
 pub mod output;
 pub mod projection;

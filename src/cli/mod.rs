@@ -6,6 +6,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+pub mod embed;
+pub mod index;
 pub mod info;
 
 /// Find where a person is in a mapped building from what they say about it.
@@ -22,6 +24,10 @@ pub struct Cli {
 pub enum Command {
     /// Describe a dataset: views, edges, regions and connected components per scan.
     Info(info::InfoArgs),
+    /// Print the CLIP embeddings of descriptions and images (L2-normalised).
+    Embed(embed::EmbedArgs),
+    /// Encode the panoramas of scans into an index (resumable, crash-safe).
+    Index(index::IndexArgs),
 }
 
 /// Parse the process arguments, run the command and turn its result into an exit code.
@@ -29,6 +35,8 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => info::run(args),
+        Command::Embed(args) => embed::run(args),
+        Command::Index(args) => index::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

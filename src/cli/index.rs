@@ -1,0 +1,140 @@
+//! `vlloc index`: encode the panoramas of one or many scans into an index generation.
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::dataset::Dataset;
+use crate::index::{self, IndexOptions, Progress, Quiet, ViewMode};
+use crate::store::vectors::Dtype;
+
+/// Arguments of `vlloc index`.
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("which").required(true).args(["scans", "all"])))]
+pub struct IndexArgs {
+    /// Dataset directory (connectivity/ and per-scan folders with panoramas).
+    #[arg(long, value_name = "DIR")]
+    pub data: PathBuf,
+    /// Scans to index, comma-separated.
+    #[arg(long, value_name = "S1,S2", value_delimiter = ',')]
+    pub scans: Vec<String>,
+    /// Index every scan of the dataset.
+    #[arg(long)]
+    pub all: bool,
+    /// Model directory (the layout tools/export_clip.py writes).
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// Index directory (created if needed).
+    #[arg(long, value_name = "DIR", default_value = "index")]
+    pub index: PathBuf,
+    /// Views per ONNX Runtime batch.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    pub batch: usize,
+    /// How a panorama becomes model input: pano (centre crop, the paper's), squash, or
+    /// crops[:K[:FOV]] (K perspective views, pooled at query time).
+    #[arg(long, value_name = "MODE", default_value = "pano")]
+    pub view_mode: ViewMode,
+    /// Storage type of the vectors.
+    #[arg(long, value_enum, default_value_t = Dtype::F32)]
+    pub dtype: Dtype,
+    /// Fail on any bad panorama, keeping the previous generation.
+    #[arg(long)]
+    pub strict: bool,
+    /// No progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// ONNX Runtime threads (default: all cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    /// Image decoding threads (default: all cores).
+    #[arg(long, value_name = "N", hide = true)]
+    pub workers: Option<usize>,
+}
+
+struct Bar(ProgressBar);
+
+impl Progress for Bar {
+    fn start(&self, views: usize) {
+        self.0.set_length(views as u64);
+    }
+    fn scan(&self, scan: &str) {
+        self.0.set_message(scan.to_string());
+    }
+    fn advance(&self, n: usize, _encoded: bool) {
+        self.0.inc(n as u64);
+    }
+}
+
+/// Runs `vlloc index`.
+pub fn run(args: IndexArgs) -> Result<()> {
+    let scans = if args.all {
+        Dataset::open(&args.data)?.scan_ids()?
+    } else {
+        args.scans.clone()
+    };
+    if scans.is_empty() {
+        bail!("{}: no scans to index", args.data.display());
+    }
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let options = IndexOptions {
+        data: args.data.clone(),
+        scans,
+        index: args.index.clone(),
+        model: args.model.clone(),
+        batch: args.batch.max(1),
+        view_mode: args.view_mode,
+        dtype: args.dtype,
+        strict: args.strict,
+        threads: args.threads.unwrap_or(cores),
+        workers: args.workers.unwrap_or(cores),
+    };
+    let show_bar = !args.quiet && !args.json && std::io::stderr().is_terminal();
+    let summary = if show_bar {
+        let bar = ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "{msg:12} {wide_bar} {pos}/{len} views  {per_sec}  ETA {eta}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        let result = index::run(&options, &Bar(bar.clone()));
+        bar.finish_and_clear();
+        result?
+    } else {
+        index::run(&options, &Quiet)?
+    };
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer(&mut out, &summary)?;
+        writeln!(out)?;
+    } else {
+        writeln!(
+            out,
+            "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
+            summary.generation,
+            summary.scans,
+            summary.views,
+            summary.indexed,
+            summary.skipped,
+            summary.failed,
+            summary.seconds,
+            summary.views_per_second
+        )?;
+    }
+    if !summary.failures.is_empty() {
+        eprintln!("vlloc: {} view(s) have no vector:", summary.failures.len());
+        for f in &summary.failures {
+            eprintln!(
+                "  {} {}  {}  {}",
+                f.scan,
+                f.view,
+                f.path.as_deref().unwrap_or("-"),
+                f.reason
+            );
+        }
+    }
+    Ok(())
+}

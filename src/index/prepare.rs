@@ -1,0 +1,237 @@
+//! Turning one view's image files into model input: read, hash, decode, project, normalise.
+//!
+//! Runs in the indexer's worker threads. Every failure is a [`PrepareError`] naming the file
+//! and the reason (missing, zero bytes, truncated, not an image), so the indexer can list it
+//! and go on with the rest of the scan.
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+
+use image::{DynamicImage, ImageReader, RgbImage};
+use sha2::{Digest, Sha256};
+
+use super::view_mode::ViewMode;
+use crate::dataset::panorama::Panorama;
+use crate::model::Preprocessor;
+use crate::model::preprocess::{Filter, resize_rgb8, to_rgb8};
+use crate::projection::{equirect_from_skybox, perspective_from_equirect, split_skybox_strip};
+
+/// Why a view has no vector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrepareError {
+    /// The file concerned.
+    pub path: Option<PathBuf>,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+/// A panorama's files read into memory, with their content hash.
+pub struct ReadPanorama {
+    /// sha256 over every file's length and bytes, in face order.
+    pub hash: String,
+    files: Vec<(PathBuf, Vec<u8>)>,
+}
+
+/// Reads every file of a panorama and hashes them.
+pub fn read_panorama(pano: &Panorama) -> Result<ReadPanorama, PrepareError> {
+    let mut h = Sha256::new();
+    let mut files = Vec::new();
+    for path in pano.files() {
+        let bytes = std::fs::read(path).map_err(|e| PrepareError {
+            path: Some(path.to_path_buf()),
+            reason: format!("cannot read: {e}"),
+        })?;
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+        files.push((path.to_path_buf(), bytes));
+    }
+    Ok(ReadPanorama {
+        hash: hex::encode(h.finalize()),
+        files,
+    })
+}
+
+/// Decodes an image from memory, applying its EXIF orientation; refuses empty and
+/// truncated files instead of handing the model a half-grey picture.
+pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, PrepareError> {
+    let fail = |reason: String| PrepareError {
+        path: Some(path.to_path_buf()),
+        reason,
+    };
+    if bytes.is_empty() {
+        return Err(fail("empty file (0 bytes)".into()));
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| fail(format!("cannot read: {e}")))?;
+    match reader.format() {
+        None => return Err(fail("not a PNG or JPEG image".into())),
+        Some(image::ImageFormat::Jpeg) => {
+            // A JPEG ends with the EOI marker; decoders fill a cut-off file with grey.
+            let tail = &bytes[bytes.len().saturating_sub(1024)..];
+            if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+                return Err(fail("truncated JPEG (no end-of-image marker)".into()));
+            }
+        }
+        Some(_) => {}
+    }
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| fail(format!("cannot decode: {e}")))?;
+    let orientation = image::ImageDecoder::orientation(&mut decoder)
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img =
+        DynamicImage::from_decoder(decoder).map_err(|e| fail(format!("cannot decode: {e}")))?;
+    img.apply_orientation(orientation);
+    if img.width() == 0 || img.height() == 0 {
+        return Err(fail("image has no pixels".into()));
+    }
+    Ok(to_rgb8(&img))
+}
+
+/// The panorama as images: one equirect, or six skybox faces.
+enum Decoded {
+    Equirect(RgbImage),
+    Faces(Box<[RgbImage; 6]>),
+}
+
+fn decode(pano: &Panorama, read: &ReadPanorama) -> Result<Decoded, PrepareError> {
+    match pano {
+        Panorama::Equirect(_) => {
+            let (path, bytes) = &read.files[0];
+            Ok(Decoded::Equirect(decode_image(path, bytes)?))
+        }
+        Panorama::SkyboxStrip(_) => {
+            let (path, bytes) = &read.files[0];
+            let strip = decode_image(path, bytes)?;
+            let faces = split_skybox_strip(&strip).ok_or_else(|| PrepareError {
+                path: Some(path.clone()),
+                reason: format!(
+                    "skybox strip is {}x{}, expected six square faces side by side",
+                    strip.width(),
+                    strip.height()
+                ),
+            })?;
+            Ok(Decoded::Faces(Box::new(faces)))
+        }
+        Panorama::Skybox(_) => {
+            let mut faces = Vec::with_capacity(6);
+            for (path, bytes) in &read.files {
+                let face = decode_image(path, bytes)?;
+                if face.width() != face.height() {
+                    return Err(PrepareError {
+                        path: Some(path.clone()),
+                        reason: format!(
+                            "skybox face is {}x{}, not square",
+                            face.width(),
+                            face.height()
+                        ),
+                    });
+                }
+                faces.push(face);
+            }
+            let faces: [RgbImage; 6] = faces.try_into().map_err(|_| PrepareError {
+                path: None,
+                reason: "skybox needs six faces".into(),
+            })?;
+            Ok(Decoded::Faces(Box::new(faces)))
+        }
+    }
+}
+
+/// Decodes a read panorama and writes its `vectors_per_view` model inputs (CHW, normalised)
+/// into `out`, which holds `vectors_per_view * preprocessor.output_len()` values.
+pub fn prepare(
+    pano: &Panorama,
+    read: &ReadPanorama,
+    mode: ViewMode,
+    pre: &Preprocessor,
+    out: &mut [f32],
+) -> Result<(), PrepareError> {
+    let decoded = decode(pano, read)?;
+    let per = pre.output_len();
+    let (h, w) = pre.output_size();
+    let filter = Filter::from_pil(pre.config().resample).unwrap_or(Filter::Bicubic);
+    let equirect = |d: Decoded| match d {
+        Decoded::Equirect(e) => e,
+        // Stitch at the faces' own resolution (a face spans 90° of the 360° width).
+        Decoded::Faces(f) => {
+            let height = (f[1].height() * 2).max(2);
+            equirect_from_skybox(&f, height)
+        }
+    };
+    match mode {
+        ViewMode::Pano => {
+            let rgb = pre.resize_and_crop(&DynamicImage::ImageRgb8(equirect(decoded)));
+            pre.normalize_into(&rgb, &mut out[..per]);
+        }
+        ViewMode::Squash => {
+            let rgb = resize_rgb8(&equirect(decoded), w, h, filter);
+            pre.normalize_into(&rgb, &mut out[..per]);
+        }
+        ViewMode::Crops { k, fov_deg } => {
+            let side_faces =
+                matches!(&decoded, Decoded::Faces(_)) && k == 4 && (fov_deg - 90.0).abs() < 1e-9;
+            if side_faces && let Decoded::Faces(faces) = &decoded {
+                // Headings 0, 90, 180, 270 are faces 3, 4, 1, 2.
+                for (i, face) in [3, 4, 1, 2].into_iter().enumerate() {
+                    let rgb = resize_rgb8(&faces[face], w, h, filter);
+                    pre.normalize_into(&rgb, &mut out[i * per..(i + 1) * per]);
+                }
+                return Ok(());
+            }
+            let pano = equirect(decoded);
+            let size = w.max(h);
+            for (i, heading) in mode.crop_headings().into_iter().enumerate() {
+                let crop = perspective_from_equirect(&pano, heading, fov_deg.to_radians(), size);
+                let rgb = if (w, h) == (size, size) {
+                    crop
+                } else {
+                    resize_rgb8(&crop, w, h, filter)
+                };
+                pre.normalize_into(&rgb, &mut out[i * per..(i + 1) * per]);
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn jpeg(w: u32, h: u32) -> Vec<u8> {
+        let img = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]));
+        let mut out = Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn bad_files_have_reasons() {
+        let p = Path::new("x.jpg");
+        assert!(decode_image(p, &[]).unwrap_err().reason.contains("0 bytes"));
+        let good = jpeg(64, 32);
+        assert_eq!(decode_image(p, &good).unwrap().dimensions(), (64, 32));
+        let cut = &good[..good.len() / 2];
+        assert!(
+            decode_image(p, cut)
+                .unwrap_err()
+                .reason
+                .contains("truncated")
+        );
+        assert!(
+            decode_image(p, b"hello world, not an image")
+                .unwrap_err()
+                .reason
+                .contains("not a PNG or JPEG")
+        );
+        let mut corrupt = good.clone();
+        for b in corrupt[20..200].iter_mut() {
+            *b = 0x00;
+        }
+        assert!(
+            decode_image(p, &corrupt).is_err(),
+            "a mangled header does not decode"
+        );
+    }
+}
