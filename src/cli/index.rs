@@ -125,6 +125,7 @@ pub fn run(args: IndexArgs) -> Result<()> {
         )?;
     }
     if !summary.failures.is_empty() {
+        super::mark_partial();
         eprintln!("vlloc: {} view(s) have no vector:", summary.failures.len());
         for f in &summary.failures {
             eprintln!(

@@ -1,14 +1,17 @@
 //! Command-line interface: one file per subcommand, each with an `Args` struct and a `run`.
 //!
-//! Exit codes: 0 success, 2 error (printed with its full context chain). A closed pipe
+//! Exit codes: 0 success, 1 partial success (e.g. some panoramas could not be indexed),
+//! 2 error (printed with its full context chain). A closed pipe
 //! (`vlloc info | head`) counts as success.
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand};
 
 pub mod embed;
 pub mod index;
 pub mod info;
+pub mod synth;
 
 /// Find where a person is in a mapped building from what they say about it.
 #[derive(Debug, Parser)]
@@ -28,6 +31,16 @@ pub enum Command {
     Embed(embed::EmbedArgs),
     /// Encode the panoramas of scans into an index (resumable, crash-safe).
     Index(index::IndexArgs),
+    /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
+    Synth(synth::SynthArgs),
+}
+
+static PARTIAL: AtomicBool = AtomicBool::new(false);
+
+/// Records that the command did its job only in part (e.g. some panoramas failed): the
+/// process then exits with status 1 instead of 0.
+pub fn mark_partial() {
+    PARTIAL.store(true, Ordering::Relaxed);
 }
 
 /// Parse the process arguments, run the command and turn its result into an exit code.
@@ -37,8 +50,10 @@ pub fn main() -> ExitCode {
         Command::Info(args) => info::run(args),
         Command::Embed(args) => embed::run(args),
         Command::Index(args) => index::run(args),
+        Command::Synth(args) => synth::run(args),
     };
     match result {
+        Ok(()) if PARTIAL.load(Ordering::Relaxed) => ExitCode::from(1),
         Ok(()) => ExitCode::SUCCESS,
         Err(err) if is_broken_pipe(&err) => ExitCode::SUCCESS,
         Err(err) => {

@@ -232,6 +232,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     summary.skipped = summary.views - summary.indexed - summary.failed;
     summary.seconds = started.elapsed().as_secs_f64();
     summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
+    crate::store::failpoint::hit("before-commit");
     let generation = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
     summary.generation = generation;
     Ok(summary)
@@ -341,6 +342,7 @@ fn encode_todo(
                 }));
             }
             progress.advance(end - start, true);
+            crate::store::failpoint::hit("batch-encoded");
         }
         Ok(results)
     })

@@ -72,7 +72,12 @@ pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, PrepareError>
                 return Err(fail("truncated JPEG (no end-of-image marker)".into()));
             }
         }
-        Some(_) => {}
+        Some(image::ImageFormat::Png) => {}
+        Some(other) => {
+            return Err(fail(format!(
+                "not a PNG or JPEG image (looks like {other:?})"
+            )));
+        }
     }
     let mut decoder = reader
         .into_decoder()

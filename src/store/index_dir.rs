@@ -341,6 +341,7 @@ impl Writer {
             row += count;
         }
         tx.commit().map_err(e)?;
+        super::failpoint::hit("segment-written");
         self.pending.push(PendingScan {
             scan: scan.clone(),
             distances,
@@ -394,9 +395,11 @@ impl Writer {
             .execute_batch("BEGIN IMMEDIATE")
             .map_err(e)?;
         let result = self.commit_inside(summary);
+        super::failpoint::hit("inside-commit");
         let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
         self.catalog.connection().execute_batch(end).map_err(e)?;
         result?;
+        super::failpoint::hit("after-commit");
         if let Err(err) = self.collect_garbage() {
             eprintln!(
                 "vlloc: warning: cleaning up old segments failed (will retry next run): {err}"

@@ -1,6 +1,7 @@
 //! Persistent state of an index directory: the SQLite catalog and memory-mapped vector files.
 pub mod catalog;
 mod error;
+pub mod failpoint;
 pub mod index_dir;
 pub mod vectors;
 

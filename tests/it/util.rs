@@ -63,3 +63,50 @@ pub fn run_err(args: &[&str]) -> String {
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().expect("temp dir")
 }
+
+/// The tiny random-weight CLIP fixture (real CLIP tokenizer and preprocessing).
+pub fn tiny_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip")
+}
+
+/// Small real scans (8, 11 and 12 included views) used by the index tests.
+pub const SMALL_SCANS: [&str; 3] = ["gZ6f7yhEvPG", "YmJkqBEsHnH", "GdvgFV5R1Z5"];
+
+/// A dataset of real navigation graphs with small generated JPEG panoramas, one per record
+/// (128 x 64, content derived from `seed` and the view id). Returns the dataset root.
+pub fn image_dataset(root: &Path, scans: &[&str], seed: u32) -> PathBuf {
+    use vlloc::dataset::connectivity::read_connectivity;
+    let conn = root.join("connectivity");
+    std::fs::create_dir_all(&conn).unwrap();
+    for scan in scans {
+        let name = format!("{scan}_connectivity.json");
+        let src = mp3d_dir().join("connectivity").join(&name);
+        std::fs::copy(&src, conn.join(&name)).unwrap();
+        let dir = root.join(scan).join("matterport_stitched_images");
+        std::fs::create_dir_all(&dir).unwrap();
+        for record in read_connectivity(&src).unwrap() {
+            write_panorama(
+                &dir.join(format!("{}.jpg", record.image_id)),
+                &record.image_id,
+                seed,
+            );
+        }
+    }
+    root.to_path_buf()
+}
+
+/// Writes one generated panorama (deterministic for the id and seed).
+pub fn write_panorama(path: &Path, id: &str, seed: u32) {
+    let h = id.bytes().fold(seed.wrapping_mul(2654435761), |a, b| {
+        a.wrapping_mul(31).wrapping_add(b as u32)
+    });
+    let img = image::RgbImage::from_fn(128, 64, |x, y| {
+        let band = (x / 16 + y / 16) % 4;
+        image::Rgb([
+            ((h >> (band * 3)) as u8).wrapping_add((x * 2) as u8),
+            ((h >> 8) as u8).wrapping_add((y * 3) as u8),
+            ((h >> 16) as u8) ^ ((band * 60) as u8),
+        ])
+    });
+    img.save(path).unwrap();
+}

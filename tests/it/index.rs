@@ -1,0 +1,414 @@
+//! `vlloc index` end to end with the tiny CLIP: summaries, reruns, bad panoramas, --strict,
+//! model mismatch, SIGKILL at every stage, and readers during a commit.
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::Stdio;
+
+use serde::Deserialize;
+use vlloc::store::index_dir::IndexReader;
+
+use crate::util::{
+    SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model, vlloc, write_panorama,
+};
+
+#[derive(Deserialize, Debug)]
+#[serde(deny_unknown_fields)]
+struct Summary {
+    generation: i64,
+    scans: usize,
+    views: usize,
+    indexed: usize,
+    skipped: usize,
+    failed: usize,
+    seconds: f64,
+    views_per_second: f64,
+    failures: Vec<FailureJson>,
+}
+
+#[derive(Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields)]
+struct FailureJson {
+    scan: String,
+    view: String,
+    path: Option<String>,
+    reason: String,
+}
+
+#[derive(Deserialize, Debug)]
+#[serde(deny_unknown_fields)]
+struct Info {
+    generation: i64,
+    view_mode: String,
+    dtype: String,
+    model: InfoModel,
+    scans: Vec<InfoScan>,
+    failed: Vec<FailureJson>,
+}
+
+#[derive(Deserialize, Debug)]
+#[serde(deny_unknown_fields)]
+struct InfoModel {
+    name: String,
+    fingerprint: String,
+    dim: usize,
+}
+
+#[derive(Deserialize, Debug)]
+#[serde(deny_unknown_fields)]
+struct InfoScan {
+    scan: String,
+    views: usize,
+    vectors: usize,
+    failed: usize,
+}
+
+fn index_args<'a>(data: &'a str, index: &'a str, model: &'a str) -> Vec<&'a str> {
+    vec![
+        "index", "--data", data, "--all", "--model", model, "--index", index, "--batch", "4",
+        "--json",
+    ]
+}
+
+fn index(data: &Path, index: &Path) -> Summary {
+    let (d, i, m) = (
+        data.to_str().unwrap(),
+        index.to_str().unwrap(),
+        tiny_model(),
+    );
+    let out = run_ok(&index_args(d, i, m.to_str().unwrap()));
+    serde_json::from_str(&out).unwrap()
+}
+
+fn info(index: &Path) -> Info {
+    serde_json::from_str(&run_ok(&[
+        "info",
+        "--index",
+        index.to_str().unwrap(),
+        "--json",
+    ]))
+    .unwrap()
+}
+
+/// Every scan's vector bytes in the live generation.
+fn vector_bytes(index: &Path) -> BTreeMap<String, Vec<u8>> {
+    let snap = IndexReader::open(index).unwrap().snapshot(None).unwrap();
+    snap.scans
+        .iter()
+        .map(|(id, s)| {
+            (
+                id.clone(),
+                s.vectors.encoded_rows(0, s.vectors.rows()).to_vec(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn index_info_and_a_rerun_that_skips_everything() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS, 1);
+    let idx = dir.path().join("index");
+    let first = index(&data, &idx);
+    assert_eq!(
+        (
+            first.generation,
+            first.scans,
+            first.views,
+            first.indexed,
+            first.skipped,
+            first.failed
+        ),
+        (1, 3, 31, 31, 0, 0)
+    );
+    assert!(first.seconds > 0.0 && first.views_per_second > 0.0);
+    let i = info(&idx);
+    assert_eq!(
+        (
+            i.generation,
+            i.view_mode.as_str(),
+            i.dtype.as_str(),
+            i.model.dim
+        ),
+        (1, "pano", "f32", 48)
+    );
+    assert_eq!(i.model.name, "tiny-clip-random");
+    assert_eq!(i.model.fingerprint.len(), 64);
+    let per_scan: Vec<_> = i
+        .scans
+        .iter()
+        .map(|s| (s.scan.as_str(), s.views, s.vectors, s.failed))
+        .collect();
+    assert_eq!(
+        per_scan,
+        vec![
+            ("GdvgFV5R1Z5", 12, 12, 0),
+            ("YmJkqBEsHnH", 11, 11, 0),
+            ("gZ6f7yhEvPG", 8, 8, 0)
+        ]
+    );
+    assert!(i.failed.is_empty());
+    let before = vector_bytes(&idx);
+    let second = index(&data, &idx);
+    assert_eq!(
+        (second.generation, second.indexed, second.skipped),
+        (2, 0, 31)
+    );
+    assert_eq!(vector_bytes(&idx), before);
+    // Vectors are unit length.
+    let snap = IndexReader::open(&idx).unwrap().snapshot(None).unwrap();
+    let v = snap.scans["gZ6f7yhEvPG"].vectors.row(3);
+    let norm: f32 = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-5);
+}
+
+#[test]
+fn bad_panoramas_are_listed_the_rest_indexed_and_strict_keeps_the_old_generation() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 1);
+    let idx = dir.path().join("index");
+    index(&data, &idx);
+    let good = vector_bytes(&idx);
+    let scan = SMALL_SCANS[0];
+    let pano_dir = data.join(scan).join("matterport_stitched_images");
+    let mut files: Vec<_> = std::fs::read_dir(&pano_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    let jpeg = std::fs::read(&files[0]).unwrap();
+    std::fs::write(&files[0], b"").unwrap();
+    std::fs::write(&files[1], &jpeg[..jpeg.len() / 2]).unwrap();
+    std::fs::write(&files[2], b"GIF89a garbage, not a panorama at all").unwrap();
+    std::fs::remove_file(&files[3]).unwrap();
+    // Changing one more view's image makes the run encode it.
+    write_panorama(&files[4], "changed", 9);
+
+    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
+    let mut strict = index_args(d, i, m.to_str().unwrap());
+    strict.push("--strict");
+    let e = run_err(&strict);
+    assert!(
+        e.contains("--strict") && e.contains("keeps its previous generation"),
+        "{e}"
+    );
+    assert_eq!(vector_bytes(&idx), good, "--strict lost nothing");
+    assert_eq!(info(&idx).generation, 1);
+
+    let out = run(&index_args(d, i, m.to_str().unwrap()));
+    assert_eq!(out.status.code(), Some(1), "partial success exits 1");
+    let summary: Summary = serde_json::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    assert_eq!(
+        (summary.failed, summary.indexed, summary.skipped),
+        (4, 1, 3)
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("4 view(s) have no vector"), "{stderr}");
+    let i = info(&idx);
+    assert_eq!(
+        (i.scans[0].views, i.scans[0].vectors, i.scans[0].failed),
+        (8, 4, 4)
+    );
+    let reasons: Vec<(Option<String>, String)> = i
+        .failed
+        .iter()
+        .map(|f| (f.path.clone(), f.reason.clone()))
+        .collect();
+    let has = |file: &Path, word: &str| {
+        reasons
+            .iter()
+            .any(|(p, r)| p.as_deref() == file.to_str() && r.contains(word))
+    };
+    assert!(has(&files[0], "0 bytes"), "{reasons:?}");
+    assert!(has(&files[1], "truncated"), "{reasons:?}");
+    assert!(has(&files[2], "not a PNG or JPEG"), "{reasons:?}");
+    assert!(
+        reasons
+            .iter()
+            .any(|(p, r)| p.is_none() && r.contains("no panorama found")),
+        "{reasons:?}"
+    );
+}
+
+#[test]
+fn a_different_model_is_refused() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 1);
+    let idx = dir.path().join("index");
+    index(&data, &idx);
+    let other = dir.path().join("other-model");
+    std::fs::create_dir_all(&other).unwrap();
+    for f in std::fs::read_dir(tiny_model()).unwrap() {
+        let f = f.unwrap();
+        std::fs::copy(f.path(), other.join(f.file_name())).unwrap();
+    }
+    let config = other.join("config.json");
+    let mut c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+    c["name"] = "another-model".into();
+    std::fs::write(&config, c.to_string()).unwrap();
+    let e = run_err(&index_args(
+        data.to_str().unwrap(),
+        idx.to_str().unwrap(),
+        other.to_str().unwrap(),
+    ));
+    assert!(
+        e.contains("built with model tiny-clip-random") && e.contains("another-model"),
+        "{e}"
+    );
+}
+
+/// Runs the indexer until it reaches `failpoint`, then SIGKILLs it.
+fn index_killed_at(data: &Path, idx: &Path, failpoint: &str) {
+    let m = tiny_model();
+    let mut child = vlloc()
+        .args(index_args(
+            data.to_str().unwrap(),
+            idx.to_str().unwrap(),
+            m.to_str().unwrap(),
+        ))
+        .env("VLLOC_FAILPOINT", failpoint)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut reached = false;
+    for line in BufReader::new(stderr).lines() {
+        let line = line.unwrap();
+        if line.contains("failpoint") && line.contains("reached") {
+            reached = true;
+            break;
+        }
+    }
+    assert!(reached, "the indexer never reached failpoint {failpoint}");
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+}
+
+#[test]
+fn sigkill_at_any_point_leaves_a_consistent_index_and_resuming_gives_identical_bytes() {
+    let dir = tempdir();
+    let v1 = image_dataset(&dir.path().join("v1"), &SMALL_SCANS, 1);
+    let v2 = image_dataset(&dir.path().join("v2"), &SMALL_SCANS, 2);
+    // Reference: uninterrupted runs, v1 then v2.
+    let reference = dir.path().join("reference");
+    index(&v1, &reference);
+    let bytes_v1 = vector_bytes(&reference);
+    index(&v2, &reference);
+    let bytes_v2 = vector_bytes(&reference);
+    assert_ne!(bytes_v1, bytes_v2);
+
+    let points = [
+        "batch-encoded:1",
+        "segment-written:1",
+        "batch-encoded:5",
+        "segment-written:3",
+        "before-commit",
+        "inside-commit",
+        "after-commit",
+    ];
+    for point in points {
+        let idx = dir
+            .path()
+            .join(format!("killed-{}", point.replace(':', "-")));
+        index(&v1, &idx);
+        index_killed_at(&v2, &idx, point);
+        // Consistent: exactly one whole generation, v1's or (killed after commit) v2's.
+        let seen = vector_bytes(&idx);
+        let i = info(&idx);
+        if point == "after-commit" {
+            assert_eq!((i.generation, &seen), (2, &bytes_v2), "{point}");
+        } else {
+            assert_eq!((i.generation, &seen), (1, &bytes_v1), "{point}");
+        }
+        let resumed = index(&v2, &idx);
+        assert_eq!(
+            vector_bytes(&idx),
+            bytes_v2,
+            "{point}: resumed run differs from an uninterrupted one"
+        );
+        if point.starts_with("segment-written:3")
+            || point == "before-commit"
+            || point == "inside-commit"
+        {
+            assert_eq!(resumed.indexed, 0, "{point}: durable work was redone");
+        }
+        let stray: Vec<_> = std::fs::read_dir(idx.join("vectors"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .filter(|n| n.to_string_lossy().starts_with('.'))
+            .collect();
+        assert!(stray.is_empty(), "{point}: temporary files left: {stray:?}");
+    }
+}
+
+#[test]
+fn readers_never_see_a_torn_generation() {
+    let dir = tempdir();
+    let v1 = image_dataset(&dir.path().join("v1"), &SMALL_SCANS, 1);
+    let v2 = image_dataset(&dir.path().join("v2"), &SMALL_SCANS, 2);
+    let idx = dir.path().join("index");
+    index(&v1, &idx);
+    let bytes_v1 = vector_bytes(&idx);
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let (mut snapshots, mut generations) = (0, std::collections::BTreeSet::new());
+    std::thread::scope(|s| {
+        let writer = s.spawn(|| {
+            let m = tiny_model();
+            for data in [&v2, &v1, &v2] {
+                run_ok(&index_args(
+                    data.to_str().unwrap(),
+                    idx.to_str().unwrap(),
+                    m.to_str().unwrap(),
+                ));
+            }
+            done.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+        let reader = IndexReader::open(&idx).unwrap();
+        let mut v2_bytes: Option<BTreeMap<String, Vec<u8>>> = None;
+        while !done.load(std::sync::atomic::Ordering::SeqCst) {
+            let snap = reader.snapshot(None).unwrap();
+            let bytes: BTreeMap<String, Vec<u8>> = snap
+                .scans
+                .iter()
+                .map(|(id, s)| {
+                    (
+                        id.clone(),
+                        s.vectors.encoded_rows(0, s.vectors.rows()).to_vec(),
+                    )
+                })
+                .collect();
+            // Every scan of one snapshot comes from the same dataset version.
+            let from_v1 = bytes
+                .iter()
+                .filter(|(id, b)| bytes_v1.get(*id) == Some(b))
+                .count();
+            assert!(
+                from_v1 == 0 || from_v1 == bytes.len(),
+                "generation {} mixes versions",
+                snap.generation
+            );
+            if from_v1 == 0 {
+                let known = v2_bytes.get_or_insert_with(|| bytes.clone());
+                assert_eq!(
+                    known, &bytes,
+                    "generation {} is neither version",
+                    snap.generation
+                );
+            }
+            for slice in snap.scans.values() {
+                assert_eq!(slice.rows.len(), slice.scan.views.len());
+                assert_eq!(slice.distances.len(), slice.scan.views.len());
+            }
+            snapshots += 1;
+            generations.insert(snap.generation);
+        }
+        writer.join().unwrap();
+    });
+    eprintln!("{snapshots} snapshots over generations {generations:?}");
+    assert!(
+        snapshots > 10 && generations.len() >= 2,
+        "{snapshots} snapshots, generations {generations:?}"
+    );
+}
