@@ -1,5 +1,7 @@
 //! vlloc's integration tests: one binary, topic modules, a shared harness in `util`.
 mod util;
 
+mod embed;
 mod malformed;
+mod model;
 mod mp3d;

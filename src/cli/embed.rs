@@ -1,0 +1,201 @@
+//! `vlloc embed`: print the L2-normalised CLIP embeddings of descriptions and images.
+//!
+//! Loads only the towers the inputs need (texts alone never load the vision model). Order of
+//! the output: the `--text` values, then the lines of `--text-file`, then the `--image` files,
+//! each in the order given. With `--json`, one object per line:
+//! `{"text", "token_ids", "embedding"}` or `{"image", "embedding"}`. Without it, one line per
+//! input: `text:"..."` or `image:PATH`, a tab, the values separated by spaces.
+//! A description longer than the model's context is truncated (EOS kept) with a warning.
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+
+use crate::model::{EncoderOptions, ModelDir, clip::check_same_space};
+
+/// Arguments of `vlloc embed`.
+#[derive(Debug, clap::Args)]
+pub struct EmbedArgs {
+    /// Model directory, in the layout tools/export_clip.py writes.
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// A description to embed (repeatable).
+    #[arg(long = "text", value_name = "T")]
+    pub texts: Vec<String>,
+    /// A file with one description per line (`-` reads standard input); blank lines are skipped.
+    #[arg(long, value_name = "FILE")]
+    pub text_file: Option<PathBuf>,
+    /// An image file to embed (repeatable). PNG or JPEG; EXIF orientation is applied.
+    #[arg(long = "image", value_name = "PATH")]
+    pub images: Vec<PathBuf>,
+    /// Print one JSON object per line instead of plain lines.
+    #[arg(long)]
+    pub json: bool,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long, default_value_t = 2, hide = true)]
+    pub threads: usize,
+    /// Largest number of inputs per ONNX Runtime run.
+    #[arg(long, default_value_t = 32, hide = true)]
+    pub batch: usize,
+}
+
+#[derive(Serialize)]
+struct TextOut<'a> {
+    text: &'a str,
+    token_ids: &'a [i64],
+    embedding: &'a [f32],
+}
+
+#[derive(Serialize)]
+struct ImageOut<'a> {
+    image: String,
+    embedding: &'a [f32],
+}
+
+/// Runs `vlloc embed`, printing to standard output and warnings to standard error.
+pub fn run(args: EmbedArgs) -> Result<()> {
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    run_to(args, &mut out, &mut std::io::stderr())?;
+    out.flush()?;
+    Ok(())
+}
+
+fn read_lines(path: &PathBuf) -> Result<Vec<String>> {
+    let reader: Box<dyn BufRead> = if path.as_os_str() == "-" {
+        Box::new(std::io::stdin().lock())
+    } else {
+        let f = std::fs::File::open(path)
+            .with_context(|| format!("cannot open --text-file {}", path.display()))?;
+        Box::new(std::io::BufReader::new(f))
+    };
+    let mut lines = Vec::new();
+    for line in reader.lines() {
+        let line = line.with_context(|| format!("cannot read --text-file {}", path.display()))?;
+        if !line.trim().is_empty() {
+            lines.push(line);
+        }
+    }
+    Ok(lines)
+}
+
+/// `vlloc embed` writing to `out` (vectors) and `err` (warnings).
+pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Result<()> {
+    let mut texts = args.texts.clone();
+    if let Some(path) = &args.text_file {
+        texts.extend(read_lines(path)?);
+    }
+    if texts.is_empty() && args.images.is_empty() {
+        bail!("nothing to embed: give --text, --text-file or --image");
+    }
+    let model = ModelDir::open(&args.model)?;
+    let options = EncoderOptions {
+        intra_threads: args.threads.max(1),
+        max_batch: args.batch.max(1),
+    };
+    let text_encoder = if texts.is_empty() {
+        None
+    } else {
+        Some(model.text_encoder(&options)?)
+    };
+    let vision_encoder = if args.images.is_empty() {
+        None
+    } else {
+        Some(model.vision_encoder(&options)?)
+    };
+    if let (Some(t), Some(v)) = (&text_encoder, &vision_encoder) {
+        check_same_space(t, v)?;
+    }
+
+    if let Some(encoder) = &text_encoder {
+        let (tokens, embeddings) = encoder.encode_texts(&texts)?;
+        let context = encoder.tokenizer().context_length();
+        for (i, ((text, tok), e)) in texts.iter().zip(&tokens).zip(embeddings.rows()).enumerate() {
+            if tok.truncated {
+                writeln!(
+                    err,
+                    "vlloc: warning: description {} has {} tokens, more than the model's {context}: \
+                     only its first {} are encoded (EOS kept): {:?}",
+                    i + 1,
+                    tok.untruncated_len,
+                    context - 2,
+                    preview(text)
+                )?;
+            }
+            if args.json {
+                serde_json::to_writer(
+                    &mut *out,
+                    &TextOut {
+                        text,
+                        token_ids: &tok.ids,
+                        embedding: e,
+                    },
+                )?;
+                writeln!(out)?;
+            } else {
+                writeln!(out, "text:{text:?}\t{}", join(e))?;
+            }
+        }
+    }
+    if let Some(encoder) = &vision_encoder {
+        let embeddings = encoder.encode_paths(&args.images)?;
+        for (path, e) in args.images.iter().zip(embeddings.rows()) {
+            if args.json {
+                serde_json::to_writer(
+                    &mut *out,
+                    &ImageOut {
+                        image: path.display().to_string(),
+                        embedding: e,
+                    },
+                )?;
+                writeln!(out)?;
+            } else {
+                writeln!(out, "image:{}\t{}", path.display(), join(e))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn preview(text: &str) -> String {
+    let words: Vec<&str> = text.split_whitespace().take(8).collect();
+    let mut s = words.join(" ");
+    if text.split_whitespace().count() > 8 {
+        s.push_str(" ...");
+    }
+    s
+}
+
+fn join(v: &[f32]) -> String {
+    v.iter()
+        .map(|x| format!("{x:.7}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn preview_is_short() {
+        assert_eq!(preview("a b c"), "a b c");
+        assert_eq!(preview("1 2 3 4 5 6 7 8 9 10"), "1 2 3 4 5 6 7 8 ...");
+    }
+
+    #[test]
+    fn nothing_to_embed_is_an_error_before_loading_anything() {
+        let args = EmbedArgs {
+            model: PathBuf::from("/nonexistent"),
+            texts: vec![],
+            text_file: None,
+            images: vec![],
+            json: false,
+            threads: 2,
+            batch: 32,
+        };
+        let e = run_to(args, &mut Vec::new(), &mut Vec::new()).unwrap_err();
+        assert!(e.to_string().contains("nothing to embed"), "{e}");
+    }
+}

@@ -1,0 +1,796 @@
+//! Image preprocessing with CLIPImageProcessor's semantics, bit-exact with PIL where PIL is.
+//!
+//! The steps and their parameters come from the model's `preprocessor_config.json`:
+//!
+//! 1. **RGB**: grey is replicated; transparency (alpha, or a PNG's tRNS) is composited onto
+//!    white with PIL's `alpha_composite` arithmetic, as transformers 5 does (4.x dropped alpha).
+//!    16-bit samples keep their high byte (`v >> 8`, what PIL does for 16-bit RGB PNGs). PIL turns
+//!    16-bit *grey* into white by clamping; vlloc scales it like RGB instead, on purpose.
+//! 2. **Resize** the shortest side to `size.shortest_edge` (the other side
+//!    `int(shortest * long / short)`, truncated, as transformers computes it) or to
+//!    `size.height` x `size.width`, with PIL's convolution resampling in 8-bit fixed point
+//!    (`resample` 3 = bicubic, a = -0.5, support scaled by the downscale factor: antialiased;
+//!    bilinear, box, hamming and lanczos too): horizontal pass, rounding to u8, vertical pass.
+//! 3. **Centre crop** to `crop_size` with offsets `(size - crop) // 2`; a side shorter than the
+//!    crop is zero-padded by `ceil((crop - size) / 2)` before, as transformers does.
+//! 4. **Rescale** (`u8 * rescale_factor`, in f64, then f32) and **normalise**
+//!    (`(x - mean) / std` in f32), channel-first: `[3, H, W]`.
+//!
+//! On PNG inputs the result is bit-identical to `CLIPImageProcessorPil`; on JPEGs the decoders
+//! differ (zune-jpeg vs libjpeg-turbo) by a level here and there.
+//!
+//! [`load_image`] decodes a file and applies its EXIF orientation, as
+//! `transformers.image_utils.load_image` does (a photo taken sideways is encoded upright);
+//! `CLIPImageProcessor` itself, given an already opened image, does not rotate.
+
+use std::path::Path;
+
+use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
+use serde::Deserialize;
+
+use super::{ModelError, Result};
+
+/// `size` / `crop_size` of a preprocessor config: `{"shortest_edge": n}`, `{"height", "width"}`
+/// or a bare number (older configs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(untagged)]
+pub enum SizeSpec {
+    /// Resize the shortest side to this.
+    ShortestEdge {
+        /// The shortest side after resizing.
+        shortest_edge: u32,
+    },
+    /// An exact height and width.
+    HeightWidth {
+        /// Height in pixels.
+        height: u32,
+        /// Width in pixels.
+        width: u32,
+    },
+    /// A bare number (shortest edge for `size`, a square for `crop_size`).
+    Number(u32),
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_resample() -> u32 {
+    3
+}
+fn default_rescale() -> f64 {
+    1.0 / 255.0
+}
+fn default_size() -> SizeSpec {
+    SizeSpec::ShortestEdge { shortest_edge: 224 }
+}
+fn default_crop() -> SizeSpec {
+    SizeSpec::HeightWidth {
+        height: 224,
+        width: 224,
+    }
+}
+fn default_mean() -> [f64; 3] {
+    [0.48145466, 0.4578275, 0.40821073]
+}
+fn default_std() -> [f64; 3] {
+    [0.26862954, 0.26130258, 0.27577711]
+}
+
+/// The fields of a `preprocessor_config.json` (CLIPImageProcessor) that vlloc uses; missing
+/// fields take CLIPImageProcessor's defaults.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct PreprocessorConfig {
+    /// Convert to RGB (always done; `false` is rejected).
+    #[serde(default = "yes")]
+    pub do_convert_rgb: bool,
+    /// Resize before cropping.
+    #[serde(default = "yes")]
+    pub do_resize: bool,
+    /// Target of the resize.
+    #[serde(default = "default_size")]
+    pub size: SizeSpec,
+    /// PIL resampling filter: 1 lanczos, 2 bilinear, 3 bicubic, 4 box, 5 hamming.
+    #[serde(default = "default_resample")]
+    pub resample: u32,
+    /// Centre-crop after resizing.
+    #[serde(default = "yes")]
+    pub do_center_crop: bool,
+    /// Size of the crop.
+    #[serde(default = "default_crop")]
+    pub crop_size: SizeSpec,
+    /// Multiply by `rescale_factor`.
+    #[serde(default = "yes")]
+    pub do_rescale: bool,
+    /// Usually 1/255.
+    #[serde(default = "default_rescale")]
+    pub rescale_factor: f64,
+    /// Subtract the mean and divide by the std, per channel.
+    #[serde(default = "yes")]
+    pub do_normalize: bool,
+    /// Per-channel mean (RGB).
+    #[serde(default = "default_mean")]
+    pub image_mean: [f64; 3],
+    /// Per-channel standard deviation (RGB).
+    #[serde(default = "default_std")]
+    pub image_std: [f64; 3],
+}
+
+impl Default for PreprocessorConfig {
+    /// OpenAI CLIP's settings (224 shortest edge, 224 crop, bicubic, OpenAI mean/std).
+    fn default() -> Self {
+        serde_json::from_str("{}").expect("all fields have defaults")
+    }
+}
+
+impl PreprocessorConfig {
+    /// Read and validate a `preprocessor_config.json`.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let c: Self = super::read_json(path)?;
+        c.validate().map_err(|reason| ModelError::BadConfig {
+            path: path.to_path_buf(),
+            reason,
+        })?;
+        Ok(c)
+    }
+
+    fn validate(&self) -> std::result::Result<(), String> {
+        if !self.do_convert_rgb {
+            return Err("do_convert_rgb = false is not supported (the towers take RGB)".into());
+        }
+        Filter::from_pil(self.resample)?;
+        if !self.do_center_crop
+            && !matches!(self.size, SizeSpec::HeightWidth { .. })
+            && self.do_resize
+        {
+            return Err("without do_center_crop, size must be {height, width}: the vision tower takes a fixed size".into());
+        }
+        if !self.do_center_crop && !self.do_resize {
+            return Err("without do_resize and do_center_crop the output size is not fixed".into());
+        }
+        let zero = match (self.size, self.crop_size) {
+            (SizeSpec::ShortestEdge { shortest_edge: 0 } | SizeSpec::Number(0), _) => true,
+            (SizeSpec::HeightWidth { height, width }, _) if height == 0 || width == 0 => true,
+            (_, SizeSpec::HeightWidth { height, width }) if height == 0 || width == 0 => true,
+            (_, SizeSpec::Number(0) | SizeSpec::ShortestEdge { shortest_edge: 0 }) => true,
+            _ => false,
+        };
+        if zero {
+            return Err("size and crop_size must be positive".into());
+        }
+        if self.image_std.iter().any(|s| !s.is_finite() || *s == 0.0)
+            || self.image_mean.iter().any(|m| !m.is_finite())
+        {
+            return Err("image_mean must be finite and image_std finite and non-zero".into());
+        }
+        Ok(())
+    }
+
+    /// The (height, width) of the preprocessed image.
+    pub fn output_size(&self) -> (u32, u32) {
+        if self.do_center_crop {
+            match self.crop_size {
+                SizeSpec::HeightWidth { height, width } => (height, width),
+                SizeSpec::ShortestEdge { shortest_edge: n } | SizeSpec::Number(n) => (n, n),
+            }
+        } else {
+            match self.size {
+                SizeSpec::HeightWidth { height, width } => (height, width),
+                SizeSpec::ShortestEdge { shortest_edge: n } | SizeSpec::Number(n) => (n, n),
+            }
+        }
+    }
+}
+
+/// PIL's resampling filters (the convolution ones).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Filter {
+    /// PIL.Image.BOX (4).
+    Box,
+    /// PIL.Image.BILINEAR (2).
+    Bilinear,
+    /// PIL.Image.HAMMING (5).
+    Hamming,
+    /// PIL.Image.BICUBIC (3), a = -0.5.
+    Bicubic,
+    /// PIL.Image.LANCZOS (1), a = 3.
+    Lanczos,
+}
+
+impl Filter {
+    /// From PIL's resample number.
+    pub fn from_pil(n: u32) -> std::result::Result<Self, String> {
+        Ok(match n {
+            1 => Self::Lanczos,
+            2 => Self::Bilinear,
+            3 => Self::Bicubic,
+            4 => Self::Box,
+            5 => Self::Hamming,
+            0 => {
+                return Err(
+                    "resample 0 (nearest) is not supported; use 3 (bicubic) as CLIP does".into(),
+                );
+            }
+            n => return Err(format!("unknown PIL resample filter {n}")),
+        })
+    }
+
+    fn support(self) -> f64 {
+        match self {
+            Self::Box => 0.5,
+            Self::Bilinear | Self::Hamming => 1.0,
+            Self::Bicubic => 2.0,
+            Self::Lanczos => 3.0,
+        }
+    }
+
+    /// PIL's filter functions (libImaging/Resample.c).
+    fn eval(self, x: f64) -> f64 {
+        fn sinc(x: f64) -> f64 {
+            if x == 0.0 {
+                1.0
+            } else {
+                let x = x * std::f64::consts::PI;
+                x.sin() / x
+            }
+        }
+        match self {
+            Self::Box => {
+                if x > -0.5 && x <= 0.5 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Self::Bilinear => {
+                let x = x.abs();
+                if x < 1.0 { 1.0 - x } else { 0.0 }
+            }
+            Self::Hamming => {
+                let x = x.abs();
+                if x == 0.0 {
+                    1.0
+                } else if x >= 1.0 {
+                    0.0
+                } else {
+                    let x = x * std::f64::consts::PI;
+                    x.sin() / x * (f64::from(0.54f32) + f64::from(0.46f32) * x.cos())
+                }
+            }
+            Self::Bicubic => {
+                const A: f64 = -0.5;
+                let x = x.abs();
+                if x < 1.0 {
+                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
+                } else {
+                    0.0
+                }
+            }
+            Self::Lanczos => {
+                if (-3.0..3.0).contains(&x) {
+                    sinc(x) * sinc(x / 3.0)
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+/// PIL's fixed-point precision for 8-bit resampling: `32 - 8 - 2`.
+const PRECISION_BITS: u32 = 22;
+
+/// Resampling coefficients of one axis, as PIL's `precompute_coeffs` + `normalize_coeffs_8bpc`.
+struct Coeffs {
+    ksize: usize,
+    /// Per output pixel: first input pixel and number of taps.
+    bounds: Vec<(usize, usize)>,
+    /// `ksize` fixed-point weights per output pixel.
+    k: Vec<i32>,
+}
+
+fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coeffs {
+    let scale = in_size as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = filter.support() * filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(out_size);
+    let mut k = vec![0i32; out_size * ksize];
+    let mut w = vec![0f64; ksize];
+    for xx in 0..out_size {
+        let center = (xx as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's (int) cast truncates toward zero, as `as i64` does.
+        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+        let n = xmax.saturating_sub(xmin);
+        let mut total = 0.0;
+        for (x, wx) in w.iter_mut().enumerate().take(n) {
+            *wx = filter.eval((x as f64 + xmin as f64 - center + 0.5) * ss);
+            total += *wx;
+        }
+        for (x, wx) in w.iter().enumerate().take(n) {
+            let v = if total != 0.0 { wx / total } else { *wx };
+            let fixed = v * f64::from(1u32 << PRECISION_BITS);
+            k[xx * ksize + x] = if v < 0.0 {
+                (fixed - 0.5) as i32
+            } else {
+                (fixed + 0.5) as i32
+            };
+        }
+        bounds.push((xmin, n));
+    }
+    Coeffs { ksize, bounds, k }
+}
+
+#[inline]
+fn clip8(v: i32) -> u8 {
+    (v >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// PIL's `Image.resize` of an 8-bit RGB image with a convolution filter: horizontal pass, then
+/// vertical pass, each rounded to u8; a pass is skipped when its axis keeps its size.
+pub fn resize_rgb8(src: &RgbImage, width: u32, height: u32, filter: Filter) -> RgbImage {
+    let (w0, h0) = (src.width() as usize, src.height() as usize);
+    let (w1, h1) = (width as usize, height as usize);
+    if (w0, h0) == (w1, h1) {
+        return src.clone();
+    }
+    let horizontal = if w1 != w0 {
+        let c = precompute_coeffs(w0, w1, filter);
+        let mut out = vec![0u8; w1 * h0 * 3];
+        let inp = src.as_raw();
+        for y in 0..h0 {
+            let row = &inp[y * w0 * 3..(y + 1) * w0 * 3];
+            let orow = &mut out[y * w1 * 3..(y + 1) * w1 * 3];
+            for (xx, &(xmin, n)) in c.bounds.iter().enumerate() {
+                let k = &c.k[xx * c.ksize..xx * c.ksize + n];
+                let (mut s0, mut s1, mut s2) = (
+                    1i32 << (PRECISION_BITS - 1),
+                    1i32 << (PRECISION_BITS - 1),
+                    1i32 << (PRECISION_BITS - 1),
+                );
+                for (x, &kx) in k.iter().enumerate() {
+                    let p = &row[(xmin + x) * 3..(xmin + x) * 3 + 3];
+                    s0 += i32::from(p[0]) * kx;
+                    s1 += i32::from(p[1]) * kx;
+                    s2 += i32::from(p[2]) * kx;
+                }
+                orow[xx * 3] = clip8(s0);
+                orow[xx * 3 + 1] = clip8(s1);
+                orow[xx * 3 + 2] = clip8(s2);
+            }
+        }
+        RgbImage::from_raw(width, h0 as u32, out).expect("buffer size")
+    } else {
+        src.clone()
+    };
+    if h1 == h0 {
+        return horizontal;
+    }
+    let c = precompute_coeffs(h0, h1, filter);
+    let inp = horizontal.as_raw();
+    let stride = w1 * 3;
+    let mut out = vec![0u8; w1 * h1 * 3];
+    let mut acc = vec![0i32; stride];
+    for (yy, &(ymin, n)) in c.bounds.iter().enumerate() {
+        let k = &c.k[yy * c.ksize..yy * c.ksize + n];
+        acc.fill(1i32 << (PRECISION_BITS - 1));
+        for (y, &ky) in k.iter().enumerate() {
+            let row = &inp[(ymin + y) * stride..(ymin + y + 1) * stride];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += i32::from(p) * ky;
+            }
+        }
+        for (o, &a) in out[yy * stride..(yy + 1) * stride].iter_mut().zip(&acc) {
+            *o = clip8(a);
+        }
+    }
+    RgbImage::from_raw(width, height, out).expect("buffer size")
+}
+
+/// PIL's `Image.alpha_composite(white, image).convert("RGB")` for one pixel.
+#[inline]
+fn over_white(r: u8, g: u8, b: u8, a: u8) -> [u8; 3] {
+    if a == 0 {
+        return [255, 255, 255];
+    }
+    const PREC: u32 = 7;
+    let (sa, da) = (u32::from(a), 255u32);
+    let blend = da * (255 - sa);
+    let outa255 = sa * 255 + blend;
+    let coef1 = sa * 255 * 255 * (1 << PREC) / outa255;
+    let coef2 = 255 * (1 << PREC) - coef1;
+    let div255 = |v: u32| ((v >> 8) + v) >> 8;
+    let ch = |s: u8| {
+        let tmp = u32::from(s) * coef1 + 255 * coef2;
+        (div255(tmp + (0x80 << PREC)) >> PREC) as u8
+    };
+    [ch(r), ch(g), ch(b)]
+}
+
+/// The RGB image the reference works on (see the module docs for alpha and 16-bit inputs).
+pub fn to_rgb8(img: &DynamicImage) -> RgbImage {
+    let (w, h) = (img.width(), img.height());
+    let hi = |v: u16| (v >> 8) as u8;
+    let mut out = Vec::with_capacity(w as usize * h as usize * 3);
+    match img {
+        DynamicImage::ImageRgb8(i) => return i.clone(),
+        DynamicImage::ImageLuma8(i) => i.as_raw().iter().for_each(|&l| out.extend([l, l, l])),
+        DynamicImage::ImageLumaA8(i) => i
+            .as_raw()
+            .chunks_exact(2)
+            .for_each(|p| out.extend(over_white(p[0], p[0], p[0], p[1]))),
+        DynamicImage::ImageRgba8(i) => i
+            .as_raw()
+            .chunks_exact(4)
+            .for_each(|p| out.extend(over_white(p[0], p[1], p[2], p[3]))),
+        DynamicImage::ImageRgb16(i) => out.extend(i.as_raw().iter().map(|&v| hi(v))),
+        DynamicImage::ImageLuma16(i) => i.as_raw().iter().for_each(|&v| out.extend([hi(v); 3])),
+        DynamicImage::ImageLumaA16(i) => i
+            .as_raw()
+            .chunks_exact(2)
+            .for_each(|p| out.extend(over_white(hi(p[0]), hi(p[0]), hi(p[0]), hi(p[1])))),
+        DynamicImage::ImageRgba16(i) => i
+            .as_raw()
+            .chunks_exact(4)
+            .for_each(|p| out.extend(over_white(hi(p[0]), hi(p[1]), hi(p[2]), hi(p[3])))),
+        other => {
+            let rgba = other.to_rgba8();
+            rgba.as_raw()
+                .chunks_exact(4)
+                .for_each(|p| out.extend(over_white(p[0], p[1], p[2], p[3])));
+        }
+    }
+    RgbImage::from_raw(w, h, out).expect("buffer size")
+}
+
+/// Decode an image file and apply its EXIF orientation.
+///
+/// JPEGs are decoded by libjpeg-turbo's code (the `mozjpeg` crate, C, built from source), the
+/// decoder PIL uses, so that pixels match the reference exactly; a truncated JPEG is an error
+/// (PIL refuses it too) rather than a grey-filled image. JPEGs it cannot turn into RGB (CMYK)
+/// and all other formats go through the `image` crate.
+pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
+    let path = path.as_ref();
+    let err = |reason: String| ModelError::Image {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let format = image::guess_format(&bytes)
+        .map_err(|_| err("not an image in a supported format (PNG or JPEG)".into()))?;
+    let mut img = if format == image::ImageFormat::Jpeg {
+        match decode_jpeg(&bytes) {
+            Ok(img) => img,
+            Err(JpegError::Truncated) => return Err(err("truncated JPEG data".into())),
+            Err(JpegError::Other(reason)) => {
+                // e.g. CMYK, which libjpeg does not convert to RGB
+                DynamicImage::from_decoder(
+                    jpeg_decoder(&bytes).map_err(|_| err(format!("cannot decode: {reason}")))?,
+                )
+                .map_err(|_| err(format!("cannot decode: {reason}")))?
+            }
+        }
+    } else {
+        let reader = ImageReader::with_format(std::io::Cursor::new(&bytes), format);
+        let decoder = reader
+            .into_decoder()
+            .map_err(|e| err(format!("cannot decode: {e}")))?;
+        decode_oriented(decoder).map_err(|e| err(format!("cannot decode: {e}")))?
+    };
+    if format == image::ImageFormat::Jpeg {
+        let orientation = jpeg_decoder(&bytes)
+            .ok()
+            .and_then(|mut d| d.orientation().ok())
+            .unwrap_or(image::metadata::Orientation::NoTransforms);
+        img.apply_orientation(orientation);
+    }
+    if img.width() == 0 || img.height() == 0 {
+        return Err(err("image has no pixels".into()));
+    }
+    Ok(img)
+}
+
+fn jpeg_decoder(
+    bytes: &[u8],
+) -> image::ImageResult<image::codecs::jpeg::JpegDecoder<std::io::Cursor<&[u8]>>> {
+    image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(bytes))
+}
+
+fn decode_oriented(mut decoder: impl ImageDecoder) -> image::ImageResult<DynamicImage> {
+    let orientation = decoder
+        .orientation()
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img = DynamicImage::from_decoder(decoder)?;
+    img.apply_orientation(orientation);
+    Ok(img)
+}
+
+enum JpegError {
+    Truncated,
+    Other(String),
+}
+
+/// libjpeg's fatal errors unwind (through C compiled with -fexceptions) to `catch_unwind`.
+unsafe extern "C-unwind" fn jpeg_error_exit(cinfo: &mut mozjpeg_sys::jpeg_common_struct) {
+    // SAFETY: libjpeg calls this with its valid error manager installed.
+    let code = unsafe { cinfo.err.as_ref() }.map_or(-1, |e| e.msg_code);
+    std::panic::resume_unwind(Box::new(format!("libjpeg error {code}")));
+}
+
+/// Warnings are ignored, as PIL does, except running out of data.
+unsafe extern "C-unwind" fn jpeg_emit_message(
+    cinfo: &mut mozjpeg_sys::jpeg_common_struct,
+    level: std::os::raw::c_int,
+) {
+    // SAFETY: as above.
+    let code = unsafe { cinfo.err.as_ref() }.map_or(-1, |e| e.msg_code);
+    if level < 0 && code == mozjpeg_sys::JWRN_JPEG_EOF as std::os::raw::c_int {
+        std::panic::resume_unwind(Box::new(JPEG_TRUNCATED.to_string()));
+    }
+}
+
+const JPEG_TRUNCATED: &str = "truncated";
+
+fn decode_jpeg(bytes: &[u8]) -> std::result::Result<DynamicImage, JpegError> {
+    let run = std::panic::catch_unwind(|| -> std::io::Result<RgbImage> {
+        // SAFETY: a zeroed jpeg_error_mgr is what jpeg_std_error expects to fill in.
+        let mut mgr: mozjpeg_sys::jpeg_error_mgr = unsafe { std::mem::zeroed() };
+        unsafe { mozjpeg_sys::jpeg_std_error(&mut mgr) };
+        mgr.error_exit = Some(jpeg_error_exit);
+        mgr.emit_message = Some(jpeg_emit_message);
+        let d = mozjpeg::Decompress::with_err(mgr).from_mem(bytes)?;
+        let mut started = d.rgb()?;
+        let (w, h) = (started.width() as u32, started.height() as u32);
+        let data = started.read_scanlines::<u8>()?;
+        started.finish()?;
+        RgbImage::from_raw(w, h, data).ok_or_else(|| std::io::Error::other("short pixel buffer"))
+    });
+    match run {
+        Ok(Ok(img)) => Ok(DynamicImage::ImageRgb8(img)),
+        Ok(Err(e)) => Err(JpegError::Other(e.to_string())),
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "libjpeg failed".into());
+            if msg == JPEG_TRUNCATED {
+                Err(JpegError::Truncated)
+            } else {
+                Err(JpegError::Other(msg))
+            }
+        }
+    }
+}
+
+/// CLIPImageProcessor as a function from an image to `pixel_values` (CHW, f32).
+#[derive(Debug, Clone)]
+pub struct Preprocessor {
+    config: PreprocessorConfig,
+    filter: Filter,
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+impl Preprocessor {
+    /// Build from a (validated) config.
+    pub fn from_config(config: &PreprocessorConfig) -> Self {
+        let filter = Filter::from_pil(config.resample).unwrap_or(Filter::Bicubic);
+        Self {
+            config: config.clone(),
+            filter,
+            mean: config.image_mean.map(|m| m as f32),
+            std: config.image_std.map(|s| s as f32),
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &PreprocessorConfig {
+        &self.config
+    }
+
+    /// (height, width) of the output.
+    pub fn output_size(&self) -> (u32, u32) {
+        self.config.output_size()
+    }
+
+    /// Number of f32 values of one image's pixel_values (`3 * H * W`).
+    pub fn output_len(&self) -> usize {
+        let (h, w) = self.output_size();
+        3 * h as usize * w as usize
+    }
+
+    /// The size transformers resizes an image of this size to: (width, height).
+    pub fn resized_size(&self, width: u32, height: u32) -> (u32, u32) {
+        match self.config.size {
+            SizeSpec::HeightWidth {
+                height: h,
+                width: w,
+            } => (w, h),
+            SizeSpec::ShortestEdge { shortest_edge: s } | SizeSpec::Number(s) => {
+                let (short, long) = if width <= height {
+                    (width, height)
+                } else {
+                    (height, width)
+                };
+                // Python: int(size * long / short), true division in f64, truncated.
+                let new_long = (f64::from(s) * f64::from(long) / f64::from(short)) as u32;
+                if width <= height {
+                    (s, new_long)
+                } else {
+                    (new_long, s)
+                }
+            }
+        }
+    }
+
+    /// The resized and centre-cropped RGB image (before rescale and normalisation).
+    pub fn resize_and_crop(&self, img: &DynamicImage) -> RgbImage {
+        let mut rgb = to_rgb8(img);
+        if self.config.do_resize {
+            let (w, h) = self.resized_size(rgb.width(), rgb.height());
+            rgb = resize_rgb8(&rgb, w, h, self.filter);
+        }
+        if self.config.do_center_crop {
+            let (ch, cw) = self.output_size();
+            rgb = center_crop(&rgb, cw, ch);
+        }
+        rgb
+    }
+
+    /// `pixel_values` of one image: `[3, H, W]` row-major.
+    pub fn pixel_values(&self, img: &DynamicImage) -> Vec<f32> {
+        let mut out = vec![0f32; self.output_len()];
+        self.pixel_values_into(img, &mut out);
+        out
+    }
+
+    /// Write `pixel_values` of one image into `out` (length [`Self::output_len`]), e.g. one
+    /// slot of a batch buffer.
+    pub fn pixel_values_into(&self, img: &DynamicImage, out: &mut [f32]) {
+        let rgb = self.resize_and_crop(img);
+        self.normalize_into(&rgb, out);
+    }
+
+    /// Rescale and normalise an RGB image of the output size into `out` (CHW).
+    pub fn normalize_into(&self, rgb: &RgbImage, out: &mut [f32]) {
+        let plane = rgb.width() as usize * rgb.height() as usize;
+        assert_eq!(
+            out.len(),
+            3 * plane,
+            "pixel_values buffer of the wrong size"
+        );
+        let mut lut = [[0f32; 256]; 3];
+        for (c, table) in lut.iter_mut().enumerate() {
+            for (v, slot) in table.iter_mut().enumerate() {
+                let mut x = if self.config.do_rescale {
+                    (v as f64 * self.config.rescale_factor) as f32
+                } else {
+                    v as f32
+                };
+                if self.config.do_normalize {
+                    x = (x - self.mean[c]) / self.std[c];
+                }
+                *slot = x;
+            }
+        }
+        let (r, rest) = out.split_at_mut(plane);
+        let (g, b) = rest.split_at_mut(plane);
+        for (i, p) in rgb.as_raw().chunks_exact(3).enumerate() {
+            r[i] = lut[0][p[0] as usize];
+            g[i] = lut[1][p[1] as usize];
+            b[i] = lut[2][p[2] as usize];
+        }
+    }
+
+    /// Load a file (EXIF orientation applied) and preprocess it.
+    pub fn load(&self, path: impl AsRef<Path>) -> Result<Vec<f32>> {
+        Ok(self.pixel_values(&load_image(path)?))
+    }
+}
+
+/// transformers' `center_crop`: offsets `(size - crop) // 2`, zero padding (centred, the extra
+/// pixel after) on a side shorter than the crop.
+pub fn center_crop(src: &RgbImage, crop_w: u32, crop_h: u32) -> RgbImage {
+    let (w, h) = (src.width() as i64, src.height() as i64);
+    let offset = |size: i64, crop: i64| -> i64 {
+        if size >= crop {
+            (size - crop).div_euclid(2)
+        } else {
+            -(crop - size + 1) / 2 // -ceil((crop - size) / 2)
+        }
+    };
+    let (ox, oy) = (offset(w, i64::from(crop_w)), offset(h, i64::from(crop_h)));
+    if ox == 0 && oy == 0 && w == i64::from(crop_w) && h == i64::from(crop_h) {
+        return src.clone();
+    }
+    let mut out = RgbImage::new(crop_w, crop_h);
+    for y in 0..i64::from(crop_h) {
+        let sy = y + oy;
+        if !(0..h).contains(&sy) {
+            continue;
+        }
+        for x in 0..i64::from(crop_w) {
+            let sx = x + ox;
+            if (0..w).contains(&sx) {
+                out.put_pixel(x as u32, y as u32, *src.get_pixel(sx as u32, sy as u32));
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resized_size_follows_transformers() {
+        let p = Preprocessor::from_config(&PreprocessorConfig::default());
+        assert_eq!(p.resized_size(320, 240), (298, 224));
+        assert_eq!(p.resized_size(180, 300), (224, 373));
+        assert_eq!(p.resized_size(512, 256), (448, 224));
+        assert_eq!(p.resized_size(224, 224), (224, 224));
+        assert_eq!(p.resized_size(100, 80), (280, 224));
+    }
+
+    #[test]
+    fn crop_offsets_and_padding() {
+        let mut img = RgbImage::new(5, 3);
+        for (x, y, p) in img.enumerate_pixels_mut() {
+            *p = image::Rgb([x as u8 + 1, y as u8 + 1, 9]);
+        }
+        let c = center_crop(&img, 2, 2);
+        assert_eq!(c.get_pixel(0, 0).0, [2, 1, 9]); // (5-2)//2 = 1, (3-2)//2 = 0
+        let p = center_crop(&img, 8, 6); // pads ceil(3/2)=2 left, ceil(3/2)=2 top
+        assert_eq!(p.get_pixel(1, 1).0, [0, 0, 0]);
+        assert_eq!(p.get_pixel(2, 2).0, [1, 1, 9]);
+        assert_eq!(p.get_pixel(6, 4).0, [5, 3, 9]);
+        assert_eq!(p.get_pixel(7, 5).0, [0, 0, 0]);
+    }
+
+    #[test]
+    fn resize_keeps_flat_images_flat_and_coefficients_sum_to_one() {
+        let img = RgbImage::from_pixel(300, 200, image::Rgb([10, 128, 250]));
+        for f in [
+            Filter::Bicubic,
+            Filter::Bilinear,
+            Filter::Lanczos,
+            Filter::Box,
+            Filter::Hamming,
+        ] {
+            let r = resize_rgb8(&img, 97, 333, f);
+            assert!(r.pixels().all(|p| p.0 == [10, 128, 250]), "{f:?}");
+            let c = precompute_coeffs(300, 97, f);
+            for (i, &(_, n)) in c.bounds.iter().enumerate() {
+                let s: i64 = c.k[i * c.ksize..i * c.ksize + n]
+                    .iter()
+                    .map(|&k| i64::from(k))
+                    .sum();
+                assert!((s - (1 << PRECISION_BITS)).abs() < 64, "{f:?} {s}");
+            }
+        }
+    }
+
+    #[test]
+    fn alpha_over_white() {
+        assert_eq!(over_white(0, 0, 0, 0), [255, 255, 255]);
+        assert_eq!(over_white(10, 20, 30, 255), [10, 20, 30]);
+        assert_eq!(over_white(0, 0, 0, 128), [127, 127, 127]);
+    }
+
+    #[test]
+    fn config_defaults_are_openai_clip() {
+        let c = PreprocessorConfig::default();
+        assert_eq!(c.output_size(), (224, 224));
+        assert_eq!(c.resample, 3);
+        let old: PreprocessorConfig =
+            serde_json::from_str(r#"{"size": 224, "crop_size": 224}"#).unwrap();
+        assert_eq!(old.output_size(), (224, 224));
+        let bad: PreprocessorConfig = serde_json::from_str(r#"{"resample": 0}"#).unwrap();
+        assert!(bad.validate().is_err());
+    }
+}
