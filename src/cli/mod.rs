@@ -11,6 +11,7 @@ use clap::{Parser, Subcommand};
 pub mod embed;
 pub mod index;
 pub mod info;
+pub mod locate;
 pub mod synth;
 
 /// Find where a person is in a mapped building from what they say about it.
@@ -31,6 +32,8 @@ pub enum Command {
     Embed(embed::EmbedArgs),
     /// Encode the panoramas of scans into an index (resumable, crash-safe).
     Index(index::IndexArgs),
+    /// Rank a building's views by how well they match a description.
+    Locate(locate::LocateArgs),
     /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
     Synth(synth::SynthArgs),
 }
@@ -50,6 +53,7 @@ pub fn main() -> ExitCode {
         Command::Info(args) => info::run(args),
         Command::Embed(args) => embed::run(args),
         Command::Index(args) => index::run(args),
+        Command::Locate(args) => locate::run(args),
         Command::Synth(args) => synth::run(args),
     };
     match result {

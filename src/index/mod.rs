@@ -137,6 +137,9 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         .map(|id| dataset.load_scan(id))
         .collect::<Result<Vec<_>, _>>()?;
     let mut writer = Writer::begin(&options.index, config)?;
+    if let Ok(location) = crate::locate::model_location(&options.model) {
+        writer.set_model_location(location);
+    }
     let mut encoder: Option<VisionEncoder> = None;
     progress.start(scans.iter().map(|s| s.views.len()).sum());
     let mut summary = IndexSummary {

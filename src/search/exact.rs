@@ -37,15 +37,16 @@ impl PartialOrd for MinByScore {
 }
 
 /// The `k` best views over all scans of the snapshot (best first), and the log-sum-exp of
-/// `logit_scale * score` over every view, so callers can turn scores into probabilities
+/// `logit_scale * score` over every view (pass the model's scale divided by any temperature), so callers can turn scores into probabilities
 /// over the whole index: `p = exp(logit_scale * score - log_norm)`.
 pub fn search_all_scans(
     snapshot: &Snapshot,
     query: &[f32],
     k: usize,
     pooling: Pooling,
+    logit_scale: f32,
 ) -> (Vec<ScanHit>, f32) {
-    let scale = snapshot.config.model.logit_scale;
+    let scale = logit_scale;
     let names: Vec<&String> = snapshot.scans.keys().collect();
     let mut heap = BinaryHeap::with_capacity(k + 1);
     let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);

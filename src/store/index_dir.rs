@@ -118,6 +118,18 @@ pub struct Writer {
     pending: Vec<PendingScan>,
     failures: Vec<Failure>,
     open_files: HashMap<String, Option<Arc<VectorFile>>>,
+    model_location: Option<ModelLocation>,
+}
+
+/// Where the index's model was found when it was built, and a cheap signature of its files
+/// (sizes and modification times), so `locate` can find the model without `--model` and
+/// trust its identity without hashing hundreds of megabytes on every query.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelLocation {
+    /// The model directory (absolute).
+    pub path: String,
+    /// Signature of the model files' metadata.
+    pub stat: String,
 }
 
 fn catalog_err(e: rusqlite::Error, path: &Path) -> StoreError {
@@ -194,7 +206,13 @@ impl Writer {
             pending: Vec::new(),
             failures: Vec::new(),
             open_files: HashMap::new(),
+            model_location: None,
         })
+    }
+
+    /// Records where the model lives (stored at commit).
+    pub fn set_model_location(&mut self, location: ModelLocation) {
+        self.model_location = Some(location);
     }
 
     /// The generation this run writes.
@@ -469,6 +487,15 @@ impl Writer {
             )
             .map_err(e)?;
         }
+        if let Some(loc) = &self.model_location {
+            for (key, value) in [("model_path", &loc.path), ("model_stat", &loc.stat)] {
+                conn.execute(
+                    "INSERT OR REPLACE INTO index_config (key, value) VALUES (?1, ?2)",
+                    params![key, value],
+                )
+                .map_err(e)?;
+            }
+        }
         conn.execute(
             "UPDATE generations SET state = 'committed', committed_at = strftime('%Y-%m-%dT%H:%M:%SZ', 'now'),
              summary = ?2 WHERE generation = ?1",
@@ -676,6 +703,8 @@ pub struct Snapshot {
     pub failures: Vec<Failure>,
     /// Every scan in the generation (loaded or not).
     pub all_scans: Vec<String>,
+    /// Where the model was when the index was last built.
+    pub model_location: Option<ModelLocation>,
 }
 
 /// Read access to an index directory.
@@ -790,7 +819,16 @@ impl IndexReader {
                 .map_err(e)?
                 .collect::<Result<_, _>>()
                 .map_err(e)?;
-            Ok(Snapshot { generation, config, scans, failures, all_scans })
+            let location = |key: &str| -> Result<Option<String>, StoreError> {
+                conn.query_row("SELECT value FROM index_config WHERE key = ?1", [key], |r| r.get(0))
+                    .optional()
+                    .map_err(e)
+            };
+            let model_location = match (location("model_path")?, location("model_stat")?) {
+                (Some(path), Some(stat)) => Some(ModelLocation { path, stat }),
+                _ => None,
+            };
+            Ok(Snapshot { generation, config, scans, failures, all_scans, model_location })
         })
     }
 }
