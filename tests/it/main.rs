@@ -2,6 +2,8 @@
 mod util;
 
 mod embed;
+mod index;
+mod locate;
 mod malformed;
 mod model;
 mod mp3d;
