@@ -3,16 +3,15 @@
 //! Runs in the indexer's worker threads. Every failure is a [`PrepareError`] naming the file
 //! and the reason (missing, zero bytes, truncated, not an image), so the indexer can list it
 //! and go on with the rest of the scan.
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
-use image::{DynamicImage, ImageReader, RgbImage};
+use image::{DynamicImage, RgbImage};
 use sha2::{Digest, Sha256};
 
 use super::view_mode::ViewMode;
 use crate::dataset::panorama::Panorama;
-use crate::model::Preprocessor;
 use crate::model::preprocess::{Filter, resize_rgb8, to_rgb8};
+use crate::model::{ModelError, Preprocessor};
 use crate::projection::{equirect_from_skybox, perspective_from_equirect, split_skybox_strip};
 
 /// Why a view has no vector.
@@ -50,8 +49,8 @@ pub fn read_panorama(pano: &Panorama) -> Result<ReadPanorama, PrepareError> {
     })
 }
 
-/// Decodes an image from memory, applying its EXIF orientation; refuses empty and
-/// truncated files instead of handing the model a half-grey picture.
+/// Decodes an image from memory exactly as `vlloc embed` does (libjpeg for JPEG, EXIF
+/// orientation applied), refusing empty, truncated and non-PNG/JPEG files with a reason.
 pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, PrepareError> {
     let fail = |reason: String| PrepareError {
         path: Some(path.to_path_buf()),
@@ -60,36 +59,19 @@ pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, PrepareError>
     if bytes.is_empty() {
         return Err(fail("empty file (0 bytes)".into()));
     }
-    let reader = ImageReader::new(Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| fail(format!("cannot read: {e}")))?;
-    match reader.format() {
-        None => return Err(fail("not a PNG or JPEG image".into())),
-        Some(image::ImageFormat::Jpeg) => {
-            // A JPEG ends with the EOI marker; decoders fill a cut-off file with grey.
-            let tail = &bytes[bytes.len().saturating_sub(1024)..];
-            if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
-                return Err(fail("truncated JPEG (no end-of-image marker)".into()));
-            }
-        }
-        Some(image::ImageFormat::Png) => {}
-        Some(other) => {
+    match image::guess_format(bytes) {
+        Ok(image::ImageFormat::Jpeg | image::ImageFormat::Png) => {}
+        Ok(other) => {
             return Err(fail(format!(
                 "not a PNG or JPEG image (looks like {other:?})"
             )));
         }
+        Err(_) => return Err(fail("not a PNG or JPEG image".into())),
     }
-    let mut decoder = reader
-        .into_decoder()
-        .map_err(|e| fail(format!("cannot decode: {e}")))?;
-    let orientation = image::ImageDecoder::orientation(&mut decoder)
-        .unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img =
-        DynamicImage::from_decoder(decoder).map_err(|e| fail(format!("cannot decode: {e}")))?;
-    img.apply_orientation(orientation);
-    if img.width() == 0 || img.height() == 0 {
-        return Err(fail("image has no pixels".into()));
-    }
+    let img = crate::model::preprocess::decode_image(path, bytes).map_err(|e| match e {
+        ModelError::Image { reason, .. } => fail(reason),
+        other => fail(other.to_string()),
+    })?;
     Ok(to_rgb8(&img))
 }
 
@@ -203,6 +185,7 @@ pub fn prepare(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Cursor;
 
     fn jpeg(w: u32, h: u32) -> Vec<u8> {
         let img = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]));

@@ -454,34 +454,46 @@ pub fn to_rgb8(img: &DynamicImage) -> RgbImage {
 /// and all other formats go through the `image` crate.
 pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
     let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| ModelError::Image {
+        path: path.to_path_buf(),
+        reason: format!("cannot read: {e}"),
+    })?;
+    decode_image(path, &bytes)
+}
+
+/// [`load_image`] on bytes already read (`path` names them in errors): the indexer reads
+/// each file once, to hash and to decode it.
+pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<DynamicImage> {
     let err = |reason: String| ModelError::Image {
         path: path.to_path_buf(),
         reason,
     };
-    let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
-    let format = image::guess_format(&bytes)
+    if bytes.is_empty() {
+        return Err(err("empty file (0 bytes)".into()));
+    }
+    let format = image::guess_format(bytes)
         .map_err(|_| err("not an image in a supported format (PNG or JPEG)".into()))?;
     let mut img = if format == image::ImageFormat::Jpeg {
-        match decode_jpeg(&bytes) {
+        match decode_jpeg(bytes) {
             Ok(img) => img,
             Err(JpegError::Truncated) => return Err(err("truncated JPEG data".into())),
             Err(JpegError::Other(reason)) => {
                 // e.g. CMYK, which libjpeg does not convert to RGB
                 DynamicImage::from_decoder(
-                    jpeg_decoder(&bytes).map_err(|_| err(format!("cannot decode: {reason}")))?,
+                    jpeg_decoder(bytes).map_err(|_| err(format!("cannot decode: {reason}")))?,
                 )
                 .map_err(|_| err(format!("cannot decode: {reason}")))?
             }
         }
     } else {
-        let reader = ImageReader::with_format(std::io::Cursor::new(&bytes), format);
+        let reader = ImageReader::with_format(std::io::Cursor::new(bytes), format);
         let decoder = reader
             .into_decoder()
             .map_err(|e| err(format!("cannot decode: {e}")))?;
         decode_oriented(decoder).map_err(|e| err(format!("cannot decode: {e}")))?
     };
     if format == image::ImageFormat::Jpeg {
-        let orientation = jpeg_decoder(&bytes)
+        let orientation = jpeg_decoder(bytes)
             .ok()
             .and_then(|mut d| d.orientation().ok())
             .unwrap_or(image::metadata::Orientation::NoTransforms);
