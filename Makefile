@@ -4,7 +4,11 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test lint build
+.PHONY: demo test lint build ort venv fixtures bench-model bench
+PYTHON ?= python3
+VENV := .venv
+ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
+BENCH_MODEL := target/models/vit-b-32-random
 
 build:
 	$(CARGO) build --release --locked
@@ -16,9 +20,41 @@ demo: build
 	$(VLLOC) info --data $(DEMO)/data
 
 # The whole test suite, as CI runs it.
-test: lint
+test: lint ort
 	$(CARGO) test --locked --all-targets
 
 lint:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --locked --all-targets -- -D warnings
+
+# ONNX Runtime 1.31.1 (the version ort 2.0.0-rc.15 loads) from the PyPI onnxruntime wheel,
+# into .deps/onnxruntime/lib/ where vlloc looks for it (see src/model/runtime.rs).
+ort: $(ORT_LIB)
+$(ORT_LIB): tools/install_ort.py
+	$(PYTHON) tools/install_ort.py
+
+# Python tools (export, fixtures, Python baseline); not needed to build or test. The slow
+# (ftfy) CLIPTokenizer that the golden token ids come from only exists in transformers 4.x:
+# it goes to $(VENV)/reference-tx4, used in a subprocess by make_tiny_clip.py.
+venv: $(VENV)/.installed
+$(VENV)/.installed: tools/requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install -r tools/requirements.txt
+	$(VENV)/bin/pip install --no-deps open_clip_torch==3.3.0
+	$(VENV)/bin/pip install --no-deps --target $(VENV)/reference-tx4 transformers==4.57.6 tokenizers==0.22.2 huggingface_hub==0.36.2
+	$(VENV)/bin/pip install --target $(VENV)/reference-tx4 requests
+	touch $@
+
+# Regenerate tests/fixtures/tiny-clip (model) and tests/fixtures/tiny-clip-golden (transformers' outputs).
+fixtures: venv
+	$(VENV)/bin/python tools/make_tiny_clip.py
+
+# A random-weight model of exactly the ViT-B/32 shape, for speed measurements.
+bench-model: $(BENCH_MODEL)/config.json
+$(BENCH_MODEL)/config.json: | venv
+	$(VENV)/bin/python tools/export_clip.py --random-init vit-b-32 $(BENCH_MODEL)
+
+# Encoder speed, Rust (criterion) then Python onnxruntime, same model, 2 intra-op threads.
+bench: ort bench-model
+	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked --bench encode
+	$(VENV)/bin/python tools/bench_encode_python.py $(BENCH_MODEL)
