@@ -151,23 +151,27 @@ pub fn run(args: LocateArgs) -> Result<()> {
     } else {
         print_table(&mut out, &result, args.scan.is_none())?;
     }
+    let mut note = None;
     if let (Some(scan), Some(t)) = (&args.scan, target) {
         let slice = &locator.snapshot.scans[scan];
-        let rank = result.order.iter().position(|&v| v == t).map(|r| r + 1);
-        let best = result.order[0];
+        let rank = result
+            .order
+            .iter()
+            .position(|&v| v == t)
+            .map_or("-".to_string(), |r| (r + 1).to_string());
         let dist = slice
             .distances
-            .get(best, t)
+            .get(result.order[0], t)
             .map_or("unreachable".to_string(), |d| format!("{d:.2} m"));
+        let line = format!("target rank {rank}, best guess {dist} from it (graph distance)");
         if !args.json {
             writeln!(
                 out,
-                "target {}: rank {}, best guess {} away",
-                slice.scan.views[t].id,
-                rank.map_or("-".into(), |r| r.to_string()),
-                dist
+                "target {}: rank {rank}, best guess {dist} away",
+                slice.scan.views[t].id
             )?;
         }
+        note = Some(line);
     }
     if let (Some(path), Some(scan)) = (&args.map, &args.scan) {
         let slice = &locator.snapshot.scans[scan];
@@ -178,6 +182,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
             numbered: args.top.clamp(1, 10),
             target,
             title: &args.text,
+            note,
         };
         let mut file = std::io::BufWriter::new(
             std::fs::File::create(path)

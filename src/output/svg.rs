@@ -22,12 +22,14 @@ pub struct MapSpec<'a> {
     pub target: Option<usize>,
     /// Title line (the description).
     pub title: &'a str,
+    /// Extra text for the subtitle (e.g. the best guess's graph distance to the target).
+    pub note: Option<String>,
 }
 
 const PANEL: f64 = 560.0;
 const MARGIN: f64 = 30.0;
 const HEADER: f64 = 64.0;
-const FOOTER: f64 = 46.0;
+const FOOTER: f64 = 60.0;
 
 /// Groups views into levels: the region's level when the scan has level data, otherwise by
 /// floor height (camera z minus camera height), a new level starting at every gap > 1.5 m.
@@ -144,17 +146,9 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
         r##"<text x="{MARGIN}" y="24" font-size="15" fill="#222">“{}”</text>"##,
         escape(&title)
     );
-    let best = spec.ranked.first().copied();
     let mut subtitle = format!("scan {} · {} views", scan.id, scan.views.len());
-    if let (Some(best), Some(target)) = (best, spec.target) {
-        let [bx, by, bz] = scan.views[best].position;
-        let [tx, ty, tz] = scan.views[target].position;
-        let straight = ((bx - tx).powi(2) + (by - ty).powi(2) + (bz - tz).powi(2)).sqrt();
-        let _ = write!(
-            subtitle,
-            " · best guess {:.1} m from the target (straight line)",
-            straight
-        );
+    if let Some(note) = &spec.note {
+        let _ = write!(subtitle, " · {note}");
     }
     let _ = writeln!(
         s,
@@ -280,12 +274,16 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
                 escape(&scan.views[t].id)
             );
         }
-        // Scale bar: 5 m.
-        let bar = 5.0 * scale;
+        // Scale bar: the largest round length that fits a quarter of the panel.
+        let metres = [50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5]
+            .into_iter()
+            .find(|m| m * scale <= PANEL / 4.0)
+            .unwrap_or(0.5);
+        let bar = metres * scale;
         let (bx, by) = (ox + 12.0, HEADER + PANEL - 14.0);
         let _ = writeln!(
             s,
-            r##"<line x1="{bx:.1}" y1="{by:.1}" x2="{:.1}" y2="{by:.1}" stroke="#333" stroke-width="2"/><text x="{:.1}" y="{:.1}" font-size="10" fill="#333">5 m</text>"##,
+            r##"<line x1="{bx:.1}" y1="{by:.1}" x2="{:.1}" y2="{by:.1}" stroke="#333" stroke-width="2"/><text x="{:.1}" y="{:.1}" font-size="10" fill="#333">{metres} m</text>"##,
             bx + bar,
             bx + bar + 4.0,
             by + 3.0
@@ -303,10 +301,15 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
     }
     let _ = writeln!(
         s,
-        r##"<text x="{:.1}" y="{:.1}" font-size="11" fill="#333">probability (circle size and colour, relative to the best = {:.3}) · red numbers: top {} guesses · star: target · grey lines: navigable edges</text>"##,
+        r##"<text x="{:.1}" y="{:.1}" font-size="11" fill="#333">probability: circle area and colour, relative to the best view (p = {:.3})</text>"##,
         MARGIN + 128.0,
         ly + 9.0,
-        p_max,
+        p_max
+    );
+    let _ = writeln!(
+        s,
+        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">red numbers: the top {} guesses · star: the target · grey lines: navigable edges · dashed: no vector</text>"##,
+        ly + 24.0,
         spec.numbered
     );
     let _ = writeln!(s, "</svg>");
@@ -349,6 +352,7 @@ mod tests {
             numbered: 2,
             target: Some(1),
             title: "a <bed>",
+            note: None,
         };
         write_map(&spec, &mut out).unwrap();
         let svg = String::from_utf8(out).unwrap();
