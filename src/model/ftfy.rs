@@ -9,7 +9,12 @@
 //! until nothing changes, then NFC, so [`super::tokenize::ClipTokenizer`] gives the reference ids.
 //!
 //! Not reproduced: ftfy's mojibake repair (`fix_encoding`: re-decoding text such as `CafÃ©`
-//! that was decoded with the wrong codec). Such text is tokenised as it is.
+//! that was decoded with the wrong codec). Such text is tokenised as it is. Two more known
+//! differences from the Python reference, both outside real descriptions: characters assigned
+//! in recent Unicode versions can be letters to Python's `regex` module and not to the
+//! oniguruma tables of `tokenizers`, and the reference's case-insensitive `'s` also matches
+//! `'ſ` (long s). On 3000 adversarial random texts (tools/tokenizer_cases.py) 7 differ, all
+//! of these kinds.
 //!
 //! Tables are generated from ftfy and Python's `html` module by `tools/gen_ftfy_tables.py`.
 
@@ -27,10 +32,24 @@ pub fn clean(text: &str) -> String {
 }
 
 /// ftfy's `fix_text` with its default configuration, less mojibake repair.
+///
+/// Like ftfy, the text is fixed line by line (each segment ends after a `\n`), and HTML
+/// entities are decoded only until a line containing `<` is met (`unescape_html="auto"`: from
+/// there on the text may be markup).
 pub fn fix_text(text: &str) -> String {
-    // unescape_html="auto": only when the text has no '<' (then it is not HTML markup).
-    let unescape = !text.contains('<');
-    let mut text = text.to_owned();
+    let mut out = String::with_capacity(text.len());
+    let mut unescape = true;
+    for segment in text.split_inclusive('\n') {
+        if unescape && segment.contains('<') {
+            unescape = false;
+        }
+        out.push_str(&fix_segment(segment, unescape));
+    }
+    out
+}
+
+fn fix_segment(segment: &str, unescape: bool) -> String {
+    let mut text = segment.to_owned();
     // ftfy repeats its fixes until they change nothing; a few rounds always suffice.
     for _ in 0..16 {
         let mut t = if unescape {
@@ -248,6 +267,7 @@ mod tests {
             "Tom & Jerry's ☺ &bogus; &#12a;"
         );
         assert_eq!(fix_text("<b>&amp;</b>"), "<b>&amp;</b>");
+        assert_eq!(fix_text("&amp;\n<b>&amp;\n&amp;"), "&\n<b>&amp;\n&amp;");
         assert_eq!(
             fix_text("&#0; &#128; &#x110000; &#1;"),
             "\u{fffd} € \u{fffd} "

@@ -506,3 +506,40 @@ fn exif_orientation_is_applied() {
         "stored 320x200 with Orientation 6"
     );
 }
+
+/// A larger comparison on demand: `VLLOC_TOKENIZER_CASES=cases.json` (written by
+/// tools/tokenizer_cases.py: random adversarial texts with the slow CLIPTokenizer's ids) prints
+/// the cases that differ; skipped when the variable is not set.
+#[test]
+fn tokenizer_cases_from_env() {
+    let Some(path) = std::env::var_os("VLLOC_TOKENIZER_CASES") else {
+        return;
+    };
+    #[derive(Deserialize)]
+    struct Cases {
+        texts: Vec<String>,
+        ids: Vec<Vec<i64>>,
+    }
+    let cases: Cases = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+    let tok = ModelDir::open(tiny_clip()).unwrap().tokenizer().unwrap();
+    let mut bad = Vec::new();
+    for (text, want) in cases.texts.iter().zip(&cases.ids) {
+        let got = tok.encode(text).unwrap().ids;
+        if &got != want {
+            bad.push(format!(
+                "{text:?}\n  cleaned {:?}\n  got  {got:?}\n  want {want:?}",
+                ClipTokenizer::clean(text)
+            ));
+        }
+    }
+    eprintln!("{} of {} cases differ", bad.len(), cases.texts.len());
+    eprintln!(
+        "{}",
+        bad.iter().take(20).cloned().collect::<Vec<_>>().join("\n")
+    );
+    // Known classes (tools/tokenizer_cases.py): mojibake repair, Unicode-version letters, 'ſ.
+    assert!(
+        bad.len() * 100 <= cases.texts.len(),
+        "more than 1% of the cases differ"
+    );
+}
