@@ -22,5 +22,6 @@ pub mod output;
 pub mod projection;
 pub mod rerank;
 pub mod search;
+pub mod serve;
 pub mod store;
 pub mod synth;

@@ -5,6 +5,7 @@
 //! text, scores the scan's views exactly, applies the softmax and the rerank mode, and returns
 //! plain data with the time spent in each stage. It never prints.
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -162,11 +163,12 @@ pub struct LocateResult {
     pub generation: i64,
 }
 
-/// A loaded text encoder and index snapshot.
+/// A loaded text encoder and index snapshot (both shared: a server swaps snapshots).
+#[derive(Clone)]
 pub struct Locator {
     /// The index snapshot queries are answered from.
-    pub snapshot: Snapshot,
-    encoder: TextEncoder,
+    pub snapshot: Arc<Snapshot>,
+    encoder: Arc<TextEncoder>,
 }
 
 impl Locator {
@@ -183,12 +185,18 @@ impl Locator {
             intra_threads: threads.max(1),
             ..EncoderOptions::default()
         })?;
-        Ok(Locator { snapshot, encoder })
+        Ok(Locator {
+            snapshot: Arc::new(snapshot),
+            encoder: Arc::new(encoder),
+        })
     }
 
-    /// Builds a locator from parts (the server swaps snapshots on commit).
-    pub fn from_parts(snapshot: Snapshot, encoder: TextEncoder) -> Locator {
-        Locator { snapshot, encoder }
+    /// The same encoder over another snapshot (the server's reload on commit).
+    pub fn with_snapshot(&self, snapshot: Snapshot) -> Locator {
+        Locator {
+            snapshot: Arc::new(snapshot),
+            encoder: Arc::clone(&self.encoder),
+        }
     }
 
     /// The text encoder.

@@ -43,6 +43,10 @@ pub struct LocateArgs {
     /// Model directory (default: the one the index was built with).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
+    /// Ask a running `vlloc serve` (e.g. http://127.0.0.1:7878) instead of loading the
+    /// model and index here: warm latency.
+    #[arg(long, value_name = "URL", conflicts_with_all = ["map", "target", "model"])]
+    pub server: Option<String>,
     /// Pooling over a view's crops (crops view mode).
     #[arg(long, value_enum, default_value_t = Pooling::Max, hide = true)]
     pub pooling: Pooling,
@@ -102,6 +106,9 @@ pub fn to_json<'a>(request: &'a LocateRequest, result: &'a LocateResult) -> Loca
 
 /// Runs `vlloc locate`.
 pub fn run(args: LocateArgs) -> Result<()> {
+    if let Some(server) = &args.server {
+        return run_remote(server, &args);
+    }
     let scans = args.scan.clone().map(|s| vec![s]);
     let threads = args
         .threads
@@ -192,6 +199,69 @@ pub fn run(args: LocateArgs) -> Result<()> {
         file.flush()?;
     }
     Ok(())
+}
+
+/// `--server`: the same output, answered by a running `vlloc serve`.
+fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
+    let body = crate::serve::LocateBody {
+        text: args.text.clone(),
+        scan: args.scan.clone(),
+        top: Some(args.top),
+        rerank: Some(args.rerank.to_string()),
+        temperature: Some(args.temperature),
+    };
+    let answer = crate::serve::post_locate(server, &body)?;
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        // Exactly the fields `locate --json` prints, in its order.
+        let mut doc = serde_json::Map::new();
+        for key in ["scan", "text", "rerank", "results"] {
+            doc.insert(
+                key.into(),
+                answer.get(key).cloned().unwrap_or(serde_json::Value::Null),
+            );
+        }
+        serde_json::to_writer(&mut out, &doc)?;
+        writeln!(out)?;
+        return Ok(());
+    }
+    let results: Vec<RemoteHit> = serde_json::from_value(answer["results"].clone())
+        .context("unexpected answer from the server")?;
+    let result = LocateResult {
+        results: results
+            .into_iter()
+            .map(|h| Hit {
+                rank: h.rank,
+                scan: h.scan.or_else(|| args.scan.clone()).unwrap_or_default(),
+                view: h.view,
+                index: 0,
+                region: h.region,
+                score: h.score,
+                probability: h.probability,
+                position: h.position,
+            })
+            .collect(),
+        probabilities: Vec::new(),
+        order: Vec::new(),
+        truncated: false,
+        views_without_vectors: 0,
+        timings: Default::default(),
+        generation: answer["generation"].as_i64().unwrap_or(0),
+    };
+    print_table(&mut out, &result, args.scan.is_none())?;
+    Ok(())
+}
+
+#[derive(serde::Deserialize)]
+struct RemoteHit {
+    rank: usize,
+    #[serde(default)]
+    scan: Option<String>,
+    view: String,
+    region: Option<String>,
+    score: f32,
+    probability: f32,
+    position: [f64; 3],
 }
 
 fn print_table(

@@ -12,6 +12,7 @@ pub mod embed;
 pub mod index;
 pub mod info;
 pub mod locate;
+pub mod serve;
 pub mod synth;
 
 /// Find where a person is in a mapped building from what they say about it.
@@ -34,6 +35,8 @@ pub enum Command {
     Index(index::IndexArgs),
     /// Rank a building's views by how well they match a description.
     Locate(locate::LocateArgs),
+    /// Answer locate requests over loopback HTTP, with the model and index kept warm.
+    Serve(serve::ServeArgs),
     /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
     Synth(synth::SynthArgs),
 }
@@ -54,6 +57,7 @@ pub fn main() -> ExitCode {
         Command::Embed(args) => embed::run(args),
         Command::Index(args) => index::run(args),
         Command::Locate(args) => locate::run(args),
+        Command::Serve(args) => serve::run(args),
         Command::Synth(args) => synth::run(args),
     };
     match result {

@@ -740,6 +740,12 @@ impl IndexReader {
         &self.catalog
     }
 
+    /// The number of the live (last committed) generation, if any: one small query, for
+    /// readers that poll for new commits.
+    pub fn live_generation(&self) -> Result<Option<i64>, StoreError> {
+        live_generation(self.catalog.connection()).map_err(|e| catalog_err(e, self.catalog.path()))
+    }
+
     /// Reads the live generation; `scans` limits which scans are loaded (None = all).
     /// Retries once if a segment file vanished (garbage-collected between reading the
     /// catalog and opening it).

@@ -7,3 +7,4 @@ mod locate;
 mod malformed;
 mod model;
 mod mp3d;
+mod serve;

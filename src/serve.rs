@@ -1,0 +1,287 @@
+//! `vlloc serve`: the query engine kept warm behind a loopback HTTP/JSON interface.
+//!
+//! The model and the index are loaded once; every request is answered from the current
+//! snapshot, and a newer committed generation is picked up between requests (polled at most
+//! every 250 ms), so a robot gets warm answers while `vlloc index` keeps adding buildings.
+//!
+//! Endpoints (JSON in and out):
+//! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?}` → the document
+//!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
+//! - `GET /health` → `{"status": "ok", "generation", "scans"}`.
+//!
+//! Requests cannot name files: the index and model are fixed when the server starts.
+//! Bodies over [`MAX_BODY`] bytes get 413, malformed or unknown fields 400, unknown scans
+//! 404, other paths 404, other methods 405.
+use std::io::Read;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tiny_http::{Header, Method, Request, Response, Server};
+
+use crate::locate::{LocateError, LocateRequest, Locator, Timings};
+use crate::rerank::RerankMode;
+use crate::search::Pooling;
+use crate::store::index_dir::IndexReader;
+
+/// Largest request body accepted, bytes.
+pub const MAX_BODY: usize = 64 * 1024;
+/// Longest description accepted, characters.
+pub const MAX_TEXT: usize = 4096;
+
+/// A `POST /locate` body.
+#[derive(Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LocateBody {
+    /// The description.
+    pub text: String,
+    /// Scan to search (all when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scan: Option<String>,
+    /// Number of results (default 5, 0 = all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top: Option<usize>,
+    /// Rerank mode (default none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rerank: Option<String>,
+    /// Softmax temperature (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<f32>,
+}
+
+struct State {
+    index: PathBuf,
+    reader: Mutex<IndexReader>,
+    locator: RwLock<Locator>,
+    last_check: Mutex<Instant>,
+}
+
+impl State {
+    /// The current locator, reloading the snapshot if a newer generation was committed.
+    fn locator(&self) -> Locator {
+        let due = {
+            let mut last = self.last_check.lock().unwrap_or_else(|p| p.into_inner());
+            let due = last.elapsed() >= Duration::from_millis(250);
+            if due {
+                *last = Instant::now();
+            }
+            due
+        };
+        if due {
+            let current = self
+                .locator
+                .read()
+                .unwrap_or_else(|p| p.into_inner())
+                .snapshot
+                .generation;
+            let reader = self.reader.lock().unwrap_or_else(|p| p.into_inner());
+            if let Ok(Some(live)) = reader.live_generation()
+                && live != current
+            {
+                match reader.snapshot(None) {
+                    Ok(snapshot) => {
+                        let mut guard = self.locator.write().unwrap_or_else(|p| p.into_inner());
+                        let next = guard.with_snapshot(snapshot);
+                        eprintln!(
+                            "vlloc serve: now answering from generation {} of {}",
+                            next.snapshot.generation,
+                            self.index.display()
+                        );
+                        *guard = next;
+                    }
+                    Err(e) => eprintln!(
+                        "vlloc serve: keeping generation {current}: cannot read generation {live}: {e}"
+                    ),
+                }
+            }
+        }
+        self.locator
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+}
+
+/// A served error: HTTP status and message.
+struct Failure(u16, String);
+
+fn json_response(status: u16, body: String) -> Response<std::io::Cursor<Vec<u8>>> {
+    let header =
+        Header::from_bytes(&b"Content-Type"[..], &b"application/json"[..]).expect("static header");
+    Response::from_string(body)
+        .with_status_code(status)
+        .with_header(header)
+}
+
+fn error_body(message: &str) -> String {
+    serde_json::json!({ "error": message }).to_string()
+}
+
+#[derive(Serialize)]
+struct Answer<'a> {
+    #[serde(flatten)]
+    locate: crate::cli::locate::LocateJson<'a>,
+    generation: i64,
+    timings: TimingsJson,
+}
+
+#[derive(Serialize)]
+struct TimingsJson {
+    #[serde(flatten)]
+    stages: Timings,
+    total_ms: f64,
+}
+
+fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure> {
+    let started = Instant::now();
+    if request.body_length().is_some_and(|n| n > MAX_BODY) {
+        return Err(Failure(413, format!("request body over {MAX_BODY} bytes")));
+    }
+    let mut body = Vec::new();
+    request
+        .as_reader()
+        .take(MAX_BODY as u64 + 1)
+        .read_to_end(&mut body)
+        .map_err(|e| Failure(400, format!("cannot read the request body: {e}")))?;
+    if body.len() > MAX_BODY {
+        return Err(Failure(413, format!("request body over {MAX_BODY} bytes")));
+    }
+    let body: LocateBody =
+        serde_json::from_slice(&body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
+    if body.text.chars().count() > MAX_TEXT {
+        return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
+    }
+    let rerank: RerankMode = match &body.rerank {
+        None => RerankMode::None,
+        Some(r) => r
+            .parse()
+            .map_err(|e| Failure(400, format!("rerank: {e}")))?,
+    };
+    let locator = state.locator();
+    if let Some(scan) = &body.scan
+        && !locator.snapshot.scans.contains_key(scan)
+    {
+        return Err(Failure(404, format!("scan {scan} is not in the index")));
+    }
+    let req = LocateRequest {
+        text: body.text,
+        scan: body.scan,
+        top: body.top.unwrap_or(5),
+        rerank,
+        temperature: body.temperature.unwrap_or(1.0),
+        pooling: Pooling::Max,
+    };
+    let result = locator.locate(&req).map_err(|e| match e {
+        LocateError::Invalid(m) => Failure(400, m),
+        LocateError::Rerank(e) => Failure(400, e.to_string()),
+        other => Failure(500, other.to_string()),
+    })?;
+    let answer = Answer {
+        locate: crate::cli::locate::to_json(&req, &result),
+        generation: result.generation,
+        timings: TimingsJson {
+            stages: result.timings,
+            total_ms: started.elapsed().as_secs_f64() * 1e3,
+        },
+    };
+    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
+}
+
+fn handle(state: &State, mut request: Request) {
+    let path = request.url().split('?').next().unwrap_or("").to_string();
+    let outcome = match (request.method(), path.as_str()) {
+        (Method::Post, "/locate") => handle_locate(state, &mut request),
+        (Method::Get, "/health") => {
+            let l = state.locator();
+            Ok(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string())
+        }
+        (_, "/locate" | "/health") => Err(Failure(
+            405,
+            format!("{} is not allowed on {path}", request.method()),
+        )),
+        _ => Err(Failure(
+            404,
+            format!("no endpoint {path}: use POST /locate or GET /health"),
+        )),
+    };
+    let response = match outcome {
+        Ok(body) => json_response(200, body),
+        Err(Failure(status, message)) => json_response(status, error_body(&message)),
+    };
+    let _ = request.respond(response);
+}
+
+/// Serves until the process is stopped. `ready` is called with the bound address once the
+/// model and index are loaded and the socket listens.
+pub fn serve(
+    index: &Path,
+    model: Option<&Path>,
+    listen: SocketAddr,
+    threads: usize,
+    workers: usize,
+    ready: impl FnOnce(SocketAddr),
+) -> anyhow::Result<()> {
+    if !listen.ip().is_loopback() {
+        anyhow::bail!(
+            "vlloc serve listens on loopback only (127.0.0.1 or ::1), not {}",
+            listen.ip()
+        );
+    }
+    let locator = Locator::open(index, None, model, threads)?;
+    let reader = IndexReader::open(index)?;
+    let server =
+        Server::http(listen).map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
+    let bound = server.server_addr().to_ip().unwrap_or(listen);
+    let state = Arc::new(State {
+        index: index.to_path_buf(),
+        reader: Mutex::new(reader),
+        locator: RwLock::new(locator),
+        last_check: Mutex::new(Instant::now()),
+    });
+    let server = Arc::new(server);
+    ready(bound);
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1) {
+            let (server, state) = (Arc::clone(&server), Arc::clone(&state));
+            s.spawn(move || {
+                while let Ok(request) = server.recv() {
+                    handle(&state, request);
+                }
+            });
+        }
+    });
+    Ok(())
+}
+
+/// Client side of `vlloc locate --server URL`: posts one request, returns the answer's
+/// JSON (`Err` carries the server's message).
+pub fn post_locate(server: &str, body: &LocateBody) -> anyhow::Result<serde_json::Value> {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(120)))
+        .build()
+        .into();
+    let url = format!("{}/locate", server.trim_end_matches('/'));
+    let mut response = agent
+        .post(&url)
+        .send_json(body)
+        .map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
+    let status = response.status().as_u16();
+    let text = response
+        .body_mut()
+        .read_to_string()
+        .map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{url}: answer is not JSON ({e}): {text}"))?;
+    if status != 200 {
+        let message = value
+            .get("error")
+            .and_then(|m| m.as_str())
+            .unwrap_or(&text)
+            .to_string();
+        anyhow::bail!("{url}: {status}: {message}");
+    }
+    Ok(value)
+}

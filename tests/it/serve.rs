@@ -1,0 +1,194 @@
+//! `vlloc serve` on loopback: same answers as `locate`, clear 4xx errors, reload on commit.
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::util::{SMALL_SCANS, image_dataset, run_ok, tempdir, tiny_model, vlloc};
+
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start(index: &str) -> Server {
+    let mut child = vlloc()
+        .args(["serve", "--index", index, "--listen", "127.0.0.1:0"])
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut lines = BufReader::new(stderr).lines();
+    let url = loop {
+        let line = lines.next().expect("server output").unwrap();
+        if let Some(rest) = line.split("listening on ").nth(1) {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    // Keep draining stderr so the server never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Server { child, url }
+}
+
+fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(60)))
+        .build()
+        .into()
+}
+
+fn post(url: &str, body: &str) -> (u16, serde_json::Value) {
+    let mut r = agent()
+        .post(&format!("{url}/locate"))
+        .header("Content-Type", "application/json")
+        .send(body)
+        .unwrap();
+    let status = r.status().as_u16();
+    let text = r.body_mut().read_to_string().unwrap();
+    (status, serde_json::from_str(&text).unwrap())
+}
+
+fn health(url: &str) -> serde_json::Value {
+    let mut r = agent().get(&format!("{url}/health")).call().unwrap();
+    serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap()
+}
+
+#[test]
+fn serve_answers_like_locate_rejects_bad_requests_and_reloads() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS, 4);
+    let idx = dir.path().join("index");
+    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
+    let m = m.to_str().unwrap();
+    run_ok(&[
+        "index",
+        "--data",
+        d,
+        "--scans",
+        "gZ6f7yhEvPG,YmJkqBEsHnH",
+        "--model",
+        m,
+        "--index",
+        i,
+        "-q",
+    ]);
+    let server = start(i);
+    let text = "a living room with a big grey sofa and a plant";
+    for args in [
+        vec!["--scan", "gZ6f7yhEvPG"],
+        vec![
+            "--scan",
+            "YmJkqBEsHnH",
+            "--rerank",
+            "expected-distance",
+            "--top",
+            "0",
+        ],
+        vec![],
+    ] {
+        let mut local = vec!["locate", "--index", i, "--json"];
+        local.extend(&args);
+        local.push(text);
+        let mut remote = vec!["locate", "--server", &server.url, "--json"];
+        remote.extend(&args);
+        remote.push(text);
+        assert_eq!(run_ok(&remote), run_ok(&local), "{args:?}");
+    }
+    let (status, answer) = post(
+        &server.url,
+        &format!(r#"{{"text": "{text}", "scan": "gZ6f7yhEvPG", "top": 2}}"#),
+    );
+    assert_eq!(status, 200);
+    assert_eq!(answer["results"].as_array().unwrap().len(), 2);
+    for stage in ["encode_ms", "search_ms", "rerank_ms", "total_ms"] {
+        assert!(answer["timings"][stage].as_f64().unwrap() >= 0.0, "{stage}");
+    }
+
+    let cases = [
+        (r#"{"text": "x", "index": "/etc"}"#, 400, "unknown field"),
+        (r#"{"text": 5}"#, 400, "invalid request"),
+        ("not json", 400, "invalid request"),
+        (r#"{"text": "x", "scan": "NOPE"}"#, 404, "not in the index"),
+        (
+            r#"{"text": "x", "scan": "gZ6f7yhEvPG", "rerank": "sideways"}"#,
+            400,
+            "rerank",
+        ),
+        (
+            r#"{"text": "x", "rerank": "within:3"}"#,
+            400,
+            "needs --scan",
+        ),
+        (
+            r#"{"text": "x", "scan": "gZ6f7yhEvPG", "temperature": -1}"#,
+            400,
+            "temperature",
+        ),
+    ];
+    for (body, want, words) in cases {
+        let (status, answer) = post(&server.url, body);
+        let message = answer["error"].as_str().unwrap_or_default();
+        assert_eq!(status, want, "{body}: {message}");
+        assert!(message.contains(words), "{body}: {message}");
+    }
+    let huge = format!(r#"{{"text": "{}"}}"#, "a".repeat(100_000));
+    assert_eq!(post(&server.url, &huge).0, 413);
+    let long = format!(r#"{{"text": "{}"}}"#, "word ".repeat(1000));
+    assert_eq!(post(&server.url, &long).0, 413);
+    let r = agent()
+        .get(&format!("{}/nowhere", server.url))
+        .call()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let r = agent()
+        .get(&format!("{}/locate", server.url))
+        .call()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 405);
+
+    // A new generation is picked up without a restart.
+    assert_eq!(health(&server.url)["scans"], 2);
+    run_ok(&[
+        "index",
+        "--data",
+        d,
+        "--scans",
+        "GdvgFV5R1Z5",
+        "--model",
+        m,
+        "--index",
+        i,
+        "-q",
+    ]);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while health(&server.url)["scans"] != 3 {
+        assert!(
+            Instant::now() < deadline,
+            "the server did not pick up generation 2"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (status, _) = post(
+        &server.url,
+        &format!(r#"{{"text": "{text}", "scan": "GdvgFV5R1Z5"}}"#),
+    );
+    assert_eq!(status, 200);
+}
+
+#[test]
+fn serve_refuses_non_loopback_addresses() {
+    let out = vlloc()
+        .args(["serve", "--index", "nowhere", "--listen", "0.0.0.0:0"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("loopback only"));
+}
