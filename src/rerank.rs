@@ -39,12 +39,22 @@
 //! a panic); they need not sum to 1 (every criterion is linear in `P`, so scaling `P`
 //! scales the criterion and leaves the order unchanged). Probabilities that are all zero
 //! carry no information and give view-index order. `R` and `σ` must be finite and positive.
+//! Two numerical cut-offs, both far below f32 resolution: a probability below
+//! `f32::MIN_POSITIVE` (~1.2e-38, i.e. 0 or subnormal) contributes nothing to the sums
+//! (it still breaks ties), and a kernel weight that would be subnormal in f32 (beyond
+//! ~13σ) is 0. Subnormal arithmetic is 10–100× slower on x86.
 //!
 //! **Cost**: every mode but `none` is one n×n matrix–vector product, written row by row:
-//! `out += P(u) · f(row u)` over the row-major matrix, a loop the compiler vectorises for
-//! `expected-distance` (`min`) and `within` (a compare and select). `smooth` evaluates
-//! `exp` per element on the fly; [`Reranker`] precomputes the transformed matrix once per
-//! scan and mode, after which every mode is a plain multiply–add pass.
+//! `out += P(u) · f(row u)` over the row-major matrix (no allocation per element, no
+//! symmetry assumed), a loop the compiler vectorises for `expected-distance` (a `min`) and
+//! `within` (a compare and select); `smooth` sums in f64 so that products of small
+//! probabilities and small weights are never subnormal. [`rerank`] computes `f` on the
+//! fly, so `smooth` pays one `exp` per pair, and `expected-distance` one extra pass for the
+//! default penalty; [`Reranker`] precomputes the transformed matrix once per scan and mode,
+//! after which every mode is a plain multiply–add pass. Measured at n = 350 (release, one
+//! core of this 2-core box, SSE2 baseline): `none` 8 µs, `within:3` 25 µs,
+//! `expected-distance` 75 µs (36 µs with the penalty given, 28 µs prepared), `smooth:2`
+//! 600–700 µs (53 µs prepared), the default penalty 40 µs.
 use std::fmt;
 use std::str::FromStr;
 
@@ -256,18 +266,11 @@ impl Reranked {
 /// connected (see the module docs). One O(n²) pass.
 pub fn default_unreachable_penalty(distances: &DistMatrix) -> f32 {
     let n = distances.len();
-    let mut diameter = 0.0f32;
-    let mut step = 0.0f32;
+    let (mut diameter, mut step) = (0.0f32, 0.0f32);
     for a in 0..n {
-        let mut nearest = f32::INFINITY;
-        for (b, &d) in distances.row(a).iter().enumerate() {
-            if d.is_finite() {
-                diameter = diameter.max(d);
-                if b != a {
-                    nearest = nearest.min(d);
-                }
-            }
-        }
+        let row = distances.row(a);
+        diameter = diameter.max(max_finite(row));
+        let nearest = min_value(&row[..a]).min(min_value(&row[a + 1..]));
         if nearest.is_finite() {
             step = step.max(nearest);
         }
@@ -278,6 +281,42 @@ pub fn default_unreachable_penalty(distances: &DistMatrix) -> f32 {
     } else {
         1.0
     }
+}
+
+const LANES: usize = 8;
+
+/// Largest finite value (0 if none), in independent lanes so that it vectorises.
+fn max_finite(values: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; LANES];
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (m, &d) in lanes.iter_mut().zip(chunk) {
+            let x = if d < f32::INFINITY { d } else { 0.0 };
+            *m = if x > *m { x } else { *m };
+        }
+    }
+    for &d in rest {
+        let x = if d < f32::INFINITY { d } else { 0.0 };
+        lanes[0] = if x > lanes[0] { x } else { lanes[0] };
+    }
+    lanes.into_iter().fold(0.0, f32::max)
+}
+
+/// Smallest value (`INFINITY` if none), in independent lanes.
+fn min_value(values: &[f32]) -> f32 {
+    let mut lanes = [f32::INFINITY; LANES];
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (m, &d) in lanes.iter_mut().zip(chunk) {
+            *m = if d < *m { d } else { *m };
+        }
+    }
+    for &d in rest {
+        lanes[0] = if d < lanes[0] { d } else { lanes[0] };
+    }
+    lanes.into_iter().fold(f32::INFINITY, f32::min)
 }
 
 /// Reranks `probs` (one value per view of `distances`) with `mode`, using the default
@@ -303,23 +342,19 @@ pub fn rerank_with_penalty(
     unreachable_penalty_m: f32,
 ) -> Result<Reranked, RerankError> {
     check_inputs(probs, distances.len(), mode, unreachable_penalty_m)?;
-    let mut criterion = vec![0.0f32; probs.len()];
-    match *mode {
-        RerankMode::None => criterion.copy_from_slice(probs),
+    let rows = |u: usize| distances.row(u);
+    let criterion = match *mode {
+        RerankMode::None => probs.to_vec(),
         RerankMode::ExpectedDistance => {
             let cap = unreachable_penalty_m;
-            accumulate(probs, distances, &mut criterion, |d| d.min(cap));
+            accumulate(probs, rows, |d| d.min(cap))
         }
-        RerankMode::Within { radius_m } => {
-            accumulate(probs, distances, &mut criterion, |d| {
-                within_weight(d, radius_m)
-            });
-        }
+        RerankMode::Within { radius_m } => accumulate(probs, rows, |d| within_weight(d, radius_m)),
         RerankMode::Smooth { sigma_m } => {
             let k = smooth_factor(sigma_m);
-            accumulate(probs, distances, &mut criterion, |d| kernel(d, k));
+            accumulate_wide(probs, rows, |d| kernel(d, k))
         }
-    }
+    };
     Ok(finish(*mode, probs, criterion))
 }
 
@@ -394,18 +429,15 @@ impl Reranker {
     /// Reranks `probs` (one value per view).
     pub fn rerank(&self, probs: &[f32]) -> Result<Reranked, RerankError> {
         check_inputs(probs, self.n, &self.mode, self.penalty)?;
-        let mut criterion = vec![0.0f32; self.n];
-        if self.mode == RerankMode::None {
-            criterion.copy_from_slice(probs);
-        } else {
-            for (&p, row) in probs.iter().zip(self.weights.chunks_exact(self.n.max(1))) {
-                if p != 0.0 {
-                    for (o, &w) in criterion.iter_mut().zip(row) {
-                        *o += p * w;
-                    }
-                }
+        let n = self.n;
+        let rows = |u: usize| &self.weights[u * n..(u + 1) * n];
+        let criterion = match self.mode {
+            RerankMode::None => probs.to_vec(),
+            RerankMode::ExpectedDistance | RerankMode::Within { .. } => {
+                accumulate(probs, rows, |w| w)
             }
-        }
+            RerankMode::Smooth { .. } => accumulate_wide(probs, rows, |w| w),
+        };
         Ok(finish(self.mode, probs, criterion))
     }
 }
@@ -452,27 +484,62 @@ fn smooth_factor(sigma: f32) -> f32 {
     -1.0 / (2.0 * sigma * sigma)
 }
 
+/// The Gaussian kernel weight of distance `d`; 0 when unreachable, and 0 where it would
+/// be subnormal in f32 (`exp(−d²/2σ²) < f32::MIN_POSITIVE`, beyond ~13σ).
 #[inline(always)]
 fn kernel(d: f32, k: f32) -> f32 {
-    if d.is_finite() {
+    let w = if d.is_finite() {
         (d * d * k).exp()
     } else {
         0.0
-    }
+    };
+    if w < f32::MIN_POSITIVE { 0.0 } else { w }
 }
 
-/// `out[v] += P(u) · f(D(u,v))` for every row `u`: Σ_u P(u) f(D(u,v)) accumulated row by
-/// row over the row-major matrix, so the inner loop is contiguous and vectorisable.
+/// Rows with a probability below this contribute nothing (0 and subnormals: ≤ 1.2e-38 of
+/// mass, far below f32 resolution of any criterion, and subnormal arithmetic is slow).
+const NEGLIGIBLE: f32 = f32::MIN_POSITIVE;
+
+/// `out[v] = Σ_u P(u) · f(M(u,v))` with `M` given row by row: accumulated as `out +=
+/// P(u) · f(row u)` over the row-major matrix, so the inner loop is contiguous and
+/// vectorisable (no symmetry of `M` is assumed).
 #[inline(always)]
-fn accumulate(probs: &[f32], distances: &DistMatrix, out: &mut [f32], f: impl Fn(f32) -> f32) {
+fn accumulate<'m>(
+    probs: &[f32],
+    rows: impl Fn(usize) -> &'m [f32],
+    f: impl Fn(f32) -> f32,
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; probs.len()];
     for (u, &p) in probs.iter().enumerate() {
-        if p == 0.0 {
+        if p < NEGLIGIBLE {
             continue;
         }
-        for (o, &d) in out.iter_mut().zip(distances.row(u)) {
-            *o += p * f(d);
+        for (o, &m) in out.iter_mut().zip(rows(u)) {
+            *o += p * f(m);
         }
     }
+    out
+}
+
+/// [`accumulate`] with f64 sums, for the smoothing kernel: products of small
+/// probabilities and small kernel weights would be subnormal (and slow) in f32.
+#[inline(always)]
+fn accumulate_wide<'m>(
+    probs: &[f32],
+    rows: impl Fn(usize) -> &'m [f32],
+    f: impl Fn(f32) -> f32,
+) -> Vec<f32> {
+    let mut out = vec![0.0f64; probs.len()];
+    for (u, &p) in probs.iter().enumerate() {
+        if p < NEGLIGIBLE {
+            continue;
+        }
+        let p = f64::from(p);
+        for (o, &m) in out.iter_mut().zip(rows(u)) {
+            *o += p * f64::from(f(m));
+        }
+    }
+    out.into_iter().map(|x| x as f32).collect()
 }
 
 fn finish(mode: RerankMode, probs: &[f32], criterion: Vec<f32>) -> Reranked {
@@ -752,5 +819,26 @@ mod tests {
         for mode in RerankMode::STANDARD {
             assert_eq!(order(&p, &d, mode), order(&scaled, &d, mode), "{mode}");
         }
+    }
+
+    #[test]
+    fn tiny_probabilities_and_far_views() {
+        // Views 100 m apart and σ = 1 m: every cross weight is below f32's normal range.
+        let d = path(3, 100.0);
+        let p = [1e-40, 0.5, 0.5]; // a subnormal probability
+        let s = rerank(&p, &d, &RerankMode::Smooth { sigma_m: 1.0 }).unwrap();
+        assert_eq!(s.criterion, [0.0, 0.5, 0.5]);
+        assert_eq!(s.order, [1, 2, 0]);
+        let e = rerank(&p, &d, &RerankMode::ExpectedDistance).unwrap();
+        assert_eq!(e.criterion, [150.0, 50.0, 50.0]);
+        assert_eq!(e.order, [1, 2, 0]);
+        // Only subnormal mass: ties everywhere, broken by P then index.
+        let s = rerank(
+            &[1e-40, 2e-40, 0.0],
+            &d,
+            &RerankMode::Within { radius_m: 3.0 },
+        )
+        .unwrap();
+        assert_eq!(s.order, [1, 0, 2]);
     }
 }
