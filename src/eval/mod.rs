@@ -38,7 +38,7 @@
 //!   and candidates are sorted by view index so the target gets no advantage from being
 //!   the target. (A pessimistic rank — last among its ties — was rejected because it can
 //!   disagree with hits@1.) Probabilities that underflow to 0 in f32 (logits more than
-//!   ~100 below the maximum) are ties of this kind. **MRR** = mean of `1 / rank`.
+//!   ~103 below the maximum) are ties of this kind. **MRR** = mean of `1 / rank`.
 //!
 //! # Aggregates ([`Metrics`], [`Accumulator`], [`Breakdown`])
 //!
