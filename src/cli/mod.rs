@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use clap::{Parser, Subcommand};
 
 pub mod embed;
+pub mod eval;
 pub mod index;
 pub mod info;
 pub mod locate;
@@ -35,6 +36,8 @@ pub enum Command {
     Index(index::IndexArgs),
     /// Rank a building's views by how well they match a description.
     Locate(locate::LocateArgs),
+    /// The paper's metrics for a query file: random baseline and every rerank mode.
+    Eval(eval::EvalArgs),
     /// Answer locate requests over loopback HTTP, with the model and index kept warm.
     Serve(serve::ServeArgs),
     /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
@@ -58,6 +61,7 @@ pub fn main() -> ExitCode {
         Command::Index(args) => index::run(args),
         Command::Locate(args) => locate::run(args),
         Command::Serve(args) => serve::run(args),
+        Command::Eval(args) => eval::run(args),
         Command::Synth(args) => synth::run(args),
     };
     match result {

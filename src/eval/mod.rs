@@ -70,6 +70,7 @@ use crate::rerank::{
 
 pub mod metrics;
 pub mod protocol;
+pub mod run;
 
 pub use metrics::{
     Accumulator, Breakdown, Metrics, QueryExpectation, QueryOutcome, harmonic, random_expectation,

@@ -2,9 +2,12 @@
 mod util;
 
 mod embed;
+mod eval;
+mod hnsw;
 mod index;
 mod locate;
 mod malformed;
 mod model;
 mod mp3d;
 mod serve;
+mod synth;

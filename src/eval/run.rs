@@ -1,0 +1,287 @@
+//! Running an evaluation over an index: read queries, encode them in batches, score each
+//! against its scan, apply the protocol and every rerank mode, aggregate. Returns an
+//! [`EvalReport`]; `vlloc eval` prints it.
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use super::{
+    Breakdown, EvalError, EvalOptions, Metrics, Protocol, QueryOutcome, ScanData, Scores, evaluate,
+    random_expectation,
+};
+use crate::dataset::DatasetError;
+use crate::dataset::queries::{Query, read_queries};
+use crate::locate::{LocateError, open_index_model};
+use crate::model::{EncoderOptions, ModelError};
+use crate::rerank::RerankMode;
+use crate::search::{Pooling, score_views};
+use crate::store::StoreError;
+use crate::store::index_dir::IndexReader;
+
+/// Settings of one evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalRun {
+    /// Index directory.
+    pub index: PathBuf,
+    /// Query file (JSON Lines).
+    pub queries: PathBuf,
+    /// Candidate protocol.
+    pub protocol: Protocol,
+    /// Seed of the `choices:N` draws.
+    pub seed: u64,
+    /// Rerank modes, reported side by side.
+    pub modes: Vec<RerankMode>,
+    /// Close threshold and top-k of per-query records.
+    pub options: EvalOptions,
+    /// Model directory (default: the index's).
+    pub model: Option<PathBuf>,
+    /// Texts per text-encoder batch.
+    pub batch: usize,
+    /// ONNX Runtime threads.
+    pub threads: usize,
+    /// Softmax temperature.
+    pub temperature: f32,
+}
+
+/// Why queries were left out.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Skipped {
+    /// The query's scan is not in the index.
+    pub unknown_scan: usize,
+    /// The query's view is not a view of its scan.
+    pub unknown_view: usize,
+    /// The query's view has no vector (its panorama failed to index).
+    pub view_without_vector: usize,
+}
+
+impl Skipped {
+    /// All skipped queries.
+    pub fn total(&self) -> usize {
+        self.unknown_scan + self.unknown_view + self.view_without_vector
+    }
+}
+
+/// One line of `--per-query`.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryRecord {
+    /// Query id.
+    pub id: String,
+    /// Scan id.
+    pub scan: String,
+    /// Target view id.
+    pub target: String,
+    /// Rerank mode.
+    pub mode: String,
+    /// Guessed view id.
+    pub guess: String,
+    /// 1-based rank of the target.
+    pub rank: usize,
+    /// Guess → target graph distance, metres (null: unreachable).
+    pub distance: Option<f32>,
+    /// Same room (null: the target has no region).
+    pub same_room: Option<bool>,
+    /// First views of the ranking.
+    pub top: Vec<String>,
+}
+
+/// The whole result of an evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    /// The protocol.
+    pub protocol: Protocol,
+    /// Queries in the file.
+    pub queries: usize,
+    /// Queries left out, by reason.
+    pub skipped: Skipped,
+    /// The random baseline (exact expectations).
+    pub random: Breakdown,
+    /// Each rerank mode, in the order asked.
+    pub modes: Vec<(RerankMode, Breakdown)>,
+    /// Per-query records (every mode).
+    pub records: Vec<QueryRecord>,
+    /// Descriptions cut to the model's context length.
+    pub truncated: usize,
+}
+
+/// Why an evaluation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalRunError {
+    /// The query file.
+    #[error(transparent)]
+    Queries(#[from] DatasetError),
+    /// The index.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The model.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// Opening the model.
+    #[error(transparent)]
+    Locate(#[from] LocateError),
+    /// The protocol could not draw candidates.
+    #[error("query {id}: {source}")]
+    Protocol {
+        /// The query.
+        id: String,
+        /// What went wrong.
+        source: super::ProtocolError,
+    },
+    /// The metrics.
+    #[error("query {id}: {source}")]
+    Eval {
+        /// The query.
+        id: String,
+        /// What went wrong.
+        source: EvalError,
+    },
+}
+
+/// Progress callback: `done` of `total` queries encoded.
+pub type OnProgress<'a> = &'a (dyn Fn(usize, usize) + Sync);
+
+/// Runs an evaluation.
+pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRunError> {
+    let queries = read_queries(&config.queries)?;
+    let reader = IndexReader::open(&config.index)?;
+    let snapshot = reader.snapshot(None)?;
+    let mut skipped = Skipped::default();
+    // Resolve every query to (scan, target index) or a skip reason.
+    let mut kept: Vec<(&Query, usize)> = Vec::new();
+    for q in &queries {
+        let Some(slice) = snapshot.scans.get(&q.scan) else {
+            skipped.unknown_scan += 1;
+            continue;
+        };
+        let Some(target) = slice.scan.view_index(&q.view) else {
+            skipped.unknown_view += 1;
+            continue;
+        };
+        if slice.rows[target].is_empty() {
+            skipped.view_without_vector += 1;
+            continue;
+        }
+        kept.push((q, target));
+    }
+    let mut report = EvalReport {
+        protocol: config.protocol,
+        queries: queries.len(),
+        skipped,
+        random: Breakdown::new(),
+        modes: config
+            .modes
+            .iter()
+            .map(|m| (*m, Breakdown::new()))
+            .collect(),
+        records: Vec::new(),
+        truncated: 0,
+    };
+    if kept.is_empty() {
+        return Ok(report);
+    }
+    let model = open_index_model(&snapshot, &config.index, config.model.as_deref())?;
+    let encoder = model.text_encoder(&EncoderOptions {
+        intra_threads: config.threads.max(1),
+        max_batch: config.batch.max(1),
+    })?;
+    // Encode each distinct text once, in batches.
+    let mut distinct: Vec<&str> = kept.iter().map(|(q, _)| q.text.as_str()).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let mut vectors: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
+    let mut done = 0;
+    for chunk in distinct.chunks(config.batch.max(1) * 4) {
+        let (tokens, embeddings) = encoder.encode_texts(chunk)?;
+        report.truncated += tokens.iter().filter(|t| t.truncated).count();
+        for (text, row) in chunk.iter().zip(embeddings.rows()) {
+            vectors.insert(text, row.to_vec());
+        }
+        done += chunk.len();
+        progress(done, distinct.len());
+    }
+    let scale = snapshot.config.model.logit_scale / config.temperature;
+    // Group by scan so each scan's data is prepared once.
+    let mut by_scan: BTreeMap<&str, Vec<(&Query, usize)>> = BTreeMap::new();
+    for (q, t) in kept {
+        by_scan.entry(q.scan.as_str()).or_default().push((q, t));
+    }
+    for (scan_id, items) in by_scan {
+        let slice = &snapshot.scans[scan_id];
+        let regions: Vec<Option<usize>> = slice.scan.views.iter().map(|v| v.region).collect();
+        let mut data =
+            ScanData::new(&slice.distances, &regions).map_err(|source| EvalRunError::Eval {
+                id: scan_id.into(),
+                source,
+            })?;
+        let available: Vec<usize> = (0..slice.rows.len())
+            .filter(|&v| !slice.rows[v].is_empty())
+            .collect();
+        if matches!(config.protocol, Protocol::All) && available.len() == slice.rows.len() {
+            data.prepare(&config.modes)
+                .map_err(|source| EvalRunError::Eval {
+                    id: scan_id.into(),
+                    source,
+                })?;
+        }
+        for (q, target) in items {
+            let fail = |source: EvalError| EvalRunError::Eval {
+                id: q.id.clone(),
+                source,
+            };
+            let cosines = score_views(slice, &vectors[q.text.as_str()], Pooling::Max);
+            let candidates = config
+                .protocol
+                .candidates(config.seed, &q.id, target, &available)
+                .map_err(|source| EvalRunError::Protocol {
+                    id: q.id.clone(),
+                    source,
+                })?;
+            let logits: Vec<f32> = candidates
+                .iter()
+                .map(|&c| cosines[c].unwrap_or(f32::NAN) * scale)
+                .collect();
+            let outcomes = evaluate(
+                &data,
+                &candidates,
+                Scores::Logits(&logits),
+                target,
+                &config.modes,
+                &config.options,
+            )
+            .map_err(fail)?;
+            let expectation =
+                random_expectation(&data, &candidates, target, &config.options).map_err(fail)?;
+            report.random.add_expectation(scan_id, &expectation);
+            for ((mode, breakdown), outcome) in report.modes.iter_mut().zip(&outcomes) {
+                breakdown.add(scan_id, outcome);
+                report.records.push(record(q, &slice.scan, *mode, outcome));
+            }
+        }
+    }
+    Ok(report)
+}
+
+fn record(
+    q: &Query,
+    scan: &crate::dataset::Scan,
+    mode: RerankMode,
+    o: &QueryOutcome,
+) -> QueryRecord {
+    let id = |v: usize| scan.views[v].id.clone();
+    QueryRecord {
+        id: q.id.clone(),
+        scan: q.scan.clone(),
+        target: q.view.clone(),
+        mode: mode.to_string(),
+        guess: id(o.guess),
+        rank: o.rank,
+        distance: o.distance,
+        same_room: o.same_room,
+        top: o.top.iter().map(|&v| id(v)).collect(),
+    }
+}
+
+/// The metrics of a breakdown row, or of an empty one.
+pub fn overall(b: &Breakdown) -> Option<Metrics> {
+    b.overall.metrics()
+}

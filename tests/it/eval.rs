@@ -1,0 +1,229 @@
+//! `vlloc eval` end to end with the tiny CLIP: every query accounted for, the random row
+//! equal to its analytic value, deterministic choices:N, per-query records.
+use std::io::Write;
+use std::path::Path;
+
+use serde_json::Value;
+
+use crate::util::{SMALL_SCANS, image_dataset, run_ok, tempdir, tiny_model};
+
+/// Builds an index of the small scans (one panorama broken) and a query file with one query
+/// per view plus three that must be skipped. Returns (index, queries path, evaluable count).
+fn setup(dir: &Path) -> (String, String, usize) {
+    let data = image_dataset(&dir.join("data"), &SMALL_SCANS, 5);
+    let dataset = vlloc::dataset::Dataset::open(&data).unwrap();
+    let broken_scan = dataset.load_scan(SMALL_SCANS[0]).unwrap();
+    let broken = &broken_scan.views[2].id;
+    std::fs::write(
+        data.join(SMALL_SCANS[0])
+            .join("matterport_stitched_images")
+            .join(format!("{broken}.jpg")),
+        b"",
+    )
+    .unwrap();
+    let idx = dir.join("index");
+    let m = tiny_model();
+    let out = crate::util::run(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        idx.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(out.status.code(), Some(1), "one view failed");
+    let queries = dir.join("queries.jsonl");
+    let mut f = std::fs::File::create(&queries).unwrap();
+    let words = [
+        "kitchen",
+        "bedroom",
+        "hallway",
+        "bathroom with a mirror",
+        "sofa and plant",
+    ];
+    let mut n = 0;
+    for scan in SMALL_SCANS {
+        for (i, v) in dataset.load_scan(scan).unwrap().views.iter().enumerate() {
+            writeln!(
+                f,
+                r#"{{"id": "{scan}-{i}", "scan": "{scan}", "view": "{}", "text": "a {}"}}"#,
+                v.id,
+                words[i % words.len()]
+            )
+            .unwrap();
+            n += 1;
+        }
+    }
+    writeln!(
+        f,
+        r#"{{"id": "x1", "scan": "NOSUCHSCAN1", "view": "abc", "text": "a room"}}"#
+    )
+    .unwrap();
+    writeln!(
+        f,
+        r#"{{"id": "x2", "scan": "{}", "view": "nosuchview", "text": "a room"}}"#,
+        SMALL_SCANS[1]
+    )
+    .unwrap();
+    (
+        idx.to_str().unwrap().into(),
+        queries.to_str().unwrap().into(),
+        n - 1,
+    )
+}
+
+fn eval(idx: &str, queries: &str, extra: &[&str]) -> Value {
+    let mut args = vec!["eval", "--index", idx, "--queries", queries, "--json", "-q"];
+    args.extend_from_slice(extra);
+    serde_json::from_str(&run_ok(&args)).unwrap()
+}
+
+#[test]
+fn every_query_is_accounted_for_and_the_random_row_is_analytic() {
+    let dir = tempdir();
+    let (idx, queries, evaluable) = setup(dir.path());
+    let doc = eval(&idx, &queries, &[]);
+    assert_eq!(doc["protocol"], "all");
+    assert_eq!(doc["queries"], evaluable + 3);
+    assert_eq!(doc["skipped"], 3);
+    assert_eq!(doc["skipped_by_reason"]["unknown_scan"], 1);
+    assert_eq!(doc["skipped_by_reason"]["unknown_view"], 1);
+    assert_eq!(doc["skipped_by_reason"]["view_without_vector"], 1);
+    for mode in ["none", "expected-distance", "within:3"] {
+        let m = &doc["modes"][mode];
+        assert_eq!(m["n"], evaluable, "{mode}");
+        for key in ["success", "hits_at_1", "close", "mrr"] {
+            let v = m[key].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&v), "{mode} {key} = {v}");
+        }
+        assert!(
+            m["same_room"].is_null(),
+            "no region data, so no same-room rate"
+        );
+    }
+    // The random row, computed here from the distance matrices: candidates are the views
+    // with a vector (all but one in the first scan).
+    let data = dir.path().join("data");
+    let (mut hits, mut mrr, mut close, mut error, mut queries_n) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for (si, scan) in SMALL_SCANS.iter().enumerate() {
+        let d: Value = serde_json::from_str(&run_ok(&[
+            "info",
+            "--data",
+            data.to_str().unwrap(),
+            "--scan",
+            scan,
+            "--distances",
+        ]))
+        .unwrap();
+        let n_views = d["views"].as_array().unwrap().len();
+        let candidates: Vec<usize> = (0..n_views).filter(|&v| !(si == 0 && v == 2)).collect();
+        let n = candidates.len() as f64;
+        for &t in &candidates {
+            let row: Vec<f64> = candidates
+                .iter()
+                .map(|&c| d["distances"][t][c].as_f64().unwrap())
+                .collect();
+            hits += 1.0 / n;
+            mrr += (1..=candidates.len()).map(|k| 1.0 / k as f64).sum::<f64>() / n;
+            close += row.iter().filter(|&&x| x < 3.0).count() as f64 / n;
+            error += row.iter().sum::<f64>() / n;
+            queries_n += 1;
+        }
+    }
+    assert_eq!(queries_n, evaluable);
+    let q = queries_n as f64;
+    let r = &doc["random"];
+    assert_eq!(r["n"], evaluable);
+    for (key, want) in [
+        ("hits_at_1", hits / q),
+        ("mrr", mrr / q),
+        ("close", close / q),
+        ("error_m", error / q),
+    ] {
+        let got = r[key].as_f64().unwrap();
+        assert!(
+            (got - want).abs() < 1e-4,
+            "random {key}: {got} vs analytic {want}"
+        );
+    }
+    // Per scan breakdown covers the three scans.
+    assert_eq!(doc["per_scan"].as_object().unwrap().len(), 3);
+}
+
+#[test]
+fn choices_protocol_is_deterministic_and_per_query_records_are_complete() {
+    let dir = tempdir();
+    let (idx, queries, evaluable) = setup(dir.path());
+    let a = eval(&idx, &queries, &["--protocol", "choices:5", "--seed", "7"]);
+    let b = eval(&idx, &queries, &["--protocol", "choices:5", "--seed", "7"]);
+    assert_eq!(a, b, "same seed, same result");
+    assert_eq!(a["protocol"], "choices:5");
+    assert!(
+        (a["random"]["hits_at_1"].as_f64().unwrap() - 0.2).abs() < 1e-9,
+        "5 candidates everywhere"
+    );
+    let c = eval(&idx, &queries, &["--protocol", "choices:5", "--seed", "8"]);
+    assert_ne!(
+        a["random"], c["random"],
+        "another seed draws other candidates"
+    );
+
+    let per_query = dir.path().join("pq.jsonl");
+    eval(
+        &idx,
+        &queries,
+        &[
+            "--rerank",
+            "none",
+            "--rerank",
+            "smooth:2",
+            "--per-query",
+            per_query.to_str().unwrap(),
+        ],
+    );
+    let lines: Vec<Value> = std::fs::read_to_string(&per_query)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2 * evaluable);
+    for l in &lines {
+        let rank = l["rank"].as_u64().unwrap();
+        assert!(rank >= 1);
+        assert_eq!(rank == 1, l["guess"] == l["target"]);
+        assert!(l["top"].as_array().unwrap().len() <= 5);
+        assert!(l["same_room"].is_null());
+        if l["guess"] == l["target"] {
+            assert_eq!(l["distance"].as_f64(), Some(0.0));
+        }
+        for key in [
+            "id",
+            "scan",
+            "target",
+            "mode",
+            "guess",
+            "rank",
+            "distance",
+            "same_room",
+            "top",
+        ] {
+            assert!(l.get(key).is_some(), "{key}");
+        }
+    }
+    let table = run_ok(&[
+        "eval",
+        "--index",
+        &idx,
+        "--queries",
+        &queries,
+        "--markdown",
+        "-q",
+    ]);
+    assert!(
+        table.contains("| random |") && table.contains("| expected-distance |"),
+        "{table}"
+    );
+}
