@@ -10,7 +10,8 @@
 //!    `int(shortest * long / short)`, truncated, as transformers computes it) or to
 //!    `size.height` x `size.width`, with PIL's convolution resampling in 8-bit fixed point
 //!    (`resample` 3 = bicubic, a = -0.5, support scaled by the downscale factor: antialiased;
-//!    bilinear, box, hamming and lanczos too): horizontal pass, rounding to u8, vertical pass.
+//!    bilinear, box, hamming and lanczos too): two separable passes rounded to u8, in the
+//!    order Pillow 13 chooses.
 //! 3. **Centre crop** to `crop_size` with offsets `(size - crop) // 2`; a side shorter than the
 //!    crop is zero-padded by `ceil((crop - size) / 2)` before, as transformers does.
 //! 4. **Rescale** (`u8 * rescale_factor`, in f64, then f32) and **normalise**
@@ -329,50 +330,72 @@ fn clip8(v: i32) -> u8 {
     (v >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
-/// PIL's `Image.resize` of an 8-bit RGB image with a convolution filter: horizontal pass, then
-/// vertical pass, each rounded to u8; a pass is skipped when its axis keeps its size.
+/// PIL's `Image.resize` of an 8-bit RGB image with a convolution filter: two separable passes,
+/// each rounded to u8, a pass skipped when its axis keeps its size. The order is Pillow 13's:
+/// vertical first when the height shrinks by more than twice what the width does, else
+/// horizontal first (older Pillow always went horizontal first; the two orders differ by a
+/// level here and there).
 pub fn resize_rgb8(src: &RgbImage, width: u32, height: u32, filter: Filter) -> RgbImage {
-    let (w0, h0) = (src.width() as usize, src.height() as usize);
-    let (w1, h1) = (width as usize, height as usize);
+    let (w0, h0) = (i64::from(src.width()), i64::from(src.height()));
+    let (w1, h1) = (i64::from(width), i64::from(height));
     if (w0, h0) == (w1, h1) {
         return src.clone();
     }
-    let horizontal = if w1 != w0 {
-        let c = precompute_coeffs(w0, w1, filter);
-        let mut out = vec![0u8; w1 * h0 * 3];
-        let inp = src.as_raw();
-        for y in 0..h0 {
-            let row = &inp[y * w0 * 3..(y + 1) * w0 * 3];
-            let orow = &mut out[y * w1 * 3..(y + 1) * w1 * 3];
-            for (xx, &(xmin, n)) in c.bounds.iter().enumerate() {
-                let k = &c.k[xx * c.ksize..xx * c.ksize + n];
-                let (mut s0, mut s1, mut s2) = (
-                    1i32 << (PRECISION_BITS - 1),
-                    1i32 << (PRECISION_BITS - 1),
-                    1i32 << (PRECISION_BITS - 1),
-                );
-                for (x, &kx) in k.iter().enumerate() {
-                    let p = &row[(xmin + x) * 3..(xmin + x) * 3 + 3];
-                    s0 += i32::from(p[0]) * kx;
-                    s1 += i32::from(p[1]) * kx;
-                    s2 += i32::from(p[2]) * kx;
-                }
-                orow[xx * 3] = clip8(s0);
-                orow[xx * 3 + 1] = clip8(s1);
-                orow[xx * 3 + 2] = clip8(s2);
-            }
+    let vertical_first = h0 - h1 > 0 && h0 - h1 > (w0 - w1) * 2;
+    let horizontal = |img: RgbImage| {
+        if w1 != w0 {
+            resample_horizontal(&img, width, filter)
+        } else {
+            img
         }
-        RgbImage::from_raw(width, h0 as u32, out).expect("buffer size")
-    } else {
-        src.clone()
     };
-    if h1 == h0 {
-        return horizontal;
+    let vertical = |img: RgbImage| {
+        if h1 != h0 {
+            resample_vertical(&img, height, filter)
+        } else {
+            img
+        }
+    };
+    if vertical_first {
+        horizontal(vertical(src.clone()))
+    } else {
+        vertical(horizontal(src.clone()))
     }
+}
+
+/// PIL's `ImagingResampleHorizontal_8bpc` for 3 bands.
+fn resample_horizontal(src: &RgbImage, width: u32, filter: Filter) -> RgbImage {
+    let (w0, h) = (src.width() as usize, src.height() as usize);
+    let w1 = width as usize;
+    let c = precompute_coeffs(w0, w1, filter);
+    let mut out = vec![0u8; w1 * h * 3];
+    let inp = src.as_raw();
+    let half = 1i32 << (PRECISION_BITS - 1);
+    for (row, orow) in inp.chunks_exact(w0 * 3).zip(out.chunks_exact_mut(w1 * 3)) {
+        for (xx, &(xmin, n)) in c.bounds.iter().enumerate() {
+            let k = &c.k[xx * c.ksize..xx * c.ksize + n];
+            let (mut s0, mut s1, mut s2) = (half, half, half);
+            for (p, &kx) in row[xmin * 3..(xmin + n) * 3].chunks_exact(3).zip(k) {
+                s0 += i32::from(p[0]) * kx;
+                s1 += i32::from(p[1]) * kx;
+                s2 += i32::from(p[2]) * kx;
+            }
+            orow[xx * 3] = clip8(s0);
+            orow[xx * 3 + 1] = clip8(s1);
+            orow[xx * 3 + 2] = clip8(s2);
+        }
+    }
+    RgbImage::from_raw(width, h as u32, out).expect("buffer size")
+}
+
+/// PIL's `ImagingResampleVertical_8bpc` for 3 bands.
+fn resample_vertical(src: &RgbImage, height: u32, filter: Filter) -> RgbImage {
+    let (w, h0) = (src.width() as usize, src.height() as usize);
+    let h1 = height as usize;
     let c = precompute_coeffs(h0, h1, filter);
-    let inp = horizontal.as_raw();
-    let stride = w1 * 3;
-    let mut out = vec![0u8; w1 * h1 * 3];
+    let inp = src.as_raw();
+    let stride = w * 3;
+    let mut out = vec![0u8; stride * h1];
     let mut acc = vec![0i32; stride];
     for (yy, &(ymin, n)) in c.bounds.iter().enumerate() {
         let k = &c.k[yy * c.ksize..yy * c.ksize + n];
@@ -387,7 +410,7 @@ pub fn resize_rgb8(src: &RgbImage, width: u32, height: u32, filter: Filter) -> R
             *o = clip8(a);
         }
     }
-    RgbImage::from_raw(width, height, out).expect("buffer size")
+    RgbImage::from_raw(w as u32, height, out).expect("buffer size")
 }
 
 /// PIL's `Image.alpha_composite(white, image).convert("RGB")` for one pixel.

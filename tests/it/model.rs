@@ -91,12 +91,16 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
 /// transformers' pixel_values for a golden image, rebuilt from the stored u8 crop exactly as
 /// CLIPImageProcessor computes them, and checked against the sha256 of its own output.
 pub fn reference_pixels(g: &Golden, img: &GoldenImage) -> Vec<f32> {
-    let rgb = image::open(golden_dir().join(&img.pixels))
+    reference_pixels_in(&golden_dir(), &g.preprocessor, img)
+}
+
+/// [`reference_pixels`] for a golden-format directory `dir`.
+pub fn reference_pixels_in(dir: &Path, p: &GoldenPreprocessor, img: &GoldenImage) -> Vec<f32> {
+    let rgb = image::open(dir.join(&img.pixels))
         .expect("golden pixels")
         .to_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     assert_eq!(img.shape, vec![3, h, w], "{}", img.file);
-    let p = &g.preprocessor;
     let mut out = vec![0f32; 3 * h * w];
     for (i, px) in rgb.pixels().enumerate() {
         for c in 0..3 {
@@ -542,4 +546,46 @@ fn tokenizer_cases_from_env() {
         bad.len() * 100 <= cases.texts.len(),
         "more than 1% of the cases differ"
     );
+}
+
+/// A larger preprocessing comparison on demand: `VLLOC_IMAGE_CASES=DIR` (written by
+/// tools/image_cases.py: random sizes, modes and JPEG variants with CLIPImageProcessor's
+/// output); skipped when the variable is not set.
+#[test]
+fn image_cases_from_env() {
+    let Some(dir) = std::env::var_os("VLLOC_IMAGE_CASES").map(PathBuf::from) else {
+        return;
+    };
+    #[derive(Deserialize)]
+    struct Cases {
+        preprocessor: GoldenPreprocessor,
+        images: Vec<GoldenImage>,
+    }
+    let cases: Cases =
+        serde_json::from_slice(&std::fs::read(dir.join("cases.json")).unwrap()).unwrap();
+    let pre = ModelDir::open(tiny_clip()).unwrap().preprocessor();
+    let (mut exact, mut worst_mean, mut worst_max) = (0, 0f64, 0f32);
+    let mut bad = Vec::new();
+    for img in &cases.images {
+        let want = reference_pixels_in(&dir, &cases.preprocessor, img);
+        let got = pre.pixel_values(&load_image(dir.join("images").join(&img.file)).unwrap());
+        let mean = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| f64::from((a - b).abs()))
+            .sum::<f64>()
+            / want.len() as f64;
+        let max = max_abs(&got, &want);
+        exact += usize::from(max == 0.0);
+        worst_mean = worst_mean.max(mean);
+        worst_max = worst_max.max(max);
+        if mean > 0.01 || max > 0.05 || (img.file.ends_with(".png") && max > 0.0) {
+            bad.push(format!("{}: mean {mean:.2e} max {max:.2e}", img.file));
+        }
+    }
+    eprintln!(
+        "{} images: {exact} bit-exact, worst mean {worst_mean:.2e}, worst max {worst_max:.2e}",
+        cases.images.len()
+    );
+    assert!(bad.is_empty(), "{}", bad.join("\n"));
 }
