@@ -342,11 +342,12 @@ def _features(out):
 
 
 def export(checkpoint: str, out: Path, random_init: bool = False, seed: int = 0, name: str | None = None,
-           verify_export: bool = True) -> dict:
+           verify_export: bool = True, source: str | None = None) -> dict:
     import torch
     import transformers
 
-    model, tokenizer, preprocessor, source = load(checkpoint, random_init, seed)
+    model, tokenizer, preprocessor, loaded_from = load(checkpoint, random_init, seed)
+    source = source or loaded_from
     text, vision = towers(model)
     config = model.config
     out.mkdir(parents=True, exist_ok=True)

@@ -346,7 +346,8 @@ def build(model_out: Path, golden_out: Path) -> None:
         processor.save_pretrained(ckpt)
 
         # 2. export like any local checkpoint
-        info = export_clip.export(str(ckpt), model_out, name="tiny-clip-random")
+        info = export_clip.export(str(ckpt), model_out, name="tiny-clip-random",
+                                  source=f"tools/make_tiny_clip.py (random weights, seed {SEED})")
 
         # 3. golden outputs, from a fresh load of the checkpoint
         ref = CLIPModel.from_pretrained(ckpt).eval()
