@@ -175,3 +175,29 @@ fn a_wrong_onnx_runtime_library_says_how_to_fix_it() {
         );
     }
 }
+
+#[test]
+fn text_file_from_stdin() {
+    use std::io::Write;
+    use std::process::Stdio;
+    let mut child = vlloc()
+        .args(["embed", "--model", &model(), "--text-file", "-", "--json"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(b"a kitchen\n\n  \na hallway\n")
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let texts: Vec<String> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<TextLine>(l).unwrap().text)
+        .collect();
+    assert_eq!(texts, ["a kitchen", "a hallway"]);
+}
