@@ -98,7 +98,7 @@ fn open_session(path: &Path, options: &EncoderOptions) -> Result<Session> {
     };
     let session = Session::builder(&env)
         .map_err(err)?
-        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .with_optimization_level(GraphOptimizationLevel::All)
         .map_err(onnx_err(path))?
         .with_intra_threads(options.intra_threads.max(1))
         .map_err(onnx_err(path))?
