@@ -5,13 +5,14 @@
 //! text, scores the scan's views exactly, applies the softmax and the rerank mode, and returns
 //! plain data with the time spent in each stage. It never prints.
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use serde::Serialize;
 
 use crate::model::{EncoderOptions, MODEL_FILES, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
+use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
 use crate::search::{Pooling, probabilities, score_views, search_all_scans};
 use crate::store::StoreError;
 use crate::store::index_dir::{IndexReader, ModelLocation, Snapshot};
@@ -161,6 +162,8 @@ pub struct LocateResult {
     pub timings: Timings,
     /// The generation answered from.
     pub generation: i64,
+    /// Things the user should be told (e.g. `approx` fell back to exact search).
+    pub warnings: Vec<String>,
 }
 
 /// A loaded text encoder and index snapshot (both shared: a server swaps snapshots).
@@ -169,6 +172,10 @@ pub struct Locator {
     /// The index snapshot queries are answered from.
     pub snapshot: Arc<Snapshot>,
     encoder: Arc<TextEncoder>,
+    index: PathBuf,
+    /// The snapshot's HNSW graph, loaded on the first approximate query (Err: why not).
+    hnsw: Arc<OnceLock<Result<Arc<HnswIndex>, String>>>,
+    approx: bool,
 }
 
 impl Locator {
@@ -188,6 +195,9 @@ impl Locator {
         Ok(Locator {
             snapshot: Arc::new(snapshot),
             encoder: Arc::new(encoder),
+            index: index.to_path_buf(),
+            hnsw: Arc::default(),
+            approx: false,
         })
     }
 
@@ -196,7 +206,38 @@ impl Locator {
         Locator {
             snapshot: Arc::new(snapshot),
             encoder: Arc::clone(&self.encoder),
+            index: self.index.clone(),
+            hnsw: Arc::default(),
+            approx: self.approx,
         }
+    }
+
+    /// The same locator (sharing encoder, snapshot and graph) answering queries without a
+    /// scan through the index's HNSW graph (`approx` true) or exactly (false).
+    ///
+    /// Approximate search visits a few thousand rows instead of all of them; the views it
+    /// returns are scored exactly, and their probabilities are normalised over the
+    /// candidates the graph returned (see [`crate::search::hnsw`]). It falls back to exact
+    /// search, with a warning in [`LocateResult::warnings`], when the live generation has
+    /// no usable graph, and is exact anyway when every view is asked for (`top` 0).
+    /// Queries with a scan are always exact.
+    pub fn with_approx(&self, approx: bool) -> Locator {
+        Locator {
+            approx,
+            ..self.clone()
+        }
+    }
+
+    /// The snapshot's HNSW graph (loaded once, on first use), or why there is none.
+    pub fn hnsw(&self) -> Result<&HnswIndex, &str> {
+        self.hnsw
+            .get_or_init(|| {
+                open_for(&self.index, &self.snapshot)
+                    .map(Arc::new)
+                    .map_err(|e| e.to_string())
+            })
+            .as_deref()
+            .map_err(String::as_str)
     }
 
     /// The text encoder.
@@ -299,6 +340,7 @@ impl Locator {
                 rerank_ms,
             },
             generation: self.snapshot.generation,
+            warnings: Vec::new(),
         })
     }
 
@@ -314,7 +356,6 @@ impl Locator {
                     .into(),
             ));
         }
-        let t1 = Instant::now();
         let total: usize = self
             .snapshot
             .scans
@@ -322,7 +363,30 @@ impl Locator {
             .map(|s| s.scan.views.len())
             .sum();
         let k = if request.top == 0 { total } else { request.top };
-        let (hits, log_norm) = search_all_scans(&self.snapshot, query, k, request.pooling, scale);
+        let mut warnings = Vec::new();
+        // Every view asked for: nothing to approximate.
+        let graph = if self.approx && k < total {
+            match self.hnsw() {
+                Ok(graph) => Some(graph),
+                Err(why) => {
+                    warnings.push(format!("--approx: {why}; searched exactly instead"));
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let t1 = Instant::now();
+        let approx = graph
+            .map(|g| search_all_scans_approx(&self.snapshot, g, query, k, request.pooling, scale));
+        let (hits, log_norm) = match approx {
+            Some(Ok(found)) => found,
+            Some(Err(e)) => {
+                warnings.push(format!("--approx: {e}; searched exactly instead"));
+                search_all_scans(&self.snapshot, query, k, request.pooling, scale)
+            }
+            None => search_all_scans(&self.snapshot, query, k, request.pooling, scale),
+        };
         let search_ms = ms(t1);
         let results = hits
             .into_iter()
@@ -359,6 +423,7 @@ impl Locator {
                 rerank_ms: 0.0,
             },
             generation: self.snapshot.generation,
+            warnings,
         })
     }
 }

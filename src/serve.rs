@@ -5,7 +5,7 @@
 //! every 250 ms), so a robot gets warm answers while `vlloc index` keeps adding buildings.
 //!
 //! Endpoints (JSON in and out):
-//! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?}` → the document
+//! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?}` → the document
 //!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
 //! - `GET /health` → `{"status": "ok", "generation", "scans"}`.
 //!
@@ -49,6 +49,9 @@ pub struct LocateBody {
     /// Softmax temperature (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temperature: Option<f32>,
+    /// Without a scan: search through the HNSW graph (`locate --approx`; default false).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub approx: Option<bool>,
 }
 
 struct State {
@@ -56,6 +59,8 @@ struct State {
     reader: Mutex<IndexReader>,
     locator: RwLock<Locator>,
     last_check: Mutex<Instant>,
+    /// The generation whose warnings (e.g. no HNSW graph) were last logged.
+    warned: Mutex<Option<i64>>,
 }
 
 impl State {
@@ -159,7 +164,7 @@ fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure
             .parse()
             .map_err(|e| Failure(400, format!("rerank: {e}")))?,
     };
-    let locator = state.locator();
+    let locator = state.locator().with_approx(body.approx.unwrap_or(false));
     if let Some(scan) = &body.scan
         && !locator.snapshot.scans.contains_key(scan)
     {
@@ -178,6 +183,15 @@ fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure
         LocateError::Rerank(e) => Failure(400, e.to_string()),
         other => Failure(500, other.to_string()),
     })?;
+    if !result.warnings.is_empty() {
+        let mut warned = state.warned.lock().unwrap_or_else(|p| p.into_inner());
+        if *warned != Some(result.generation) {
+            *warned = Some(result.generation);
+            for w in &result.warnings {
+                eprintln!("vlloc serve: warning: {w}");
+            }
+        }
+    }
     let answer = Answer {
         locate: crate::cli::locate::to_json(&req, &result),
         generation: result.generation,
@@ -239,6 +253,7 @@ pub fn serve(
         reader: Mutex::new(reader),
         locator: RwLock::new(locator),
         last_check: Mutex::new(Instant::now()),
+        warned: Mutex::new(None),
     });
     let server = Arc::new(server);
     ready(bound);

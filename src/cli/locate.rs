@@ -47,6 +47,15 @@ pub struct LocateArgs {
     /// model and index here: warm latency.
     #[arg(long, value_name = "URL", conflicts_with_all = ["map", "target", "model"])]
     pub server: Option<String>,
+    /// Without --scan: search through the HNSW graph built at index time instead of every
+    /// view (faster on large indexes, may miss a few of the best views).
+    ///
+    /// The views found are scored exactly; probabilities are normalised over the
+    /// candidates the graph returned (an upper bound of the exact probability). Falls back
+    /// to exact search, with a warning, when the index has no graph for its live generation
+    /// (the next `vlloc index` builds it); `--top 0` is always exact.
+    #[arg(long, conflicts_with_all = ["scan", "map", "target"])]
+    pub approx: bool,
     /// Pooling over a view's crops (crops view mode).
     #[arg(long, value_enum, default_value_t = Pooling::Max, hide = true)]
     pub pooling: Pooling,
@@ -118,7 +127,8 @@ pub fn run(args: LocateArgs) -> Result<()> {
         scans.as_deref(),
         args.model.as_deref(),
         threads,
-    )?;
+    )?
+    .with_approx(args.approx);
     let target = match (&args.target, &args.scan) {
         (Some(t), Some(s)) => Some(
             locator.snapshot.scans[s]
@@ -137,6 +147,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
         pooling: args.pooling,
     };
     let result = locator.locate(&request)?;
+    for warning in &result.warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
     if result.truncated {
         eprintln!(
             "vlloc: warning: the description is longer than the model's 77 tokens and was cut"
@@ -209,6 +222,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         top: Some(args.top),
         rerank: Some(args.rerank.to_string()),
         temperature: Some(args.temperature),
+        approx: args.approx.then_some(true),
     };
     let answer = crate::serve::post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();
@@ -247,6 +261,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         views_without_vectors: 0,
         timings: Default::default(),
         generation: answer["generation"].as_i64().unwrap_or(0),
+        warnings: Vec::new(),
     };
     print_table(&mut out, &result, args.scan.is_none())?;
     Ok(())

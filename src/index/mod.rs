@@ -92,6 +92,11 @@ pub struct IndexSummary {
     pub views_per_second: f64,
     /// The views without a vector, with why.
     pub failures: Vec<Failure>,
+    /// The HNSW graph built for `locate --approx` after the commit (None: its build failed,
+    /// with a warning; `--approx` then searches exactly until the next run). Not in the
+    /// JSON summary.
+    #[serde(skip)]
+    pub hnsw: Option<crate::search::hnsw::BuildReport>,
 }
 
 /// Why a run failed.
@@ -152,6 +157,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         seconds: 0.0,
         views_per_second: 0.0,
         failures: Vec::new(),
+        hnsw: None,
     };
     for scan in &scans {
         progress.scan(&scan.id);
@@ -238,6 +244,20 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     crate::store::failpoint::hit("before-commit");
     let generation = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
     summary.generation = generation;
+    // Derived data, after the commit and outside it: a failure or a crash here leaves the
+    // committed generation intact (see `crate::search::hnsw`).
+    let params = crate::search::hnsw::HnswParams::default();
+    match crate::search::hnsw::build_for_live(&options.index, &params) {
+        Ok(report) => {
+            for w in &report.warnings {
+                eprintln!("vlloc: warning: {w}");
+            }
+            summary.hnsw = Some(report);
+        }
+        Err(e) => eprintln!(
+            "vlloc: warning: the HNSW graph for `locate --approx` was not built ({e}); --approx searches exactly until the next `vlloc index`"
+        ),
+    }
     Ok(summary)
 }
 

@@ -10,6 +10,7 @@ use std::cmp::Ordering;
 use crate::store::index_dir::{ScanSlice, Snapshot};
 
 pub mod exact;
+pub mod hnsw;
 
 pub use exact::{ScanHit, search_all_scans};
 
