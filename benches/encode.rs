@@ -1,8 +1,8 @@
 //! Encoder speed on a CLIP model directory (default: the random ViT-B/32-shape model that
 //! `make bench-model` writes to target/models/vit-b-32-random; `VLLOC_BENCH_MODEL` overrides).
 //!
-//! - `text/encode_22_words`: one 22-word description, tokenized and encoded (unpadded);
-//!   `text/run_22_words`: the same ids, ONNX Runtime only; `text/tokenize_22_words`.
+//! - `text/encode_25_words`: one 25-word description, tokenized and encoded (unpadded);
+//!   `text/run_25_words`: the same ids, ONNX Runtime only; `text/tokenize_25_words`.
 //! - `vision/batch_{1,8,32}`: preprocessed images through the vision tower; criterion's
 //!   throughput line is images/s.
 //! - `preprocess/*`: decode (libjpeg-turbo) + resize + crop + normalise of one image.
@@ -18,7 +18,7 @@ use std::time::Duration;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use vlloc::model::{EncoderOptions, ModelDir, load_image};
 
-/// 22 words, in the style of the paper's descriptions.
+/// 25 words, in the style of the paper's descriptions.
 pub const DESCRIPTION: &str = "i am in a small bathroom with white tiles, there is a mirror above the sink \
                                and a towel hanging next to the shower door";
 
@@ -54,20 +54,20 @@ fn bench_text(c: &mut Criterion) {
     let Some(dir) = model_dir() else { return };
     let model = ModelDir::open(&dir).expect("model");
     let enc = model.text_encoder(&options()).expect("text encoder");
-    assert_eq!(DESCRIPTION.split_whitespace().count(), 22);
+    assert_eq!(DESCRIPTION.split_whitespace().count(), 25);
     let tokens = enc.tokenizer().encode(DESCRIPTION).expect("tokens");
     let mut g = c.benchmark_group("text");
     g.sample_size(50).measurement_time(Duration::from_secs(8));
-    g.bench_function("tokenize_22_words", |b| {
+    g.bench_function("tokenize_25_words", |b| {
         b.iter(|| enc.tokenizer().encode(black_box(DESCRIPTION)).unwrap())
     });
-    g.bench_function("run_22_words", |b| {
+    g.bench_function("run_25_words", |b| {
         b.iter(|| {
             enc.encode_tokens(black_box(std::slice::from_ref(&tokens)))
                 .unwrap()
         })
     });
-    g.bench_function("encode_22_words", |b| {
+    g.bench_function("encode_25_words", |b| {
         b.iter(|| enc.encode(black_box(DESCRIPTION)).unwrap())
     });
     g.finish();

@@ -5,7 +5,7 @@
 
 Times, with onnxruntime's CPU provider, `intra_op_num_threads` = --threads, inter-op 1 and
 full graph optimisation (what vlloc's encoders use):
-  - one 22-word description (the same text as the Rust bench), unpadded, session.run only;
+  - one 25-word description (the same text as the Rust bench), unpadded, session.run only;
   - batches of 1, 8 and 32 preprocessed 224x224 images (random pixels): images/s.
 Reports medians. With --criterion (default target/criterion, if present), prints the medians of
 the Rust criterion run beside them (from each benchmark's new/estimates.json).
@@ -81,13 +81,13 @@ def main() -> int:
 
     print(f"model {args.model} ({cfg.get('name')}), {args.threads} intra-op threads, onnxruntime {ort.__version__}, "
           f"{os.cpu_count()} CPUs; medians")
-    rust_text = criterion_median(args.criterion, "text", "run_22_words")
-    rust_text_all = criterion_median(args.criterion, "text", "encode_22_words")
+    rust_text = criterion_median(args.criterion, "text", "run_25_words")
+    rust_text_all = criterion_median(args.criterion, "text", "encode_25_words")
     print(f"{'':32} {'python ort':>12} {'rust (vlloc)':>14}")
     r = f"{rust_text * 1e3:10.2f} ms" if rust_text else "             -"
-    print(f"{'text, 22 words, run only':32} {text_s * 1e3:9.2f} ms {r:>14}")
+    print(f"{'text, 25 words, run only':32} {text_s * 1e3:9.2f} ms {r:>14}")
     if rust_text_all:
-        print(f"{'text, 22 words, tokenize + run':32} {'':>12} {rust_text_all * 1e3:11.2f} ms")
+        print(f"{'text, 25 words, tokenize + run':32} {'':>12} {rust_text_all * 1e3:11.2f} ms")
     for n, t in batches.items():
         rt = criterion_median(args.criterion, "vision", f"batch/{n}")
         r = f"{n / rt:10.1f} im/s" if rt else "             -"
