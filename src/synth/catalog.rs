@@ -59,7 +59,7 @@ impl RoomType {
     pub fn names(self) -> &'static [&'static str] {
         match self {
             RoomType::Bathroom => &["bathroom", "bathroom", "washroom"],
-            RoomType::Bedroom => &["bedroom", "bedroom", "bed room"],
+            RoomType::Bedroom => &["bedroom"],
             RoomType::Closet => &["closet", "walk-in closet", "dressing room"],
             RoomType::Dining => &["dining room", "dining area"],
             RoomType::Entryway => &["entryway", "foyer", "entrance hall"],

@@ -45,7 +45,7 @@ pub struct Group {
     pub dist: f64,
     pub weight: f32,
     /// Companion phrase ("with a mirror above it"), already checked to be true and visible.
-    pub with: Option<&'static str>,
+    pub with: Option<(&'static str, ObjectKind)>,
 }
 
 /// Gather the facts for view `v`.
@@ -84,13 +84,18 @@ pub fn facts(world: &World, v: usize, vis: &Visibility) -> Option<Facts> {
         let weight: f32 = inst.iter().map(|&o| vis.objects[o]).sum();
         let with = match k {
             ObjectKind::Sink if seen_kind(ObjectKind::Mirror) && mirror_over_sink(world, &seen) => {
-                Some("with a mirror above it")
+                Some(("with a mirror above it", ObjectKind::Mirror))
             }
-            ObjectKind::Desk if seen_kind(ObjectKind::Computer) => Some("with a computer on it"),
-            ObjectKind::Table if seen_kind(ObjectKind::Chair) => Some("with chairs around it"),
-            ObjectKind::Sofa if seen_kind(ObjectKind::CoffeeTable) => {
-                Some("and a coffee table in front of it")
+            ObjectKind::Desk if seen_kind(ObjectKind::Computer) => {
+                Some(("with a computer on it", ObjectKind::Computer))
             }
+            ObjectKind::Table if seen_kind(ObjectKind::Chair) => {
+                Some(("with chairs around it", ObjectKind::Chair))
+            }
+            ObjectKind::Sofa if seen_kind(ObjectKind::CoffeeTable) => Some((
+                "with a coffee table in front of it",
+                ObjectKind::CoffeeTable,
+            )),
             _ => None,
         };
         objects.push(Group {
@@ -237,7 +242,7 @@ fn walls_np(rng: &mut ChaCha8Rng, w: &WallStyle) -> String {
         WallPattern::Wainscot => pick(
             rng,
             &[
-                "{c} walls with {c2} panelling below",
+                "{c} walls above {c2} panelling",
                 "two-tone walls, {c} above {c2} panelling",
             ],
         )
@@ -412,10 +417,33 @@ fn object_np(rng: &mut ChaCha8Rng, g: &Group, detail: bool) -> String {
         (_, Some(c)) if detail && name == g.kind.name() => format!("{} {name}", c.name()),
         _ => name.to_string(),
     };
-    if detail && let Some(w) = g.with {
+    if detail && let Some((w, _)) = g.with {
         np = format!("{np} {w}");
     }
     with_article(&np)
+}
+
+/// Noun phrases for chosen groups; `p_detail` is the chance of colours and companions.
+/// A companion named in a phrase ("a sink with a mirror above it") is not listed again.
+fn object_nps(rng: &mut ChaCha8Rng, objs: &[&Group], p_detail: f64) -> Vec<String> {
+    let details: Vec<bool> = objs.iter().map(|_| rng.random_bool(p_detail)).collect();
+    let consumed: Vec<ObjectKind> = objs
+        .iter()
+        .zip(&details)
+        .filter_map(|(g, &d)| if d { g.with.map(|w| w.1) } else { None })
+        .collect();
+    objs.iter()
+        .zip(&details)
+        .filter(|(g, _)| !consumed.contains(&g.kind))
+        .map(|(g, &d)| object_np(rng, g, d))
+        .collect()
+}
+
+/// Drop a leading article (keyword lists read "grey carpet", not "a grey carpet").
+fn bare(np: &str) -> &str {
+    np.strip_prefix("a ")
+        .or_else(|| np.strip_prefix("an "))
+        .unwrap_or(np)
 }
 
 /// Short keyword form of an object group.
@@ -440,10 +468,10 @@ fn room_sentence(rng: &mut ChaCha8Rng, k: RoomType) -> String {
         return pick(
             rng,
             &[
-                "I'm on the stairs.",
-                "I'm standing on a staircase.",
+                "I'm in a stairwell.",
+                "I'm by the stairs.",
                 "This is a stairwell.",
-                "I'm halfway up some stairs.",
+                "I'm at the staircase.",
             ],
         )
         .to_string();
@@ -543,10 +571,10 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
         }
         words.extend(objs.iter().map(|g| object_keyword(g)));
         if say_walls {
-            words.push(walls_np(rng, &f.wall));
+            words.push(bare(&walls_np(rng, &f.wall)).to_string());
         }
         if say_floor {
-            words.push(floor_np(rng, &f.floor));
+            words.push(bare(&floor_np(rng, &f.floor)).to_string());
         }
         for n in &neigh {
             words.push(format!(
@@ -559,7 +587,7 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
     if style < 45 {
         // One descriptive sentence: "A bathroom with ..., ... and ...".
         let mut parts: Vec<String> = Vec::new();
-        parts.extend(objs.iter().map(|g| object_np(rng, g, true)));
+        parts.extend(object_nps(rng, &objs, 1.0));
         if say_walls {
             parts.push(walls_np(rng, &f.wall));
         }
@@ -588,7 +616,11 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
         } else {
             pick(rng, &["A room", "A space", "Somewhere"]).to_string()
         };
-        let lead = pick(rng, &["", "", "I'm in ", "I see "]);
+        let lead = match pick(rng, &["", "", "I'm in ", "I see "]) {
+            _ if head == "Somewhere" => "",
+            "I'm in " if f.room == RoomType::Stairs && say_room => "I'm on ",
+            other => other,
+        };
         let head = if lead.is_empty() {
             head
         } else {
@@ -634,13 +666,7 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
                 .replace("{o}", &np),
             );
         } else {
-            let nps: Vec<String> = objs
-                .iter()
-                .map(|g| {
-                    let detail = rng.random_bool(0.7);
-                    object_np(rng, g, detail)
-                })
-                .collect();
+            let nps = object_nps(rng, &objs, 0.7);
             let t = pick(
                 rng,
                 &[

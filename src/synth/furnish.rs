@@ -18,6 +18,10 @@ use super::catalog::{
 use super::geom::{Rect, V3, v3};
 use super::scene::{Decal, DecalLook, Door, FloorStyle, Mat, Object, Prim, Room, Wall, WallStyle};
 
+/// How close furniture may come to a fixed (real) camera position, in plan (m). Tripods
+/// stand close to things in small rooms; less than this and the camera would be inside.
+const FIXED_VIEW_CLEARANCE: f64 = 0.35;
+
 /// The object's front face, resolved to a world face when the object is placed.
 const FRONT: u8 = 255;
 
@@ -1605,7 +1609,6 @@ pub fn furnish(
             rects: Vec::new(),
             points: fixed_views.get(r).cloned().unwrap_or_default(),
         };
-        let room = &rooms[r];
         for d in doors.iter().filter(|d| d.rooms.contains(&r)) {
             // 0.9 m in front of the opening and 0.15 m to each side stay free.
             let (s0, s1) = (d.s0 - 0.15, d.s1 + 0.15);
@@ -1615,35 +1618,107 @@ pub fn furnish(
                 Rect::new(s0, d.coord - 0.9, s1, d.coord + 0.9)
             });
         }
-        let placed = if room.stairs.is_some() {
-            place_stairs(rooms, r, objects, prims)
-        } else {
-            Vec::new()
-        };
-        let mut placed = placed;
-        let area = rooms[r].rect.area();
-        for (kind, p) in wishlist(rooms[r].kind, area) {
-            if p < 1.0 && !rng.random_bool(p) {
-                continue;
+        // The room's type, or a fallback whose defining object fits (a tiny "bedroom" with
+        // cameras everywhere becomes a landing rather than a bedroom without a bed).
+        let (first_obj, first_prim) = (objects.len(), prims.len());
+        let original = rooms[r].kind;
+        let mut placed = Vec::new();
+        for kind in std::iter::once(original).chain(fallbacks(&rooms[r])) {
+            objects.truncate(first_obj);
+            prims.truncate(first_prim);
+            if kind != rooms[r].kind {
+                rooms[r].kind = kind;
+                style_room(rng, &mut rooms[r], &mut used);
             }
-            // Required things get a few tries; each try must leave a camera somewhere to stand.
-            for _ in 0..if p >= 1.0 { 4 } else { 1 } {
-                let (n_obj, n_prim) = (objects.len(), prims.len());
-                let mut got = place_kind(rng, rooms, r, doors, kind, &keep, objects, prims);
-                if !got.is_empty()
-                    && keep.points.is_empty()
-                    && !has_standing_room(&rooms[r], r, objects)
-                {
-                    objects.truncate(n_obj);
-                    prims.truncate(n_prim);
-                    continue;
-                }
-                placed.append(&mut got);
+            placed = furnish_room(rng, rooms, r, doors, &keep, objects, prims);
+            let key = key_objects(kind);
+            if key.is_empty() || placed.iter().any(|&o| key.contains(&objects[o].kind)) {
                 break;
             }
         }
         rooms[r].objects = placed;
     }
+}
+
+/// Place the stairs (if any) and the wish list of room `r`; returns the object ids.
+fn furnish_room(
+    rng: &mut ChaCha8Rng,
+    rooms: &[Room],
+    r: usize,
+    doors: &[Door],
+    keep: &Keepout,
+    objects: &mut Vec<Object>,
+    prims: &mut Vec<Prim>,
+) -> Vec<usize> {
+    let mut placed = if rooms[r].stairs.is_some() {
+        place_stairs(rooms, r, objects, prims)
+    } else {
+        Vec::new()
+    };
+    let area = rooms[r].rect.area();
+    for (kind, p) in wishlist(rooms[r].kind, area) {
+        if p < 1.0 && !rng.random_bool(p) {
+            continue;
+        }
+        // Required things get a few tries; each try must leave a camera somewhere to stand.
+        for _ in 0..if p >= 1.0 { 4 } else { 1 } {
+            let (n_obj, n_prim) = (objects.len(), prims.len());
+            let mut got = place_kind(rng, rooms, r, doors, kind, keep, objects, prims);
+            if !got.is_empty()
+                && keep.points.is_empty()
+                && !has_standing_room(&rooms[r], r, objects)
+            {
+                objects.truncate(n_obj);
+                prims.truncate(n_prim);
+                continue;
+            }
+            placed.append(&mut got);
+            break;
+        }
+    }
+    placed
+}
+
+/// Objects that make a room what it is: one of them must be there.
+fn key_objects(kind: RoomType) -> &'static [ObjectKind] {
+    use ObjectKind as O;
+    use RoomType::*;
+    match kind {
+        Bathroom | Toilet => &[O::Toilet],
+        Bedroom => &[O::Bed],
+        Kitchen => &[O::Stove, O::Counter],
+        Living | Family | Lounge => &[O::Sofa],
+        Tv => &[O::Tv],
+        Dining => &[O::Table],
+        Office => &[O::Desk],
+        Library => &[O::Bookshelf],
+        Laundry => &[O::WashingMachine],
+        Closet => &[O::ClothesRail, O::Shelves],
+        Gym => &[O::Treadmill, O::ExerciseBall],
+        Rec => &[O::PoolTable],
+        Hallway | Entryway | Stairs => &[],
+    }
+}
+
+/// Types to try, in order, when a room's own type does not fit; the last always fits.
+fn fallbacks(room: &Room) -> Vec<RoomType> {
+    use RoomType::*;
+    if room.stairs.is_some() {
+        return Vec::new();
+    }
+    let narrow = room.rect.w().min(room.rect.d()) < 2.3;
+    let mut v = if room.rect.area() >= 7.0 && !narrow {
+        vec![Lounge, Office, Tv]
+    } else {
+        vec![Toilet, Closet, Laundry]
+    };
+    v.retain(|&k| k != room.kind);
+    v.push(if room.level == 0 && !narrow {
+        Entryway
+    } else {
+        Hallway
+    });
+    v
 }
 
 /// Is there a spot 0.45 m clear of walls and standing furniture in room `r`?
@@ -1764,7 +1839,11 @@ fn fits(
             .filter(|o| o.kind == ObjectKind::Rug)
             .any(|o| plan(o).overlaps(fp));
     }
-    if keep.points.iter().any(|&(x, y)| fp.dist(x, y) < 0.55) {
+    if keep
+        .points
+        .iter()
+        .any(|&(x, y)| fp.dist(x, y) < FIXED_VIEW_CLEARANCE)
+    {
         return false;
     }
     !mine

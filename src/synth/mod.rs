@@ -464,3 +464,137 @@ fn graph_world(rng: &mut ChaCha8Rng, path: &Path) -> Result<World, SynthError> {
         visible: records.iter().map(|r| r.visible.clone()).collect(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use catalog::{ObjectKind, RoomType};
+
+    fn words(text: &str) -> Vec<String> {
+        text.to_lowercase()
+            .split(|c: char| !c.is_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .map(String::from)
+            .collect()
+    }
+
+    /// Does `text` contain `phrase` as whole words?
+    fn says(text: &[String], phrase: &str) -> bool {
+        let p = words(phrase);
+        text.windows(p.len()).any(|w| w == p.as_slice())
+    }
+
+    #[test]
+    fn descriptions_name_only_what_the_view_shows() {
+        let opts = SynthOptions {
+            rooms: Some(12),
+            levels: Some(2),
+            ..SynthOptions::default()
+        };
+        let rooms: &[(RoomType, &str)] = &[
+            (RoomType::Bathroom, "bathroom"),
+            (RoomType::Bedroom, "bedroom"),
+            (RoomType::Kitchen, "kitchen"),
+            (RoomType::Living, "living room"),
+            (RoomType::Dining, "dining room"),
+            (RoomType::Office, "office"),
+            (RoomType::Laundry, "laundry room"),
+            (RoomType::Gym, "gym"),
+            (RoomType::Library, "library"),
+            (RoomType::Stairs, "stairwell"),
+        ];
+        let things: &[(ObjectKind, &str)] = &[
+            (ObjectKind::Bed, "bed"),
+            (ObjectKind::Sofa, "sofa"),
+            (ObjectKind::Sofa, "couch"),
+            (ObjectKind::Fridge, "fridge"),
+            (ObjectKind::Stove, "stove"),
+            (ObjectKind::Bathtub, "bathtub"),
+            (ObjectKind::Piano, "piano"),
+            (ObjectKind::Treadmill, "treadmill"),
+            (ObjectKind::Fireplace, "fireplace"),
+            (ObjectKind::Mirror, "mirror"),
+            (ObjectKind::Window, "window"),
+            (ObjectKind::Tv, "tv"),
+            (ObjectKind::Tv, "television"),
+            (ObjectKind::Bookshelf, "bookshelf"),
+            (ObjectKind::WashingMachine, "washing machine"),
+            (ObjectKind::PoolTable, "pool table"),
+            (ObjectKind::Desk, "desk"),
+            (ObjectKind::Rug, "rug"),
+            (ObjectKind::Clock, "clock"),
+        ];
+        let mut checked = 0;
+        for seed in 0..3 {
+            let mut rng = scan_rng(seed, 1);
+            let mut world = native_world(&mut rng, &opts);
+            let visible = links::visible_matrix(&world, &Tracer::new(&world));
+            world.visible = visible;
+            let tracer = Tracer::new(&world);
+            for i in 0..world.views.len() {
+                let Some((cam, room)) = write::camera(&world, i) else {
+                    continue;
+                };
+                let vis = render::visibility(&tracer, cam, room);
+                let Some(f) = describe::facts(&world, i, &vis) else {
+                    continue;
+                };
+                let seen: Vec<ObjectKind> = f
+                    .objects
+                    .iter()
+                    .map(|g| g.kind)
+                    .chain(f.neighbours.iter().filter_map(|n| n.1))
+                    .chain(f.objects.iter().filter_map(|g| g.with.map(|w| w.1)))
+                    .collect();
+                let near_rooms: Vec<RoomType> = std::iter::once(f.room)
+                    .chain(f.neighbours.iter().map(|n| n.0))
+                    .collect();
+                for _ in 0..6 {
+                    let text = describe::describe(&mut rng, &f);
+                    // "TV room" names a room, not a TV.
+                    let w = words(&text.to_lowercase().replace("tv room", "media room"));
+                    for &(k, name) in rooms {
+                        assert!(!says(&w, name) || near_rooms.contains(&k), "{name}? {text}");
+                    }
+                    for &(k, name) in things {
+                        assert!(!says(&w, name) || seen.contains(&k), "{name}? {text}");
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 300);
+    }
+
+    #[test]
+    fn every_room_has_its_defining_object_and_every_view_a_room() {
+        for seed in 0..6 {
+            let mut rng = scan_rng(seed, 1);
+            let w = native_world(&mut rng, &SynthOptions::default());
+            for (r, room) in w.rooms.iter().enumerate() {
+                let kinds: Vec<ObjectKind> =
+                    room.objects.iter().map(|&o| w.objects[o].kind).collect();
+                let need: &[ObjectKind] = match room.kind {
+                    RoomType::Bedroom => &[ObjectKind::Bed],
+                    RoomType::Bathroom | RoomType::Toilet => &[ObjectKind::Toilet],
+                    RoomType::Kitchen => &[ObjectKind::Stove, ObjectKind::Counter],
+                    _ => &[],
+                };
+                assert!(
+                    need.is_empty() || need.iter().any(|k| kinds.contains(k)),
+                    "seed {seed} room {r} {:?}: {kinds:?}",
+                    room.kind
+                );
+                assert!(
+                    w.views.iter().any(|v| v.room == Some(r)),
+                    "seed {seed}: room {r} has no view"
+                );
+            }
+            assert!(
+                (20..=90).contains(&w.views.len()),
+                "seed {seed}: {} views",
+                w.views.len()
+            );
+        }
+    }
+}

@@ -223,8 +223,18 @@ fn skybox_and_equirect_show_the_same_scene() {
     let ds = Dataset::open(&s).unwrap();
     let id = ds.scan_ids().unwrap().remove(0);
     let scan = ds.load_scan(&id).unwrap();
-    let mut total = 0.0;
-    for v in &scan.views {
+    let equirect = |id_: &str, view: &str| {
+        image::open(
+            e.join(id_)
+                .join("matterport_stitched_images")
+                .join(format!("{view}.jpg")),
+        )
+        .unwrap()
+        .to_rgb8()
+    };
+    let (mut own, mut other) = (0.0, 0.0);
+    let n = scan.views.len();
+    for (i, v) in scan.views.iter().enumerate() {
         let Lookup::Found(Panorama::Skybox(faces)) =
             find_panorama(&ds.scan_dir(&id).unwrap(), &v.id).unwrap()
         else {
@@ -236,23 +246,17 @@ fn skybox_and_equirect_show_the_same_scene() {
             f
         });
         let stitched = vlloc::projection::equirect_from_skybox(&faces, 128);
-        let eq = image::open(
-            e.join(&id)
-                .join("matterport_stitched_images")
-                .join(format!("{}.jpg", v.id)),
-        )
-        .unwrap()
-        .to_rgb8();
-        let d = mean_diff(&stitched, &eq);
+        let d = mean_diff(&stitched, &equirect(&id, &v.id));
         assert!(
-            d < 14.0,
+            d < 12.0,
             "{}: stitched skybox differs from the equirect by {d:.1}",
             v.id
         );
-        total += d;
+        own += d;
+        other += mean_diff(&stitched, &equirect(&id, &scan.views[(i + 1) % n].id));
     }
-    // Sanity of the comparison itself: a different view's equirect is much further off.
-    assert!(total / scan.views.len() as f64 > 0.5);
+    // The comparison can tell views apart: another view's panorama is much further off.
+    assert!(other > 2.0 * own, "own {own:.1} vs other {other:.1}");
 }
 
 #[test]
