@@ -22,7 +22,7 @@
      its pixel_values are exactly (u8 * rescale_factor in f64, to f32, - mean) / std in f32; the
      reconstruction is checked bit-exact here against CLIPImageProcessorPil's own output, and its
      sha256 (f32 little-endian) is stored so the Rust tests check the same.
-   - bad/: small ONNX files for the error tests (wrong input names; a vision tower of another dim).
+   - bad/: small ONNX files for the error tests (other names, another image size, another dim).
 
 Run it with the project's virtualenv: `make fixtures` (needs `make venv`).
 """
@@ -291,7 +291,7 @@ def make_bad_onnx(directory: Path, dim: int) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(SEED)
 
-    def vision_like(in_name: str, out_name: str, out_dim: int, path: Path):
+    def vision_like(in_name: str, out_name: str, out_dim: int, path: Path, size: int = 224):
         w = numpy_helper.from_array(rng.normal(size=(3, out_dim)).astype(np.float32), "w")
         nodes = [
             helper.make_node("ReduceMean", [in_name], ["m"], axes=[2, 3], keepdims=0),
@@ -299,7 +299,7 @@ def make_bad_onnx(directory: Path, dim: int) -> None:
         ]
         g = helper.make_graph(
             nodes, "tiny",
-            [helper.make_tensor_value_info(in_name, TensorProto.FLOAT, ["batch", 3, 224, 224])],
+            [helper.make_tensor_value_info(in_name, TensorProto.FLOAT, ["batch", 3, size, size])],
             [helper.make_tensor_value_info(out_name, TensorProto.FLOAT, ["batch", out_dim])],
             initializer=[w])
         m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
@@ -308,6 +308,7 @@ def make_bad_onnx(directory: Path, dim: int) -> None:
 
     vision_like("pixel_values", "image_embeds", dim + 8, directory / "vision_other_dim.onnx")
     vision_like("images", "features", dim, directory / "vision_other_names.onnx")
+    vision_like("pixel_values", "image_embeds", dim, directory / "vision_other_size.onnx", size=256)
 
 
 # ---------------------------------------------------------------------------------------------

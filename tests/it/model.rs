@@ -434,6 +434,17 @@ fn onnx_files_with_other_signatures_are_refused() {
         "{msg}"
     );
 
+    // The right names but another image size than preprocessor_config.json's.
+    std::fs::copy(
+        golden_dir().join("bad/vision_other_size.onnx"),
+        copy.path().join("vision_model.onnx"),
+    )
+    .unwrap();
+    let e = VisionEncoder::load(&ModelDir::open(copy.path()).unwrap(), &options()).unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, ModelError::BadSignature { .. }), "{e:?}");
+    assert!(msg.contains("224") && msg.contains("256"), "{msg}");
+
     // Not an ONNX file at all.
     std::fs::write(copy.path().join("vision_model.onnx"), b"not onnx").unwrap();
     let e = VisionEncoder::load(&ModelDir::open(copy.path()).unwrap(), &options()).unwrap_err();
