@@ -11,6 +11,7 @@
 //! Modules depend one way: `dataset`, `graph` -> `store`; nothing imports `cli`.
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod cli;
 pub mod dataset;
 pub mod eval;

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand};
 
+pub mod bench;
 pub mod embed;
 pub mod eval;
 pub mod index;
@@ -38,6 +39,8 @@ pub enum Command {
     Locate(locate::LocateArgs),
     /// The paper's metrics for a query file: random baseline and every rerank mode.
     Eval(eval::EvalArgs),
+    /// Measure the speed of every stage on this machine.
+    Bench(bench::BenchArgs),
     /// Answer locate requests over loopback HTTP, with the model and index kept warm.
     Serve(serve::ServeArgs),
     /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
@@ -62,6 +65,7 @@ pub fn main() -> ExitCode {
         Command::Locate(args) => locate::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Bench(args) => bench::run(args),
         Command::Synth(args) => synth::run(args),
     };
     match result {

@@ -405,21 +405,60 @@ impl VectorFile {
         debug_assert_eq!(query.len(), dim);
         debug_assert_eq!(out.len(), end - start);
         if let Some(rows) = self.f32_rows(start, end) {
-            for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim)) {
-                *o = dot_f32(row, query);
-            }
+            dot_many(rows, query, out);
         } else if let Some(rows) = self.f16_rows(start, end) {
-            for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim)) {
-                *o = dot_f16(row, query);
+            // Widen a block of rows at a time (F16C where available), then the f32 kernel.
+            let block = 64;
+            let mut wide = vec![0f32; block * dim];
+            for (o, chunk) in out.chunks_mut(block).zip(rows.chunks(block * dim)) {
+                let w = &mut wide[..chunk.len()];
+                half::slice::HalfFloatSliceExt::convert_to_f32_slice(chunk, w);
+                dot_many(w, query, o);
             }
         }
     }
 }
 
-/// Dot product in 8 independent lanes so the compiler vectorises it.
+/// `out[i] = rows[i] · query` for consecutive rows of `query.len()` values. Uses AVX2+FMA
+/// when the CPU has them (checked once), the portable kernel otherwise.
+pub fn dot_many(rows: &[f32], query: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the features the function is compiled for.
+        unsafe { dot_many_avx2(rows, query, out) };
+        return;
+    }
+    dot_many_portable(rows, query, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_many_avx2(rows: &[f32], query: &[f32], out: &mut [f32]) {
+    // The portable kernel compiled with 256-bit lanes and fused multiply-adds.
+    for (o, row) in out.iter_mut().zip(rows.chunks_exact(query.len().max(1))) {
+        *o = dot_lanes::<true>(row, query);
+    }
+}
+
+fn dot_many_portable(rows: &[f32], query: &[f32], out: &mut [f32]) {
+    for (o, row) in out.iter_mut().zip(rows.chunks_exact(query.len().max(1))) {
+        *o = dot_lanes::<false>(row, query);
+    }
+}
+
+/// Dot product of two slices of equal length.
 pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let mut out = [0.0f32];
+    dot_many(a, b, &mut out);
+    out[0]
+}
+
+/// Dot product in 16 independent lanes so the compiler vectorises it; `FMA` only where
+/// the caller is compiled with the `fma` feature (elsewhere `mul_add` is a slow libm call).
+#[inline(always)]
+fn dot_lanes<const FMA: bool>(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
     let tail: f32 = ca
         .remainder()
         .iter()
@@ -427,25 +466,12 @@ pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| x * y)
         .sum();
     for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-fn dot_f16(a: &[f16], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x.to_f32() * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k].to_f32() * y[k];
+        for k in 0..16 {
+            acc[k] = if FMA {
+                x[k].mul_add(y[k], acc[k])
+            } else {
+                x[k] * y[k] + acc[k]
+            };
         }
     }
     acc.iter().sum::<f32>() + tail
