@@ -13,11 +13,27 @@ BENCH_MODEL := target/models/vit-b-32-random
 build:
 	$(CARGO) build --release --locked
 
-# The main job on the embedded default: synthesise a building and show what it holds.
-demo: build
+# The main job on the embedded default: synthesise two buildings, index them, locate a few
+# descriptions (a table and an SVG map), and evaluate every synthetic description. The
+# model is models/demo (trained on the synthetic world) when present, else the random
+# test fixture (which shows the machinery, not localisation).
+DEMO_MODEL ?= $(if $(wildcard models/demo/config.json),models/demo,tests/fixtures/tiny-clip)
+DEMO_VIEW_MODE ?= $(if $(wildcard models/demo/view_mode),$(shell cat models/demo/view_mode),pano)
+demo: build ort
 	rm -rf $(DEMO)
-	$(VLLOC) synth --out $(DEMO)/data --scans 1 --seed 7
+	$(VLLOC) synth --out $(DEMO)/data --scans 2 --seed 7
 	$(VLLOC) info --data $(DEMO)/data
+	$(VLLOC) index --data $(DEMO)/data --all --model $(DEMO_MODEL) --index $(DEMO)/index --view-mode $(DEMO_VIEW_MODE)
+	$(VLLOC) info --index $(DEMO)/index
+	@scan=$$(head -n1 $(DEMO)/data/connectivity/scans.txt); \
+	query=$$(grep -m1 "\"$$scan\"" $(DEMO)/data/queries.jsonl); \
+	text=$$(echo "$$query" | sed 's/.*"text": *"\([^"]*\)".*/\1/'); \
+	view=$$(echo "$$query" | sed 's/.*"view": *"\([^"]*\)".*/\1/'); \
+	echo "== locate in $$scan: \"$$text\""; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --map $(DEMO)/map.svg "$$text"; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --rerank expected-distance --top 3 "$$text"; \
+	echo "== map written to $(DEMO)/map.svg"
+	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
 # The whole test suite, as CI runs it.
 test: lint ort
