@@ -39,8 +39,21 @@ fn build(dir: &Path) -> (String, String) {
     let data = image_dataset(&dir.join("data"), &SMALL_SCANS, 3);
     let idx = dir.join("index");
     let m = tiny_model();
-    run_ok(&["index", "--data", data.to_str().unwrap(), "--all", "--model", m.to_str().unwrap(), "--index", idx.to_str().unwrap(), "-q"]);
-    (data.to_str().unwrap().to_string(), idx.to_str().unwrap().to_string())
+    run_ok(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        idx.to_str().unwrap(),
+        "-q",
+    ]);
+    (
+        data.to_str().unwrap().to_string(),
+        idx.to_str().unwrap().to_string(),
+    )
 }
 
 fn locate(idx: &str, args: &[&str]) -> LocateJson {
@@ -56,13 +69,23 @@ fn ranked_list_and_probabilities_equal_a_brute_force_reference() {
     let scan = SMALL_SCANS[2];
     let text = "a small kitchen with a red table, two chairs and a window";
     let got = locate(&idx, &["--scan", scan, "--top", "0", text]);
-    assert_eq!((got.scan.as_deref(), got.text.as_str(), got.rerank.as_str()), (Some(scan), text, "none"));
+    assert_eq!(
+        (got.scan.as_deref(), got.text.as_str(), got.rerank.as_str()),
+        (Some(scan), text, "none")
+    );
 
     // Reference: embed the text and every panorama of the scan, then cosine, softmax, sort.
     let dataset = vlloc::dataset::Dataset::open(Path::new(&data)).unwrap();
     let s = dataset.load_scan(scan).unwrap();
     let m = tiny_model();
-    let mut args = vec!["embed".to_string(), "--model".into(), m.to_str().unwrap().into(), "--json".into(), "--text".into(), text.into()];
+    let mut args = vec![
+        "embed".to_string(),
+        "--model".into(),
+        m.to_str().unwrap().into(),
+        "--json".into(),
+        "--text".into(),
+        text.into(),
+    ];
     let images: Vec<String> = s
         .views
         .iter()
@@ -73,15 +96,23 @@ fn ranked_list_and_probabilities_equal_a_brute_force_reference() {
         args.push(i.clone());
     }
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let lines: Vec<EmbedLine> = run_ok(&args).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<EmbedLine> = run_ok(&args)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let q = &lines[0].embedding;
-    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(m.join("config.json")).unwrap()).unwrap();
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(m.join("config.json")).unwrap()).unwrap();
     let scale = config["logit_scale"].as_f64().unwrap();
     let scores: Vec<f64> = lines[1..]
         .iter()
         .map(|l| {
             assert!(l.image.is_some());
-            l.embedding.iter().zip(q).map(|(a, b)| (*a as f64) * (*b as f64)).sum()
+            l.embedding
+                .iter()
+                .zip(q)
+                .map(|(a, b)| (*a as f64) * (*b as f64))
+                .sum()
         })
         .collect();
     let max = scores.iter().cloned().fold(f64::MIN, f64::max);
@@ -92,9 +123,18 @@ fn ranked_list_and_probabilities_equal_a_brute_force_reference() {
     for (r, (hit, &v)) in got.results.iter().zip(&order).enumerate() {
         assert_eq!(hit.rank, r + 1);
         assert_eq!(hit.view, s.views[v].id, "rank {}", r + 1);
-        assert!((hit.score as f64 - scores[v]).abs() < 1e-5, "score {} vs {}", hit.score, scores[v]);
+        assert!(
+            (hit.score as f64 - scores[v]).abs() < 1e-5,
+            "score {} vs {}",
+            hit.score,
+            scores[v]
+        );
         let p = ((scores[v] - max) * scale).exp() / z;
-        assert!((hit.probability as f64 - p).abs() < 1e-5, "probability {} vs {p}", hit.probability);
+        assert!(
+            (hit.probability as f64 - p).abs() < 1e-5,
+            "probability {} vs {p}",
+            hit.probability
+        );
         assert_eq!(hit.position, s.views[v].position);
         assert!(hit.region.is_none() && hit.scan.is_none());
     }
@@ -102,7 +142,12 @@ fn ranked_list_and_probabilities_equal_a_brute_force_reference() {
     assert!((sum - 1.0).abs() < 1e-4);
     // --top caps the list, default 5.
     assert_eq!(locate(&idx, &["--scan", scan, text]).results.len(), 5);
-    assert_eq!(locate(&idx, &["--scan", scan, "--top", "3", text]).results.len(), 3);
+    assert_eq!(
+        locate(&idx, &["--scan", scan, "--top", "3", text])
+            .results
+            .len(),
+        3
+    );
 }
 
 #[test]
@@ -113,7 +158,10 @@ fn rerank_modes_and_cross_scan_search() {
     let text = "a hallway with a plant";
     let plain = locate(&idx, &["--scan", scan, "--top", "0", text]);
     for mode in ["expected-distance", "within:3", "smooth:2"] {
-        let r = locate(&idx, &["--scan", scan, "--top", "0", "--rerank", mode, text]);
+        let r = locate(
+            &idx,
+            &["--scan", scan, "--top", "0", "--rerank", mode, text],
+        );
         assert_eq!(r.rerank, mode);
         assert_eq!(r.results.len(), plain.results.len());
         let mut a: Vec<_> = r.results.iter().map(|h| h.view.clone()).collect();
@@ -128,14 +176,31 @@ fn rerank_modes_and_cross_scan_search() {
     assert!(all.results.iter().all(|h| h.scan.is_some()));
     assert!(all.results.windows(2).all(|w| w[0].score >= w[1].score));
     let sum: f32 = all.results.iter().map(|h| h.probability).sum();
-    assert!((sum - 1.0).abs() < 1e-4, "cross-scan probabilities sum to {sum}");
+    assert!(
+        (sum - 1.0).abs() < 1e-4,
+        "cross-scan probabilities sum to {sum}"
+    );
     let e = run_err(&["locate", "--index", &idx, "--rerank", "within:3", text]);
     assert!(e.contains("needs --scan"), "{e}");
     let e = run_err(&["locate", "--index", &idx, "--scan", "NOPE", text]);
     assert!(e.contains("scan NOPE is not in the index"), "{e}");
-    let e = run_err(&["locate", "--index", &idx, "--scan", scan, "--rerank", "within:-1", text]);
+    let e = run_err(&[
+        "locate",
+        "--index",
+        &idx,
+        "--scan",
+        scan,
+        "--rerank",
+        "within:-1",
+        text,
+    ]);
     assert!(e.contains("within"), "{e}");
-    let e = run_err(&["locate", "--index", dir.path().join("nothing").to_str().unwrap(), text]);
+    let e = run_err(&[
+        "locate",
+        "--index",
+        dir.path().join("nothing").to_str().unwrap(),
+        text,
+    ]);
     assert!(e.contains("not a vlloc index"), "{e}");
 }
 
@@ -146,15 +211,32 @@ fn the_map_is_valid_svg_with_one_circle_per_view() {
     let scan = SMALL_SCANS[0];
     let map = dir.path().join("map.svg");
     let target = "80929af5cf234ae38ac3a2a4e60e4342";
-    let out = run_ok(&["locate", "--index", &idx, "--scan", scan, "--map", map.to_str().unwrap(), "--target", target, "a bedroom & a <lamp>"]);
+    let out = run_ok(&[
+        "locate",
+        "--index",
+        &idx,
+        "--scan",
+        scan,
+        "--map",
+        map.to_str().unwrap(),
+        "--target",
+        target,
+        "a bedroom & a <lamp>",
+    ]);
     assert!(out.contains(&format!("target {target}: rank")), "{out}");
     let svg = std::fs::read_to_string(&map).unwrap();
     let doc = roxmltree::Document::parse(&svg).expect("well-formed SVG");
     let root = doc.root_element();
     assert_eq!(root.tag_name().name(), "svg");
-    let circles = doc.descendants().filter(|n| n.has_tag_name("circle")).count();
+    let circles = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("circle"))
+        .count();
     assert_eq!(circles, 8, "one circle per view");
-    let stars = doc.descendants().filter(|n| n.has_tag_name("polygon")).count();
+    let stars = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("polygon"))
+        .count();
     assert_eq!(stars, 1, "the target is starred");
     let lines = doc.descendants().filter(|n| n.has_tag_name("line")).count();
     assert!(lines >= 14, "14 edges plus the scale bar, got {lines}");
