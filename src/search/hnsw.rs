@@ -86,8 +86,8 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT_VERSION: u32 = 1;
 /// Base name of the `hnsw_rs` dump files (`graph.hnsw.graph`, `graph.hnsw.data`).
 const BASENAME: &str = "graph";
-/// Layers of the graph. `hnsw_rs` only dumps graphs created with its maximum (16); with
-/// `M` ≥ 16 the top layers stay empty for any index this engine will see.
+/// Layers of the graph. `hnsw_rs` only dumps graphs created with its maximum (16). A node
+/// reaches layer l with probability M^−l, so the top layers stay empty in practice.
 const MAX_LAYER: usize = 16;
 
 /// Why a graph could not be built, written or used.
@@ -146,14 +146,17 @@ fn io_err(path: &Path, source: std::io::Error) -> HnswError {
 
 /// Construction and search parameters.
 ///
-/// Defaults, measured on 10,000 clustered 512-d unit vectors on 2 cores (see the report
-/// of issue 5 and `tests/it/hnsw.rs`): `M` = 24 links per node (48 on layer 0) is in the
-/// range HNSW's authors recommend for high-dimensional embeddings (12–48); fewer links
-/// lose recall on CLIP-like data, more cost build time and memory for little gain.
-/// `ef_construction` = 200 is the usual quality/time point: the build stays a few seconds
-/// for 10k rows on 2 cores, small next to encoding those views. `ef_search` = 96 gives
-/// recall@10 ≥ 0.98 there at a fraction of the exact pass; a query asks for at least
-/// `max(ef_search, k × crops)` rows, so large `k` widens the search by itself.
+/// The defaults were chosen on 10,000 clustered 512-d unit vectors (100 fake scans of
+/// 2 rooms × 50 views, `tests/it/hnsw.rs` `measure`) on 2 cores:
+/// - `M` = 16 links per node (32 on layer 0): 24 or 32 found the same neighbours at the
+///   same `ef_search` and cost more time per query and more memory.
+/// - `ef_construction` = 200: with 100, queries needed `ef_search` 96 for the recall that
+///   64 gives here, and 1–7 % of queries at low `ef_search` missed their building
+///   entirely (clusters poorly linked); 200 costs ~3× the build CPU (~8 s for 10k rows,
+///   small next to encoding those views) for a graph that does not strand them.
+/// - `ef_search` = 64: recall@10 1.0 there at about half the exact pass's time; 32 gave
+///   0.999. A query asks for at least `max(ef_search, k × crops)` rows, so a large `k`
+///   widens the search by itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HnswParams {
@@ -168,9 +171,9 @@ pub struct HnswParams {
 impl Default for HnswParams {
     fn default() -> Self {
         HnswParams {
-            max_nb_connection: 24,
+            max_nb_connection: 16,
             ef_construction: 200,
-            ef_search: 96,
+            ef_search: 64,
         }
     }
 }
@@ -865,15 +868,17 @@ pub fn build_for_live(root: &Path, params: &HnswParams) -> Result<BuildReport, H
             std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
         }
         let layout = scan_layout(&snapshot)?;
-        let action = match reusable(&hdir, &snapshot, &layout, params) {
-            Some((src, manifest)) => {
-                link_graph(&src, &tmp, manifest, generation)?;
-                "linked"
+        let linked = reusable(&hdir, &snapshot, &layout, params)
+            .is_some_and(|(src, manifest)| link_graph(&src, &tmp, manifest, generation).is_ok());
+        let action = if linked {
+            "linked"
+        } else {
+            // No graph of the same vectors, or its files fail their checksums: build.
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
             }
-            None => {
-                HnswIndex::build(&snapshot, params)?.save(&tmp)?;
-                "built"
-            }
+            HnswIndex::build(&snapshot, params)?.save(&tmp)?;
+            "built"
         };
         crate::store::failpoint::hit("hnsw-written");
         std::fs::rename(&tmp, &target).map_err(|e| io_err(&target, e))?;
@@ -1004,7 +1009,8 @@ pub mod synthetic {
         pub vectors_per_view: usize,
         /// Storage type.
         pub dtype: Dtype,
-        /// 0: clustered as above; 1: every vector uniform on the sphere (the hard case).
+        /// Every vector uniform on the sphere instead of clustered (the hard case for a
+        /// graph: no structure to follow).
         pub uniform: bool,
         /// Seed of everything.
         pub seed: u64,
@@ -1157,5 +1163,284 @@ pub mod synthetic {
                 q
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::synthetic::{Spec, normalize, write_store};
+    use super::*;
+    use crate::dataset::{Edge, Scan, View};
+    use crate::graph::DistMatrix;
+    use crate::search::search_all_scans;
+    use crate::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
+    use crate::store::vectors::Dtype;
+
+    fn small(dtype: Dtype, crops: usize) -> Spec {
+        Spec {
+            scans: 4,
+            views_per_scan: 30,
+            rooms_per_scan: 3,
+            dim: 16,
+            vectors_per_view: crops,
+            dtype,
+            uniform: false,
+            seed: 3,
+        }
+    }
+
+    fn snapshot(root: &Path) -> Snapshot {
+        IndexReader::open(root).unwrap().snapshot(None).unwrap()
+    }
+
+    #[test]
+    fn parameters_out_of_range_are_errors_not_exits() {
+        for bad in [
+            HnswParams {
+                max_nb_connection: 300,
+                ..HnswParams::default()
+            },
+            HnswParams {
+                max_nb_connection: 1,
+                ..HnswParams::default()
+            },
+            HnswParams {
+                ef_search: 0,
+                ..HnswParams::default()
+            },
+        ] {
+            assert!(matches!(bad.validate(), Err(HnswError::Invalid(_))));
+        }
+        HnswParams::default().validate().unwrap();
+    }
+
+    #[test]
+    fn the_distance_never_goes_negative() {
+        let mut v: Vec<f32> = (0..512).map(|i| ((i * 37 % 101) as f32).sin()).collect();
+        normalize(&mut v);
+        assert_eq!(CosineDistance.eval(&v, &v), 0.0);
+        let (a, b) = ([1.0, 0.0], [0.0, 1.0]);
+        assert_eq!(CosineDistance.eval(&a, &b), 1.0);
+        assert_eq!(CosineDistance.eval(&a, &[-1.0, 0.0]), 2.0);
+    }
+
+    #[test]
+    fn build_save_load_search_round_trip_with_crops_and_f16() {
+        for (dtype, crops) in [(Dtype::F32, 1), (Dtype::F16, 1), (Dtype::F32, 3)] {
+            let dir = tempfile::tempdir().unwrap();
+            write_store(dir.path(), &small(dtype, crops)).unwrap();
+            let snap = snapshot(dir.path());
+            let built = HnswIndex::build(&snap, &HnswParams::default()).unwrap();
+            assert_eq!(built.rows(), 4 * 30 * crops);
+            let gdir = dir.path().join("g");
+            built.save(&gdir).unwrap();
+            let loaded = HnswIndex::load(&gdir).unwrap();
+            loaded.check(&snap, &gdir).unwrap();
+            assert_eq!(loaded.scans(), built.scans());
+            for (si, (scan, slice)) in snap.scans.iter().enumerate().take(2) {
+                let q = slice.vectors.row(slice.rows[7].start);
+                // A stored row finds its own view first, before and after the reload.
+                for graph in [&built, &loaded] {
+                    let hits = graph.search(&q, 5);
+                    assert_eq!((hits[0].scan.as_str(), hits[0].view), (scan.as_str(), 7));
+                    assert!(hits.len() == 5 && hits.windows(2).all(|w| w[0].score >= w[1].score));
+                }
+                let (exact, exact_norm) = search_all_scans(&snap, &q, 10, Pooling::Max, 100.0);
+                let (approx, norm) =
+                    search_all_scans_approx(&snap, &loaded, &q, 10, Pooling::Max, 100.0).unwrap();
+                // 120 views, ef_search 64 rows: the graph finds the exact top 10.
+                assert_eq!(approx, exact, "{dtype:?} crops {crops} scan {si}");
+                assert!(norm <= exact_norm + 1e-4);
+                let (mean, _) =
+                    search_all_scans_approx(&snap, &loaded, &q, 3, Pooling::Mean, 100.0).unwrap();
+                let (exact_mean, _) = search_all_scans(&snap, &q, 3, Pooling::Mean, 100.0);
+                assert_eq!(mean, exact_mean, "mean pooling rescored exactly");
+            }
+        }
+    }
+
+    fn chain(id: &str, n: usize) -> Scan {
+        Scan {
+            id: id.into(),
+            records: n,
+            views: (0..n)
+                .map(|i| View {
+                    id: format!("{id}{i}"),
+                    record: i,
+                    position: [i as f64, 0.0, 0.0],
+                    height: None,
+                    region: None,
+                })
+                .collect(),
+            edges: (1..n)
+                .map(|i| Edge {
+                    a: i - 1,
+                    b: i,
+                    length: 1.0,
+                })
+                .collect(),
+            levels: vec![],
+            regions: vec![],
+            region_source: None,
+        }
+    }
+
+    /// One scan of `n` views, `failed` of which have no vector.
+    fn write_with_failures(root: &Path, n: usize, failed: &[usize]) {
+        let config = IndexConfig {
+            model: ModelInfo {
+                name: "t".into(),
+                fingerprint: hex::encode([1u8; 32]),
+                dim: 4,
+                logit_scale: 100.0,
+            },
+            view_mode: "pano".into(),
+            vectors_per_view: 1,
+            dtype: Dtype::F32,
+        };
+        let scan = chain("S", n);
+        let mut w = Writer::begin(root, config).unwrap();
+        let entries = (0..n)
+            .map(|i| ViewEntry {
+                content_hash: Some(format!("h{i}")),
+                vectors: if failed.contains(&i) {
+                    ViewVectors::Failed {
+                        path: None,
+                        reason: "missing".into(),
+                    }
+                } else {
+                    let mut v = vec![1.0, i as f32, (i * i) as f32 * 0.1, 0.5];
+                    normalize(&mut v);
+                    ViewVectors::Encoded(v)
+                },
+            })
+            .collect();
+        w.write_scan(&scan, DistMatrix::shortest_paths(n, &scan.edges), entries)
+            .unwrap();
+        w.commit(&serde_json::json!({})).unwrap();
+    }
+
+    #[test]
+    fn views_without_vectors_map_rows_back_and_an_empty_index_works() {
+        let dir = tempfile::tempdir().unwrap();
+        write_with_failures(dir.path(), 6, &[0, 3]);
+        let snap = snapshot(dir.path());
+        let graph = HnswIndex::build(&snap, &HnswParams::default()).unwrap();
+        assert_eq!(graph.rows(), 4);
+        let q = snap.scans["S"].vectors.row(snap.scans["S"].rows[4].start);
+        let (hits, _) =
+            search_all_scans_approx(&snap, &graph, &q, 10, Pooling::Max, 100.0).unwrap();
+        let views: Vec<usize> = hits.iter().map(|h| h.view).collect();
+        assert_eq!(views[0], 4);
+        let mut sorted = views.clone();
+        sorted.sort();
+        assert_eq!(sorted, vec![1, 2, 4, 5], "failed views are never answers");
+
+        let dir = tempfile::tempdir().unwrap();
+        write_with_failures(dir.path(), 2, &[0, 1]);
+        let report = build_for_live(dir.path(), &HnswParams::default()).unwrap();
+        assert_eq!((report.rows, report.action), (0, "built"));
+        let snap = snapshot(dir.path());
+        let graph = open_for(dir.path(), &snap).unwrap();
+        assert!(graph.search(&[1.0, 0.0, 0.0, 0.0], 3).is_empty());
+        let (hits, _) =
+            search_all_scans_approx(&snap, &graph, &[1.0, 0.0, 0.0, 0.0], 3, Pooling::Max, 1.0)
+                .unwrap();
+        assert!(hits.is_empty());
+    }
+
+    #[test]
+    fn build_for_live_writes_once_cleans_up_and_respects_the_writer_lock() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        write_store(root, &small(Dtype::F32, 1)).unwrap();
+        let hdir = root.join(HNSW_DIR);
+        std::fs::create_dir_all(hdir.join(".g1.tmp-99999")).unwrap();
+        std::fs::create_dir_all(hdir.join("g0")).unwrap();
+        let first = build_for_live(root, &HnswParams::default()).unwrap();
+        assert_eq!((first.generation, first.action), (1, "built"));
+        let names = |d: &Path| {
+            let mut v: Vec<String> = std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        assert_eq!(names(&hdir), vec!["g1"]);
+        assert_eq!(
+            names(&hdir.join("g1")),
+            vec!["graph.hnsw.data", "graph.hnsw.graph", "manifest.json"]
+        );
+        let again = build_for_live(root, &HnswParams::default()).unwrap();
+        assert_eq!(again.action, "present");
+        // Other parameters: rebuilt, not kept.
+        let other = HnswParams {
+            max_nb_connection: 8,
+            ..HnswParams::default()
+        };
+        assert_eq!(build_for_live(root, &other).unwrap().action, "built");
+        let snap = snapshot(root);
+        assert_eq!(open_for(root, &snap).unwrap().params(), &other);
+        // A writer holds the lock: refused, nothing touched.
+        let writer = Writer::begin(root, snap.config.clone()).unwrap();
+        let e = build_for_live(root, &HnswParams::default()).err().unwrap();
+        assert!(e.to_string().contains("another `vlloc index`"), "{e}");
+        drop(writer);
+    }
+
+    #[test]
+    fn damaged_or_foreign_graphs_are_errors_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        write_store(root, &small(Dtype::F32, 1)).unwrap();
+        build_for_live(root, &HnswParams::default()).unwrap();
+        let snap = snapshot(root);
+        let g1 = generation_dir(root, 1);
+        // Truncated graph file.
+        let graph_file = g1.join("graph.hnsw.graph");
+        let bytes = std::fs::read(&graph_file).unwrap();
+        std::fs::write(&graph_file, &bytes[..bytes.len() / 2]).unwrap();
+        let e = open_for(root, &snap).err().unwrap().to_string();
+        assert!(
+            e.contains("graph.hnsw.graph") && e.contains("corrupt"),
+            "{e}"
+        );
+        std::fs::write(&graph_file, &bytes).unwrap();
+        open_for(root, &snap).unwrap();
+        // A manifest from the future, or not JSON.
+        let manifest = g1.join(MANIFEST_FILE);
+        let text = std::fs::read_to_string(&manifest).unwrap();
+        std::fs::write(&manifest, text.replace("\"format\": 1", "\"format\": 9")).unwrap();
+        let e = open_for(root, &snap).err().unwrap().to_string();
+        assert!(e.contains("manifest.json") && e.contains("format 9"), "{e}");
+        std::fs::write(&manifest, "{").unwrap();
+        let e = open_for(root, &snap).err().unwrap().to_string();
+        assert!(e.contains("not JSON"), "{e}");
+        std::fs::write(&manifest, &text).unwrap();
+        // A graph of other vectors (a generation whose scan changed) is stale.
+        let other = tempfile::tempdir().unwrap();
+        write_store(
+            other.path(),
+            &Spec {
+                seed: 4,
+                ..small(Dtype::F32, 1)
+            },
+        )
+        .unwrap();
+        let foreign = snapshot(other.path());
+        let e = HnswIndex::load(&g1)
+            .unwrap()
+            .check(&foreign, &g1)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("does not match the index"), "{e}");
+        // No graph at all.
+        std::fs::remove_dir_all(&g1).unwrap();
+        assert!(matches!(
+            open_for(root, &snap),
+            Err(HnswError::Missing { generation: 1, .. })
+        ));
     }
 }
