@@ -298,6 +298,7 @@ fn build_index_of_random_vectors(
     dim: usize,
     model: ModelInfo,
     max_views: usize,
+    model_dir: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
     let mp3d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mp3d");
     let dataset = Dataset::open(&mp3d)?;
@@ -311,6 +312,10 @@ fn build_index_of_random_vectors(
             dtype: Dtype::F32,
         },
     )?;
+    if let Some(location) = model_dir.and_then(|d| crate::locate::model_location(d).ok()) {
+        // As `vlloc index` does: `locate` then trusts the model by its file metadata.
+        writer.set_model_location(location);
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut total = 0;
     for id in dataset.scan_ids()? {
@@ -345,7 +350,7 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
     let mut out = Vec::new();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
-    let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000)?;
+    let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
     let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
     let views: usize = snap.scans.values().map(|s| s.scan.views.len()).sum();
     let queries: Vec<Vec<f32>> = (0..32).map(|_| random_unit(&mut rng, dim)).collect();
@@ -503,7 +508,7 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         dim: model.dim(),
         logit_scale: model.logit_scale(),
     };
-    let dir = build_index_of_random_vectors(tmp, model.dim(), info, 10_000)?;
+    let dir = build_index_of_random_vectors(tmp, model.dim(), info, 10_000, Some(model.path()))?;
     let locator = Locator::open(&dir, None, Some(model.path()), opts.threads)?;
     let views: usize = locator
         .snapshot
