@@ -74,7 +74,6 @@ $(BENCH_MODEL)/config.json: | venv
 bench: ort bench-model
 	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked --bench encode
 	$(VENV)/bin/python tools/bench_encode_python.py $(BENCH_MODEL)
-
 	$(CARGO) build --release --locked
 	$(VLLOC) bench --model $(BENCH_MODEL)
 	$(VENV)/bin/python tools/bench_locate_python.py $(BENCH_MODEL)
