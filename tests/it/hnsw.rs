@@ -451,3 +451,83 @@ fn measure() {
         }
     }
 }
+
+/// A `vlloc serve` child on an ephemeral loopback port, killed on drop.
+struct Server(std::process::Child, String);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(idx: &Path) -> Server {
+    let mut child = vlloc()
+        .args([
+            "serve",
+            "--index",
+            idx.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let url = loop {
+        let line = lines.next().expect("server output").unwrap();
+        if let Some(rest) = line.split("listening on ").nth(1) {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    std::thread::spawn(move || for _ in lines {});
+    Server(child, url)
+}
+
+#[test]
+fn serve_and_locate_server_accept_approx() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS, 6);
+    let idx = dir.path().join("index");
+    index(&data, &idx, &[]);
+    let (exact, _) = locate(&idx, &["--top", "4", TEXT]);
+    let server = serve(&idx);
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(std::time::Duration::from_secs(60)))
+        .build()
+        .into();
+    let body = serde_json::json!({ "text": TEXT, "top": 4, "approx": true }).to_string();
+    let mut r = agent
+        .post(&format!("{}/locate", server.1))
+        .header("Content-Type", "application/json")
+        .send(&body)
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let answer: serde_json::Value =
+        serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap();
+    let served: LocateJson = serde_json::from_value(serde_json::json!({
+        "scan": answer["scan"],
+        "text": answer["text"],
+        "rerank": answer["rerank"],
+        "results": answer["results"],
+    }))
+    .unwrap();
+    assert_same(&exact, &served);
+    let out = run_ok(&[
+        "locate",
+        "--index",
+        idx.to_str().unwrap(),
+        "--server",
+        &server.1,
+        "--approx",
+        "--top",
+        "4",
+        "--json",
+        TEXT,
+    ]);
+    let remote: LocateJson = serde_json::from_str(&out).unwrap();
+    assert_same(&exact, &remote);
+}
