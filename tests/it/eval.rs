@@ -227,3 +227,65 @@ fn choices_protocol_is_deterministic_and_per_query_records_are_complete() {
         "{table}"
     );
 }
+
+#[test]
+fn synthetic_queries_with_the_tiny_model_random_row_including_same_room() {
+    let dir = tempdir();
+    let data = dir.path().join("synth");
+    run_ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scans",
+        "1",
+        "--seed",
+        "3",
+        "--width",
+        "256",
+    ]);
+    let idx = dir.path().join("index");
+    let m = tiny_model();
+    run_ok(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        idx.to_str().unwrap(),
+        "-q",
+    ]);
+    let queries = data.join("queries.jsonl");
+    let lines = std::fs::read_to_string(&queries)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .count();
+    let doc = eval(idx.to_str().unwrap(), queries.to_str().unwrap(), &[]);
+    assert_eq!(doc["queries"], lines);
+    assert_eq!(doc["skipped"], 0);
+    assert_eq!(doc["modes"]["none"]["n"], lines, "every query evaluated");
+    // Analytic random row from the dataset itself: regions from the .house file.
+    let dataset = vlloc::dataset::Dataset::open(&data).unwrap();
+    let qs = vlloc::dataset::queries::read_queries(&queries).unwrap();
+    let (mut hits, mut same, mut same_n, mut mrr) = (0.0, 0.0, 0usize, 0.0);
+    for q in &qs {
+        let scan = dataset.load_scan(&q.scan).unwrap();
+        let t = scan.view_index(&q.view).unwrap();
+        let n = scan.views.len() as f64;
+        hits += 1.0 / n;
+        mrr += (1..=scan.views.len()).map(|k| 1.0 / k as f64).sum::<f64>() / n;
+        if let Some(r) = scan.views[t].region {
+            same += scan.views.iter().filter(|v| v.region == Some(r)).count() as f64 / n;
+            same_n += 1;
+        }
+    }
+    let r = &doc["random"];
+    let q = qs.len() as f64;
+    assert!((r["hits_at_1"].as_f64().unwrap() - hits / q).abs() < 1e-9);
+    assert!((r["mrr"].as_f64().unwrap() - mrr / q).abs() < 1e-9);
+    assert!(same_n > 0, "synthetic buildings have rooms");
+    assert_eq!(r["same_room_n"], same_n);
+    assert!((r["same_room"].as_f64().unwrap() - same / same_n as f64).abs() < 1e-9);
+}
