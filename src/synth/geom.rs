@@ -284,6 +284,16 @@ pub fn ray_sphere(r: &Ray, c: V3, rad: f32, tmin: f32, tmax: f32) -> Option<(f32
     }
 }
 
+/// `x` limited to `lo..=hi`; the midpoint when the interval is empty (never panics, unlike
+/// `f64::clamp`).
+pub fn clampf(x: f64, lo: f64, hi: f64) -> f64 {
+    if lo > hi {
+        0.5 * (lo + hi)
+    } else {
+        x.max(lo).min(hi)
+    }
+}
+
 /// Cheap deterministic integer hash to [0, 1), for procedural texture variation.
 pub fn hash01(a: i32, b: i32, c: i32) -> f32 {
     let mut h = (a as u32).wrapping_mul(0x8da6_b343)

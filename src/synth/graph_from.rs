@@ -13,7 +13,7 @@ use rand::seq::IndexedRandom;
 use rand_chacha::ChaCha8Rng;
 
 use super::catalog::RoomType;
-use super::geom::{Rect, shared_wall};
+use super::geom::{Rect, clampf, shared_wall};
 use super::plan::{DOOR_HEIGHT, Layout, bare_room, mark_exterior};
 use super::scene::{Door, Level};
 
@@ -235,7 +235,7 @@ fn open_between(layout: &mut Layout, a: usize, b: usize, p: [f64; 3], q: [f64; 3
     };
     let s = p[o] + t * (q[o] - p[o]);
     let half = 0.5f64.min(0.5 * (hi - lo) - 0.1);
-    let s = s.clamp(lo + 0.1 + half, hi - 0.1 - half);
+    let s = clampf(s, lo + 0.1 + half, hi - 0.1 - half);
     let (s0, s1) = (s - half, s + half);
     let (ra, rb) = (&layout.rooms[a], &layout.rooms[b]);
     let z0 = ra.z0.max(rb.z0);

@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use super::SynthError;
 use super::catalog::ObjectKind;
-use super::geom::v3;
+use super::geom::{clampf, v3};
 use super::render::{Tracer, render_equirect, render_face};
 use super::scene::World;
 
@@ -46,45 +46,78 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
     fs::write(path, bytes).map_err(io_err(path))
 }
 
-/// A JSON number written as an integer when it is one (as the real files write the pose's
-/// bottom row), otherwise in serde_json's shortest round-trip form.
-fn number(x: f64) -> serde_json::Number {
-    if x.fract() == 0.0 && x.abs() < 1e15 {
-        serde_json::Number::from(x as i64)
-    } else {
-        serde_json::Number::from_f64(x).unwrap_or_else(|| serde_json::Number::from(0))
+/// A number as JavaScript's `Number.prototype.toString` writes it, which is how the real
+/// connectivity files were written: shortest round-trip digits, integers without a point,
+/// plain decimals down to 1e-6 (`0.00000479165`), exponents only beyond that.
+pub fn js_number(x: f64) -> String {
+    if !x.is_finite() {
+        return "0".to_string();
     }
+    if x == 0.0 {
+        return "0".to_string();
+    }
+    let sci = format!("{:e}", x.abs());
+    let (mant, exp) = sci.split_once('e').unwrap_or((&sci, "0"));
+    let exp: i32 = exp.parse().unwrap_or(0);
+    let digits: String = mant.chars().filter(|c| c.is_ascii_digit()).collect();
+    let k = digits.len() as i32;
+    // Value = 0.digits * 10^n.
+    let n = exp + 1;
+    let body = if k <= n && n <= 21 {
+        format!("{digits}{}", "0".repeat((n - k) as usize))
+    } else if 0 < n && n <= 21 {
+        format!("{}.{}", &digits[..n as usize], &digits[n as usize..])
+    } else if -6 < n && n <= 0 {
+        format!("0.{}{digits}", "0".repeat((-n) as usize))
+    } else {
+        let e = n - 1;
+        let sign = if e < 0 { '-' } else { '+' };
+        if k == 1 {
+            format!("{digits}e{sign}{}", e.abs())
+        } else {
+            format!("{}.{}e{sign}{}", &digits[..1], &digits[1..], e.abs())
+        }
+    };
+    if x < 0.0 { format!("-{body}") } else { body }
 }
 
-/// One connectivity record, fields in the real order.
-#[derive(Serialize)]
-struct Record<'a> {
-    image_id: &'a str,
-    pose: Vec<serde_json::Number>,
-    included: bool,
-    visible: &'a [bool],
-    unobstructed: &'a [bool],
-    #[serde(skip_serializing_if = "Option::is_none")]
-    height: Option<serde_json::Number>,
+fn bools(out: &mut String, v: &[bool]) {
+    out.push('[');
+    for (i, b) in v.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        out.push_str(if *b { "true" } else { "false" });
+    }
+    out.push(']');
 }
 
-/// The connectivity file's bytes.
+/// The connectivity file's bytes: one JSON array on one line, keys in the real order.
 pub fn connectivity_json(world: &World) -> Vec<u8> {
-    let records: Vec<Record> = world
-        .views
-        .iter()
-        .enumerate()
-        .map(|(i, v)| Record {
-            image_id: &v.id,
-            pose: v.pose.iter().map(|&x| number(x)).collect(),
-            included: v.included,
-            visible: &world.visible[i],
-            unobstructed: &world.unobstructed[i],
-            height: v.height.map(number),
-        })
-        .collect();
-    // Serialising plain structs of strings, numbers and bools cannot fail.
-    serde_json::to_vec(&records).unwrap_or_default()
+    let mut out = String::from("[");
+    for (i, v) in world.views.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        out.push_str("{\"image_id\":");
+        out.push_str(&serde_json::to_string(&v.id).unwrap_or_else(|_| "\"\"".into()));
+        out.push_str(",\"pose\":[");
+        let pose: Vec<String> = v.pose.iter().map(|&x| js_number(x)).collect();
+        out.push_str(&pose.join(","));
+        out.push_str("],\"included\":");
+        out.push_str(if v.included { "true" } else { "false" });
+        out.push_str(",\"visible\":");
+        bools(&mut out, &world.visible[i]);
+        out.push_str(",\"unobstructed\":");
+        bools(&mut out, &world.unobstructed[i]);
+        if let Some(h) = v.height {
+            out.push_str(",\"height\":");
+            out.push_str(&js_number(h));
+        }
+        out.push('}');
+    }
+    out.push(']');
+    out.into_bytes()
 }
 
 fn f(x: f64) -> String {
@@ -244,9 +277,9 @@ pub fn camera(world: &World, i: usize) -> Option<(super::geom::V3, usize)> {
     let r = v.room?;
     let room = &world.rooms[r];
     let [x, y, z] = v.pos();
-    let x = x.clamp(room.rect.x0 + 0.05, room.rect.x1 - 0.05);
-    let y = y.clamp(room.rect.y0 + 0.05, room.rect.y1 - 0.05);
-    let z = z.clamp(room.z0 + 0.1, room.z1 - 0.1);
+    let x = clampf(x, room.rect.x0 + 0.05, room.rect.x1 - 0.05);
+    let y = clampf(y, room.rect.y0 + 0.05, room.rect.y1 - 0.05);
+    let z = clampf(z, room.z0 + 0.1, room.z1 - 0.1);
     Some((v3(x as f32, y as f32, z as f32), r))
 }
 
@@ -318,4 +351,29 @@ pub struct QueryLine<'a> {
     pub scan: &'a str,
     pub view: &'a str,
     pub text: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::js_number;
+
+    #[test]
+    fn numbers_are_written_like_javascript() {
+        for (x, s) in [
+            (0.0, "0"),
+            (1.0, "1"),
+            (-1.0, "-1"),
+            (0.5, "0.5"),
+            (-2.79247, "-2.79247"),
+            (4.79165e-6, "0.00000479165"),
+            (1.4252108727703763, "1.4252108727703763"),
+            (1e-7, "1e-7"),
+            (1.5e-7, "1.5e-7"),
+            (123456.0, "123456"),
+            (1e21, "1e+21"),
+        ] {
+            assert_eq!(js_number(x), s);
+            assert_eq!(s.parse::<f64>().unwrap(), x);
+        }
+    }
 }

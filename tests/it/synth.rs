@@ -280,6 +280,11 @@ fn graph_from_keeps_the_real_graph() {
     let ours = read_connectivity(&ds.connectivity_path("gZ6f7yhEvPG")).unwrap();
     let theirs = read_connectivity(&real).unwrap();
     assert_eq!(ours, theirs, "records written back unchanged");
+    assert!(
+        std::fs::read(ds.connectivity_path("gZ6f7yhEvPG")).unwrap()
+            == std::fs::read(&real).unwrap(),
+        "byte for byte, even"
+    );
     let scan = ds.load_scan("gZ6f7yhEvPG").unwrap();
     assert_eq!(scan.edges.len(), 14);
     assert!(scan.views.iter().all(|v| v.region.is_some()));
