@@ -202,6 +202,13 @@ fn bad_panoramas_are_listed_the_rest_indexed_and_strict_keeps_the_old_generation
         (summary.failed, summary.indexed, summary.skipped),
         (4, 1, 3)
     );
+    assert_eq!(summary.failures.len(), 4);
+    assert!(
+        summary
+            .failures
+            .iter()
+            .all(|f| f.scan == scan && !f.reason.is_empty())
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("4 view(s) have no vector"), "{stderr}");
     let i = info(&idx);
