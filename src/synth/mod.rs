@@ -1,14 +1,14 @@
 //! Synthetic buildings in the Matterport3D layout (`vlloc synth`): the data every end-to-end
 //! test, the demo, the benchmarks and the demo-CLIP finetuning stand on.
 //!
-//! A building is planned ([`plan`]: hallway, rooms on both sides, big rooms at the ends,
+//! A building is planned (`plan`: hallway, rooms on both sides, big rooms at the ends,
 //! optionally a second storey over a stairwell; or, with `--graph-from`, rooms cut around a
-//! real building's views by [`graph_from`]), styled and furnished by type ([`furnish`]:
+//! real building's views by `graph_from`), styled and furnished by type (`furnish`:
 //! wall colours and patterns, floors, beds, toilets, sofas, pictures, mirrors, windows...),
-//! given cameras and a navigation graph ([`links`]), rendered by ray casting ([`render`]:
+//! given cameras and a navigation graph (`links`), rendered by ray casting (`render`:
 //! equirectangular or skybox, doorways show the next room, mirrors reflect), described from
-//! what each camera actually sees ([`describe`]) and written as connectivity JSON, `.house`,
-//! JPEG panoramas and `queries.jsonl` ([`write`]), which the `dataset` readers read back
+//! what each camera actually sees (`describe`) and written as connectivity JSON, `.house`,
+//! JPEG panoramas and `queries.jsonl` (`write`), which the `dataset` readers read back
 //! like real data.
 //!
 //! Everything is drawn from one ChaCha8 stream per scan (scan `i` of seed `s` is the same
@@ -368,7 +368,7 @@ fn native_world(rng: &mut ChaCha8Rng, opts: &SynthOptions) -> World {
     let scan_id = scan_id(rng);
     let rooms = opts.rooms.unwrap_or_else(|| rng.random_range(8..=16));
     let levels = opts.levels.unwrap_or_else(|| {
-        if rooms >= 10 && rng.random_bool(0.5) {
+        if rooms >= 11 || (rooms >= 9 && rng.random_bool(0.5)) {
             2
         } else {
             1

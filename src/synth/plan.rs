@@ -5,6 +5,8 @@
 //! big rooms at its ends (living room, kitchen). Every band room has a door to the hallway
 //! (except an en-suite bathroom, reached through its bedroom), and neighbouring rooms that
 //! belong together (kitchen and dining room, ...) get a door or a wide opening between them.
+//! In bigger houses each end room is split in two: a main room on the hallway and a room
+//! behind it (a dining room behind the living room, a laundry behind the kitchen).
 //! A second level stacks on the same footprint and hallway, reached by a stairs room that
 //! spans both levels. Smaller buildings are two-by-two subdivisions of a small flat.
 //!
@@ -201,7 +203,9 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
     let dn = rng.random_range(3.0..4.6);
     let right_end = r0 >= 9 || rng.random_bool(0.5);
     let ends = 1 + right_end as usize;
-    let k = r0.saturating_sub(1 + ends).max(2);
+    // Bigger houses split each end room: a main room on the hallway and one behind it.
+    let split0 = r0 >= 8;
+    let k = r0.saturating_sub(1 + ends * (1 + split0 as usize)).max(2);
     let kn = k.div_ceil(2);
     let ks = k - kn;
     // Widths of band rooms; one of them is the stairs room, another may be a bedroom suite.
@@ -289,30 +293,36 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
         bare_room(corridor, 0.0, z1, 0, RoomType::Hallway),
         &outline,
     );
-    let left0 = push(
+    let ends_geom = EndGeom {
+        ds,
+        wc,
+        depth,
+        outline,
+    };
+    let (left0, left0_aux) = end_rooms(
+        rng,
         &mut layout,
-        bare_room(
-            Rect::new(0.0, 0.0, we0, depth),
-            0.0,
-            z1,
-            0,
-            RoomType::Living,
-        ),
-        &outline,
+        &ends_geom,
+        (0.0, we0),
+        (0.0, z1, 0),
+        RoomType::Living,
+        split0,
     );
-    let right0 = right_end.then(|| {
-        push(
-            &mut layout,
-            bare_room(
-                Rect::new(we0 + lc, 0.0, width, depth),
-                0.0,
-                z1,
-                0,
+    let (right0, right0_aux) = match right_end {
+        true => {
+            let (m, a) = end_rooms(
+                rng,
+                &mut layout,
+                &ends_geom,
+                (we0 + lc, width),
+                (0.0, z1, 0),
                 RoomType::Kitchen,
-            ),
-            &outline,
-        )
-    });
+                split0,
+            );
+            (Some(m), a)
+        }
+        false => (None, None),
+    };
     let mut band0: Vec<usize> = Vec::new();
     let mut stairs_room = None;
     let mut suites: Vec<(usize, usize)> = Vec::new();
@@ -373,6 +383,36 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
     }
     let have_kitchen = right0.is_some();
     assign_ground_types(rng, &mut layout, &band0, have_kitchen);
+    let taken: Vec<RoomType> = band0.iter().map(|&b| layout.rooms[b].kind).collect();
+    let pick_aux = |rng: &mut ChaCha8Rng, pool: &[RoomType]| {
+        let free: Vec<RoomType> = pool
+            .iter()
+            .copied()
+            .filter(|k| !taken.contains(k) || *k == RoomType::Bedroom)
+            .collect();
+        *free.choose(rng).unwrap_or(&RoomType::Bedroom)
+    };
+    use RoomType as T;
+    let mut auxes = Vec::new();
+    if let Some(a) = left0_aux {
+        layout.rooms[a].kind = pick_aux(
+            rng,
+            &[T::Dining, T::Office, T::Library, T::Family, T::Bedroom],
+        );
+        auxes.push((a, left0));
+    }
+    if let (Some(a), Some(m)) = (right0_aux, right0) {
+        layout.rooms[a].kind = pick_aux(rng, &[T::Laundry, T::Dining, T::Office, T::Bathroom]);
+        auxes.push((a, m));
+    }
+    for &(a, m) in &auxes {
+        let w = if open_plan(layout.rooms[a].kind, layout.rooms[m].kind) {
+            rng.random_range(1.4..2.2)
+        } else {
+            rng.random_range(0.85..1.0)
+        };
+        add_door(rng, &mut layout, a, m, w, 0.0);
+    }
     // Doors: band rooms to the hallway, ends to the hallway, then extra connections.
     for &b in &band0 {
         let wide = open_plan(layout.rooms[b].kind, RoomType::Living) && rng.random_bool(0.5);
@@ -403,6 +443,7 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
             .copied()
             .chain(std::iter::once(left0))
             .chain(right0)
+            .chain(auxes.iter().map(|a| a.0))
             .collect::<Vec<_>>(),
     );
     if let Some(st) = stairs_room {
@@ -451,31 +492,46 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
                 }
             }
         }
-        let left1 = push(
+        let split1 = rng.random_bool(0.7);
+        let (left1, left1_aux) = end_rooms(
+            rng,
             &mut layout,
-            bare_room(
-                Rect::new(0.0, 0.0, we0, depth),
-                z,
-                z + ceiling,
-                1,
-                RoomType::Bedroom,
-            ),
-            &outline,
+            &ends_geom,
+            (0.0, we0),
+            (z, z + ceiling, 1),
+            RoomType::Bedroom,
+            split1,
         );
-        let right1 = right_end.then(|| {
-            push(
-                &mut layout,
-                bare_room(
-                    Rect::new(we0 + lc, 0.0, width, depth),
-                    z,
-                    z + ceiling,
-                    1,
+        let (right1, right1_aux) = match right_end {
+            true => {
+                let (m, a) = end_rooms(
+                    rng,
+                    &mut layout,
+                    &ends_geom,
+                    (we0 + lc, width),
+                    (z, z + ceiling, 1),
                     RoomType::Family,
-                ),
-                &outline,
-            )
-        });
+                    split1,
+                );
+                (Some(m), a)
+            }
+            false => (None, None),
+        };
         assign_upper_types(rng, &mut layout, &band1, left1, right1);
+        for (aux, main) in [(left1_aux, Some(left1)), (right1_aux, right1)] {
+            if let (Some(a), Some(m)) = (aux, main) {
+                layout.rooms[a].kind = *[
+                    RoomType::Bathroom,
+                    RoomType::Closet,
+                    RoomType::Bedroom,
+                    RoomType::Office,
+                ]
+                .choose(rng)
+                .unwrap_or(&RoomType::Bedroom);
+                let w = rng.random_range(0.85..1.0);
+                add_door(rng, &mut layout, a, m, w, z);
+            }
+        }
         for &b in &band1 {
             let w = rng.random_range(0.85..1.0);
             add_door(rng, &mut layout, b, hall1, w, z);
@@ -484,12 +540,64 @@ fn house_layout(rng: &mut ChaCha8Rng, rooms: usize, levels: usize, ceiling: f64)
             let w = rng.random_range(0.9..1.1);
             add_door(rng, &mut layout, end, hall1, w, z);
         }
-        extra_doors(rng, &mut layout, &band1);
+        let mut upper: Vec<usize> = band1.clone();
+        upper.extend([left1_aux, right1_aux].into_iter().flatten());
+        extra_doors(rng, &mut layout, &upper);
         if let Some(st) = stairs_room {
             stairs_doors(rng, &mut layout, st, hall1, z);
         }
     }
     layout
+}
+
+/// Cross-section of the house, for laying out end rooms.
+struct EndGeom {
+    ds: f64,
+    wc: f64,
+    depth: f64,
+    outline: Rect,
+}
+
+/// The end room spanning `xs` (full depth), or, when `split`, a main room on the hallway
+/// plus the rest of the depth beyond one band (north or south) as a room behind it.
+/// `zs` = (floor, ceiling, level). Returns (main, behind).
+fn end_rooms(
+    rng: &mut ChaCha8Rng,
+    layout: &mut Layout,
+    g: &EndGeom,
+    xs: (f64, f64),
+    zs: (f64, f64, usize),
+    kind: RoomType,
+    split: bool,
+) -> (usize, Option<usize>) {
+    let (x0, x1) = xs;
+    let (z0, z1, level) = zs;
+    let room = |r: Rect, k| bare_room(r, z0, z1, level, k);
+    if !split {
+        return (
+            push(
+                layout,
+                room(Rect::new(x0, 0.0, x1, g.depth), kind),
+                &g.outline,
+            ),
+            None,
+        );
+    }
+    let north = rng.random_bool(0.5);
+    let (main, aux) = if north {
+        (
+            Rect::new(x0, 0.0, x1, g.ds + g.wc),
+            Rect::new(x0, g.ds + g.wc, x1, g.depth),
+        )
+    } else {
+        (
+            Rect::new(x0, g.ds, x1, g.depth),
+            Rect::new(x0, 0.0, x1, g.ds),
+        )
+    };
+    let m = push(layout, room(main, kind), &g.outline);
+    let a = push(layout, room(aux, RoomType::Bedroom), &g.outline);
+    (m, Some(a))
 }
 
 fn push(layout: &mut Layout, mut room: Room, outline: &Rect) -> usize {
