@@ -52,7 +52,8 @@ pub struct SynthArgs {
     /// Rooms per building (default: random 8..=16; 1-4 gives a small flat, handy for tests).
     #[arg(long, value_name = "N")]
     pub rooms: Option<usize>,
-    /// Levels per building, 1 or 2 (default: random).
+    /// Levels per building, 1 or 2, joined by a stairwell (default: two for bigger houses;
+    /// flats of 1-4 rooms always have one).
     #[arg(long, value_name = "N")]
     pub levels: Option<usize>,
     /// Descriptions per included view in queries.jsonl.
