@@ -1014,6 +1014,9 @@ pub mod synthetic {
         pub uniform: bool,
         /// Seed of everything.
         pub seed: u64,
+        /// The model recorded (None: a made-up one). Give a real model's name,
+        /// fingerprint and dim to run `vlloc locate --model DIR` against the store.
+        pub model: Option<ModelInfo>,
     }
 
     impl Default for Spec {
@@ -1028,6 +1031,7 @@ pub mod synthetic {
                 dtype: Dtype::F32,
                 uniform: false,
                 seed: 7,
+                model: None,
             }
         }
     }
@@ -1063,13 +1067,20 @@ pub mod synthetic {
     /// views of a room have cosine ≈ 0.75, rooms of a scan ≈ 0.55 and scans ≈ 0.3.
     pub fn write_store(root: &Path, spec: &Spec) -> Result<i64, StoreError> {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+        let model = spec.model.clone().unwrap_or_else(|| ModelInfo {
+            name: "synthetic".into(),
+            fingerprint: hex::encode([0x5au8; 32]),
+            dim: spec.dim,
+            logit_scale: 100.0,
+        });
+        if model.dim != spec.dim {
+            return Err(StoreError::Invalid(format!(
+                "synthetic store: the model has dim {}, the spec {}",
+                model.dim, spec.dim
+            )));
+        }
         let config = IndexConfig {
-            model: ModelInfo {
-                name: "synthetic".into(),
-                fingerprint: hex::encode([0x5au8; 32]),
-                dim: spec.dim,
-                logit_scale: 100.0,
-            },
+            model,
             view_mode: if spec.vectors_per_view > 1 {
                 format!("crops:{}:90", spec.vectors_per_view)
             } else {
@@ -1186,6 +1197,7 @@ mod tests {
             dtype,
             uniform: false,
             seed: 3,
+            model: None,
         }
     }
 

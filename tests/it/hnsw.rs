@@ -413,7 +413,10 @@ fn measure() {
             spec.uniform,
             spec.rooms_per_scan,
         );
-        for ef in [16, 32, 64, params.ef_search, 192] {
+        let mut efs = vec![16, 32, 64, 128, 256, params.ef_search];
+        efs.sort_unstable();
+        efs.dedup();
+        for ef in efs {
             let (mut recalls, mut t_exact, mut t_approx) = (Vec::new(), Vec::new(), Vec::new());
             for q in &queries {
                 let (mut best_exact, mut best_approx) = (f64::INFINITY, f64::INFINITY);
@@ -530,4 +533,80 @@ fn serve_and_locate_server_accept_approx() {
     ]);
     let remote: LocateJson = serde_json::from_str(&out).unwrap();
     assert_same(&exact, &remote);
+}
+
+/// End to end: `vlloc locate` with and without `--approx` on a 10,000-view store recorded
+/// with the tiny model's fingerprint (so the real CLI runs against it). Run with
+/// `cargo test --release --test it hnsw::measure_cli -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement: run in release with --ignored --nocapture"]
+fn measure_cli() {
+    let dir = tempdir();
+    let model = vlloc::model::ModelDir::open(&tiny_model()).unwrap();
+    let info = vlloc::store::index_dir::ModelInfo {
+        name: model.name(),
+        fingerprint: model.fingerprint().unwrap().to_string(),
+        dim: model.dim(),
+        logit_scale: model.logit_scale(),
+    };
+    let spec = synthetic::Spec {
+        dim: info.dim,
+        model: Some(info),
+        ..synthetic::Spec::default()
+    };
+    synthetic::write_store(dir.path(), &spec).unwrap();
+    let report = hnsw::build_for_live(dir.path(), &HnswParams::default()).unwrap();
+    println!(
+        "graph of {} rows built in {:.2} s",
+        report.rows, report.seconds
+    );
+    let m = tiny_model();
+    let idx = dir.path().to_str().unwrap();
+    let texts = [
+        "a kitchen with a fridge",
+        "a bedroom with a lamp",
+        "the stairs",
+    ];
+    let mut runs: Vec<(bool, f64, Vec<String>)> = Vec::new();
+    for round in 0..5 {
+        for approx in [false, true] {
+            for text in texts {
+                let mut args = vec![
+                    "locate",
+                    "--index",
+                    idx,
+                    "--model",
+                    m.to_str().unwrap(),
+                    "--top",
+                    "10",
+                    "--json",
+                ];
+                if approx {
+                    args.push("--approx");
+                }
+                args.push(text);
+                let t = Instant::now();
+                let out = run_ok(&args);
+                let wall = t.elapsed().as_secs_f64() * 1e3;
+                let json: LocateJson = serde_json::from_str(&out).unwrap();
+                let views = json.results.iter().map(|h| h.view.clone()).collect();
+                if round > 0 {
+                    runs.push((approx, wall, views));
+                }
+            }
+        }
+    }
+    for approx in [false, true] {
+        let walls: Vec<f64> = runs.iter().filter(|r| r.0 == approx).map(|r| r.1).collect();
+        println!(
+            "locate {} --top 10: median wall {:.1} ms over {} runs",
+            if approx { "--approx" } else { "(exact)" },
+            median(walls.clone()),
+            walls.len()
+        );
+    }
+    let exact: Vec<&Vec<String>> = runs.iter().filter(|r| !r.0).map(|r| &r.2).collect();
+    let approx: Vec<&Vec<String>> = runs.iter().filter(|r| r.0).map(|r| &r.2).collect();
+    let same = exact.iter().zip(&approx).filter(|(a, b)| a == b).count();
+    println!("identical top-10 lists: {same} of {}", exact.len());
 }
