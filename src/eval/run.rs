@@ -184,20 +184,27 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         intra_threads: config.threads.max(1),
         max_batch: config.batch.max(1),
     })?;
-    // Encode each distinct text once, in batches.
+    // Encode each distinct text once, in batches of similar token length (a batch is
+    // padded to its longest member, so sorting by length wastes almost nothing).
     let mut distinct: Vec<&str> = kept.iter().map(|(q, _)| q.text.as_str()).collect();
     distinct.sort_unstable();
     distinct.dedup();
+    let mut tokenized: Vec<(&str, crate::model::Tokens)> = distinct
+        .iter()
+        .map(|t| encoder.tokenizer().encode(t).map(|tok| (*t, tok)))
+        .collect::<Result<_, _>>()?;
+    tokenized.sort_by_key(|(_, tok)| tok.ids.len());
+    report.truncated = tokenized.iter().filter(|(_, t)| t.truncated).count();
     let mut vectors: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
     let mut done = 0;
-    for chunk in distinct.chunks(config.batch.max(1) * 4) {
-        let (tokens, embeddings) = encoder.encode_texts(chunk)?;
-        report.truncated += tokens.iter().filter(|t| t.truncated).count();
-        for (text, row) in chunk.iter().zip(embeddings.rows()) {
+    for chunk in tokenized.chunks(config.batch.max(1)) {
+        let tokens: Vec<crate::model::Tokens> = chunk.iter().map(|(_, t)| t.clone()).collect();
+        let embeddings = encoder.encode_tokens(&tokens)?;
+        for ((text, _), row) in chunk.iter().zip(embeddings.rows()) {
             vectors.insert(text, row.to_vec());
         }
         done += chunk.len();
-        progress(done, distinct.len());
+        progress(done, tokenized.len());
     }
     let scale = snapshot.config.model.logit_scale / config.temperature;
     // Group by scan so each scan's data is prepared once.
