@@ -542,7 +542,7 @@ fn serve_and_locate_server_accept_approx() {
 #[ignore = "measurement: run in release with --ignored --nocapture"]
 fn measure_cli() {
     let dir = tempdir();
-    let model = vlloc::model::ModelDir::open(&tiny_model()).unwrap();
+    let model = vlloc::model::ModelDir::open(tiny_model()).unwrap();
     let info = vlloc::store::index_dir::ModelInfo {
         name: model.name(),
         fingerprint: model.fingerprint().unwrap().to_string(),
