@@ -11,8 +11,8 @@ Inputs. `--pairs`: JSON Lines of {"scan", "view", "text"} (what tools/rxr_pairs.
 `vlloc synth` write; extra keys ignored). `--data`: dataset directories in the Matterport layout
 (equirectangular panoramas: <scan>/matterport_stitched_images/<view>.{jpg,png} or <view>_rgb.png);
 pairs whose view has no panorama are skipped and counted. `--init`: a Hugging Face CLIP
-checkpoint (hub id or save_pretrained dir), or a vlloc model directory that carries its PyTorch
-weights in checkpoint/ (models/demo does); `--init-random SHAPE|CONFIG.json`: random weights.
+checkpoint (hub id or save_pretrained dir), or a vlloc model directory with a clip_config.json
+(what --export writes; models/demo has one): its ONNX weights are loaded back into PyTorch; `--init-random SHAPE|CONFIG.json`: random weights.
 
 The paper's recipe (section "Task and Architecture"): a batch of N (text, image) pairs is encoded,
 logits = scale * T I^T (N x N, both sides L2-normalised), softmax turns them into probabilities,
@@ -38,8 +38,8 @@ save_pretrained + tokenizer + preprocessor + trainer_state.pt: optimizer, step, 
 epoch; written atomically every --checkpoint-every steps and at each epoch end), loss.jsonl (one
 line per step: step, epoch, loss, lr, logit_scale, elapsed_s), val.jsonl (per-epoch held-out
 hits@1 / MRR ranking all of a scan's views, with --val-pairs). `--export DIR` writes the final
-weights in the vlloc model layout through tools/export_clip.py, plus DIR/checkpoint/ (the
-PyTorch weights, so finetuning can start from DIR) unless --no-export-checkpoint.
+weights in the vlloc model layout through tools/export_clip.py, plus DIR/clip_config.json (the
+CLIPConfig): `--init DIR` then rebuilds the PyTorch model from the ONNX weights, exactly.
 """
 
 from __future__ import annotations
@@ -249,6 +249,54 @@ def vlloc_tokenizer(model_dir: Path):
                                    unk_token="<|endoftext|>", model_max_length=77)
 
 
+def model_from_vlloc_dir(model_dir: Path):
+    """The CLIPModel whose towers a vlloc model directory holds, rebuilt from its ONNX files.
+
+    Needs model_dir/clip_config.json (the CLIPConfig; finetune.py's export writes it). Named
+    initializers are the parameters themselves; the anonymous MatMul weights (nn.Linear weights,
+    transposed by the exporter) are named by the module path of the MatMul node that reads them.
+    Every parameter must be recovered exactly, or this fails.
+    """
+    import numpy as np
+    import onnx
+    import torch
+    from onnx import numpy_helper
+    from transformers import CLIPConfig, CLIPModel
+
+    config = CLIPConfig.from_json_file(str(model_dir / "clip_config.json"))
+    config._attn_implementation = "eager"
+    model = CLIPModel(config)
+    state: dict[str, np.ndarray] = {}
+    for file in ("text_model.onnx", "vision_model.onnx"):
+        graph = onnx.load(str(model_dir / file)).graph
+        inits = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+        for name, value in inits.items():
+            if name.startswith("m."):
+                state[name[2:]] = value
+        for node in graph.node:
+            if node.op_type == "MatMul" and len(node.input) == 2 and node.input[1] in inits \
+                    and not node.input[1].startswith("m."):
+                parts = node.name.strip("/").split("/")
+                if len(parts) < 3 or parts[0] != "m":
+                    raise SystemExit(f"finetune: {model_dir / file}: cannot name the weight of node {node.name!r}")
+                state[".".join(parts[1:-1]) + ".weight"] = inits[node.input[1]].T
+    params = dict(model.named_parameters())
+    missing = [k for k in params if k not in state and k != "logit_scale"]
+    unknown = [k for k in state if k not in params]
+    if missing or unknown:
+        raise SystemExit(f"finetune: {model_dir}: ONNX weights do not fit clip_config.json "
+                         f"(missing {missing[:5]}, unknown {unknown[:5]})")
+    with torch.no_grad():
+        for k, v in state.items():
+            if tuple(params[k].shape) != v.shape:
+                raise SystemExit(f"finetune: {model_dir}: {k} is {list(v.shape)} in ONNX, "
+                                 f"{list(params[k].shape)} in clip_config.json")
+            params[k].copy_(torch.from_numpy(np.array(v, dtype=np.float32, copy=True)))
+        scale = json.loads((model_dir / "config.json").read_text())["logit_scale"]
+        model.logit_scale.fill_(math.log(scale))
+    return model
+
+
 def load_start(args):
     """(CLIPModel, tokenizer, preprocessor dict, description) to start from."""
     import export_clip
@@ -259,12 +307,15 @@ def load_start(args):
         return model, tok, pre, source
     init = Path(args.init)
     if init.is_dir() and is_vlloc_model(init):
-        ck = init / "checkpoint"
-        if not (ck / "config.json").is_file():
-            raise SystemExit(f"finetune: {init} is a vlloc model without PyTorch weights ({ck} is missing); "
-                             "start from the Hugging Face checkpoint it was exported from instead")
-        model = CLIPModel.from_pretrained(str(ck), attn_implementation="eager", local_files_only=True)
-        model = model.float()
+        if (init / "clip_config.json").is_file():
+            model = model_from_vlloc_dir(init)
+        elif (init / "checkpoint" / "config.json").is_file():
+            model = CLIPModel.from_pretrained(str(init / "checkpoint"), attn_implementation="eager",
+                                              local_files_only=True).float()
+        else:
+            raise SystemExit(f"finetune: {init} is a vlloc model without clip_config.json (the CLIPConfig its "
+                             "ONNX towers were exported from); start from the Hugging Face checkpoint it was "
+                             "exported from instead")
         tok = vlloc_tokenizer(init)
         pre = json.loads((init / "preprocessor_config.json").read_text())
         return model, tok, pre, str(init)
@@ -501,7 +552,7 @@ def parse_args(argv):
     ap.add_argument("--pairs", type=Path, action="append", help="training pairs JSONL; repeatable")
     ap.add_argument("--data", type=Path, action="append", help="dataset directory with the panoramas; repeatable")
     src = ap.add_mutually_exclusive_group()
-    src.add_argument("--init", help="HF CLIP checkpoint (hub id or dir) or a vlloc model dir with checkpoint/")
+    src.add_argument("--init", help="HF CLIP checkpoint (hub id or dir) or a vlloc model dir with clip_config.json")
     src.add_argument("--init-random", metavar="SHAPE|CONFIG", help="random weights: a named shape of "
                      "export_clip.py (vit-b-32, ...) or a CLIPConfig JSON file")
     ap.add_argument("--view-mode", choices=VIEW_MODES, default="pano",
@@ -532,8 +583,6 @@ def parse_args(argv):
     ap.add_argument("--log-every", type=int, default=1, help="steps between loss.jsonl lines (default 1)")
     ap.add_argument("--export", type=Path, help="write the final model here in the vlloc layout")
     ap.add_argument("--export-name", help="model name recorded in the exported config.json")
-    ap.add_argument("--no-export-checkpoint", action="store_true",
-                    help="do not copy the PyTorch weights into <export>/checkpoint")
     ap.add_argument("--train-vocab", choices=["all", "used"], default="all",
                     help="used: keep only the token-embedding rows the training texts use as a trainable "
                          "table (same updates for those rows, far less optimizer work; the other rows keep "
@@ -663,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def checkpoint(step, epoch, batch):
         state.update(step=step, epoch=epoch, batch=batch, optimizer=opt.state_dict(),
-                     elapsed_s=elapsed0 + time.time() - t_start)
+                     elapsed_s=elapsed0 + time.time() - t_start, cpu_s=cpu0 + time.process_time() - c_start)
         log.flush()
         with full_vocab(model):
             save_checkpoint(run, model, tok, pre, state)
@@ -671,8 +720,8 @@ def main(argv: list[str] | None = None) -> int:
     if state["step"] == 0 and val is not None:
         do_val(0, 0)
     step, epoch, first = state["step"], state["epoch"], state["batch"]
-    t_start = time.time()
-    elapsed0 = state["elapsed_s"]
+    t_start, c_start = time.time(), time.process_time()
+    elapsed0, cpu0 = state["elapsed_s"], state.get("cpu_s", 0.0)
     bar = tqdm(total=total, initial=step, disable=args.no_progress, unit="step", dynamic_ncols=True)
     ema = None
     while step < total:
@@ -699,7 +748,8 @@ def main(argv: list[str] | None = None) -> int:
             if step % args.log_every == 0 or step == total:
                 log.write(json.dumps({"step": step, "epoch": epoch, "loss": lv, "lr": lr_at(step - 1),
                                       "logit_scale": scale, "batch": len(idx),
-                                      "elapsed_s": round(elapsed0 + time.time() - t_start, 3)}) + "\n")
+                                      "elapsed_s": round(elapsed0 + time.time() - t_start, 3),
+                                      "cpu_s": round(cpu0 + time.process_time() - c_start, 3)}) + "\n")
             bar.set_postfix(loss=f"{ema:.4f}", scale=f"{scale:.1f}", epoch=epoch)
             bar.update(1)
             if args.val_every and step % args.val_every == 0:
@@ -709,26 +759,32 @@ def main(argv: list[str] | None = None) -> int:
         if bi >= len(batches):  # epoch done
             epoch, first = epoch + 1, 0
             if step < total:
-                do_val(step, epoch)
+                if not (args.val_every and step % args.val_every == 0):
+                    do_val(step, epoch)
                 checkpoint(step, epoch, 0)
         else:
             first = bi
     bar.close()
-    final_val = do_val(step, epoch) if val is not None else None
+    final_val = None
+    if val is not None:
+        final_val = do_val(step, epoch) if not (args.val_every and step % args.val_every == 0) else \
+            json.loads(val_path.read_text().splitlines()[-1])
     checkpoint(step, epoch, first)
     log.close()
-    elapsed = state["elapsed_s"]
-    print(f"finetune: {step} steps in {elapsed:.0f} s; checkpoint in {run / 'checkpoint'}", file=sys.stderr)
-    summary = {"steps": step, "epochs": epoch, "elapsed_s": elapsed, "val": final_val}
+    elapsed, cpu = state["elapsed_s"], state["cpu_s"]
+    print(f"finetune: {step} steps in {elapsed:.0f} s ({cpu:.0f} CPU s); checkpoint in {run / 'checkpoint'}",
+          file=sys.stderr)
+    summary = {"steps": step, "epochs": epoch, "elapsed_s": elapsed, "cpu_s": cpu, "val": final_val}
     (run / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
     if args.export:
-        export_model(run, args.export, args.export_name, not args.no_export_checkpoint)
+        export_model(run, args.export, args.export_name)
     return 0
 
 
-def export_model(run: Path, out: Path, name: str | None, with_checkpoint: bool) -> None:
-    """The run's checkpoint -> the vlloc model layout (tools/export_clip.py), plus out/checkpoint/."""
+def export_model(run: Path, out: Path, name: str | None) -> None:
+    """The run's checkpoint -> the vlloc model layout (tools/export_clip.py), plus out/clip_config.json
+    (the CLIPConfig, so that `--init OUT` can rebuild the PyTorch model from the ONNX files)."""
     import export_clip
 
     ck = run / "checkpoint"
@@ -736,13 +792,13 @@ def export_model(run: Path, out: Path, name: str | None, with_checkpoint: bool) 
     cfg = json.loads((out / "config.json").read_text())
     cfg["source"] = f"tools/finetune.py run {run.name}"
     (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
-    if with_checkpoint:
-        dst = out / "checkpoint"
-        if dst.exists():
-            shutil.rmtree(dst)
-        dst.mkdir(parents=True)
-        for f in ("config.json", "model.safetensors"):
-            shutil.copy2(ck / f, dst / f)
+    clip_cfg = json.loads((ck / "config.json").read_text())
+    for k in ("dtype", "torch_dtype", "architectures", "transformers_version"):
+        clip_cfg.pop(k, None)
+    (out / "clip_config.json").write_text(json.dumps(clip_cfg, indent=2, sort_keys=True) + "\n")
+    stale = out / "checkpoint"
+    if stale.is_dir():
+        shutil.rmtree(stale)
     print(f"finetune: exported {out} (logit_scale {info['logit_scale']:.2f})", file=sys.stderr)
 
 

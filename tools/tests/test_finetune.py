@@ -132,19 +132,20 @@ def test_small_run_lowers_the_loss_resumes_and_exports(data, tmp_path):
     assert state["step"] == 40 and state["epoch"] == 20
 
     out = tmp_path / "model"
-    finetune.export_model(run, out, "micro-test", with_checkpoint=True)
+    finetune.export_model(run, out, "micro-test")
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["format"] == "vlloc-clip-onnx" and cfg["projection_dim"] == 16
-    for f in ("text_model.onnx", "vision_model.onnx", "tokenizer.json", "preprocessor_config.json",
-              "checkpoint/model.safetensors", "checkpoint/config.json"):
+    for f in ("text_model.onnx", "vision_model.onnx", "tokenizer.json", "preprocessor_config.json", "clip_config.json"):
         assert (out / f).is_file(), f
-    # The exported directory is a valid --init: finetuning starts from exactly its weights.
+    # The exported directory is a valid --init: the PyTorch model is rebuilt from the ONNX weights, exactly.
     model, _, _, _ = finetune.load_start(finetune.parse_args(["--out", str(tmp_path / "x"), "--init", str(out)]))
     from transformers import CLIPModel
 
-    ref = CLIPModel.from_pretrained(str(run / "checkpoint"))
-    for (k, a), (_, b) in zip(model.state_dict().items(), ref.state_dict().items()):
-        assert torch.equal(a, b), k
+    ref = CLIPModel.from_pretrained(str(run / "checkpoint")).state_dict()
+    got = model.state_dict()
+    assert set(got) == set(ref)
+    for k in ref:
+        assert torch.equal(got[k], ref[k]), k
 
 
 def test_refuses_to_overwrite_a_run(data, tmp_path):
