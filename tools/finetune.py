@@ -274,6 +274,11 @@ def model_from_vlloc_dir(model_dir: Path):
             if name.startswith("m."):
                 state[name[2:]] = value
         for node in graph.node:
+            # The exporter keeps one initializer for equal tensors (e.g. zero biases of a random-init
+            # model); the other parameters are Identity nodes of it, named after them.
+            if node.op_type == "Identity" and node.input[0].startswith("m.") and node.input[0] in inits \
+                    and node.output[0].startswith("m."):
+                state[node.output[0][2:]] = inits[node.input[0]]
             if node.op_type == "MatMul" and len(node.input) == 2 and node.input[1] in inits \
                     and not node.input[1].startswith("m."):
                 parts = node.name.strip("/").split("/")
@@ -778,13 +783,14 @@ def main(argv: list[str] | None = None) -> int:
     (run / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
     if args.export:
-        export_model(run, args.export, args.export_name)
+        export_model(run, args.export, args.export_name, args.view_mode)
     return 0
 
 
-def export_model(run: Path, out: Path, name: str | None) -> None:
+def export_model(run: Path, out: Path, name: str | None, view_mode: str) -> None:
     """The run's checkpoint -> the vlloc model layout (tools/export_clip.py), plus out/clip_config.json
-    (the CLIPConfig, so that `--init OUT` can rebuild the PyTorch model from the ONNX files)."""
+    (the CLIPConfig, so that `--init OUT` can rebuild the PyTorch model from the ONNX files) and
+    out/view_mode (the view mode it was trained on: `vlloc index` uses it unless told otherwise)."""
     import export_clip
 
     ck = run / "checkpoint"
@@ -796,6 +802,7 @@ def export_model(run: Path, out: Path, name: str | None) -> None:
     for k in ("dtype", "torch_dtype", "architectures", "transformers_version"):
         clip_cfg.pop(k, None)
     (out / "clip_config.json").write_text(json.dumps(clip_cfg, indent=2, sort_keys=True) + "\n")
+    (out / "view_mode").write_text(view_mode + "\n")
     stale = out / "checkpoint"
     if stale.is_dir():
         shutil.rmtree(stale)

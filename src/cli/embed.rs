@@ -12,14 +12,15 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use crate::model::{EncoderOptions, ModelDir, clip::check_same_space};
+use crate::model::{EncoderOptions, ModelDir, bundled, clip::check_same_space};
 
 /// Arguments of `vlloc embed`.
 #[derive(Debug, clap::Args)]
 pub struct EmbedArgs {
-    /// Model directory, in the layout tools/export_clip.py writes.
+    /// Model directory, in the layout tools/export_clip.py writes (default: $VLLOC_MODEL, else
+    /// the bundled demo model models/demo).
     #[arg(long, value_name = "DIR")]
-    pub model: PathBuf,
+    pub model: Option<PathBuf>,
     /// A description to embed (repeatable).
     #[arg(long = "text", value_name = "T")]
     pub texts: Vec<String>,
@@ -89,7 +90,7 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
     if texts.is_empty() && args.images.is_empty() {
         bail!("nothing to embed: give --text, --text-file or --image");
     }
-    let model = ModelDir::open(&args.model)?;
+    let model = ModelDir::open(bundled::resolve(args.model.as_deref())?)?;
     let options = EncoderOptions {
         intra_threads: args.threads.max(1),
         max_batch: args.batch.max(1),

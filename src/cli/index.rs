@@ -7,6 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::dataset::Dataset;
 use crate::index::{self, IndexOptions, Progress, Quiet, ViewMode};
+use crate::model::bundled;
 use crate::store::vectors::Dtype;
 
 /// Arguments of `vlloc index`.
@@ -22,9 +23,10 @@ pub struct IndexArgs {
     /// Index every scan of the dataset.
     #[arg(long)]
     pub all: bool,
-    /// Model directory (the layout tools/export_clip.py writes).
+    /// Model directory (the layout tools/export_clip.py writes; default: $VLLOC_MODEL, else the
+    /// bundled demo model models/demo, which knows only synthetic buildings).
     #[arg(long, value_name = "DIR")]
-    pub model: PathBuf,
+    pub model: Option<PathBuf>,
     /// Index directory (created if needed).
     #[arg(long, value_name = "DIR", default_value = "index")]
     pub index: PathBuf,
@@ -32,9 +34,10 @@ pub struct IndexArgs {
     #[arg(long, value_name = "N", default_value_t = 8)]
     pub batch: usize,
     /// How a panorama becomes model input: pano (centre crop, the paper's), squash, or
-    /// crops[:K[:FOV]] (K perspective views, pooled at query time).
-    #[arg(long, value_name = "MODE", default_value = "pano")]
-    pub view_mode: ViewMode,
+    /// crops[:K[:FOV]] (K perspective views, pooled at query time). Default: the model's
+    /// `view_mode` file (the mode it was trained on), else pano.
+    #[arg(long, value_name = "MODE")]
+    pub view_mode: Option<ViewMode>,
     /// Storage type of the vectors.
     #[arg(long, value_enum, default_value_t = Dtype::F32)]
     pub dtype: Dtype,
@@ -79,14 +82,24 @@ pub fn run(args: IndexArgs) -> Result<()> {
     if scans.is_empty() {
         bail!("{}: no scans to index", args.data.display());
     }
+    let model = bundled::resolve(args.model.as_deref())?;
+    let view_mode = match args.view_mode {
+        Some(mode) => mode,
+        None => match bundled::recommended_view_mode(&model)? {
+            Some(line) => line.parse().map_err(|e| {
+                anyhow::anyhow!("{}: {e}", model.join(bundled::VIEW_MODE_FILE).display())
+            })?,
+            None => ViewMode::Pano,
+        },
+    };
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let options = IndexOptions {
         data: args.data.clone(),
         scans,
         index: args.index.clone(),
-        model: args.model.clone(),
+        model,
         batch: args.batch.max(1),
-        view_mode: args.view_mode,
+        view_mode,
         dtype: args.dtype,
         strict: args.strict,
         threads: args.threads.unwrap_or(cores),

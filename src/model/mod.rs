@@ -29,6 +29,7 @@ use std::sync::OnceLock;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
+pub mod bundled;
 pub mod clip;
 mod error;
 mod ftfy;

@@ -132,9 +132,10 @@ def test_small_run_lowers_the_loss_resumes_and_exports(data, tmp_path):
     assert state["step"] == 40 and state["epoch"] == 20
 
     out = tmp_path / "model"
-    finetune.export_model(run, out, "micro-test")
+    finetune.export_model(run, out, "micro-test", "squash")
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["format"] == "vlloc-clip-onnx" and cfg["projection_dim"] == 16
+    assert (out / "view_mode").read_text() == "squash\n"
     for f in ("text_model.onnx", "vision_model.onnx", "tokenizer.json", "preprocessor_config.json", "clip_config.json"):
         assert (out / f).is_file(), f
     # The exported directory is a valid --init: the PyTorch model is rebuilt from the ONNX weights, exactly.
