@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test lint build ort venv fixtures bench-model bench
+.PHONY: demo test lint build ort venv fixtures bench-model bench demo-model
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -14,16 +14,14 @@ build:
 	$(CARGO) build --release --locked
 
 # The main job on the embedded default: synthesise two buildings, index them, locate a few
-# descriptions (a table and an SVG map), and evaluate every synthetic description. The
-# model is models/demo (trained on the synthetic world) when present, else the random
-# test fixture (which shows the machinery, not localisation).
-DEMO_MODEL ?= $(if $(wildcard models/demo/config.json),models/demo,tests/fixtures/tiny-clip)
-DEMO_VIEW_MODE ?= $(if $(wildcard models/demo/view_mode),$(shell cat models/demo/view_mode),pano)
+# descriptions (a table and an SVG map), and evaluate every synthetic description. With no
+# --model, vlloc uses the bundled demo model models/demo (trained on the synthetic world only)
+# in the view mode it was trained on.
 demo: build ort
 	rm -rf $(DEMO)
 	$(VLLOC) synth --out $(DEMO)/data --scans 2 --seed 7
 	$(VLLOC) info --data $(DEMO)/data
-	$(VLLOC) index --data $(DEMO)/data --all --model $(DEMO_MODEL) --index $(DEMO)/index --view-mode $(DEMO_VIEW_MODE)
+	$(VLLOC) index --data $(DEMO)/data --all --index $(DEMO)/index
 	$(VLLOC) info --index $(DEMO)/index
 	@scan=$$(head -n1 $(DEMO)/data/connectivity/scans.txt); \
 	query=$$(grep -m1 "\"$$scan\"" $(DEMO)/data/queries.jsonl); \
@@ -35,9 +33,11 @@ demo: build ort
 	echo "== map written to $(DEMO)/map.svg"
 	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
-# The whole test suite, as CI runs it.
-test: lint ort
+# The whole test suite, as CI runs it: Rust (lint, unit, integration, benches built) and the
+# Python tools' tests (rxr_pairs, finetune: needs the venv with torch, installed here).
+test: lint ort venv
 	$(CARGO) test --locked --all-targets
+	$(VENV)/bin/python -m pytest -q tools/tests
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -64,6 +64,25 @@ $(VENV)/.installed: tools/requirements.txt
 # Regenerate tests/fixtures/tiny-clip (model) and tests/fixtures/tiny-clip-golden (transformers' outputs).
 fixtures: venv
 	$(VENV)/bin/python tools/make_tiny_clip.py
+
+# models/demo, the bundled demo model: a small CLIP (tools/demo_clip_config.json) trained from
+# random weights on synthetic buildings (`vlloc synth`, seed 1) with the descriptions synth
+# writes, validated on other synthetic buildings (seed 1000). About 30 minutes on 2 cores.
+# Held-out evaluation (seed 2000, never used in training or selection): models/demo/README.md.
+DEMO_TRAIN := target/demo-model
+DEMO_MODEL_OUT ?= models/demo
+DEMO_TRAIN_SCANS ?= 80
+DEMO_EPOCHS ?= 5
+demo-model: build venv
+	rm -rf $(DEMO_TRAIN)
+	nice $(VLLOC) synth --out $(DEMO_TRAIN)/train --scans $(DEMO_TRAIN_SCANS) --seed 1 --queries-per-view 4
+	nice $(VLLOC) synth --out $(DEMO_TRAIN)/val --scans 8 --seed 1000
+	nice $(VENV)/bin/python tools/finetune.py --init-random tools/demo_clip_config.json \
+		--pairs $(DEMO_TRAIN)/train/queries.jsonl --data $(DEMO_TRAIN)/train \
+		--val-pairs $(DEMO_TRAIN)/val/queries.jsonl --val-data $(DEMO_TRAIN)/val --val-every 300 \
+		--view-mode squash --epochs $(DEMO_EPOCHS) --batch-size 64 --lr 1e-3 --weight-decay 1e-3 \
+		--schedule cosine --warmup-steps 100 --loss clip --augment roll,flip --train-vocab used \
+		--checkpoint-every 300 --out $(DEMO_TRAIN)/run --export $(DEMO_MODEL_OUT) --export-name vlloc-demo
 
 # A random-weight model of exactly the ViT-B/32 shape, for speed measurements.
 bench-model: $(BENCH_MODEL)/config.json
