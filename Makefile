@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test lint build ort venv fixtures bench-model bench demo-model
+.PHONY: demo test lint build ort venv fixtures bench-model bench demo-model bench-criterion
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -89,10 +89,18 @@ bench-model: $(BENCH_MODEL)/config.json
 $(BENCH_MODEL)/config.json: | venv
 	$(VENV)/bin/python tools/export_clip.py --random-init vit-b-32 $(BENCH_MODEL)
 
-# Encoder speed, Rust (criterion) then Python onnxruntime, same model, 2 intra-op threads.
-bench: ort bench-model
-	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked --bench encode
-	$(VENV)/bin/python tools/bench_encode_python.py $(BENCH_MODEL)
-	$(CARGO) build --release --locked
-	$(VLLOC) bench --model $(BENCH_MODEL)
-	$(VENV)/bin/python tools/bench_locate_python.py $(BENCH_MODEL)
+# vlloc bench beside its Python baselines (onnxruntime + numpy, transformers-torch, FAISS), same
+# model, inputs and thread count (2), then one table of both with ratios: target/bench/compare.txt.
+# BENCH_FLAGS=--quick for a short look.
+BENCH_OUT := target/bench
+BENCH_FLAGS ?=
+bench: build ort bench-model
+	mkdir -p $(BENCH_OUT)
+	$(VLLOC) bench --model $(BENCH_MODEL) $(BENCH_FLAGS) --json > $(BENCH_OUT)/vlloc.json
+	$(VENV)/bin/python tools/bench_python.py $(BENCH_MODEL) $(BENCH_FLAGS) --json > $(BENCH_OUT)/python.json
+	$(PYTHON) tools/bench_compare.py $(BENCH_OUT)/vlloc.json $(BENCH_OUT)/python.json > $(BENCH_OUT)/compare.txt
+	cat $(BENCH_OUT)/compare.txt
+
+# The criterion micro-benchmarks (benches/), on the same model.
+bench-criterion: ort bench-model
+	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked --benches

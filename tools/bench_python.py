@@ -1,0 +1,715 @@
+#!/usr/bin/env python3
+"""Python baselines of `vlloc bench`: the same work with onnxruntime + numpy, transformers-torch and FAISS.
+
+    .venv/bin/python tools/bench_python.py MODEL_DIR [--json] [--quick] [--threads 2]
+        [--backends ort,torch,faiss] [--sections search,text,vision,index,locate]
+
+Same model files, same inputs and the same thread count as `vlloc bench` (2 by default:
+onnxruntime intra_op_num_threads = N, inter_op 1, full graph optimisation; torch.set_num_threads(N),
+interop 1; faiss.omp_set_num_threads(N); OMP/OpenBLAS/MKL_NUM_THREADS = N for numpy's BLAS).
+Sizes and repeat counts follow src/bench.rs, --quick included.
+
+Sections (rows mirror vlloc bench's: section, name, value, unit, detail, plus backend and key):
+  text    one description per call, tokenise + run, over src/bench.rs DESCRIPTIONS (read from that
+          file): ort = tokenizers (the model's tokenizer.json) + onnxruntime; torch = the
+          transformers fast tokenizer + CLIPTextModelWithProjection. p50/p90/p99 ms.
+  vision  images/s at batch 1, 8, 32 on preprocessed tensors (random pixels in [-1, 1]).
+  index   end to end on 1024x512 JPEG panoramas written by `vlloc synth` (as src/bench.rs makes
+          them): a ThreadPoolExecutor of --threads workers decodes (PIL) and preprocesses
+          (CLIPImageProcessor's steps: shortest edge to 224 bicubic, centre crop, rescale, mean/std;
+          tools/finetune.py's code) while the main thread encodes batches of 8, L2-normalises and
+          appends the vectors to a file. Timed from the first batch to the last, as vlloc bench does.
+  search  exact top-10 inner product, one query at a time as locate does and in batches of 32:
+          numpy (matmul + argpartition) and FAISS IndexFlatIP, over the 10,000-view store (as many
+          rows as vlloc bench's index over ../shared/data/mp3d) and a 1,000,000-row store
+          (200,000 with --quick, as vlloc bench).
+  locate  warm end to end (encode + score + softmax [+ expected-distance rerank over the largest
+          scan]) and cold one-shot (a fresh interpreter per query: imports, model load, answer).
+
+The torch model is rebuilt from the ONNX weights themselves (tools/finetune.py
+model_from_vlloc_dir), so both backends run the same weights; its outputs are checked against
+onnxruntime first. A model directory without clip_config.json gets one derived from its
+config.json when the shape is a known one (export_clip.py's named shapes, the tiny fixture).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+TOOLS = Path(__file__).resolve().parent
+ROOT = TOOLS.parent
+sys.path.insert(0, str(TOOLS))
+
+SECTIONS = ["search", "text", "vision", "index", "locate"]
+BACKENDS = ["ort", "torch", "faiss"]
+BATCHES = [1, 8, 32]  # src/bench.rs vision section
+INDEX_BATCH = 8  # src/bench.rs index section
+TOP_K = 10
+QUERY_BATCH = 32
+
+# Fallback only: the descriptions are read from src/bench.rs so that both sides time the same texts.
+_DESCRIPTIONS_FALLBACK = [
+    "i am in a small bathroom with white tiles, there is a mirror above the sink and a towel next to the shower",
+    "i am standing in a bright kitchen with white cabinets, a steel fridge and a wooden table near the big window",
+    "the room has a big grey sofa facing a television, a plant in the corner and a framed picture on the wall",
+    "i see a double bed with blue sheets, a lamp on the nightstand and the wallpaper is ugly with green stripes",
+    "i am in a long hallway with wooden floor, there are doors on both sides and a painting at the far end",
+    "this looks like an office with a desk, a black chair, a bookshelf full of books and a window behind me",
+    "there is a dining table with six chairs under a chandelier and through the doorway i can see the kitchen",
+    "i am at the bottom of the stairs next to the front door, there is a coat rack and a small mirror",
+]
+
+
+def descriptions() -> list[str]:
+    try:
+        src = (ROOT / "src" / "bench.rs").read_text()
+        body = re.search(r"pub const DESCRIPTIONS: \[&str; \d+\] = \[(.*?)\];", src, re.S).group(1)
+        found = [json.loads(s) for s in re.findall(r'"(?:[^"\\]|\\.)*"', body)]
+        if found:
+            return found
+    except (OSError, AttributeError, ValueError):
+        pass
+    print("bench_python: could not read DESCRIPTIONS from src/bench.rs; using the built-in copy", file=sys.stderr)
+    return _DESCRIPTIONS_FALLBACK
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics and output
+
+
+def percentiles(ms: list[float]) -> dict:
+    """As src/bench.rs Latency::of: nearest rank at round((n - 1) q)."""
+    s = sorted(ms)
+    at = lambda q: s[int(round((len(s) - 1) * q))]  # noqa: E731
+    return {"runs": len(s), "p50": at(0.5), "p90": at(0.9), "p99": at(0.99)}
+
+
+def median(v):
+    return sorted(v)[len(v) // 2]  # as src/bench.rs median (upper middle)
+
+
+class Out:
+    def __init__(self, json_mode: bool):
+        self.json = json_mode
+        self.rows: list[dict] = []
+        if not json_mode:
+            print(f"{'section':<8} {'backend':<7} {'measure':<58} {'value':>12} {'unit':<10} detail", flush=True)
+
+    def row(self, section, backend, key, name, value, unit, detail=""):
+        r = {"section": section, "name": name, "value": float(value), "unit": unit, "detail": detail,
+             "backend": backend, "key": key}
+        self.rows.append(r)
+        line = f"{section:<8} {backend:<7} {name:<58} {value:>12.2f} {unit:<10} {detail}"
+        print(line, file=sys.stderr if self.json else sys.stdout, flush=True)
+
+    def note(self, msg):
+        print(f"bench_python: {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Models
+
+
+def ort_session(path: Path, threads: int):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def ort_tokenizer(model_dir: Path):
+    from tokenizers import Tokenizer
+
+    tok = Tokenizer.from_file(str(model_dir / "tokenizer.json"))
+    tok.no_padding()
+    tok.enable_truncation(77)
+    return tok  # the normaliser lower-cases; the post-processor adds <|startoftext|> ... <|endoftext|>
+
+
+def derived_clip_config(model_dir: Path) -> dict | None:
+    """The CLIPConfig of a model dir without clip_config.json, when its config.json names a known shape."""
+    import export_clip
+
+    cfg = json.loads((model_dir / "config.json").read_text())
+    shapes = dict(export_clip.NAMED_SHAPES)
+    try:
+        import make_tiny_clip
+
+        shapes["tiny-clip"] = make_tiny_clip.TINY
+    except Exception:  # noqa: BLE001 (an optional source of one more shape)
+        pass
+    m = re.match(r"random-init:(\S+)", cfg.get("source", ""))
+    names = [m.group(1)] if m and m.group(1) in shapes else list(shapes)
+    for name in names:
+        s = shapes[name]
+        if (s["projection_dim"], s["text"]["hidden_size"], s["vision"]["hidden_size"], s["vision"]["patch_size"],
+                s["vision"].get("image_size", 224)) == (cfg.get("projection_dim"), cfg.get("text_hidden_size"),
+                                                       cfg.get("vision_hidden_size"), cfg.get("patch_size"),
+                                                       cfg.get("image_size")):
+            from transformers import CLIPConfig
+
+            text = dict(s["text"], vocab_size=49408, max_position_embeddings=cfg.get("max_position_embeddings", 77),
+                        hidden_act=cfg.get("hidden_act", "quick_gelu"), bos_token_id=export_clip.BOS_ID,
+                        eos_token_id=export_clip.EOS_ID, pad_token_id=1)
+            vision = dict(s["vision"], hidden_act=cfg.get("hidden_act", "quick_gelu"), num_channels=3)
+            c = CLIPConfig(text_config=text, vision_config=vision, projection_dim=s["projection_dim"])
+            return c.to_dict()
+    return None
+
+
+def torch_towers(model_dir: Path, attn: str, out: Out):
+    """(CLIPTextModelWithProjection, CLIPVisionModelWithProjection) with the ONNX files' weights."""
+    import export_clip
+    import finetune
+
+    if (model_dir / "clip_config.json").is_file():
+        model = finetune.model_from_vlloc_dir(model_dir)
+    else:
+        cfg = derived_clip_config(model_dir)
+        if cfg is None:
+            raise SystemExit(f"bench_python: {model_dir} has no clip_config.json and its shape is not a known one; "
+                             "the torch backend needs the CLIPConfig (tools/finetune.py --export writes it), "
+                             "or run with --backends ort,faiss")
+        out.note(f"{model_dir} has no clip_config.json: derived it from config.json's shape")
+        with tempfile.TemporaryDirectory(prefix="bench-clip-") as tmp:
+            for f in ("text_model.onnx", "vision_model.onnx", "config.json"):
+                os.symlink((model_dir / f).resolve(), Path(tmp) / f)
+            (Path(tmp) / "clip_config.json").write_text(json.dumps(cfg))
+            model = finetune.model_from_vlloc_dir(Path(tmp))
+    text, vision = export_clip.towers(model)
+    del model
+    for m in (text, vision):
+        m.set_attn_implementation(attn)
+    return text.eval(), vision.eval()
+
+
+def check_parity(tok_ort, text_ort, vision_ort, tok_torch, text_t, vision_t, text: str, size: int) -> str:
+    import numpy as np
+    import torch
+
+    ids = np.array([tok_ort.encode(text).ids], dtype=np.int64)
+    a = text_ort.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0]
+    enc = tok_torch(text, return_tensors="pt")
+    if enc["input_ids"][0].tolist() != ids[0].tolist():
+        raise SystemExit("bench_python: the transformers tokenizer and tokenizers disagree on token ids")
+    px = np.random.default_rng(5).uniform(-1, 1, (2, 3, size, size)).astype(np.float32)
+    c = vision_ort.run(["image_embeds"], {"pixel_values": px})[0]
+    with torch.inference_mode():
+        b = text_t(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).text_embeds.numpy()
+        d = vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
+    dt, dv = float(np.abs(a - b).max()), float(np.abs(c - d).max())
+    rel = max(dt / float(np.abs(a).max()), dv / float(np.abs(c).max()))
+    if rel > 1e-3:
+        raise SystemExit(f"bench_python: torch and onnxruntime outputs differ (max abs text {dt:.2e}, "
+                         f"vision {dv:.2e}): the torch model is not the ONNX model")
+    return f"torch vs onnxruntime max |diff|: text {dt:.1e}, vision {dv:.1e}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Data: the stores of vlloc bench
+
+
+def mp3d_layout(limit: int = 10_000):
+    """(included views per scan, in vlloc's scan order, up to the first scan that reaches `limit`; poses).
+
+    As src/bench.rs build_index_of_random_vectors over ../shared/data/mp3d; (None, None) without it."""
+    d = ROOT.parent / "shared" / "data" / "mp3d" / "connectivity"
+    if not d.is_dir():
+        return None, None
+    ids = sorted(f.name[: -len("_connectivity.json")] for f in d.iterdir() if f.name.endswith("_connectivity.json"))
+    scans, poses, total = [], {}, 0
+    for s in ids:
+        if total >= limit:
+            break
+        recs = [r for r in json.loads((d / f"{s}_connectivity.json").read_text()) if r.get("included", True)]
+        scans.append((s, len(recs)))
+        poses[s] = [(r["pose"][3], r["pose"][7], r["pose"][11]) for r in recs]
+        total += len(recs)
+    return scans, poses
+
+
+def unit_rows(rng, n: int, dim: int):
+    import numpy as np
+
+    out = np.empty((n, dim), dtype=np.float32)
+    for i in range(0, n, 65536):
+        x = rng.random((min(65536, n - i), dim), dtype=np.float32) - 0.5
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        out[i:i + len(x)] = x
+    return out
+
+
+def synth_panoramas(tmp: Path, views: int, out: Out) -> list[Path]:
+    """1024x512 JPEG panoramas as src/bench.rs index_bench makes them (vlloc synth, seed 11)."""
+    data = tmp / "index-data"
+    exe = ROOT / "target" / "release" / "vlloc"
+    if exe.is_file():
+        subprocess.run([str(exe), "synth", "--out", str(data), "--scans", "1", "--seed", "11", "--width", "1024",
+                        "--rooms", str(max(views // 4, 4)), "--force"], check=True, stdout=subprocess.DEVNULL)
+        return sorted(data.glob("*/matterport_stitched_images/*.jpg"))
+    out.note(f"{exe} not built: writing {views} plain synthetic 1024x512 JPEGs with PIL instead")
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    rng = np.random.default_rng(11)
+    data.mkdir(parents=True)
+    paths = []
+    for i in range(views):
+        im = Image.new("RGB", (1024, 512), tuple(int(c) for c in rng.integers(0, 255, 3)))
+        dr = ImageDraw.Draw(im)
+        for _ in range(40):
+            x, y = int(rng.integers(0, 1000)), int(rng.integers(0, 500))
+            dr.rectangle([x, y, x + int(rng.integers(10, 200)), y + int(rng.integers(10, 200))],
+                         fill=tuple(int(c) for c in rng.integers(0, 255, 3)))
+        p = data / f"{i:04}.jpg"
+        im.save(p, quality=90)
+        paths.append(p)
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# Sections
+
+
+def bench_text(out, backend, encode, texts, quick):
+    for d in texts[:3]:
+        encode(d)
+    times = []
+    for i in range(16 if quick else 64):
+        t = time.perf_counter()
+        encode(texts[i % len(texts)])
+        times.append((time.perf_counter() - t) * 1e3)
+    p = percentiles(times)
+    what = {"ort": "tokenizers + onnxruntime", "torch": "transformers tokenizer + CLIPTextModelWithProjection"}[backend]
+    for q in ("p50", "p90", "p99"):
+        out.row("text", backend, f"text/{q}", f"encode one 20-25 word description ({q})", p[q], "ms",
+                f"{what}, tokenise + run, {p['runs']} runs")
+
+
+def vision_rate(run, batch, size, repeats):
+    import numpy as np
+
+    px = (np.random.default_rng(3).random((batch, 3, size, size), dtype=np.float32) * 2 - 1)
+    run(px)
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        run(px)
+        rates.append(batch / (time.perf_counter() - t))
+    return median(rates)
+
+
+def preprocess_one(path, pre):
+    """CLIPImageProcessor's steps with PIL: float32 [3, H, W] (tools/finetune.py's resize and crop)."""
+    import numpy as np
+    import finetune
+
+    img = finetune.resized_uncropped(Path(path), pre, "pano")
+    ch, cw = finetune.crop_size(pre)
+    img = finetune.centre_crop(img, ch, cw)
+    x = img.astype(np.float32) * np.float32(pre.get("rescale_factor", 1 / 255))
+    x -= np.asarray(pre["image_mean"], dtype=np.float32)
+    x /= np.asarray(pre["image_std"], dtype=np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def index_pipeline(paths, pre, run, batch, workers, vec_path):
+    """views/s between the first and the last finished batch; decode in a thread pool meanwhile."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    stamps = []
+    with ThreadPoolExecutor(max_workers=workers) as pool, open(vec_path, "wb") as f:
+        images = pool.map(preprocess_one, paths, [pre] * len(paths))
+        buf = []
+        for i, x in enumerate(images):
+            buf.append(x)
+            if len(buf) == batch or i == len(paths) - 1:
+                v = run(np.stack(buf))
+                v = v / np.linalg.norm(v, axis=1, keepdims=True)
+                f.write(np.ascontiguousarray(v, dtype=np.float32).tobytes())
+                stamps.append((time.perf_counter(), len(buf)))
+                buf = []
+    if len(stamps) < 3:
+        raise SystemExit(f"bench_python: too few batches to time ({len(paths)} views)")
+    n = sum(s[1] for s in stamps[1:])
+    return n / (stamps[-1][0] - stamps[0][0])
+
+
+def top_k(scores, k):
+    import numpy as np
+
+    idx = np.argpartition(-scores, k)[:k]
+    return idx[np.argsort(-scores[idx], kind="stable")]
+
+
+def bench_search(out, backends, store, name, unit, queries, repeats, logit_scale, all_scans):
+    """One query at a time and batched; numpy and FAISS. unit: queries/s (10k) or GB/s (1M), as vlloc."""
+    import numpy as np
+
+    rows, dim = store.shape
+    nbytes = rows * dim * 4
+    key = "search/10k" if all_scans else "search/1M"
+
+    def report(backend, ms, suffix="", batch=1, extra=""):
+        qps = batch * 1e3 / ms
+        gbs = nbytes * batch / ms / 1e6
+        if batch == 1 and unit == "GB/s":
+            out.row("search", backend, key, name, gbs, "GB/s", f"{ms:.1f} ms/query, {qps:.2f} queries/s{extra}")
+        else:
+            out.row("search", backend, key + suffix, name + suffix, qps, "queries/s",
+                    f"{ms / batch:.3f} ms/query, {gbs:.1f} GB/s{extra}")
+
+    def single_numpy(q):
+        s = store @ q
+        if all_scans:  # as search_all_scans: top-k and the softmax normaliser (log-sum-exp)
+            z = logit_scale * s
+            m = z.max()
+            np.log(np.exp(z - m).sum())
+        return top_k(s, TOP_K)
+
+    def batched_numpy(qs):
+        s = qs @ store.T
+        idx = np.argpartition(-s, TOP_K, axis=1)[:, :TOP_K]
+        return np.take_along_axis(idx, np.argsort(-np.take_along_axis(s, idx, 1), 1), 1)
+
+    qs = np.stack(queries[:QUERY_BATCH])
+    if "ort" in backends:  # the onnxruntime + numpy stack
+        single_numpy(queries[0])
+        t = []
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            single_numpy(queries[i % len(queries)])
+            t.append((time.perf_counter() - t0) * 1e3)
+        report("numpy", median(t), extra=", matmul + argpartition")
+        batched_numpy(qs)
+        t = []
+        for _ in range(max(3, repeats // 16)):
+            t0 = time.perf_counter()
+            batched_numpy(qs)
+            t.append((time.perf_counter() - t0) * 1e3)
+        report("numpy", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", matmul + argpartition")
+    if "torch" in backends:
+        import torch
+
+        ts = torch.from_numpy(store)
+        tq = [torch.from_numpy(q) for q in queries]
+        tqs = torch.from_numpy(qs)
+
+        def single_torch(q):
+            s = torch.mv(ts, q)
+            if all_scans:
+                torch.logsumexp(logit_scale * s, 0)
+            return torch.topk(s, TOP_K)
+
+        with torch.inference_mode():
+            single_torch(tq[0])
+            t = []
+            for i in range(repeats):
+                t0 = time.perf_counter()
+                single_torch(tq[i % len(tq)])
+                t.append((time.perf_counter() - t0) * 1e3)
+            report("torch", median(t), extra=", torch.mv + topk")
+            torch.topk(tqs @ ts.T, TOP_K, dim=1)
+            t = []
+            for _ in range(max(3, repeats // 16)):
+                t0 = time.perf_counter()
+                torch.topk(tqs @ ts.T, TOP_K, dim=1)
+                t.append((time.perf_counter() - t0) * 1e3)
+            report("torch", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", matmul + topk")
+    if "faiss" in backends:
+        try:
+            import faiss
+        except ImportError:
+            out.note("faiss is not installed (pip install faiss-cpu, see tools/requirements.txt): FAISS rows skipped")
+            return
+        faiss.omp_set_num_threads(out.threads)
+        index = faiss.IndexFlatIP(dim)
+        index.add(store)
+        index.search(qs[:1], TOP_K)
+        t = []
+        for i in range(repeats):
+            q = queries[i % len(queries)][None]
+            t0 = time.perf_counter()
+            index.search(q, TOP_K)
+            t.append((time.perf_counter() - t0) * 1e3)
+        report("faiss", median(t), extra=f", IndexFlatIP, faiss {faiss.__version__}")
+        t = []
+        for _ in range(max(3, repeats // 16)):
+            t0 = time.perf_counter()
+            index.search(qs, TOP_K)
+            t.append((time.perf_counter() - t0) * 1e3)
+        report("faiss", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", IndexFlatIP")
+        del index
+
+
+def locate_once(encode, scale, text, scan_vecs, dist, store=None):
+    """One locate: encode, L2-normalise, score, softmax(scale * cos); with dist, the expected-distance
+    rerank over the scan (P @ D); without, all scans' top 5. Returns the top-5 view indices."""
+    import numpy as np
+
+    q = encode(text)
+    q = q / np.linalg.norm(q)
+    if dist is not None:
+        z = scale * (scan_vecs @ q)
+        p = np.exp(z - z.max())
+        p /= p.sum()
+        return np.argsort(p @ dist, kind="stable")[:5]
+    s = store @ q
+    z = scale * s
+    top = top_k(s, 5)
+    p = np.exp(z[top] - z.max()) / np.exp(z - z.max()).sum()
+    return top, p
+
+
+def one_shot(args) -> int:
+    """The cold run: what a one-shot locate script does, from interpreter start to the answer."""
+    import numpy as np
+
+    store = Path(args.one_shot_store)
+    model = Path(args.model)
+    scale = json.loads((model / "config.json").read_text())["logit_scale"]
+    if args.one_shot_backend == "torch":
+        import torch
+        import transformers
+        from transformers import CLIPTextModelWithProjection, PreTrainedTokenizerFast
+
+        transformers.utils.logging.disable_progress_bar()
+
+        torch.set_num_threads(args.threads)
+        torch.set_num_interop_threads(1)
+        tok = PreTrainedTokenizerFast.from_pretrained(str(store / "text-tower"))
+        text = CLIPTextModelWithProjection.from_pretrained(str(store / "text-tower")).eval()
+
+        def encode(s):
+            e = tok(s, return_tensors="pt")
+            with torch.inference_mode():
+                return text(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
+    else:
+        tok = ort_tokenizer(model)
+        sess = ort_session(model / "text_model.onnx", args.threads)
+
+        def encode(s):
+            ids = np.array([tok.encode(s).ids], dtype=np.int64)
+            return sess.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
+    vecs = np.load(store / "scan.npy", mmap_mode="r")
+    dist = np.load(store / "dist.npy", mmap_mode="r")
+    print(json.dumps(locate_once(encode, scale, args.one_shot, vecs, dist).tolist()))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model", type=Path, help="vlloc model directory (tools/export_clip.py layout)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object (rows as vlloc bench --json)")
+    ap.add_argument("--quick", action="store_true", help="the sizes of vlloc bench --quick")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--backends", default="ort,torch,faiss", help="some of ort, torch, faiss")
+    ap.add_argument("--sections", default=",".join(SECTIONS), help="some of " + ", ".join(SECTIONS))
+    ap.add_argument("--torch-attn", default="sdpa", choices=["sdpa", "eager"],
+                    help="transformers attention implementation (sdpa: what from_pretrained picks by default)")
+    ap.add_argument("--one-shot", help=argparse.SUPPRESS)
+    ap.add_argument("--one-shot-store", help=argparse.SUPPRESS)
+    ap.add_argument("--one-shot-backend", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[v] = str(args.threads)  # before numpy / torch / faiss load their thread pools
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    if args.one_shot is not None:
+        return one_shot(args)
+
+    backends = [b for b in args.backends.split(",") if b]
+    sections = [s for s in args.sections.split(",") if s]
+    for b in backends:
+        if b not in BACKENDS:
+            ap.error(f"unknown backend {b!r}: expected some of {', '.join(BACKENDS)}")
+    for s in sections:
+        if s not in SECTIONS:
+            ap.error(f"unknown section {s!r}: expected some of {', '.join(SECTIONS)}")
+    model_dir = args.model
+    if not (model_dir / "config.json").is_file():
+        ap.error(f"{model_dir}: not a model directory (no config.json); `make bench-model` writes one")
+
+    import numpy as np
+    import onnxruntime
+
+    out = Out(args.json)
+    out.threads = args.threads
+    quick = args.quick
+    texts = descriptions()
+    cfg = json.loads((model_dir / "config.json").read_text())
+    pre = json.loads((model_dir / "preprocessor_config.json").read_text())
+    dim, scale, size = int(cfg["projection_dim"]), float(cfg["logit_scale"]), int(cfg.get("image_size", 224))
+    versions = {"python": sys.version.split()[0], "numpy": np.__version__, "onnxruntime": onnxruntime.__version__}
+    models = ("text", "vision", "index", "locate")
+    need_ort = "ort" in backends and any(s in sections for s in models)
+    need_torch = "torch" in backends and any(s in sections for s in models)
+
+    if "torch" in backends:
+        import torch
+        import transformers
+
+        torch.set_num_threads(args.threads)
+        torch.set_num_interop_threads(1)
+        transformers.utils.logging.disable_progress_bar()
+        versions.update(torch=torch.__version__, transformers=transformers.__version__)
+    tok_ort = text_ort = vision_ort = tok_torch = text_t = vision_t = None
+    enc_ort = enc_torch = None
+    if need_ort or need_torch:
+        tok_ort = ort_tokenizer(model_dir)
+        text_ort = ort_session(model_dir / "text_model.onnx", args.threads)
+        vision_ort = ort_session(model_dir / "vision_model.onnx", args.threads)
+
+        def enc_ort(s):
+            ids = np.array([tok_ort.encode(s).ids], dtype=np.int64)
+            return text_ort.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
+
+        def vis_ort(px):
+            return vision_ort.run(["image_embeds"], {"pixel_values": px})[0]
+    if need_torch:
+        import finetune
+
+        t0 = time.perf_counter()
+        text_t, vision_t = torch_towers(model_dir, args.torch_attn, out)
+        tok_torch = finetune.vlloc_tokenizer(model_dir)
+        parity = check_parity(tok_ort, text_ort, vision_ort, tok_torch, text_t, vision_t, texts[0], size)
+        out.note(f"torch model rebuilt from the ONNX weights in {time.perf_counter() - t0:.1f} s; {parity}")
+
+        def enc_torch(s):
+            e = tok_torch(s, return_tensors="pt")
+            with torch.inference_mode():
+                return text_t(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
+
+        def vis_torch(px):
+            with torch.inference_mode():
+                return vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
+    encoders = {k: v for k, v in (("ort", enc_ort), ("torch", enc_torch)) if v is not None and k in backends}
+    visions = {}
+    if "ort" in backends and vision_ort is not None:
+        visions["ort"] = vis_ort
+    if need_torch:
+        visions["torch"] = vis_torch
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-python-"))
+    try:
+        rng = np.random.default_rng(1)
+        scans, poses = mp3d_layout()
+        if scans is None:
+            out.note("../shared/data/mp3d not found: a 10,000-row store and a 349-view scan instead")
+            scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
+        n10k = sum(n for _, n in scans)
+        largest, n_largest = max(scans, key=lambda s: (s[1], s[0]))
+        queries = list(unit_rows(np.random.default_rng(2), 32, dim))
+
+        if "search" in sections:
+            store = unit_rows(rng, n10k, dim)
+            bench_search(out, backends, store, f"exact top-10, all scans ({n10k} views)", "queries/s", queries,
+                         64 if quick else 256, scale, True)
+            del store
+            rows = 200_000 if quick else 1_000_000
+            store = unit_rows(rng, rows, dim)
+            bench_search(out, backends, store, f"exact top-10, {rows} rows x {dim} f32", "GB/s", queries,
+                         5 if quick else 15, scale, False)
+            del store
+
+        if "text" in sections:
+            for b, enc in encoders.items():
+                bench_text(out, b, enc, texts, quick)
+
+        if "vision" in sections:
+            for b, run in visions.items():
+                for batch in BATCHES:
+                    r = vision_rate(run, batch, size, 2 if quick else 4)
+                    out.row("vision", b, f"vision/batch{batch}", f"vision encoder, batch {batch}", r, "images/s",
+                            "preprocessed tensors")
+
+        if "index" in sections and visions:
+            views = 24 if quick else 64
+            paths = synth_panoramas(tmp, views, out)
+            for b, run in visions.items():
+                enc = vision_rate(run, INDEX_BATCH, size, 4)
+                out.row("index", b, "index/encoder", f"vision encoder alone, batch {INDEX_BATCH}", enc, "images/s",
+                        "preprocessed tensors")
+                rate = index_pipeline(paths, pre, run, INDEX_BATCH, args.threads, tmp / f"vectors-{b}.f32")
+                out.row("index", b, "index/pipeline", "index pipeline, pano mode", rate, "images/s",
+                        f"{len(paths)} 1024x512 JPEGs, batch {INDEX_BATCH}, {args.threads} decode threads "
+                        f"(ThreadPoolExecutor, PIL): {100 * rate / enc:.1f}% of the encoder alone")
+
+        if "locate" in sections and encoders:
+            store = unit_rows(np.random.default_rng(7), n10k, dim)
+            start = 0
+            for s, n in scans:
+                if s == largest:
+                    break
+                start += n
+            scan_vecs = np.ascontiguousarray(store[start:start + n_largest])
+            if poses is not None:
+                p = np.asarray(poses[largest], dtype=np.float64)
+            else:
+                p = np.random.default_rng(7).random((n_largest, 3)) * 30
+            dist = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).astype(np.float32)
+            np.save(tmp / "scan.npy", scan_vecs)
+            np.save(tmp / "dist.npy", dist)
+            for b, enc in encoders.items():
+                for label, key, kw in (
+                        (f"locate --scan {largest} --rerank expected-distance", "locate/warm-scan",
+                         dict(scan_vecs=scan_vecs, dist=dist)),
+                        (f"locate across all scans ({n10k} views)", "locate/warm-all",
+                         dict(scan_vecs=None, dist=None, store=store))):
+                    totals = []
+                    for i in range(12 if quick else 40):
+                        t = time.perf_counter()
+                        locate_once(enc, scale, texts[i % len(texts)], **kw)
+                        if i >= 2:
+                            totals.append((time.perf_counter() - t) * 1e3)
+                    lat = percentiles(totals)
+                    out.row("locate", b, key, f"warm {label} (p50)", lat["p50"], "ms",
+                            f"p99 {lat['p99']:.2f} ms, {lat['runs']} runs; encode + numpy score + softmax"
+                            + (" + P @ D (Euclidean pose distances)" if kw["dist"] is not None else " + top 5"))
+            if "torch" in encoders:
+                text_t.save_pretrained(str(tmp / "text-tower"))
+                tok_torch.save_pretrained(str(tmp / "text-tower"))
+            for b in encoders:
+                colds = []
+                for i in range(3 if quick else 7):
+                    t = time.perf_counter()
+                    subprocess.run([sys.executable, __file__, str(model_dir), "--threads", str(args.threads),
+                                    "--one-shot", texts[i % len(texts)], "--one-shot-store", str(tmp),
+                                    "--one-shot-backend", b], check=True, stdout=subprocess.DEVNULL)
+                    colds.append((time.perf_counter() - t) * 1e3)
+                lat = percentiles(colds)
+                what = ("tokenizers + onnxruntime + numpy, text_model.onnx" if b == "ort" else
+                        "transformers + torch, CLIPTextModelWithProjection.from_pretrained (safetensors)")
+                out.row("locate", b, "locate/cold", "cold one-shot locate script --scan (p50)", lat["p50"], "ms",
+                        f"interpreter start to answer ({what}; mmap'd .npy scan), {lat['runs']} runs")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    if args.json:
+        json.dump({"threads": args.threads, "model": str(model_dir), "quick": quick, "versions": versions,
+                   "rows": out.rows}, sys.stdout)
+        sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
