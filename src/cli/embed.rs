@@ -188,7 +188,7 @@ mod tests {
     #[test]
     fn nothing_to_embed_is_an_error_before_loading_anything() {
         let args = EmbedArgs {
-            model: PathBuf::from("/nonexistent"),
+            model: Some(PathBuf::from("/nonexistent")),
             texts: vec![],
             text_file: None,
             images: vec![],
