@@ -65,6 +65,14 @@ $(VENV)/.installed: tools/requirements.txt
 fixtures: venv
 	$(VENV)/bin/python tools/make_tiny_clip.py
 
+# tests/fixtures/tiny-clip-int8: tiny-clip quantised to int8 (tools/quantize_model.py), tokenizer.json
+# a link to tiny-clip's. Rerun after `make fixtures`: tests/it/quantized.rs compares it with the golden outputs.
+.PHONY: fixture-int8
+fixture-int8: venv
+	rm -rf tests/fixtures/tiny-clip-int8
+	$(VENV)/bin/python tools/quantize_model.py tests/fixtures/tiny-clip tests/fixtures/tiny-clip-int8
+	ln -sf ../tiny-clip/tokenizer.json tests/fixtures/tiny-clip-int8/tokenizer.json
+
 # models/demo, the bundled demo model: a small CLIP (tools/demo_clip_config.json) trained from
 # random weights on synthetic buildings (`vlloc synth`, seed 1) with the descriptions synth
 # writes, validated on other synthetic buildings (seed 1000). About 30 minutes on 2 cores.

@@ -4,6 +4,7 @@
     export_clip.py CHECKPOINT OUT                 # hub id or local save_pretrained directory
     export_clip.py --random-init vit-b-32 OUT     # random weights of a named shape, no download
     export_clip.py --random-init config.json OUT  # random weights of a CLIPConfig JSON file
+    export_clip.py --quantize int8 CHECKPOINT OUT # int8 towers (tools/quantize_model.py), same layout
 
 OUT receives (see ../shared/docs/design.md, "Models"):
 
@@ -29,6 +30,10 @@ After writing, the ONNX towers are run with onnxruntime and compared with the Py
 Named shapes for --random-init: vit-b-32 (the paper's model), vit-b-16, vit-l-14. A random-init
 model gets the real CLIP tokenizer (BPE merges from the open_clip_torch wheel) and the real
 CLIPImageProcessor settings, so it is a drop-in stand-in for benchmarks.
+
+--quantize int8 exports and verifies the fp32 towers in a temporary directory, then writes OUT
+with tools/quantize_model.py (ONNX Runtime dynamic quantisation; its settings options apply here
+too). To quantise an existing model directory without torch: `quantize_model.py SRC OUT`.
 """
 
 from __future__ import annotations
@@ -42,6 +47,9 @@ import os
 import sys
 import tempfile
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import quantize_model  # noqa: E402  (standard library at import time; onnxruntime only when used)
 
 LAYOUT_FORMAT = "vlloc-clip-onnx"
 LAYOUT_VERSION = 1
@@ -405,9 +413,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="torch seed for --random-init (default %(default)s)")
     ap.add_argument("--name", help="model name recorded in config.json")
     ap.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-transformers check")
+    ap.add_argument("--quantize", choices=quantize_model.PRECISIONS,
+                    help="write reduced-precision towers (tools/quantize_model.py; settings below)")
+    quantize_model.add_arguments(ap.add_argument_group("quantisation (with --quantize)"))
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
-    export(args.checkpoint, args.out, args.random_init, args.seed, args.name, not args.no_verify)
+    if not args.quantize:
+        export(args.checkpoint, args.out, args.random_init, args.seed, args.name, not args.no_verify)
+        return 0
+    with tempfile.TemporaryDirectory(prefix="export_clip-fp32-") as tmp:
+        export(args.checkpoint, Path(tmp), args.random_init, args.seed, args.name, not args.no_verify)
+        quantize_model.quantize_model_dir(Path(tmp), args.out, args.quantize, **quantize_model.settings_from(args))
     return 0
 
 

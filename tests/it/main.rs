@@ -10,5 +10,6 @@ mod locate;
 mod malformed;
 mod model;
 mod mp3d;
+mod quantized;
 mod serve;
 mod synth;

@@ -1,0 +1,124 @@
+//! An int8 model loads and runs unchanged, and stays close to the fp32 model it came from.
+//!
+//! Fixture: `tests/fixtures/tiny-clip-int8`, the tiny-clip fixture quantised by
+//! `tools/quantize_model.py` (`make fixture-int8`; its tokenizer.json is a link to tiny-clip's).
+//! Its embeddings are compared with transformers' fp32 outputs for tiny-clip
+//! (`tests/fixtures/tiny-clip-golden`). The fixture gives cosine min 0.9995 (texts, batched) and
+//! 0.9999 (images) with ONNX Runtime 1.31.1 on an AVX-512 VNNI CPU; a weight zero point off by 3
+//! (every tower weight) already gives 0.9965 and fails; a uniform 5% scale error is absorbed by
+//! LayerNorm (0.9992) and is not caught.
+//! CPUs without VNNI may saturate u8s8 products (ORT's reason for `reduce_range`) and land lower.
+use std::path::{Path, PathBuf};
+
+use vlloc::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
+
+use crate::model::{golden, golden_dir, reference_pixels, tiny_clip};
+
+const MIN_COSINE: f64 = 0.999;
+
+fn tiny_clip_int8() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip-int8")
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| f64::from(*x) * f64::from(*y))
+        .sum();
+    let na: f64 = a.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn int8_model_dir_opens_like_fp32() {
+    let q = ModelDir::open(tiny_clip_int8()).expect("the int8 layout is a vlloc model directory");
+    let f = ModelDir::open(tiny_clip()).unwrap();
+    assert_eq!(q.dim(), f.dim());
+    assert_eq!(q.logit_scale(), f.logit_scale());
+    assert_ne!(q.fingerprint().unwrap(), f.fingerprint().unwrap());
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tiny_clip_int8().join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["precision"], "int8");
+    // The towers really are quantised (not copies of the fp32 files).
+    for name in ["text_model.onnx", "vision_model.onnx"] {
+        let onnx = std::fs::read(tiny_clip_int8().join(name)).unwrap();
+        assert!(
+            onnx.windows(b"DynamicQuantize".len())
+                .any(|w| w == b"DynamicQuantize"),
+            "{name} has no DynamicQuantize* node"
+        );
+    }
+}
+
+#[test]
+fn int8_text_embeds_stay_close_to_fp32() {
+    let g = golden();
+    let m = ModelDir::open(tiny_clip_int8()).unwrap();
+    let enc = TextEncoder::load(&m, &EncoderOptions::default()).unwrap();
+    let texts: Vec<&str> = g.texts.iter().map(|t| t.text.as_str()).collect();
+    let (tokens, batch) = enc.encode_texts(&texts).unwrap();
+    let (mut min_cos, mut sum, mut max_d) = (1f64, 0f64, 0f32);
+    for ((t, e), tok) in g.texts.iter().zip(batch.rows()).zip(&tokens) {
+        assert_eq!(tok.ids, t.ids, "{:?}", t.text);
+        let c = cosine(e, &t.embedding);
+        assert!(c >= MIN_COSINE, "{:?}: cosine {c:.5} to fp32", t.text);
+        min_cos = min_cos.min(c);
+        sum += c;
+        max_d = max_d.max(max_abs(e, &t.embedding));
+    }
+    eprintln!(
+        "int8 text_embeds vs fp32 (transformers): {} texts, cosine min {min_cos:.6} mean {:.6}, \
+         max abs {max_d:.2e}",
+        g.texts.len(),
+        sum / g.texts.len() as f64
+    );
+    // A real quantisation moves the vectors: the comparison is not against a copy.
+    assert!(max_d > 1e-5, "int8 embeddings equal fp32's: not quantised?");
+}
+
+#[test]
+fn int8_image_embeds_stay_close_to_fp32() {
+    let g = golden();
+    let m = ModelDir::open(tiny_clip_int8()).unwrap();
+    let enc = VisionEncoder::load(&m, &EncoderOptions::default()).unwrap();
+    let paths: Vec<PathBuf> = g
+        .images
+        .iter()
+        .map(|i| golden_dir().join("images").join(&i.file))
+        .collect();
+    let ours = enc.encode_paths(&paths).unwrap();
+    let mut reference = Vec::new();
+    for img in &g.images {
+        reference.extend(reference_pixels(&g, img));
+    }
+    let same_pixels = enc.encode_pixels(&reference, g.images.len()).unwrap();
+    let mut min_cos = 1f64;
+    for (i, img) in g.images.iter().enumerate() {
+        for (what, row) in [
+            ("decoded", ours.row(i)),
+            ("same pixels", same_pixels.row(i)),
+        ] {
+            let c = cosine(row, &img.embedding);
+            assert!(
+                c >= MIN_COSINE,
+                "{} ({what}): cosine {c:.5} to fp32",
+                img.file
+            );
+            min_cos = min_cos.min(c);
+        }
+    }
+    eprintln!(
+        "int8 image_embeds vs fp32 (transformers): {} images, cosine min {min_cos:.6}",
+        g.images.len()
+    );
+}
