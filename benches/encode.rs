@@ -7,8 +7,9 @@
 //!   throughput line is images/s.
 //! - `preprocess/*`: decode (libjpeg-turbo) + resize + crop + normalise of one image.
 //!
-//! Intra-op threads: `VLLOC_BENCH_THREADS` (default 2). `make bench` runs this and then
-//! tools/bench_encode_python.py, which prints Rust's medians beside Python onnxruntime's.
+//! Intra-op threads: `VLLOC_BENCH_THREADS` (default 2). `make bench-criterion` runs every
+//! criterion bench on the bench model; the side-by-side with Python is `make bench`
+//! (`vlloc bench` and tools/bench_python.py).
 //! Without the model directory every benchmark is skipped (so `cargo test --all-targets` on a
 //! fresh clone passes).
 use std::hint::black_box;

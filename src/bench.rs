@@ -1,7 +1,10 @@
 //! `vlloc bench`: speed of every stage on this machine, as medians and percentiles.
 //!
 //! Sections (each optional): `memory` (the read-bandwidth bound exact search runs into),
-//! `search` (exact search over a 10,000-view index and a 1,000,000-row store), `text`
+//! `search` (exact search over a 10,000-view index and 1,000,000-row f32 and f16 stores, each
+//! against its read bound: the fastest parallel read of the same mapped bytes on the same
+//! threads, and HNSW on the 10,000-view index: build time, recall@10 against exact, query
+//! time at the default `ef_search`), `text`
 //! (one description's encode latency), `vision` (images/s per batch size), `index` (the
 //! whole indexing pipeline on 1024x512 JPEG panoramas vs the vision encoder alone), and
 //! `locate` (warm end-to-end latency split into encode / search / rerank, and the cold
@@ -23,7 +26,7 @@ use crate::model::{EncoderOptions, ModelDir};
 use crate::rerank::RerankMode;
 use crate::search::Pooling;
 use crate::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
-use crate::store::vectors::{Dtype, VectorFile, VectorWriter, dot_f32};
+use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
 
 /// Realistic descriptions of 20-25 words, in the style of the paper's.
 pub const DESCRIPTIONS: [&str; 8] = [
@@ -262,26 +265,44 @@ fn random_unit(rng: &mut ChaCha8Rng, dim: usize) -> Vec<f32> {
     v
 }
 
-/// Exact top-k over every row of a vector file, parallel over chunks of rows.
+/// Rows per parallel task of [`top_k_rows`] (and of the read-bound measurement).
+const SCAN_CHUNK_ROWS: usize = 16 * 1024;
+/// Rows scored into one buffer before the top-k update (16 KiB of f32 results).
+const SCAN_BLOCK_ROWS: usize = 4096;
+
+/// Exact top-k over every row of a vector file (best first, ties by row), parallel over
+/// chunks of rows on the current rayon pool: each task scores blocks of rows into a small
+/// buffer with the store's kernel and keeps its k best above a running threshold.
 pub fn top_k_rows(file: &VectorFile, query: &[f32], k: usize) -> Vec<(usize, f32)> {
     let rows = file.rows();
-    let chunk = 16 * 1024;
-    let partial: Vec<Vec<(usize, f32)>> = (0..rows.div_ceil(chunk))
+    if k == 0 || rows == 0 {
+        return Vec::new();
+    }
+    let partial: Vec<Vec<(usize, f32)>> = (0..rows.div_ceil(SCAN_CHUNK_ROWS))
         .into_par_iter()
         .map(|c| {
-            let (start, end) = (c * chunk, ((c + 1) * chunk).min(rows));
-            let mut dots = vec![0f32; end - start];
-            file.dot_rows(start, end, query, &mut dots);
-            let mut best: Vec<(usize, f32)> = dots
-                .into_iter()
-                .enumerate()
-                .map(|(i, d)| (start + i, d))
-                .collect();
-            let k = k.min(best.len());
-            if k > 0 && k < best.len() {
-                best.select_nth_unstable_by(k - 1, |a, b| b.1.total_cmp(&a.1));
+            let (start, end) = (c * SCAN_CHUNK_ROWS, ((c + 1) * SCAN_CHUNK_ROWS).min(rows));
+            let mut dots = vec![0f32; SCAN_BLOCK_ROWS.min(end - start)];
+            let mut best: Vec<(usize, f32)> = Vec::with_capacity(k + 1);
+            let mut floor = f32::NEG_INFINITY;
+            let mut at = start;
+            while at < end {
+                let to = (at + SCAN_BLOCK_ROWS).min(end);
+                let dots = &mut dots[..to - at];
+                file.dot_rows(at, to, query, dots);
+                for (i, &d) in dots.iter().enumerate() {
+                    // Rows come in increasing order: an equal score later is never better.
+                    if best.len() < k || d > floor {
+                        let pos = best.partition_point(|b| b.1 >= d);
+                        best.insert(pos, (at + i, d));
+                        best.truncate(k);
+                        if best.len() == k {
+                            floor = best[k - 1].1;
+                        }
+                    }
+                }
+                at = to;
             }
-            best.truncate(k);
             best
         })
         .collect();
@@ -291,8 +312,100 @@ pub fn top_k_rows(file: &VectorFile, query: &[f32], k: usize) -> Vec<(usize, f32
     all
 }
 
-/// A 10,000-view index over the 90 real Matterport3D graphs (random unit vectors), or the
-/// first scans of it; returns its directory.
+/// Read bandwidth in GB/s of streaming `parts` once on the current rayon pool, each part
+/// split into tasks of at most `chunk` bytes (as the scan splits its rows): a wrapping sum
+/// of the bytes as u64 words, so any content (f16 bit patterns included) reads at the same
+/// speed. The fastest of `passes` (a bound is the best the machine does), after one untimed
+/// pass (which also maps the pages).
+pub fn read_bandwidth(parts: &[&[u8]], chunk: usize, passes: usize) -> f64 {
+    let total: usize = parts.iter().map(|p| p.len()).sum();
+    let tasks: Vec<&[u8]> = parts.iter().flat_map(|p| p.chunks(chunk.max(64))).collect();
+    let mut rates = Vec::new();
+    for pass in 0..=passes.max(1) {
+        let t = Instant::now();
+        let s = tasks
+            .par_iter()
+            .map(|c| sum_words(c))
+            .reduce(|| 0, u64::wrapping_add);
+        std::hint::black_box(s);
+        if pass > 0 {
+            rates.push(total as f64 / t.elapsed().as_secs_f64() / 1e9);
+        }
+    }
+    rates.into_iter().fold(0.0, f64::max)
+}
+
+/// A wrapping sum of `bytes` as native-endian u64 words (the unaligned edges added byte by
+/// byte), 64 bytes (one cache line) per step in 8 lanes, AVX-512 or AVX2 where available,
+/// with a software prefetch 10 KiB ahead as the search kernels do (the hardware prefetcher
+/// stops at 4 KiB page boundaries): the fastest plain streaming read of those bytes.
+fn sum_words(bytes: &[u8]) -> u64 {
+    #[inline(always)]
+    fn lanes(bytes: &[u8]) -> u64 {
+        let (head, words, tail) = bytemuck::pod_align_to::<u8, u64>(bytes);
+        let mut a = [0u64; 8];
+        let chunks = words.chunks_exact(8);
+        let rest: u64 = chunks.remainder().iter().fold(0, |s, w| s.wrapping_add(*w));
+        for x in chunks {
+            #[cfg(target_arch = "x86_64")]
+            {
+                let ahead = x.as_ptr().cast::<i8>().wrapping_add(10 * 1024);
+                // SAFETY: a prefetch is a hint; it never faults, whatever the address.
+                unsafe {
+                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(ahead)
+                };
+            }
+            for k in 0..8 {
+                a[k] = a[k].wrapping_add(x[k]);
+            }
+        }
+        let edges = head
+            .iter()
+            .chain(tail)
+            .fold(0u64, |s, b| s.wrapping_add(*b as u64));
+        a.iter()
+            .fold(rest.wrapping_add(edges), |s, w| s.wrapping_add(*w))
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(bytes: &[u8]) -> u64 {
+            lanes(bytes)
+        }
+        #[target_feature(enable = "avx2")]
+        fn avx2(bytes: &[u8]) -> u64 {
+            lanes(bytes)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { avx512(bytes) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { avx2(bytes) };
+        }
+    }
+    lanes(bytes)
+}
+
+/// `dim` normal values of standard deviation `scale / sqrt(dim)` (a vector of norm ≈ `scale`).
+fn gaussian(rng: &mut ChaCha8Rng, dim: usize, scale: f32) -> Vec<f32> {
+    let sd = scale / (dim as f32).sqrt();
+    (0..dim)
+        .map(|_| {
+            let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
+            let u2: f32 = rng.random();
+            sd * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+        })
+        .collect()
+}
+
+/// A 10,000-view index over the 90 real Matterport3D graphs, or the first scans of it;
+/// returns its directory. The vectors are clustered as CLIP embeddings of a building are
+/// (as [`crate::search::hnsw::synthetic`] makes them): a direction shared by everything, one
+/// per scan, one per "room" (a 5 m x 5 m x 3 m cell of view positions) and per-view noise,
+/// so that the HNSW rows measure a graph on structured data; exact search does not depend
+/// on the values.
 fn build_index_of_random_vectors(
     root: &Path,
     dim: usize,
@@ -301,8 +414,20 @@ fn build_index_of_random_vectors(
     model_dir: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
     let mp3d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mp3d");
-    let dataset = Dataset::open(&mp3d)?;
-    let dir = root.join(format!("index-{max_views}"));
+    let dataset = Dataset::open(&mp3d).map_err(|e| {
+        anyhow::anyhow!(
+            "{e}: the search and locate benchmarks need the real Matterport3D graphs in {}",
+            mp3d.display()
+        )
+    })?;
+    // One directory per store: the search and locate sections each build one (under their
+    // own model) in the same temporary root.
+    let label: String = model
+        .name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect();
+    let dir = root.join(format!("index-{label}-{max_views}"));
     let mut writer = Writer::begin(
         &dir,
         IndexConfig {
@@ -317,6 +442,7 @@ fn build_index_of_random_vectors(
         writer.set_model_location(location);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let common = gaussian(&mut rng, dim, 0.6);
     let mut total = 0;
     for id in dataset.scan_ids()? {
         let scan = dataset.load_scan(&id)?;
@@ -325,10 +451,43 @@ fn build_index_of_random_vectors(
         }
         total += scan.views.len();
         let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
-        let entries = (0..scan.views.len())
-            .map(|i| ViewEntry {
-                content_hash: Some(format!("{id}-{i}")),
-                vectors: ViewVectors::Encoded(random_unit(&mut rng, dim)),
+        let scan_dir: Vec<f32> = gaussian(&mut rng, dim, 0.8)
+            .iter()
+            .zip(&common)
+            .map(|(a, b)| a + b)
+            .collect();
+        let mut rooms: std::collections::HashMap<[i64; 3], Vec<f32>> = Default::default();
+        let entries = scan
+            .views
+            .iter()
+            .enumerate()
+            .map(|(i, view)| {
+                let p = view.position;
+                let cell = [
+                    (p[0] / 5.0).floor() as i64,
+                    (p[1] / 5.0).floor() as i64,
+                    (p[2] / 3.0).floor() as i64,
+                ];
+                let room = rooms
+                    .entry(cell)
+                    .or_insert_with(|| {
+                        gaussian(&mut rng, dim, 0.8)
+                            .iter()
+                            .zip(&scan_dir)
+                            .map(|(a, b)| a + b)
+                            .collect()
+                    })
+                    .clone();
+                let mut v: Vec<f32> = gaussian(&mut rng, dim, 0.6)
+                    .iter()
+                    .zip(&room)
+                    .map(|(a, b)| a + b)
+                    .collect();
+                crate::search::hnsw::synthetic::normalize(&mut v);
+                ViewEntry {
+                    content_hash: Some(format!("{id}-{i}")),
+                    vectors: ViewVectors::Encoded(v),
+                }
             })
             .collect();
         writer.write_scan(&scan, d, entries)?;
@@ -346,16 +505,58 @@ fn fake_model(dim: usize) -> ModelInfo {
     }
 }
 
+/// `detail` text and fraction of an achieved read rate against the measured bound.
+fn against_bound(bytes: usize, ms_per_query: f64, bound_gbs: f64) -> (f64, String) {
+    let achieved = bytes as f64 / ms_per_query / 1e6;
+    let bound_ms = bytes as f64 / bound_gbs / 1e6;
+    let fraction = achieved / bound_gbs;
+    (
+        fraction,
+        format!(
+            "{ms_per_query:.3} ms/query, {achieved:.1} GB/s; read bound {bound_ms:.3} ms ({:.1} MB at {bound_gbs:.1} GB/s): {:.0}% of it",
+            bytes as f64 / 1e6,
+            100.0 * fraction
+        ),
+    )
+}
+
 fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>> {
     let mut out = Vec::new();
+    let threads = rayon::current_num_threads();
+    let kernel = crate::store::vectors::Kernel::best().name();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
     let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
     let views: usize = snap.scans.values().map(|s| s.scan.views.len()).sum();
+    let parts: Vec<&[u8]> = snap
+        .scans
+        .values()
+        .map(|s| {
+            let end = s.rows.iter().map(|r| r.end).max().unwrap_or(0);
+            s.vectors.encoded_rows(0, end)
+        })
+        .collect();
+    let store_bytes: usize = parts.iter().map(|p| p.len()).sum();
+    let small_bound = read_bandwidth(&parts, usize::MAX, if quick { 20 } else { 50 });
+    out.push(Row {
+        section: "search",
+        name: format!("read bound, all scans ({views} views)"),
+        value: small_bound,
+        unit: "GB/s",
+        detail: format!(
+            "every scan's segment body read once in parallel ({:.1} MB, {threads} threads)",
+            store_bytes as f64 / 1e6
+        ),
+    });
     let queries: Vec<Vec<f32>> = (0..32).map(|_| random_unit(&mut rng, dim)).collect();
     let mut times = Vec::new();
-    for q in queries.iter().cycle().take(if quick { 64 } else { 256 }) {
+    for (i, q) in queries
+        .iter()
+        .cycle()
+        .take(if quick { 64 } else { 256 } + 8)
+        .enumerate()
+    {
         let t = Instant::now();
         std::hint::black_box(crate::search::search_all_scans(
             &snap,
@@ -364,49 +565,184 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
             Pooling::Max,
             100.0,
         ));
-        times.push(ms(t));
+        if i >= 8 {
+            times.push(ms(t));
+        }
     }
-    let t = median(times);
+    let exact_ms = median(times);
+    let (fraction, detail) = against_bound(store_bytes, exact_ms, small_bound);
     out.push(Row {
         section: "search",
         name: format!("exact top-10, all scans ({views} views)"),
+        value: 1e3 / exact_ms,
+        unit: "queries/s",
+        detail: format!("{detail}; {kernel} kernel, {threads} threads"),
+    });
+    out.push(Row {
+        section: "search",
+        name: format!("exact top-10, all scans ({views} views): share of read bound"),
+        value: fraction,
+        unit: "fraction",
+        detail: "achieved GB/s over the read bound's".into(),
+    });
+    out.extend(hnsw_bench(&snap, views, exact_ms, quick)?);
+    // 1,000,000 rows in one vector file, f32 then f16: the raw kernel over a mapped file.
+    let rows = if quick { 200_000 } else { 1_000_000 };
+    for dtype in [Dtype::F32, Dtype::F16] {
+        let path = tmp.join(format!("big-{}.vec", dtype.name()));
+        let mut w = VectorWriter::create(&path, dim, dtype, [0; 32])?;
+        let mut wrng = ChaCha8Rng::seed_from_u64(2);
+        for _ in 0..rows {
+            w.push(&random_unit(&mut wrng, dim))?;
+        }
+        w.finish()?;
+        let file = VectorFile::open(&path)?;
+        let body = file.encoded_rows(0, rows);
+        let bound = read_bandwidth(
+            &[body],
+            SCAN_CHUNK_ROWS * dim * dtype.size(),
+            if quick { 3 } else { 7 },
+        );
+        out.push(Row {
+            section: "search",
+            name: format!("read bound, {rows} rows x {dim} {}", dtype.name()),
+            value: bound,
+            unit: "GB/s",
+            detail: format!(
+                "the mapped file's rows read once in parallel ({:.0} MB, {threads} threads)",
+                body.len() as f64 / 1e6
+            ),
+        });
+        let top = top_k_rows(&file, &queries[0], 10);
+        check_top_k(&file, &queries[0], &top)?;
+        let mut times = Vec::new();
+        for q in queries.iter().take(if quick { 5 } else { 15 }) {
+            let t = Instant::now();
+            std::hint::black_box(top_k_rows(&file, q, 10));
+            times.push(ms(t));
+        }
+        let t = median(times);
+        let (fraction, detail) = against_bound(body.len(), t, bound);
+        out.push(Row {
+            section: "search",
+            name: format!("exact top-10, {rows} rows x {dim} {}", dtype.name()),
+            value: body.len() as f64 / t / 1e6,
+            unit: "GB/s",
+            detail: format!(
+                "{detail}; {:.2} queries/s, {kernel} kernel, {threads} threads",
+                1e3 / t
+            ),
+        });
+        out.push(Row {
+            section: "search",
+            name: format!(
+                "exact top-10, {rows} rows x {dim} {}: share of read bound",
+                dtype.name()
+            ),
+            value: fraction,
+            unit: "fraction",
+            detail: "achieved GB/s over the read bound's".into(),
+        });
+        drop(file);
+        std::fs::remove_file(&path)?;
+    }
+    Ok(out)
+}
+
+/// Checks the scan's top-k against a plain loop over a sample of rows and its own order
+/// (the benchmark must measure a correct search).
+fn check_top_k(file: &VectorFile, query: &[f32], top: &[(usize, f32)]) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        top.len() == 10.min(file.rows()),
+        "top-k returned {} rows",
+        top.len()
+    );
+    anyhow::ensure!(
+        top.windows(2).all(|w| w[0].1 >= w[1].1),
+        "top-k is not sorted"
+    );
+    let floor = top.last().map_or(f32::NEG_INFINITY, |t| t.1);
+    for i in (0..file.rows()).step_by(997).chain(top.iter().map(|t| t.0)) {
+        let plain: f32 = file.row(i).iter().zip(query).map(|(a, b)| a * b).sum();
+        if let Some(t) = top.iter().find(|t| t.0 == i) {
+            anyhow::ensure!(
+                (t.1 - plain).abs() < 1e-4,
+                "row {i}: kernel {} vs plain {plain}",
+                t.1
+            );
+        } else {
+            anyhow::ensure!(
+                plain <= floor + 1e-4,
+                "row {i} ({plain}) beats the top-k's last ({floor})"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// HNSW over the same 10,000-view store, with the crate's default parameters: build time,
+/// recall@10 of `--approx` against exact search, and its query time.
+fn hnsw_bench(
+    snap: &crate::store::index_dir::Snapshot,
+    views: usize,
+    exact_ms: f64,
+    quick: bool,
+) -> anyhow::Result<Vec<Row>> {
+    use crate::search::hnsw::{self, HnswIndex, HnswParams};
+    let params = HnswParams::default();
+    let threads = rayon::current_num_threads();
+    let t = Instant::now();
+    let graph = HnswIndex::build(snap, &params)?;
+    let build_s = t.elapsed().as_secs_f64();
+    let mut out = vec![Row {
+        section: "search",
+        name: format!(
+            "HNSW build, all scans ({views} views), M {} ef_construction {}",
+            params.max_nb_connection, params.ef_construction
+        ),
+        value: build_s,
+        unit: "s",
+        detail: format!("{} rows, {threads} threads", graph.rows()),
+    }];
+    // Queries like descriptions of stored views: a stored row plus as much noise again.
+    let queries = hnsw::synthetic::queries(snap, if quick { 100 } else { 400 }, 1.0, 5);
+    let (mut recall, mut times) = (0.0, Vec::new());
+    for q in &queries {
+        let (exact, _) = crate::search::search_all_scans(snap, q, 10, Pooling::Max, 100.0);
+        let t = Instant::now();
+        let (approx, _) = hnsw::search_all_scans_approx(snap, &graph, q, 10, Pooling::Max, 100.0)?;
+        times.push(ms(t));
+        let found = approx
+            .iter()
+            .filter(|a| exact.iter().any(|e| e.scan == a.scan && e.view == a.view))
+            .count();
+        recall += found as f64 / exact.len().max(1) as f64;
+    }
+    let recall = recall / queries.len().max(1) as f64;
+    out.push(Row {
+        section: "search",
+        name: format!("HNSW recall@10 vs exact, ef_search {}", params.ef_search),
+        value: recall,
+        unit: "fraction",
+        detail: format!(
+            "{} queries (a stored view plus noise of its size), views found of exact top-10",
+            queries.len()
+        ),
+    });
+    let t = median(times);
+    out.push(Row {
+        section: "search",
+        name: format!(
+            "HNSW top-10, all scans ({views} views), ef_search {}",
+            params.ef_search
+        ),
         value: 1e3 / t,
         unit: "queries/s",
         detail: format!(
-            "{:.3} ms/query, {:.1} GB/s",
-            t,
-            (views * dim * 4) as f64 / t / 1e6
+            "{t:.3} ms/query (exact rescoring of the candidates included): {:.1}x exact's {exact_ms:.3} ms",
+            exact_ms / t
         ),
     });
-    // 1,000,000 rows in one vector file: the raw kernel.
-    let rows = if quick { 200_000 } else { 1_000_000 };
-    let path = tmp.join("big.vec");
-    let mut w = VectorWriter::create(&path, dim, Dtype::F32, [0; 32])?;
-    for _ in 0..rows {
-        w.push(&random_unit(&mut rng, dim))?;
-    }
-    w.finish()?;
-    let file = VectorFile::open(&path)?;
-    std::hint::black_box(top_k_rows(&file, &queries[0], 10));
-    let mut times = Vec::new();
-    for q in queries.iter().take(if quick { 5 } else { 15 }) {
-        let t = Instant::now();
-        std::hint::black_box(top_k_rows(&file, q, 10));
-        times.push(ms(t));
-    }
-    let t = median(times);
-    let gb = (rows * dim * 4) as f64 / t / 1e6;
-    out.push(Row {
-        section: "search",
-        name: format!("exact top-10, {rows} rows x {dim} f32"),
-        value: gb,
-        unit: "GB/s",
-        detail: format!("{:.1} ms/query, {:.2} queries/s", t, 1e3 / t),
-    });
-    // Single-threaded kernel check against a plain loop (correctness of the benchmark).
-    let r0 = file.row(0);
-    let d = dot_f32(&r0, &queries[0]);
-    std::hint::black_box(d);
     Ok(out)
 }
 
@@ -591,4 +927,63 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         detail: format!("process start to answer, {} runs", l.runs),
     });
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_rows_is_the_exact_top_k_with_ties_by_row() {
+        let dir = tempfile::tempdir().unwrap();
+        for (dtype, rows) in [
+            (Dtype::F32, SCAN_CHUNK_ROWS + SCAN_BLOCK_ROWS + 5),
+            (Dtype::F16, 777),
+        ] {
+            let path = dir.path().join(format!("t-{}.vec", dtype.name()));
+            let dim = 24;
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let mut w = VectorWriter::create(&path, dim, dtype, [0; 32]).unwrap();
+            let dup = random_unit(&mut rng, dim);
+            for i in 0..rows {
+                // Repeated rows make exact ties, spread over blocks and chunks.
+                let v = if i % 1001 == 3 {
+                    dup.clone()
+                } else {
+                    random_unit(&mut rng, dim)
+                };
+                w.push(&v).unwrap();
+            }
+            w.finish().unwrap();
+            let file = VectorFile::open(&path).unwrap();
+            let mut all = vec![0f32; rows];
+            file.dot_rows(0, rows, &dup, &mut all);
+            let mut expected: Vec<(usize, f32)> = all.into_iter().enumerate().collect();
+            expected.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            for k in [0, 1, 3, 10, 40] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(2)
+                    .build()
+                    .unwrap();
+                let got = pool.install(|| top_k_rows(&file, &dup, k));
+                assert_eq!(got, expected[..k.min(rows)].to_vec(), "{dtype:?} k {k}");
+                if k > 0 {
+                    check_top_k(&file, &dup, &top_k_rows(&file, &dup, 10)).unwrap();
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_read_bound_reads_every_byte() {
+        // 10,001 words of 1 (not a multiple of the 8 lanes), then 3 bytes of 1 (a tail).
+        let words = vec![1u64; 10_001];
+        let mut bytes: Vec<u8> = bytemuck::cast_slice(&words).to_vec();
+        bytes.extend([1, 1, 1]);
+        let aligned = bytemuck::pod_align_to::<u8, u64>(&bytes).0.is_empty();
+        if aligned {
+            assert_eq!(sum_words(&bytes), 10_004);
+        }
+        assert!(read_bandwidth(&[&bytes[..], &bytes[1..]], 1 << 12, 2) > 0.0);
+    }
 }

@@ -62,10 +62,13 @@ def classify(row: dict) -> list[tuple[str, float, str]]:
         elif "encoder alone" in name:
             out.append(("index/encoder", value, ""))
     elif section == "search":
+        # vlloc bench's read-bound, share-of-bound and HNSW rows have no Python counterpart.
+        if "read bound" in name or name.startswith("HNSW"):
+            return out
         suffix = f", batch {batch.group(1)}" if batch else ""
         m = re.search(r"(\d+) rows x (\d+)", name)
         v = re.search(r"\((\d+) views\)", name)
-        if m:
+        if m and not name.rstrip().endswith("f16"):
             rows, dim = int(m.group(1)), int(m.group(2))
             qps = value * 1e9 / (rows * dim * 4) if unit == "GB/s" else value
             out.append(("search/1M" + suffix, qps, f"{rows} rows x {dim}"))

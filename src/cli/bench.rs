@@ -9,7 +9,8 @@ use crate::bench::{BenchOptions, Row, SECTIONS, run as run_bench};
 /// Arguments of `vlloc bench`.
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Model directory (text, vision, index and locate sections need one).
+    /// Model directory for the text, vision, index and locate sections (default: the bundled
+    /// demo model, as every command; `$VLLOC_MODEL` overrides it).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
     /// Sections to run, comma-separated (default: all that can run):
@@ -30,11 +31,7 @@ pub struct BenchArgs {
 /// Runs `vlloc bench`.
 pub fn run(args: BenchArgs) -> Result<()> {
     let sections: Vec<String> = if args.sections.is_empty() {
-        SECTIONS
-            .iter()
-            .filter(|s| args.model.is_some() || matches!(**s, "memory" | "search"))
-            .map(|s| s.to_string())
-            .collect()
+        SECTIONS.iter().map(|s| s.to_string()).collect()
     } else {
         args.sections.clone()
     };
@@ -44,8 +41,17 @@ pub fn run(args: BenchArgs) -> Result<()> {
             SECTIONS.join(", ")
         );
     }
+    // memory and search run on synthetic vectors: only the other sections need a model.
+    let needs_model = sections
+        .iter()
+        .any(|s| !matches!(s.as_str(), "memory" | "search"));
+    let model = if needs_model || args.model.is_some() {
+        Some(crate::model::bundled::resolve(args.model.as_deref())?)
+    } else {
+        None
+    };
     let opts = BenchOptions {
-        model: args.model.clone(),
+        model,
         sections,
         threads: args.threads,
         quick: args.quick,
@@ -54,14 +60,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let json = args.json;
     if !json {
         println!(
-            "{:<8} {:<58} {:>12} {:<10} detail",
+            "{:<8} {:<66} {:>12} {:<10} detail",
             "section", "measure", "value", "unit"
         );
     }
     let mut print = |r: &Row| {
         if !json {
             println!(
-                "{:<8} {:<58} {:>12.2} {:<10} {}",
+                "{:<8} {:<66} {:>12.3} {:<10} {}",
                 r.section, r.name, r.value, r.unit, r.detail
             );
             let _ = std::io::stdout().flush();
@@ -72,7 +78,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let mut out = std::io::stdout().lock();
         serde_json::to_writer(
             &mut out,
-            &serde_json::json!({ "threads": args.threads, "model": args.model, "rows": rows }),
+            &serde_json::json!({
+                "threads": args.threads,
+                "quick": args.quick,
+                "model": opts.model,
+                "rows": rows,
+            }),
         )?;
         writeln!(out)?;
     }

@@ -83,12 +83,16 @@ mod tests {
     }
 
     #[test]
-    fn search_paths_end_with_the_source_checkout() {
+    fn search_paths_include_the_source_checkout_once() {
+        // Last, unless the executable lives inside the checkout (target/...): then it is
+        // already among the executable's ancestors and not repeated.
         let paths = search_paths();
-        assert_eq!(
-            paths.last().unwrap(),
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL)
-        );
+        let checkout = Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL);
+        assert_eq!(paths.iter().filter(|p| **p == checkout).count(), 1);
+        let exe = std::env::current_exe().unwrap();
+        if !exe.starts_with(env!("CARGO_MANIFEST_DIR")) {
+            assert_eq!(paths.last().unwrap(), &checkout);
+        }
     }
 
     #[test]

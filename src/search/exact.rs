@@ -1,5 +1,11 @@
 //! Exact search across every scan of a snapshot (no `--scan`): a bounded top-k over all views.
+//!
+//! The scans are scored in parallel on the current rayon pool (each scan's slice is one
+//! contiguous read of its segment), then merged in scan order, so the result is the same,
+//! bit for bit, whatever the number of threads.
 use std::collections::BinaryHeap;
+
+use rayon::prelude::*;
 
 use super::{Pooling, score_views};
 use crate::store::index_dir::Snapshot;
@@ -50,8 +56,11 @@ pub fn search_all_scans(
     let names: Vec<&String> = snapshot.scans.keys().collect();
     let mut heap = BinaryHeap::with_capacity(k + 1);
     let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);
-    for (si, name) in names.iter().enumerate() {
-        let scores = score_views(&snapshot.scans[*name], query, pooling);
+    let per_scan: Vec<Vec<Option<f32>>> = names
+        .par_iter()
+        .map(|name| score_views(&snapshot.scans[*name], query, pooling))
+        .collect();
+    for (si, scores) in per_scan.into_iter().enumerate() {
         for (vi, s) in scores.into_iter().enumerate() {
             let Some(s) = s else { continue };
             // Streaming log-sum-exp.
@@ -65,9 +74,15 @@ pub fn search_all_scans(
             if k == 0 {
                 continue;
             }
-            heap.push(MinByScore(s, si, vi));
-            if heap.len() > k {
-                heap.pop();
+            let hit = MinByScore(s, si, vi);
+            if heap.len() < k {
+                heap.push(hit);
+            } else if let Some(mut weakest) = heap.peek_mut() {
+                // Only a hit that beats the weakest kept one enters (the same k as pushing
+                // every hit and popping the weakest, without a heap operation per view).
+                if hit < *weakest {
+                    *weakest = hit;
+                }
             }
         }
     }
@@ -82,4 +97,64 @@ pub fn search_all_scans(
         })
         .collect();
     (hits, max + (sum.ln() as f32))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::search::hnsw::synthetic::{Spec, queries, write_store};
+    use crate::store::index_dir::IndexReader;
+    use crate::store::vectors::Dtype;
+
+    /// Every view scored one by one, sorted: what the parallel, heap-bounded search must give.
+    fn brute_force(snap: &Snapshot, q: &[f32], k: usize) -> Vec<ScanHit> {
+        let mut all: Vec<(f32, usize, usize, String)> = Vec::new();
+        for (si, (name, slice)) in snap.scans.iter().enumerate() {
+            for (vi, s) in score_views(slice, q, Pooling::Max).into_iter().enumerate() {
+                if let Some(s) = s {
+                    all.push((s, si, vi, name.clone()));
+                }
+            }
+        }
+        all.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+        all.truncate(k);
+        all.into_iter()
+            .map(|(score, _, view, scan)| ScanHit { scan, view, score })
+            .collect()
+    }
+
+    #[test]
+    fn parallel_search_equals_brute_force_on_any_pool() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = Spec {
+            scans: 7,
+            views_per_scan: 23,
+            rooms_per_scan: 3,
+            dim: 40,
+            dtype: Dtype::F16,
+            ..Spec::default()
+        };
+        write_store(dir.path(), &spec).unwrap();
+        let snap = IndexReader::open(dir.path())
+            .unwrap()
+            .snapshot(None)
+            .unwrap();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for q in queries(&snap, 12, 0.5, 4) {
+            for k in [0, 1, 5, 10, 200] {
+                let a = one.install(|| search_all_scans(&snap, &q, k, Pooling::Max, 100.0));
+                let b = two.install(|| search_all_scans(&snap, &q, k, Pooling::Max, 100.0));
+                assert_eq!(a.0, b.0);
+                assert_eq!(a.1.to_bits(), b.1.to_bits(), "log-sum-exp is bit-identical");
+                assert_eq!(a.0, brute_force(&snap, &q, k), "k {k}");
+            }
+        }
+    }
 }

@@ -19,7 +19,12 @@ VLLOC = {"threads": 2, "model": "m", "rows": [
     row("text", "encode one 20-25 word description (p50)", 10.0, "ms", "p90 12.00 ms, p99 15.00 ms, 64 runs"),
     row("vision", "vision encoder, batch 8", 40.0, "images/s"),
     row("index", "vlloc index pipeline, pano mode", 30.0, "images/s"),
+    # vlloc's rows without a Python counterpart come first: they must not shadow the real ones.
+    row("search", "read bound, all scans (10203 views)", 60.0, "GB/s"),
+    row("search", "HNSW top-10, all scans (10203 views), ef_search 64", 9000.0, "queries/s"),
     row("search", "exact top-10, all scans (10203 views)", 1000.0, "queries/s"),
+    row("search", "read bound, 1000000 rows x 512 f32", 40.96, "GB/s"),
+    row("search", "exact top-10, 1000000 rows x 512 f16", 15.0, "GB/s"),
     row("search", "exact top-10, 1000000 rows x 512 f32", 20.48, "GB/s"),
     row("locate", "cold one-shot `vlloc locate --scan` (p50)", 100.0, "ms"),
 ]}
