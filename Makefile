@@ -98,15 +98,20 @@ $(BENCH_MODEL)/config.json: | venv
 	$(VENV)/bin/python tools/export_clip.py --random-init vit-b-32 $(BENCH_MODEL)
 
 # vlloc bench beside its Python baselines (onnxruntime + numpy, transformers-torch, FAISS), same
-# model, inputs and thread count (2), then one table of both with ratios: target/bench/compare.txt.
-# BENCH_FLAGS=--quick for a short look.
+# model, inputs and thread count (2), in BENCH_ROUNDS alternating rounds (vlloc, python, vlloc,
+# ...), then one table of the per-cell medians with ratios: target/bench/compare.txt.
+# BENCH_FLAGS=--quick BENCH_ROUNDS=1 for a short look.
 BENCH_OUT := target/bench
 BENCH_FLAGS ?=
+BENCH_ROUNDS ?= 3
+BENCH_SECTIONS ?= memory,search,text,vision,index,locate
 bench: build ort bench-model
-	mkdir -p $(BENCH_OUT)
-	$(VLLOC) bench --model $(BENCH_MODEL) $(BENCH_FLAGS) --json > $(BENCH_OUT)/vlloc.json
-	$(VENV)/bin/python tools/bench_python.py $(BENCH_MODEL) $(BENCH_FLAGS) --json > $(BENCH_OUT)/python.json
-	$(PYTHON) tools/bench_compare.py $(BENCH_OUT)/vlloc.json $(BENCH_OUT)/python.json > $(BENCH_OUT)/compare.txt
+	rm -rf $(BENCH_OUT) && mkdir -p $(BENCH_OUT)
+	for i in $$(seq 1 $(BENCH_ROUNDS)); do \
+	  $(VLLOC) bench --model $(BENCH_MODEL) --sections $(BENCH_SECTIONS) $(BENCH_FLAGS) --json > $(BENCH_OUT)/vlloc-$$i.json && \
+	  $(VENV)/bin/python tools/bench_python.py $(BENCH_MODEL) --sections $$(echo $(BENCH_SECTIONS) | sed 's/memory,*//') $(BENCH_FLAGS) --json > $(BENCH_OUT)/python-$$i.json || exit 1; \
+	done
+	$(PYTHON) tools/bench_compare.py $$(for i in $$(seq 1 $(BENCH_ROUNDS)); do echo $(BENCH_OUT)/vlloc-$$i.json $(BENCH_OUT)/python-$$i.json; done) > $(BENCH_OUT)/compare.txt
 	cat $(BENCH_OUT)/compare.txt
 
 # The criterion micro-benchmarks (benches/), on the same model.

@@ -1,9 +1,12 @@
 #!/usr/bin/env python3
 """vlloc bench beside its Python baselines: one table from two JSON files.
 
-    python3 tools/bench_compare.py VLLOC_JSON PYTHON_JSON
+    python3 tools/bench_compare.py VLLOC_JSON PYTHON_JSON [VLLOC_JSON PYTHON_JSON ...]
 
-VLLOC_JSON is `vlloc bench --json`, PYTHON_JSON `tools/bench_python.py --json`. Columns: the
+VLLOC_JSON is `vlloc bench --json`, PYTHON_JSON `tools/bench_python.py --json`. Several pairs are
+rounds run one after the other (vlloc, python, vlloc, python, ...): each cell is then the median
+of that cell over the rounds, and the ratio is of the medians, so that a burst of load on the
+machine during one side's run moves a ratio less. Columns: the
 measurement, vlloc, onnxruntime-python (tokenizers + onnxruntime + numpy; numpy for search),
 transformers-torch, faiss, then vlloc's ratio to each, oriented so that > 1 means vlloc is better
 (faster): other/vlloc for latencies (ms), vlloc/other for rates. "-" where a side lacks the row.
@@ -102,26 +105,40 @@ def fmt(v: float | None) -> str:
     return f"{v:.2f}" if v >= 1 else f"{v:.3f}"
 
 
+def median(values: list[float]) -> float:
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
 def main(argv: list[str]) -> int:
-    if len(argv) != 3 or argv[1] in ("-h", "--help"):
+    if len(argv) < 3 or len(argv) % 2 == 0 or argv[1] in ("-h", "--help"):
         print(__doc__.strip())
-        return 0 if len(argv) == 2 else 2
-    vl, py = load(argv[1]), load(argv[2])
-    table: dict[str, dict[str, float]] = {}
+        return 0 if len(argv) == 2 and argv[1] in ("-h", "--help") else 2
+    rounds = [(load(argv[i]), load(argv[i + 1])) for i in range(1, len(argv), 2)]
+    vl, py = rounds[0]
+    # key -> column -> one value per round (the first matching row of each round's file).
+    samples: dict[str, dict[str, list[float]]] = {}
     sizes: dict[str, dict[str, str]] = {}
-    for row in vl.get("rows", []):
-        for key, value, size in classify(row):
-            table.setdefault(key, {}).setdefault("vlloc", value)
-            if size:
-                sizes.setdefault(key, {})["vlloc"] = size
-    for row in py.get("rows", []):
-        col = BACKEND_COLUMN.get(row.get("backend", ""))
-        if col is None:
-            continue
-        for key, value, size in classify(row):
-            table.setdefault(key, {}).setdefault(col, value)
-            if size:
-                sizes.setdefault(key, {})[col] = size
+    for vl_round, py_round in rounds:
+        seen: dict[str, dict[str, float]] = {}
+        for row in vl_round.get("rows", []):
+            for key, value, size in classify(row):
+                seen.setdefault(key, {}).setdefault("vlloc", value)
+                if size:
+                    sizes.setdefault(key, {})["vlloc"] = size
+        for row in py_round.get("rows", []):
+            col = BACKEND_COLUMN.get(row.get("backend", ""))
+            if col is None:
+                continue
+            for key, value, size in classify(row):
+                seen.setdefault(key, {}).setdefault(col, value)
+                if size:
+                    sizes.setdefault(key, {})[col] = size
+        for key, cells in seen.items():
+            for col, value in cells.items():
+                samples.setdefault(key, {}).setdefault(col, []).append(value)
+    table = {key: {col: median(v) for col, v in cells.items()} for key, cells in samples.items()}
 
     notes = []
     if vl.get("threads") != py.get("threads"):
@@ -150,8 +167,9 @@ def main(argv: list[str]) -> int:
     if not lines:
         raise SystemExit("bench_compare: no row of either file matched a known measurement")
     widths = [max(len(str(r[i])) for r in [head] + lines) for i in range(len(head))]
-    print(f"vlloc bench vs Python baselines ({py.get('model') or vl.get('model')}, {vl.get('threads')} threads); "
-          "ratio > 1: vlloc is faster")
+    what = f"medians of {len(rounds)} alternating rounds" if len(rounds) > 1 else "one round"
+    print(f"vlloc bench vs Python baselines ({py.get('model') or vl.get('model')}, {vl.get('threads')} threads, "
+          f"{what}); ratio > 1: vlloc is faster")
     for r in [head] + lines:
         print("  ".join(str(c).ljust(w) if i < 2 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
     for n in notes:

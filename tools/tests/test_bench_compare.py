@@ -76,3 +76,28 @@ def test_size_mismatch_is_noted(tmp_path, capsys):
     py["rows"][3]["name"] = "exact top-10, all scans (10087 views)"
     _, lines = run(tmp_path, capsys, py=py)
     assert any(ln.startswith("note:") and "10087 views" in ln and "10203 views" in ln for ln in lines)
+
+
+def test_rounds_give_the_median_of_each_cell(tmp_path, capsys):
+    files = []
+    for i, (text_ms, numpy_qps) in enumerate([(10.0, 500.0), (30.0, 100.0), (20.0, 400.0)]):
+        vl = json.loads(json.dumps(VLLOC))
+        py = json.loads(json.dumps(PYTHON))
+        vl["rows"][0]["value"] = text_ms
+        py["rows"][3]["value"] = numpy_qps
+        a, b = tmp_path / f"v{i}.json", tmp_path / f"p{i}.json"
+        a.write_text(json.dumps(vl))
+        b.write_text(json.dumps(py))
+        files += [str(a), str(b)]
+    assert bench_compare.main(["bench_compare.py", *files]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "medians of 3 alternating rounds" in lines[0]
+    t = {ln.split("  ")[0]: ln.split() for ln in lines[2:] if not ln.startswith("note:")}
+    p50 = t["text encode, one description, p50"][-8:]
+    assert p50[1] == "20.00" and p50[5] == "1.00x"  # median of 10, 30, 20 against 20
+    small = t["search top-10, ~10k views, 1 query"][-8:]
+    assert small[2] == "400.0" and small[5] == "2.50x"  # 1000 / median(500, 100, 400)
+
+
+def test_an_odd_file_count_is_refused():
+    assert bench_compare.main(["bench_compare.py", "a.json"]) == 2
