@@ -3,8 +3,6 @@
 //! The scans are scored in parallel on the current rayon pool (each scan's slice is one
 //! contiguous read of its segment), then merged in scan order, so the result is the same,
 //! bit for bit, whatever the number of threads.
-use std::collections::BinaryHeap;
-
 use rayon::prelude::*;
 
 use super::{Pooling, score_views};
@@ -27,7 +25,7 @@ struct MinByScore(f32, usize, usize);
 impl Eq for MinByScore {}
 
 impl Ord for MinByScore {
-    // Reversed on score so the heap's top is the weakest kept hit; ties: later position is weaker.
+    // Reversed on score so that sorting puts the best first; ties: the earlier position first.
     fn cmp(&self, other: &Self) -> std::cmp::Ordering {
         other
             .0
@@ -52,42 +50,39 @@ pub fn search_all_scans(
     pooling: Pooling,
     logit_scale: f32,
 ) -> (Vec<ScanHit>, f32) {
-    let scale = logit_scale;
     let names: Vec<&String> = snapshot.scans.keys().collect();
-    let mut heap = BinaryHeap::with_capacity(k + 1);
-    let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);
-    let per_scan: Vec<Vec<Option<f32>>> = names
+    // Each scan is reduced on its own (its k best views and its share of the log-sum-exp), in
+    // parallel; the merge below is then over ~k hits per scan instead of every view.
+    let per_scan: Vec<ScanSummary> = names
         .par_iter()
-        .map(|name| score_views(&snapshot.scans[*name], query, pooling))
+        .map(|name| {
+            let scores = score_views(&snapshot.scans[*name], query, pooling);
+            ScanSummary::of(&scores, logit_scale, k)
+        })
         .collect();
-    for (si, scores) in per_scan.into_iter().enumerate() {
-        for (vi, s) in scores.into_iter().enumerate() {
-            let Some(s) = s else { continue };
-            // Streaming log-sum-exp.
-            let z = s * scale;
-            if z > max {
-                sum = sum * ((max - z) as f64).exp() + 1.0;
-                max = z;
-            } else {
-                sum += ((z - max) as f64).exp();
-            }
-            if k == 0 {
-                continue;
-            }
-            let hit = MinByScore(s, si, vi);
-            if heap.len() < k {
-                heap.push(hit);
-            } else if let Some(mut weakest) = heap.peek_mut() {
-                // Only a hit that beats the weakest kept one enters (the same k as pushing
-                // every hit and popping the weakest, without a heap operation per view).
-                if hit < *weakest {
-                    *weakest = hit;
-                }
-            }
-        }
-    }
-    let mut hits: Vec<MinByScore> = heap.into_vec();
+    // log-sum-exp over every view = M + ln(sum over scans of sum_s * exp(max_s - M)), merged
+    // in scan order, so bit-identical whatever the number of threads.
+    let max = per_scan
+        .iter()
+        .map(|s| s.max)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let sum: f64 = per_scan
+        .iter()
+        .filter(|s| s.sum > 0.0)
+        .map(|s| s.sum * ((s.max - max) as f64).exp())
+        .sum();
+    let mut hits: Vec<MinByScore> = per_scan
+        .iter()
+        .enumerate()
+        .flat_map(|(si, s)| {
+            s.best
+                .iter()
+                .map(move |&(score, vi)| MinByScore(score, si, vi))
+        })
+        .collect();
+    // MinByScore orders the best first (highest score, then earliest scan and view).
     hits.sort();
+    hits.truncate(k);
     let hits = hits
         .into_iter()
         .map(|MinByScore(score, si, vi)| ScanHit {
@@ -97,6 +92,46 @@ pub fn search_all_scans(
         })
         .collect();
     (hits, max + (sum.ln() as f32))
+}
+
+/// One scan's part of a cross-scan search.
+struct ScanSummary {
+    /// Its `k` best (score, view), in any order.
+    best: Vec<(f32, usize)>,
+    /// The largest `logit_scale * score` (-inf without a scored view).
+    max: f32,
+    /// Sum of `exp(logit_scale * score - max)` over its scored views.
+    sum: f64,
+}
+
+impl ScanSummary {
+    fn of(scores: &[Option<f32>], logit_scale: f32, k: usize) -> ScanSummary {
+        let max = scores
+            .iter()
+            .flatten()
+            .map(|s| s * logit_scale)
+            .fold(f32::NEG_INFINITY, f32::max);
+        let sum: f64 = scores
+            .iter()
+            .flatten()
+            .map(|s| (s * logit_scale - max).exp() as f64)
+            .sum();
+        let mut best: Vec<(f32, usize)> = scores
+            .iter()
+            .enumerate()
+            .filter_map(|(vi, s)| s.map(|s| (s, vi)))
+            .collect();
+        if best.len() > k {
+            // Higher score first, then the earlier view: a total order, so exactly the k best.
+            let order =
+                |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+            if k > 0 {
+                best.select_nth_unstable_by(k - 1, order);
+            }
+            best.truncate(k);
+        }
+        ScanSummary { best, max, sum }
+    }
 }
 
 #[cfg(test)]
