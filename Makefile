@@ -75,12 +75,12 @@ fixture-int8: venv
 
 # models/demo, the bundled demo model: a small CLIP (tools/demo_clip_config.json) trained from
 # random weights on synthetic buildings (`vlloc synth`, seed 1) with the descriptions synth
-# writes, validated on other synthetic buildings (seed 1000). About 30 minutes on 2 cores.
+# writes, validated on other synthetic buildings (seed 1000). About 22 minutes on 2 cores.
 # Held-out evaluation (seed 2000, never used in training or selection): models/demo/README.md.
 DEMO_TRAIN := target/demo-model
 DEMO_MODEL_OUT ?= models/demo
-DEMO_TRAIN_SCANS ?= 80
-DEMO_EPOCHS ?= 5
+DEMO_TRAIN_SCANS ?= 160
+DEMO_EPOCHS ?= 3
 demo-model: build venv
 	rm -rf $(DEMO_TRAIN)
 	nice $(VLLOC) synth --out $(DEMO_TRAIN)/train --scans $(DEMO_TRAIN_SCANS) --seed 1 --queries-per-view 4
