@@ -80,9 +80,13 @@ pub fn search_all_scans(
                 .map(move |&(score, vi)| MinByScore(score, si, vi))
         })
         .collect();
-    // MinByScore orders the best first (highest score, then earliest scan and view).
-    hits.sort();
+    // MinByScore orders the best first (highest score, then earliest scan and view): a total
+    // order, so selecting then sorting the first k gives exactly the k best, in order.
+    if k > 0 && hits.len() > k {
+        hits.select_nth_unstable(k - 1);
+    }
     hits.truncate(k);
+    hits.sort_unstable();
     let hits = hits
         .into_iter()
         .map(|MinByScore(score, si, vi)| ScanHit {
@@ -96,7 +100,7 @@ pub fn search_all_scans(
 
 /// One scan's part of a cross-scan search.
 struct ScanSummary {
-    /// Its `k` best (score, view), in any order.
+    /// Its `k` best (score, view), best first.
     best: Vec<(f32, usize)>,
     /// The largest `logit_scale * score` (-inf without a scored view).
     max: f32,
@@ -116,19 +120,19 @@ impl ScanSummary {
             .flatten()
             .map(|s| (s * logit_scale - max).exp() as f64)
             .sum();
-        let mut best: Vec<(f32, usize)> = scores
-            .iter()
-            .enumerate()
-            .filter_map(|(vi, s)| s.map(|s| (s, vi)))
-            .collect();
-        if best.len() > k {
-            // Higher score first, then the earlier view: a total order, so exactly the k best.
-            let order =
-                |a: &(f32, usize), b: &(f32, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
-            if k > 0 {
-                best.select_nth_unstable_by(k - 1, order);
+        // The k best in a small sorted buffer (best first; an equal score later is never
+        // better), touched only by views that beat its weakest: most views cost one compare.
+        let mut best: Vec<(f32, usize)> = Vec::with_capacity(k.min(scores.len()) + 1);
+        if k > 0 {
+            for (vi, s) in scores.iter().enumerate() {
+                let Some(s) = *s else { continue };
+                if best.len() == k && s <= best[k - 1].0 {
+                    continue;
+                }
+                let at = best.partition_point(|b| b.0 >= s);
+                best.insert(at, (s, vi));
+                best.truncate(k);
             }
-            best.truncate(k);
         }
         ScanSummary { best, max, sum }
     }
