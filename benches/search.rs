@@ -13,6 +13,9 @@
 //! - `search/all_scans_top10/{f32,f16}`: `search_all_scans` (top-10 and log-sum-exp over
 //!   100 scans of 100 views, clustered vectors through the real index writer), on rayon's
 //!   global pool (every core).
+//! - `search/segments_dot_rows/{f32,f16}`: the kernel alone over the same store's per-scan
+//!   segments, one after the other on one thread: what `all_scans_top10` costs beyond the dot
+//!   products (run that with `RAYON_NUM_THREADS=1` to compare).
 //!
 //! `cargo bench --bench search`; one benchmark: `cargo bench --bench search -- kernel`.
 use std::hint::black_box;
@@ -131,6 +134,25 @@ fn bench_all_scans(c: &mut Criterion) {
             b.iter(|| {
                 i = (i + 1) % qs.len();
                 search_all_scans(&snap, black_box(&qs[i]), 10, Pooling::Max, 100.0)
+            })
+        });
+        let longest = snap
+            .scans
+            .values()
+            .map(|s| s.rows.iter().map(|r| r.end).max().unwrap_or(0))
+            .max()
+            .unwrap_or(0);
+        let mut dots = vec![0f32; longest];
+        g.bench_function(BenchmarkId::new("segments_dot_rows", dtype.name()), |b| {
+            b.iter(|| {
+                i = (i + 1) % qs.len();
+                for slice in snap.scans.values() {
+                    let end = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
+                    slice
+                        .vectors
+                        .dot_rows(0, end, black_box(&qs[i]), &mut dots[..end]);
+                }
+                black_box(&dots);
             })
         });
     }

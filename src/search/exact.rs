@@ -1,11 +1,13 @@
 //! Exact search across every scan of a snapshot (no `--scan`): a bounded top-k over all views.
 //!
-//! The scans are scored in parallel on the current rayon pool (each scan's slice is one
-//! contiguous read of its segment), then merged in scan order, so the result is the same,
-//! bit for bit, whatever the number of threads.
-use rayon::prelude::*;
+//! The scans are scored in parallel by the calling thread and the current rayon pool (each
+//! scan's slice is one contiguous read of its segment), then merged in scan order, so the
+//! result is the same, bit for bit, whatever the number of threads.
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::{Pooling, score_views};
+use super::{Pooling, pool};
+use crate::store::index_dir::ScanSlice;
 use crate::store::index_dir::Snapshot;
 
 /// One view found by a cross-scan search.
@@ -53,13 +55,9 @@ pub fn search_all_scans(
     let names: Vec<&String> = snapshot.scans.keys().collect();
     // Each scan is reduced on its own (its k best views and its share of the log-sum-exp), in
     // parallel; the merge below is then over ~k hits per scan instead of every view.
-    let per_scan: Vec<ScanSummary> = names
-        .par_iter()
-        .map(|name| {
-            let scores = score_views(&snapshot.scans[*name], query, pooling);
-            ScanSummary::of(&scores, logit_scale, k)
-        })
-        .collect();
+    let summarize =
+        |i: usize| ScanSummary::of(&snapshot.scans[names[i]], query, pooling, logit_scale, k);
+    let per_scan = share_out(names.len(), summarize);
     // log-sum-exp over every view = M + ln(sum over scans of sum_s * exp(max_s - M)), merged
     // in scan order, so bit-identical whatever the number of threads.
     let max = per_scan
@@ -98,6 +96,39 @@ pub fn search_all_scans(
     (hits, max + (sum.ln() as f32))
 }
 
+/// `work(0..n)` on the calling thread and the rayon pool's other threads together, each
+/// taking the next index from a shared counter, results in index order.
+///
+/// The caller starts at once instead of handing everything to the pool and sleeping: a query
+/// is well under a millisecond of work, and waking an idle pool thread (slow on a VM) would
+/// otherwise add its latency to every query. Helpers that wake late simply find less left.
+fn share_out<T: Send + Sync>(n: usize, work: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let slots: Vec<OnceLock<T>> = (0..n).map(|_| OnceLock::new()).collect();
+    let next = AtomicUsize::new(0);
+    let run = || {
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            if i >= n {
+                break;
+            }
+            let _ = slots[i].set(work(i));
+        }
+    };
+    let helpers = rayon::current_num_threads()
+        .saturating_sub(1)
+        .min(n.saturating_sub(1));
+    rayon::in_place_scope(|scope| {
+        for _ in 0..helpers {
+            scope.spawn(|_| run());
+        }
+        run();
+    });
+    slots
+        .into_iter()
+        .map(|slot| slot.into_inner().expect("every index was taken once"))
+        .collect()
+}
+
 /// One scan's part of a cross-scan search.
 struct ScanSummary {
     /// Its `k` best (score, view), best first.
@@ -109,30 +140,36 @@ struct ScanSummary {
 }
 
 impl ScanSummary {
-    fn of(scores: &[Option<f32>], logit_scale: f32, k: usize) -> ScanSummary {
-        let max = scores
-            .iter()
-            .flatten()
-            .map(|s| s * logit_scale)
-            .fold(f32::NEG_INFINITY, f32::max);
-        let sum: f64 = scores
-            .iter()
-            .flatten()
-            .map(|s| (s * logit_scale - max).exp() as f64)
-            .sum();
+    /// Scores every view of `slice` and keeps what the merge needs, in one pass over the
+    /// dot products (no per-view allocation).
+    fn of(slice: &ScanSlice, query: &[f32], pooling: Pooling, scale: f32, k: usize) -> Self {
+        let total = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
+        let mut dots = vec![0.0f32; total];
+        slice.vectors.dot_rows(0, total, query, &mut dots);
+        let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);
         // The k best in a small sorted buffer (best first; an equal score later is never
         // better), touched only by views that beat its weakest: most views cost one compare.
-        let mut best: Vec<(f32, usize)> = Vec::with_capacity(k.min(scores.len()) + 1);
-        if k > 0 {
-            for (vi, s) in scores.iter().enumerate() {
-                let Some(s) = *s else { continue };
-                if best.len() == k && s <= best[k - 1].0 {
-                    continue;
-                }
-                let at = best.partition_point(|b| b.0 >= s);
-                best.insert(at, (s, vi));
-                best.truncate(k);
+        let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
+        for (vi, rows) in slice.rows.iter().enumerate() {
+            let s = match rows.len() {
+                0 => continue,
+                1 => dots[rows.start],
+                _ => pool(&dots[rows.clone()], pooling),
+            };
+            // Streaming log-sum-exp: one exp per view.
+            let z = s * scale;
+            if z > max {
+                sum = sum * (max - z).exp() as f64 + 1.0;
+                max = z;
+            } else {
+                sum += (z - max).exp() as f64;
             }
+            if k == 0 || (best.len() == k && s <= best[k - 1].0) {
+                continue;
+            }
+            let at = best.partition_point(|b| b.0 >= s);
+            best.insert(at, (s, vi));
+            best.truncate(k);
         }
         ScanSummary { best, max, sum }
     }
@@ -142,6 +179,7 @@ impl ScanSummary {
 mod tests {
     use super::*;
     use crate::search::hnsw::synthetic::{Spec, queries, write_store};
+    use crate::search::score_views;
     use crate::store::index_dir::IndexReader;
     use crate::store::vectors::Dtype;
 

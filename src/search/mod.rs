@@ -38,12 +38,17 @@ pub fn score_views(slice: &ScanSlice, query: &[f32], pooling: Pooling) -> Vec<Op
             if crops.is_empty() {
                 return None;
             }
-            Some(match pooling {
-                Pooling::Max => crops.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-                Pooling::Mean => crops.iter().sum::<f32>() / crops.len() as f32,
-            })
+            Some(pool(crops, pooling))
         })
         .collect()
+}
+
+/// One score from a view's crops (at least one).
+pub(crate) fn pool(crops: &[f32], pooling: Pooling) -> f32 {
+    match pooling {
+        Pooling::Max => crops.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        Pooling::Mean => crops.iter().sum::<f32>() / crops.len() as f32,
+    }
 }
 
 /// `softmax(logit_scale * score)` over the `Some` entries; `None` entries get 0.
