@@ -25,6 +25,7 @@ use crate::locate::{LocateRequest, Locator};
 use crate::model::{EncoderOptions, ModelDir};
 use crate::rerank::RerankMode;
 use crate::search::Pooling;
+use crate::search::hnsw::synthetic::{add, gaussian, normalize};
 use crate::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
 use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
 
@@ -260,8 +261,7 @@ fn sum_f32(c: &[f32]) -> f32 {
 
 fn random_unit(rng: &mut ChaCha8Rng, dim: usize) -> Vec<f32> {
     let mut v: Vec<f32> = (0..dim).map(|_| rng.random::<f32>() - 0.5).collect();
-    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    v.iter_mut().for_each(|x| *x /= n);
+    normalize(&mut v);
     v
 }
 
@@ -388,18 +388,6 @@ fn sum_words(bytes: &[u8]) -> u64 {
     lanes(bytes)
 }
 
-/// `dim` normal values of standard deviation `scale / sqrt(dim)` (a vector of norm ≈ `scale`).
-fn gaussian(rng: &mut ChaCha8Rng, dim: usize, scale: f32) -> Vec<f32> {
-    let sd = scale / (dim as f32).sqrt();
-    (0..dim)
-        .map(|_| {
-            let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
-            let u2: f32 = rng.random();
-            sd * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-        })
-        .collect()
-}
-
 /// A 10,000-view index over the 90 real Matterport3D graphs, or the first scans of it;
 /// returns its directory. The vectors are clustered as CLIP embeddings of a building are
 /// (as [`crate::search::hnsw::synthetic`] makes them): a direction shared by everything, one
@@ -451,11 +439,7 @@ fn build_index_of_random_vectors(
         }
         total += scan.views.len();
         let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
-        let scan_dir: Vec<f32> = gaussian(&mut rng, dim, 0.8)
-            .iter()
-            .zip(&common)
-            .map(|(a, b)| a + b)
-            .collect();
+        let scan_dir = add(&gaussian(&mut rng, dim, 0.8), &common);
         let mut rooms: std::collections::HashMap<[i64; 3], Vec<f32>> = Default::default();
         let entries = scan
             .views
@@ -470,20 +454,9 @@ fn build_index_of_random_vectors(
                 ];
                 let room = rooms
                     .entry(cell)
-                    .or_insert_with(|| {
-                        gaussian(&mut rng, dim, 0.8)
-                            .iter()
-                            .zip(&scan_dir)
-                            .map(|(a, b)| a + b)
-                            .collect()
-                    })
-                    .clone();
-                let mut v: Vec<f32> = gaussian(&mut rng, dim, 0.6)
-                    .iter()
-                    .zip(&room)
-                    .map(|(a, b)| a + b)
-                    .collect();
-                crate::search::hnsw::synthetic::normalize(&mut v);
+                    .or_insert_with(|| add(&gaussian(&mut rng, dim, 0.8), &scan_dir));
+                let mut v = add(&gaussian(&mut rng, dim, 0.6), room);
+                normalize(&mut v);
                 ViewEntry {
                     content_hash: Some(format!("{id}-{i}")),
                     vectors: ViewVectors::Encoded(v),

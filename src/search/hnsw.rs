@@ -1036,7 +1036,8 @@ pub mod synthetic {
         }
     }
 
-    fn gaussian(rng: &mut ChaCha8Rng, dim: usize, scale: f32) -> Vec<f32> {
+    /// `dim` normal values of standard deviation `scale / sqrt(dim)` (norm ≈ `scale`).
+    pub fn gaussian(rng: &mut ChaCha8Rng, dim: usize, scale: f32) -> Vec<f32> {
         let sd = scale / (dim as f32).sqrt();
         (0..dim)
             .map(|_| {
@@ -1056,7 +1057,8 @@ pub mod synthetic {
         }
     }
 
-    fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
+    /// `a + b`, element by element.
+    pub fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
         a.iter().zip(b).map(|(x, y)| x + y).collect()
     }
 
