@@ -25,6 +25,7 @@ use crate::locate::{LocateRequest, Locator};
 use crate::model::{EncoderOptions, ModelDir};
 use crate::rerank::RerankMode;
 use crate::search::Pooling;
+use crate::search::exact::TopK;
 use crate::search::hnsw::synthetic::{add, gaussian, normalize};
 use crate::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
 use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
@@ -272,41 +273,36 @@ const SCAN_BLOCK_ROWS: usize = 4096;
 
 /// Exact top-k over every row of a vector file (best first, ties by row), parallel over
 /// chunks of rows on the current rayon pool: each task scores blocks of rows into a small
-/// buffer with the store's kernel and keeps its k best above a running threshold.
+/// buffer with the store's kernel and keeps its k best ([`TopK`]).
 pub fn top_k_rows(file: &VectorFile, query: &[f32], k: usize) -> Vec<(usize, f32)> {
     let rows = file.rows();
     if k == 0 || rows == 0 {
         return Vec::new();
     }
-    let partial: Vec<Vec<(usize, f32)>> = (0..rows.div_ceil(SCAN_CHUNK_ROWS))
+    let partial: Vec<Vec<(f32, usize)>> = (0..rows.div_ceil(SCAN_CHUNK_ROWS))
         .into_par_iter()
         .map(|c| {
             let (start, end) = (c * SCAN_CHUNK_ROWS, ((c + 1) * SCAN_CHUNK_ROWS).min(rows));
             let mut dots = vec![0f32; SCAN_BLOCK_ROWS.min(end - start)];
-            let mut best: Vec<(usize, f32)> = Vec::with_capacity(k + 1);
-            let mut floor = f32::NEG_INFINITY;
+            let mut best = TopK::new(k);
             let mut at = start;
             while at < end {
                 let to = (at + SCAN_BLOCK_ROWS).min(end);
                 let dots = &mut dots[..to - at];
                 file.dot_rows(at, to, query, dots);
                 for (i, &d) in dots.iter().enumerate() {
-                    // Rows come in increasing order: an equal score later is never better.
-                    if best.len() < k || d > floor {
-                        let pos = best.partition_point(|b| b.1 >= d);
-                        best.insert(pos, (at + i, d));
-                        best.truncate(k);
-                        if best.len() == k {
-                            floor = best[k - 1].1;
-                        }
-                    }
+                    best.offer(d, at + i);
                 }
                 at = to;
             }
-            best
+            best.into_vec()
         })
         .collect();
-    let mut all: Vec<(usize, f32)> = partial.into_iter().flatten().collect();
+    let mut all: Vec<(usize, f32)> = partial
+        .into_iter()
+        .flatten()
+        .map(|(score, row)| (row, score))
+        .collect();
     all.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
     all.truncate(k);
     all

@@ -129,6 +129,40 @@ fn share_out<T: Send + Sync>(n: usize, work: impl Fn(usize) -> T + Sync) -> Vec<
         .collect()
 }
 
+/// The `k` best of scores offered in increasing index order: best first, and of equal scores
+/// the earlier index (a later equal score is never better). A small sorted buffer, touched
+/// only by a score that beats its weakest, so most offers cost one comparison.
+pub struct TopK {
+    k: usize,
+    best: Vec<(f32, usize)>,
+}
+
+impl TopK {
+    /// Keeps at most `k`.
+    pub fn new(k: usize) -> Self {
+        TopK {
+            k,
+            best: Vec::with_capacity(k + 1),
+        }
+    }
+
+    /// Offers `score` for `index` (indices must come in increasing order).
+    pub fn offer(&mut self, score: f32, index: usize) {
+        let k = self.k;
+        if k == 0 || (self.best.len() == k && score <= self.best[k - 1].0) {
+            return;
+        }
+        let at = self.best.partition_point(|b| b.0 >= score);
+        self.best.insert(at, (score, index));
+        self.best.truncate(k);
+    }
+
+    /// The kept (score, index), best first.
+    pub fn into_vec(self) -> Vec<(f32, usize)> {
+        self.best
+    }
+}
+
 /// One scan's part of a cross-scan search.
 struct ScanSummary {
     /// Its `k` best (score, view), best first.
@@ -147,9 +181,7 @@ impl ScanSummary {
         let mut dots = vec![0.0f32; total];
         slice.vectors.dot_rows(0, total, query, &mut dots);
         let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);
-        // The k best in a small sorted buffer (best first; an equal score later is never
-        // better), touched only by views that beat its weakest: most views cost one compare.
-        let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
+        let mut best = TopK::new(k);
         for (vi, rows) in slice.rows.iter().enumerate() {
             let s = match rows.len() {
                 0 => continue,
@@ -164,14 +196,13 @@ impl ScanSummary {
             } else {
                 sum += (z - max).exp() as f64;
             }
-            if k == 0 || (best.len() == k && s <= best[k - 1].0) {
-                continue;
-            }
-            let at = best.partition_point(|b| b.0 >= s);
-            best.insert(at, (s, vi));
-            best.truncate(k);
+            best.offer(s, vi);
         }
-        ScanSummary { best, max, sum }
+        ScanSummary {
+            best: best.into_vec(),
+            max,
+            sum,
+        }
     }
 }
 
