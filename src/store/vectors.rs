@@ -499,6 +499,16 @@ impl Kernel {
     /// cannot run it. Rows are consecutive runs of `query.len()` values; `out` gets one value
     /// per complete row, up to its length.
     pub fn dot_many(self, rows: &[f32], query: &[f32], out: &mut [f32]) {
+        self.dot_rows(rows, query, out);
+    }
+
+    /// `out[i] = rows[i] · query` for f16 rows (widened to f32, products summed in f32).
+    pub fn dot_many_f16(self, rows: &[f16], query: &[f32], out: &mut [f32]) {
+        self.dot_rows(rows, query, out);
+    }
+
+    /// [`Kernel::dot_many`] for either stored value type.
+    fn dot_rows<T: RowValue>(self, rows: &[T], query: &[f32], out: &mut [f32]) {
         let n = out
             .len()
             .min(rows.len().checked_div(query.len()).unwrap_or(0));
@@ -511,10 +521,10 @@ impl Kernel {
         match self {
             // SAFETY: the CPU has the features each function is compiled for.
             Kernel::Avx512 if self.is_available() => {
-                return unsafe { x86::f32_avx512(rows, query, out) };
+                return unsafe { x86::many_avx512(rows, query, out) };
             }
             Kernel::Avx2 if self.is_available() => {
-                return unsafe { x86::f32_avx2(rows, query, out) };
+                return unsafe { x86::many_avx2(rows, query, out) };
             }
             _ => {}
         }
@@ -522,32 +532,18 @@ impl Kernel {
             *o = dot_lanes(row, query);
         }
     }
+}
 
-    /// `out[i] = rows[i] · query` for f16 rows (widened to f32, products summed in f32).
-    pub fn dot_many_f16(self, rows: &[f16], query: &[f32], out: &mut [f32]) {
-        let n = out
-            .len()
-            .min(rows.len().checked_div(query.len()).unwrap_or(0));
-        let (rows, out) = (&rows[..n * query.len()], &mut out[..n]);
-        if query.is_empty() {
-            out.fill(0.0);
-            return;
-        }
-        #[cfg(target_arch = "x86_64")]
-        match self {
-            // SAFETY: the CPU has the features each function is compiled for.
-            Kernel::Avx512 if self.is_available() => {
-                return unsafe { x86::f16_avx512(rows, query, out) };
-            }
-            Kernel::Avx2 if self.is_available() => {
-                return unsafe { x86::f16_avx2(rows, query, out) };
-            }
-            _ => {}
-        }
-        for (o, row) in out.iter_mut().zip(rows.chunks_exact(query.len())) {
-            *o = dot_lanes_f16(row, query);
-        }
-    }
+/// A value type rows are stored in (f32 or f16): what the kernels read and widen to f32.
+trait RowValue: Copy + Into<f32> {
+    /// Bytes per value.
+    const SIZE: usize;
+}
+impl RowValue for f32 {
+    const SIZE: usize = 4;
+}
+impl RowValue for f16 {
+    const SIZE: usize = 2;
 }
 
 /// `out[i] = rows[i] · query` for consecutive rows of `query.len()` values, with the best
@@ -568,39 +564,21 @@ pub fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
     out[0]
 }
 
-/// Dot product in 16 independent lanes so the compiler vectorises it (the portable kernel).
+/// Dot product in 16 independent lanes so the compiler vectorises it (the portable kernel);
+/// f16 values are widened one at a time.
 #[inline(always)]
-fn dot_lanes(a: &[f32], b: &[f32]) -> f32 {
+fn dot_lanes<T: RowValue>(a: &[T], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 16];
     let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
     let tail: f32 = ca
         .remainder()
         .iter()
         .zip(cb.remainder())
-        .map(|(x, y)| x * y)
+        .map(|(x, y)| (*x).into() * y)
         .sum();
     for (x, y) in ca.zip(cb) {
         for k in 0..16 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-/// [`dot_lanes`] for an f16 row.
-#[inline(always)]
-fn dot_lanes_f16(a: &[f16], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 16];
-    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x.to_f32() * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..16 {
-            acc[k] += x[k].to_f32() * y[k];
+            acc[k] += x[k].into() * y[k];
         }
     }
     acc.iter().sum::<f32>() + tail
@@ -617,9 +595,7 @@ fn dot_lanes_f16(a: &[f16], b: &[f32]) -> f32 {
 mod x86 {
     use std::arch::x86_64::*;
 
-    use half::f16;
-
-    use super::{BLOCK, PREFETCH_BYTES};
+    use super::{BLOCK, PREFETCH_BYTES, RowValue as Source};
 
     /// Prefetches the cache line `offset + PREFETCH_BYTES` past `base` (a hint: an address
     /// past the end of the mapping is harmless, and no reference to it is formed).
@@ -637,19 +613,6 @@ mod x86 {
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         let s = _mm_add_ss(s, _mm_movehdup_ps(s));
         _mm_cvtss_f32(s)
-    }
-
-    /// Where the rows' values come from: f32 or f16 rows, widened to 16 (AVX-512) or 8
-    /// (AVX2) f32 lanes.
-    trait Source: Copy {
-        /// Bytes per value.
-        const SIZE: usize;
-    }
-    impl Source for f32 {
-        const SIZE: usize = 4;
-    }
-    impl Source for f16 {
-        const SIZE: usize = 2;
     }
 
     /// 16 values of row data at `p` as f32.
@@ -742,10 +705,7 @@ mod x86 {
 
     /// Dot products of `R` consecutive rows at `base` with `query` (AVX2 + FMA).
     #[inline(always)]
-    unsafe fn rows_avx2<T: Source + Into<f32>, const R: usize>(
-        base: *const T,
-        query: &[f32],
-    ) -> [f32; R] {
+    unsafe fn rows_avx2<T: Source, const R: usize>(base: *const T, query: &[f32]) -> [f32; R] {
         let dim = query.len();
         let full = dim / 8 * 8;
         let q = query.as_ptr();
@@ -786,8 +746,9 @@ mod x86 {
         }
     }
 
+    /// Rows of f32 or f16 values, AVX-512. Safety: the CPU has AVX-512F/BW/VL.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn many_avx512<T: Source>(rows: &[T], query: &[f32], out: &mut [f32]) {
+    pub(super) unsafe fn many_avx512<T: Source>(rows: &[T], query: &[f32], out: &mut [f32]) {
         let dim = query.len();
         let mut base = rows.as_ptr();
         let mut blocks = out.chunks_exact_mut(BLOCK);
@@ -804,8 +765,9 @@ mod x86 {
         }
     }
 
+    /// Rows of f32 or f16 values, AVX2 + FMA (+ F16C). Safety: the CPU has AVX2, FMA, F16C.
     #[target_feature(enable = "avx2,fma,f16c")]
-    unsafe fn many_avx2<T: Source + Into<f32>>(rows: &[T], query: &[f32], out: &mut [f32]) {
+    pub(super) unsafe fn many_avx2<T: Source>(rows: &[T], query: &[f32], out: &mut [f32]) {
         let dim = query.len();
         let mut base = rows.as_ptr();
         let mut blocks = out.chunks_exact_mut(BLOCK);
@@ -820,34 +782,6 @@ mod x86 {
                 base = base.add(dim);
             }
         }
-    }
-
-    /// f32 rows, AVX-512. Safety: the CPU has AVX-512F/BW/VL.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub(super) unsafe fn f32_avx512(rows: &[f32], query: &[f32], out: &mut [f32]) {
-        // SAFETY: same features; the slices satisfy the module's contract.
-        unsafe { many_avx512(rows, query, out) }
-    }
-
-    /// f16 rows, AVX-512. Safety: the CPU has AVX-512F/BW/VL.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub(super) unsafe fn f16_avx512(rows: &[f16], query: &[f32], out: &mut [f32]) {
-        // SAFETY: as above.
-        unsafe { many_avx512(rows, query, out) }
-    }
-
-    /// f32 rows, AVX2. Safety: the CPU has AVX2, FMA and F16C.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn f32_avx2(rows: &[f32], query: &[f32], out: &mut [f32]) {
-        // SAFETY: as above.
-        unsafe { many_avx2(rows, query, out) }
-    }
-
-    /// f16 rows, AVX2 + F16C. Safety: the CPU has AVX2, FMA and F16C.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn f16_avx2(rows: &[f16], query: &[f32], out: &mut [f32]) {
-        // SAFETY: as above.
-        unsafe { many_avx2(rows, query, out) }
     }
 }
 
