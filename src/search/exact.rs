@@ -7,8 +7,7 @@ use std::sync::OnceLock;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::{Pooling, pool};
-use crate::store::index_dir::ScanSlice;
-use crate::store::index_dir::Snapshot;
+use crate::store::index_dir::{ScanSlice, Snapshot};
 
 /// One view found by a cross-scan search.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,13 +20,13 @@ pub struct ScanHit {
     pub score: f32,
 }
 
+/// A hit (score, scan, view) ordered best first: the higher score, then the earlier scan and view.
 #[derive(PartialEq)]
-struct MinByScore(f32, usize, usize);
+struct BestFirst(f32, usize, usize);
 
-impl Eq for MinByScore {}
+impl Eq for BestFirst {}
 
-impl Ord for MinByScore {
-    // Reversed on score so that sorting puts the best first; ties: the earlier position first.
+impl Ord for BestFirst {
     fn cmp(&self, other: &Self) -> std::cmp::Ordering {
         other
             .0
@@ -36,7 +35,7 @@ impl Ord for MinByScore {
     }
 }
 
-impl PartialOrd for MinByScore {
+impl PartialOrd for BestFirst {
     fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
         Some(self.cmp(other))
     }
@@ -69,17 +68,17 @@ pub fn search_all_scans(
         .filter(|s| s.sum > 0.0)
         .map(|s| s.sum * ((s.max - max) as f64).exp())
         .sum();
-    let mut hits: Vec<MinByScore> = per_scan
+    let mut hits: Vec<BestFirst> = per_scan
         .iter()
         .enumerate()
         .flat_map(|(si, s)| {
             s.best
                 .iter()
-                .map(move |&(score, vi)| MinByScore(score, si, vi))
+                .map(move |&(score, vi)| BestFirst(score, si, vi))
         })
         .collect();
-    // MinByScore orders the best first (highest score, then earliest scan and view): a total
-    // order, so selecting then sorting the first k gives exactly the k best, in order.
+    // BestFirst is a total order, so selecting then sorting the first k gives exactly the k
+    // best, in order.
     if k > 0 && hits.len() > k {
         hits.select_nth_unstable(k - 1);
     }
@@ -87,7 +86,7 @@ pub fn search_all_scans(
     hits.sort_unstable();
     let hits = hits
         .into_iter()
-        .map(|MinByScore(score, si, vi)| ScanHit {
+        .map(|BestFirst(score, si, vi)| ScanHit {
             scan: names[si].clone(),
             view: vi,
             score,
