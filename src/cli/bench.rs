@@ -13,7 +13,7 @@ pub struct BenchArgs {
     /// demo model, as every command; `$VLLOC_MODEL` overrides it).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
-    /// Sections to run, comma-separated (default: all that can run):
+    /// Sections to run, comma-separated (default: all of them):
     /// memory, search, text, vision, index, locate.
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub sections: Vec<String>,
