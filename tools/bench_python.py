@@ -7,14 +7,14 @@
 Same model files, same inputs and the same thread count as `vlloc bench` (2 by default:
 onnxruntime intra_op_num_threads = N, inter_op 1, full graph optimisation; torch.set_num_threads(N),
 interop 1; faiss.omp_set_num_threads(N); OMP/OpenBLAS/MKL_NUM_THREADS = N for numpy's BLAS).
-Sizes and repeat counts follow src/bench.rs, --quick included.
+Sizes and repeat counts follow src/bench/mod.rs, --quick included.
 
 Sections (rows mirror vlloc bench's: section, name, value, unit, detail, plus backend and key):
-  text    one description per call, tokenise + run, over src/bench.rs DESCRIPTIONS (read from that
+  text    one description per call, tokenise + run, over src/bench/mod.rs DESCRIPTIONS (read from that
           file): ort = tokenizers (the model's tokenizer.json) + onnxruntime; torch = the
           transformers fast tokenizer + CLIPTextModelWithProjection. p50/p90/p99 ms.
   vision  images/s at batch 1, 8, 32 on preprocessed tensors (random pixels in [-1, 1]).
-  index   end to end on 1024x512 JPEG panoramas written by `vlloc synth` (as src/bench.rs makes
+  index   end to end on 1024x512 JPEG panoramas written by `vlloc synth` (as src/bench/mod.rs makes
           them): a ThreadPoolExecutor of --threads workers decodes (PIL) and preprocesses
           (CLIPImageProcessor's steps: shortest edge to 224 bicubic, centre crop, rescale, mean/std;
           tools/finetune.py's code) while the main thread encodes batches of 8, L2-normalises and
@@ -53,12 +53,12 @@ sys.path.insert(0, str(TOOLS))
 
 SECTIONS = ["search", "text", "vision", "index", "locate"]
 BACKENDS = ["ort", "torch", "faiss"]
-BATCHES = [1, 8, 32]  # src/bench.rs vision section
-INDEX_BATCH = 8  # src/bench.rs index section
+BATCHES = [1, 8, 32]  # src/bench/mod.rs vision section
+INDEX_BATCH = 8  # src/bench/mod.rs index section
 TOP_K = 10
 QUERY_BATCH = 32
 
-# Fallback only: the descriptions are read from src/bench.rs so that both sides time the same texts.
+# Fallback only: the descriptions are read from src/bench/mod.rs so that both sides time the same texts.
 _DESCRIPTIONS_FALLBACK = [
     "i am in a small bathroom with white tiles, there is a mirror above the sink and a towel next to the shower",
     "i am standing in a bright kitchen with white cabinets, a steel fridge and a wooden table near the big window",
@@ -80,7 +80,7 @@ def descriptions() -> list[str]:
             return found
     except (OSError, AttributeError, ValueError):
         pass
-    print("bench_python: could not read DESCRIPTIONS from src/bench.rs; using the built-in copy", file=sys.stderr)
+    print("bench_python: could not read DESCRIPTIONS from src/bench/mod.rs; using the built-in copy", file=sys.stderr)
     return _DESCRIPTIONS_FALLBACK
 
 
@@ -89,14 +89,14 @@ def descriptions() -> list[str]:
 
 
 def percentiles(ms: list[float]) -> dict:
-    """As src/bench.rs Latency::of: nearest rank at round((n - 1) q)."""
+    """As src/bench/mod.rs Latency::of: nearest rank at round((n - 1) q)."""
     s = sorted(ms)
     at = lambda q: s[int(round((len(s) - 1) * q))]  # noqa: E731
     return {"runs": len(s), "p50": at(0.5), "p90": at(0.9), "p99": at(0.99)}
 
 
 def median(v):
-    return sorted(v)[len(v) // 2]  # as src/bench.rs median (upper middle)
+    return sorted(v)[len(v) // 2]  # as src/bench/mod.rs median (upper middle)
 
 
 class Out:
@@ -226,7 +226,7 @@ def check_parity(tok_ort, text_ort, vision_ort, tok_torch, text_t, vision_t, tex
 def mp3d_layout(limit: int = 10_000):
     """(included views per scan, in vlloc's scan order, up to the first scan that reaches `limit`; poses).
 
-    As src/bench.rs build_index_of_random_vectors over ../shared/data/mp3d; (None, None) without it."""
+    As src/bench/mod.rs build_index_of_random_vectors over ../shared/data/mp3d; (None, None) without it."""
     d = ROOT.parent / "shared" / "data" / "mp3d" / "connectivity"
     if not d.is_dir():
         return None, None
@@ -254,7 +254,7 @@ def unit_rows(rng, n: int, dim: int):
 
 
 def synth_panoramas(tmp: Path, views: int, out: Out) -> list[Path]:
-    """1024x512 JPEG panoramas as src/bench.rs index_bench makes them (vlloc synth, seed 11)."""
+    """1024x512 JPEG panoramas as src/bench/mod.rs index_bench makes them (vlloc synth, seed 11)."""
     data = tmp / "index-data"
     exe = ROOT / "target" / "release" / "vlloc"
     if exe.is_file():

@@ -26,10 +26,31 @@ pub struct BenchArgs {
     /// Print JSON (one object with every row).
     #[arg(long)]
     pub json: bool,
+    /// Answer probes instead of running sections: read probe names from stdin, one per
+    /// line, and print one JSON line per measurement. For paired comparisons against the
+    /// Python baselines (tools/bench_paired.py); the probes are text/p50,
+    /// vision/batch{1,8,32}, index/pipeline, search/10k, search/1M, locate/warm-scan and
+    /// locate/warm-all.
+    #[arg(long, conflicts_with_all = ["sections", "json"])]
+    pub serve: bool,
 }
 
 /// Runs `vlloc bench`.
 pub fn run(args: BenchArgs) -> Result<()> {
+    if args.serve {
+        let opts = BenchOptions {
+            model: Some(crate::model::bundled::resolve(args.model.as_deref())?),
+            sections: Vec::new(),
+            threads: args.threads,
+            quick: args.quick,
+            exe: std::env::current_exe()?,
+        };
+        return crate::bench::probes::serve(
+            &opts,
+            std::io::stdin().lock(),
+            std::io::stdout().lock(),
+        );
+    }
     let sections: Vec<String> = if args.sections.is_empty() {
         SECTIONS.iter().map(|s| s.to_string()).collect()
     } else {

@@ -9,6 +9,8 @@
 //! whole indexing pipeline on 1024x512 JPEG panoramas vs the vision encoder alone), and
 //! `locate` (warm end-to-end latency split into encode / search / rerank, and the cold
 //! one-shot CLI). Synthetic data is written under a temporary directory and removed.
+pub mod probes;
+
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
@@ -725,16 +727,32 @@ fn vision_rate(
         intra_threads: threads,
         max_batch: batch,
     })?;
+    let pixels = random_pixels(&enc, batch);
+    enc.encode_pixels(&pixels, batch)?;
+    vision_rate_of(&enc, &pixels, batch, repeats)
+}
+
+/// `batch` preprocessed images of random pixels in [-1, 1] (the encoder's cost does not
+/// depend on them).
+fn random_pixels(enc: &crate::model::VisionEncoder, batch: usize) -> Vec<f32> {
     let per = enc.preprocessor().output_len();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let pixels: Vec<f32> = (0..batch * per)
+    (0..batch * per)
         .map(|_| rng.random::<f32>() * 2.0 - 1.0)
-        .collect();
-    enc.encode_pixels(&pixels, batch)?;
+        .collect()
+}
+
+/// Images/s of a warm encoder: the median over `repeats` timed batches.
+fn vision_rate_of(
+    enc: &crate::model::VisionEncoder,
+    pixels: &[f32],
+    batch: usize,
+    repeats: usize,
+) -> anyhow::Result<f64> {
     let mut rates = Vec::new();
     for _ in 0..repeats {
         let t = Instant::now();
-        enc.encode_pixels(&pixels, batch)?;
+        enc.encode_pixels(pixels, batch)?;
         rates.push(batch as f64 / t.elapsed().as_secs_f64());
     }
     Ok(median(rates))
@@ -763,6 +781,15 @@ fn index_bench(
     batch: usize,
     threads: usize,
 ) -> anyhow::Result<(f64, f64)> {
+    let data = index_data(tmp, views)?;
+    let pipeline = index_pipeline_rate(tmp, model, &data, batch, threads)?;
+    let encoder = vision_rate(model, batch, threads, 4)?;
+    Ok((pipeline, encoder))
+}
+
+/// One building of about `views` 1024x512 JPEG panoramas (`vlloc synth`, seed 11; the
+/// Python baseline indexes the same files).
+fn index_data(tmp: &Path, views: usize) -> anyhow::Result<PathBuf> {
     let data = tmp.join("index-data");
     let synth = crate::synth::SynthOptions {
         scans: 1,
@@ -773,13 +800,30 @@ fn index_bench(
         ..Default::default()
     };
     crate::synth::generate(&synth, &data)?;
-    let dataset = Dataset::open(&data)?;
+    Ok(data)
+}
+
+/// Images/s of one `vlloc index` run over `data` into a fresh index (between the first and
+/// the last batch, so model loading is left out).
+fn index_pipeline_rate(
+    tmp: &Path,
+    model: &ModelDir,
+    data: &Path,
+    batch: usize,
+    threads: usize,
+) -> anyhow::Result<f64> {
+    let dataset = Dataset::open(data)?;
     let scans = dataset.scan_ids()?;
+    let index = tmp.join("index-bench");
+    if index.exists() {
+        // A second run into the same index would resume: nothing left to encode.
+        std::fs::remove_dir_all(&index)?;
+    }
     let stamps = Stamps(Mutex::new(Vec::new()));
     let options = IndexOptions {
-        data: data.clone(),
+        data: data.to_path_buf(),
         scans,
-        index: tmp.join("index-bench"),
+        index,
         model: model.path().to_path_buf(),
         batch,
         view_mode: ViewMode::Pano,
@@ -792,21 +836,25 @@ fn index_bench(
     let stamps = stamps.0.into_inner().unwrap_or_default();
     anyhow::ensure!(
         stamps.len() >= 3,
-        "too few batches to time ({} views)",
-        views
+        "too few batches to time ({} batches of {batch})",
+        stamps.len()
     );
     let images: usize = stamps[1..].iter().map(|s| s.1).sum();
-    let pipeline = images as f64
+    Ok(images as f64
         / stamps
             .last()
             .map(|s| s.0 - stamps[0].0)
             .unwrap_or_default()
-            .as_secs_f64();
-    let encoder = vision_rate(model, batch, threads, 4)?;
-    Ok((pipeline, encoder))
+            .as_secs_f64())
 }
 
-fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
+/// A warm locator over a 10,000-view index of random vectors under `model`, and the id of
+/// its largest scan.
+fn bench_locator(
+    tmp: &Path,
+    model: &ModelDir,
+    threads: usize,
+) -> anyhow::Result<(PathBuf, Locator, String)> {
     let info = ModelInfo {
         name: model.name(),
         fingerprint: model.fingerprint()?.to_string(),
@@ -814,13 +862,7 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         logit_scale: model.logit_scale(),
     };
     let dir = build_index_of_random_vectors(tmp, model.dim(), info, 10_000, Some(model.path()))?;
-    let locator = Locator::open(&dir, None, Some(model.path()), opts.threads)?;
-    let views: usize = locator
-        .snapshot
-        .scans
-        .values()
-        .map(|s| s.scan.views.len())
-        .sum();
+    let locator = Locator::open(&dir, None, Some(model.path()), threads)?;
     let (largest, _) = locator
         .snapshot
         .scans
@@ -828,6 +870,29 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         .map(|(id, s)| (id.clone(), s.scan.views.len()))
         .max_by_key(|x| x.1)
         .unwrap_or_default();
+    Ok((dir, locator, largest))
+}
+
+/// The bench's `i`-th locate request: DESCRIPTIONS in turn, top 5.
+fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateRequest {
+    LocateRequest {
+        text: DESCRIPTIONS[i % DESCRIPTIONS.len()].into(),
+        scan,
+        top: 5,
+        rerank,
+        temperature: 1.0,
+        pooling: Pooling::Max,
+    }
+}
+
+fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
+    let (dir, locator, largest) = bench_locator(tmp, model, opts.threads)?;
+    let views: usize = locator
+        .snapshot
+        .scans
+        .values()
+        .map(|s| s.scan.views.len())
+        .sum();
     let mut out = Vec::new();
     for (label, scan, rerank) in [
         (
@@ -844,14 +909,7 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         let mut totals = Vec::new();
         let (mut enc, mut search, mut rr) = (Vec::new(), Vec::new(), Vec::new());
         for i in 0..if opts.quick { 12 } else { 40 } {
-            let req = LocateRequest {
-                text: DESCRIPTIONS[i % DESCRIPTIONS.len()].into(),
-                scan: scan.clone(),
-                top: 5,
-                rerank,
-                temperature: 1.0,
-                pooling: Pooling::Max,
-            };
+            let req = locate_request(i, scan.clone(), rerank);
             let t = Instant::now();
             let r = locator.locate(&req)?;
             if i < 2 {

@@ -1,0 +1,328 @@
+//! `vlloc bench --serve`: one short measurement (a probe) at a time, on request.
+//!
+//! On a shared VM the speed drifts by 20-40 % over minutes, more than the difference between
+//! two programs that run the same ONNX Runtime build; whole-section runs minutes apart cannot
+//! tell them apart. `tools/bench_paired.py` keeps vlloc and each Python baseline loaded and
+//! asks them in turn for the same probe, so the two figures of a pair are taken seconds
+//! apart and their ratio is little moved by the drift.
+//!
+//! Protocol: one probe name per line on stdin; one JSON object per line on stdout,
+//! `{"probe", "value", "unit", "runs"}` or `{"probe", "error"}`. The first request of a probe
+//! builds what it needs (encoders, stores) and is a warm-up like any other call. The sizes
+//! are [`PROBE_SIZES`]'s, which `tools/bench_python.py --serve` repeats.
+use std::collections::HashMap;
+use std::io::{BufRead, Write};
+#[cfg(test)]
+use std::path::Path;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use super::{
+    BenchOptions, DESCRIPTIONS, bench_locator, build_index_of_random_vectors, fake_model,
+    index_data, index_pipeline_rate, locate_request, median, ms, random_pixels, random_unit,
+    top_k_rows, vision_rate_of,
+};
+use crate::locate::Locator;
+use crate::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
+use crate::rerank::RerankMode;
+use crate::search::Pooling;
+use crate::store::index_dir::Snapshot;
+use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
+
+/// Every probe, with what one call measures. `tools/bench_python.py` uses the same names
+/// and sizes.
+pub const PROBE_SIZES: [(&str, &str); 9] = [
+    (
+        "text/p50",
+        "median ms of 16 encodes, the 8 DESCRIPTIONS twice",
+    ),
+    ("vision/batch1", "median images/s of 16 batches of 1"),
+    ("vision/batch8", "median images/s of 2 batches of 8"),
+    ("vision/batch32", "median images/s of 2 batches of 32"),
+    (
+        "index/pipeline",
+        "views/s of one index run over the index section's 1024x512 JPEGs, batch 8",
+    ),
+    (
+        "search/10k",
+        "median queries/s of 256 exact top-10 queries over the 10,000-view index",
+    ),
+    (
+        "search/1M",
+        "median queries/s of 5 exact top-10 queries over 1,000,000 f32 rows (200,000 with --quick)",
+    ),
+    (
+        "locate/warm-scan",
+        "median ms of 12 warm locates in the largest scan, expected-distance rerank",
+    ),
+    (
+        "locate/warm-all",
+        "median ms of 12 warm locates across all scans",
+    ),
+];
+
+/// One answer.
+#[derive(Debug, Serialize)]
+struct Answer<'a> {
+    probe: &'a str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    value: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    unit: Option<&'static str>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    runs: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<String>,
+}
+
+/// What the probes have built so far, kept for the next call.
+struct Probes<'a> {
+    opts: &'a BenchOptions,
+    model: Option<ModelDir>,
+    tmp: tempfile::TempDir,
+    text: Option<TextEncoder>,
+    vision: HashMap<usize, (VisionEncoder, Vec<f32>)>,
+    small: Option<(Snapshot, Vec<Vec<f32>>)>,
+    big: Option<VectorFile>,
+    index_data: Option<PathBuf>,
+    locator: Option<(Locator, String)>,
+}
+
+/// Answers probes read from `input` until it ends.
+pub fn serve(
+    opts: &BenchOptions,
+    input: impl BufRead,
+    mut output: impl Write,
+) -> anyhow::Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads.max(1))
+        .build()?;
+    let mut probes = Probes {
+        opts,
+        model: opts.model.as_deref().map(ModelDir::open).transpose()?,
+        tmp: tempfile::tempdir()?,
+        text: None,
+        vision: HashMap::new(),
+        small: None,
+        big: None,
+        index_data: None,
+        locator: None,
+    };
+    for line in input.lines() {
+        let line = line?;
+        let probe = line.trim();
+        if probe.is_empty() {
+            continue;
+        }
+        let answer = match pool.install(|| probes.measure(probe)) {
+            Ok((value, unit, runs)) => Answer {
+                probe,
+                value: Some(value),
+                unit: Some(unit),
+                runs: Some(runs),
+                error: None,
+            },
+            Err(e) => Answer {
+                probe,
+                value: None,
+                unit: None,
+                runs: None,
+                error: Some(format!("{e:#}")),
+            },
+        };
+        serde_json::to_writer(&mut output, &answer)?;
+        writeln!(output)?;
+        output.flush()?;
+    }
+    Ok(())
+}
+
+impl Probes<'_> {
+    fn model(&self) -> anyhow::Result<&ModelDir> {
+        self.model
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("this probe needs --model DIR"))
+    }
+
+    fn encoder_options(&self, max_batch: usize) -> EncoderOptions {
+        EncoderOptions {
+            intra_threads: self.opts.threads,
+            max_batch,
+        }
+    }
+
+    /// (value, unit, timed runs) of one call of `probe`.
+    fn measure(&mut self, probe: &str) -> anyhow::Result<(f64, &'static str, usize)> {
+        match probe {
+            "text/p50" => {
+                if self.text.is_none() {
+                    let enc = self.model()?.text_encoder(&self.encoder_options(1))?;
+                    self.text = Some(enc);
+                }
+                let enc = self.text.as_ref().expect("built above");
+                let mut times = Vec::new();
+                for i in 0..16 {
+                    let t = Instant::now();
+                    enc.encode(DESCRIPTIONS[i % DESCRIPTIONS.len()])?;
+                    times.push(ms(t));
+                }
+                Ok((median(times), "ms", 16))
+            }
+            "vision/batch1" | "vision/batch8" | "vision/batch32" => {
+                let batch: usize = probe["vision/batch".len()..].parse()?;
+                if !self.vision.contains_key(&batch) {
+                    let enc = self.model()?.vision_encoder(&self.encoder_options(batch))?;
+                    let pixels = random_pixels(&enc, batch);
+                    self.vision.insert(batch, (enc, pixels));
+                }
+                let (enc, pixels) = &self.vision[&batch];
+                let runs = (16 / batch).max(2);
+                Ok((vision_rate_of(enc, pixels, batch, runs)?, "images/s", runs))
+            }
+            "index/pipeline" => {
+                let views = if self.opts.quick { 24 } else { 64 };
+                if self.index_data.is_none() {
+                    self.index_data = Some(index_data(self.tmp.path(), views)?);
+                }
+                let data = self.index_data.as_ref().expect("built above");
+                let rate = index_pipeline_rate(
+                    self.tmp.path(),
+                    self.model()?,
+                    data,
+                    8,
+                    self.opts.threads,
+                )?;
+                Ok((rate, "views/s", 1))
+            }
+            "search/10k" => {
+                if self.small.is_none() {
+                    let dim = self.model.as_ref().map_or(512, |m| m.dim());
+                    let dir = build_index_of_random_vectors(
+                        self.tmp.path(),
+                        dim,
+                        fake_model(dim),
+                        10_000,
+                        None,
+                    )?;
+                    let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
+                    self.small = Some((snap, queries(dim)));
+                }
+                let (snap, queries) = self.small.as_ref().expect("built above");
+                let mut times = Vec::new();
+                for q in queries.iter().cycle().take(256) {
+                    let t = Instant::now();
+                    std::hint::black_box(crate::search::search_all_scans(
+                        snap,
+                        q,
+                        10,
+                        Pooling::Max,
+                        100.0,
+                    ));
+                    times.push(ms(t));
+                }
+                Ok((1e3 / median(times), "queries/s", 256))
+            }
+            "search/1M" => {
+                let dim = self.model.as_ref().map_or(512, |m| m.dim());
+                if self.big.is_none() {
+                    let rows = if self.opts.quick { 200_000 } else { 1_000_000 };
+                    let path = self.tmp.path().join("probe-big-f32.vec");
+                    let mut w = VectorWriter::create(&path, dim, Dtype::F32, [0; 32])?;
+                    let mut rng = ChaCha8Rng::seed_from_u64(2);
+                    for _ in 0..rows {
+                        w.push(&random_unit(&mut rng, dim))?;
+                    }
+                    w.finish()?;
+                    self.big = Some(VectorFile::open(&path)?);
+                }
+                let file = self.big.as_ref().expect("built above");
+                let mut times = Vec::new();
+                for q in queries(dim).iter().take(5) {
+                    let t = Instant::now();
+                    std::hint::black_box(top_k_rows(file, q, 10));
+                    times.push(ms(t));
+                }
+                Ok((1e3 / median(times), "queries/s", 5))
+            }
+            "locate/warm-scan" | "locate/warm-all" => {
+                if self.locator.is_none() {
+                    let (_, locator, largest) =
+                        bench_locator(self.tmp.path(), self.model()?, self.opts.threads)?;
+                    self.locator = Some((locator, largest));
+                }
+                let (locator, largest) = self.locator.as_ref().expect("built above");
+                let (scan, rerank) = if probe == "locate/warm-scan" {
+                    (Some(largest.clone()), RerankMode::ExpectedDistance)
+                } else {
+                    (None, RerankMode::None)
+                };
+                let mut times = Vec::new();
+                for i in 0..12 {
+                    let req = locate_request(i, scan.clone(), rerank);
+                    let t = Instant::now();
+                    locator.locate(&req)?;
+                    times.push(ms(t));
+                }
+                Ok((median(times), "ms", 12))
+            }
+            other => anyhow::bail!(
+                "unknown probe {other:?}: expected one of {}",
+                PROBE_SIZES.map(|p| p.0).join(", ")
+            ),
+        }
+    }
+}
+
+/// The 32 query vectors the search section uses (seed 1), in its order.
+fn queries(dim: usize) -> Vec<Vec<f32>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    (0..32).map(|_| random_unit(&mut rng, dim)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn probes_answer_one_json_line_each_and_errors_do_not_stop_the_server() {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip");
+        let opts = |model: Option<PathBuf>| BenchOptions {
+            model,
+            sections: Vec::new(),
+            threads: 1,
+            quick: true,
+            exe: PathBuf::new(),
+        };
+        let answers = |opts: &BenchOptions, input: &[u8]| -> Vec<serde_json::Value> {
+            let mut out = Vec::new();
+            serve(opts, input, &mut out).unwrap();
+            String::from_utf8(out)
+                .unwrap()
+                .lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .collect()
+        };
+        let lines = answers(
+            &opts(Some(fixture)),
+            b"text/p50\nno/such\n\nvision/batch1\ntext/p50\n",
+        );
+        assert_eq!(lines.len(), 4, "{lines:?}");
+        for (i, unit, runs) in [(0, "ms", 16), (2, "images/s", 16), (3, "ms", 16)] {
+            assert_eq!(lines[i]["unit"], unit, "{lines:?}");
+            assert!(lines[i]["value"].as_f64().unwrap() > 0.0);
+            assert_eq!(lines[i]["runs"], runs);
+        }
+        assert!(
+            lines[1]["error"]
+                .as_str()
+                .unwrap()
+                .contains("unknown probe")
+        );
+        let lines = answers(&opts(None), b"text/p50\n");
+        assert!(lines[0]["error"].as_str().unwrap().contains("--model"));
+    }
+}
