@@ -6,7 +6,7 @@
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::{Pooling, pool};
+use super::{Pooling, lse, pool};
 use crate::store::index_dir::{ScanSlice, Snapshot};
 
 /// One view found by a cross-scan search.
@@ -54,9 +54,10 @@ pub fn search_all_scans(
     let names: Vec<&String> = snapshot.scans.keys().collect();
     // Each scan is reduced on its own (its k best views and its share of the log-sum-exp), in
     // parallel; the merge below is then over ~k hits per scan instead of every view.
-    let summarize =
-        |i: usize| ScanSummary::of(&snapshot.scans[names[i]], query, pooling, logit_scale, k);
-    let per_scan = share_out(names.len(), summarize);
+    let slices: Vec<&ScanSlice> = snapshot.scans.values().collect();
+    let per_scan = share_out(slices.len(), |scratch: &mut Scratch, i| {
+        ScanSummary::of(slices[i], query, pooling, logit_scale, k, scratch)
+    });
     // log-sum-exp over every view = M + ln(sum over scans of sum_s * exp(max_s - M)), merged
     // in scan order, so bit-identical whatever the number of threads.
     let max = per_scan
@@ -96,21 +97,23 @@ pub fn search_all_scans(
 }
 
 /// `work(0..n)` on the calling thread and the rayon pool's other threads together, each
-/// taking the next index from a shared counter, results in index order.
+/// taking the next index from a shared counter (and reusing its own scratch buffers),
+/// results in index order.
 ///
 /// The caller starts at once instead of handing everything to the pool and sleeping: a query
 /// is well under a millisecond of work, and waking an idle pool thread (slow on a VM) would
 /// otherwise add its latency to every query. Helpers that wake late simply find less left.
-fn share_out<T: Send + Sync>(n: usize, work: impl Fn(usize) -> T + Sync) -> Vec<T> {
+fn share_out<T: Send + Sync>(n: usize, work: impl Fn(&mut Scratch, usize) -> T + Sync) -> Vec<T> {
     let slots: Vec<OnceLock<T>> = (0..n).map(|_| OnceLock::new()).collect();
     let next = AtomicUsize::new(0);
     let run = || {
+        let mut scratch = Scratch::default();
         loop {
             let i = next.fetch_add(1, Ordering::Relaxed);
             if i >= n {
                 break;
             }
-            let _ = slots[i].set(work(i));
+            let _ = slots[i].set(work(&mut scratch, i));
         }
     };
     let helpers = rayon::current_num_threads()
@@ -146,14 +149,22 @@ impl TopK {
     }
 
     /// Offers `score` for `index` (indices must come in increasing order).
+    #[inline]
     pub fn offer(&mut self, score: f32, index: usize) {
         let k = self.k;
         if k == 0 || (self.best.len() == k && score <= self.best[k - 1].0) {
             return;
         }
         let at = self.best.partition_point(|b| b.0 >= score);
-        self.best.insert(at, (score, index));
-        self.best.truncate(k);
+        if self.best.len() == k {
+            self.best.pop();
+        }
+        // Shifted by hand: k is small, and Vec::insert's memmove call cost more than the
+        // moves themselves (perf).
+        self.best.push((score, index));
+        for i in (at + 1..self.best.len()).rev() {
+            self.best.swap(i, i - 1);
+        }
     }
 
     /// The kept (score, index), best first.
@@ -172,31 +183,55 @@ struct ScanSummary {
     sum: f64,
 }
 
+/// One thread's buffers, reused from scan to scan.
+#[derive(Default)]
+struct Scratch {
+    /// Every row's dot product with the query.
+    dots: Vec<f32>,
+    /// One pooled score per view that has a vector.
+    scores: Vec<f32>,
+}
+
 impl ScanSummary {
-    /// Scores every view of `slice` and keeps what the merge needs, in one pass over the
-    /// dot products (no per-view allocation).
-    fn of(slice: &ScanSlice, query: &[f32], pooling: Pooling, scale: f32, k: usize) -> Self {
+    /// Scores every view of `slice` and keeps what the merge needs: its k best in the pass
+    /// that pools the dot products, then the log-sum-exp in two vectorised passes.
+    fn of(
+        slice: &ScanSlice,
+        query: &[f32],
+        pooling: Pooling,
+        scale: f32,
+        k: usize,
+        scratch: &mut Scratch,
+    ) -> Self {
         let total = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
-        let mut dots = vec![0.0f32; total];
-        slice.vectors.dot_rows(0, total, query, &mut dots);
-        let (mut max, mut sum) = (f32::NEG_INFINITY, 0.0f64);
+        let Scratch { dots, scores } = scratch;
+        dots.resize(total, 0.0);
+        slice.vectors.dot_rows(0, total, query, &mut dots[..total]);
         let mut best = TopK::new(k);
-        for (vi, rows) in slice.rows.iter().enumerate() {
-            let s = match rows.len() {
-                0 => continue,
-                1 => dots[rows.start],
-                _ => pool(&dots[rows.clone()], pooling),
-            };
-            // Streaming log-sum-exp: one exp per view.
-            let z = s * scale;
-            if z > max {
-                sum = sum * (max - z).exp() as f64 + 1.0;
-                max = z;
-            } else {
-                sum += (z - max).exp() as f64;
+        let scores: &[f32] = if slice.one_row_per_view {
+            for (vi, &s) in dots.iter().enumerate() {
+                best.offer(s, vi);
             }
-            best.offer(s, vi);
-        }
+            dots
+        } else {
+            scores.clear();
+            for (vi, rows) in slice.rows.iter().enumerate() {
+                let s = match rows.len() {
+                    0 => continue,
+                    1 => dots[rows.start],
+                    _ => pool(&dots[rows.clone()], pooling),
+                };
+                scores.push(s);
+                best.offer(s, vi);
+            }
+            scores
+        };
+        let max = lse::max_scaled(scores, scale);
+        let sum = if scores.is_empty() {
+            0.0
+        } else {
+            lse::sum_exp_scaled(scores, scale, max)
+        };
         ScanSummary {
             best: best.into_vec(),
             max,
@@ -230,8 +265,28 @@ mod tests {
             .collect()
     }
 
+    /// ln(sum of exp(scale * score)) over every scored view, in f64 with libm's exp.
+    fn log_sum_exp(snap: &Snapshot, q: &[f32], scale: f64) -> f64 {
+        let z: Vec<f64> = snap
+            .scans
+            .values()
+            .flat_map(|slice| score_views(slice, q, Pooling::Max))
+            .flatten()
+            .map(|s| s as f64 * scale)
+            .collect();
+        let max = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        max + z.iter().map(|x| (x - max).exp()).sum::<f64>().ln()
+    }
+
     #[test]
     fn parallel_search_equals_brute_force_on_any_pool() {
+        // One vector per view (scores are the dot products) and three (pooled crops).
+        for vectors_per_view in [1, 3] {
+            check_against_brute_force(vectors_per_view);
+        }
+    }
+
+    fn check_against_brute_force(vectors_per_view: usize) {
         let dir = tempfile::tempdir().unwrap();
         let spec = Spec {
             scans: 7,
@@ -239,6 +294,7 @@ mod tests {
             rooms_per_scan: 3,
             dim: 40,
             dtype: Dtype::F16,
+            vectors_per_view,
             ..Spec::default()
         };
         write_store(dir.path(), &spec).unwrap();
@@ -246,6 +302,11 @@ mod tests {
             .unwrap()
             .snapshot(None)
             .unwrap();
+        assert!(
+            snap.scans
+                .values()
+                .all(|s| s.one_row_per_view == (vectors_per_view == 1))
+        );
         let one = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
             .build()
@@ -261,6 +322,12 @@ mod tests {
                 assert_eq!(a.0, b.0);
                 assert_eq!(a.1.to_bits(), b.1.to_bits(), "log-sum-exp is bit-identical");
                 assert_eq!(a.0, brute_force(&snap, &q, k), "k {k}");
+                let lse = log_sum_exp(&snap, &q, 100.0);
+                assert!(
+                    (a.1 as f64 - lse).abs() < 1e-5 * lse.abs().max(1.0),
+                    "{} vs {lse}",
+                    a.1
+                );
             }
         }
     }

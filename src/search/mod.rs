@@ -11,6 +11,7 @@ use crate::store::index_dir::{ScanSlice, Snapshot};
 
 pub mod exact;
 pub mod hnsw;
+pub mod lse;
 
 pub use exact::{ScanHit, search_all_scans};
 

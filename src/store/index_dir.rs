@@ -682,6 +682,9 @@ pub struct ScanSlice {
     pub vectors: Arc<VectorFile>,
     /// Per view, its rows in `vectors` as `start..end` (empty: no vector).
     pub rows: Vec<std::ops::Range<usize>>,
+    /// Whether view `i` is row `i` and nothing else (one vector per view, none missing): the
+    /// rows' dot products are then the views' scores as they are.
+    pub one_row_per_view: bool,
 }
 
 impl ScanSlice {
@@ -812,10 +815,11 @@ impl IndexReader {
                 }
                 let vectors = VectorFile::open(&self.root.join(&file))?;
                 let rows: Vec<_> = rows.iter().map(|(_, s, n)| (*s as usize)..((s + n) as usize)).collect();
-                if rows.last().is_some_and(|r| r.end > vectors.rows()) || vectors.dim() != config.model.dim {
+                if rows.iter().any(|r| r.end > vectors.rows()) || vectors.dim() != config.model.dim {
                     return Err(StoreError::corrupt(vectors.path(), "rows or dimension do not match the catalog"));
                 }
-                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows });
+                let one_row_per_view = rows.iter().enumerate().all(|(i, r)| *r == (i..i + 1));
+                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows, one_row_per_view });
             }
             let mut stmt = conn
                 .prepare("SELECT scan, view, path, reason FROM failures WHERE generation = ?1 ORDER BY scan, view")
