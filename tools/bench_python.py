@@ -73,7 +73,7 @@ _DESCRIPTIONS_FALLBACK = [
 
 def descriptions() -> list[str]:
     try:
-        src = (ROOT / "src" / "bench.rs").read_text()
+        src = (ROOT / "src" / "bench" / "mod.rs").read_text()
         body = re.search(r"pub const DESCRIPTIONS: \[&str; \d+\] = \[(.*?)\];", src, re.S).group(1)
         found = [json.loads(s) for s in re.findall(r'"(?:[^"\\]|\\.)*"', body)]
         if found:
@@ -305,6 +305,11 @@ def vision_rate(run, batch, size, repeats):
 
     px = (np.random.default_rng(3).random((batch, 3, size, size), dtype=np.float32) * 2 - 1)
     run(px)
+    return vision_rate_of(run, px, batch, repeats)
+
+
+def vision_rate_of(run, px, batch, repeats):
+    """Images/s of a warm encoder: the median over `repeats` timed batches."""
     rates = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -514,6 +519,211 @@ def one_shot(args) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
+# --serve: one probe at a time, as `vlloc bench --serve` (src/bench/probes.rs; same names and sizes)
+
+PROBES = ["text/p50", "vision/batch1", "vision/batch8", "vision/batch32", "index/pipeline", "search/10k",
+          "search/1M", "locate/warm-scan", "locate/warm-all"]
+
+
+class Probes:
+    """What one backend's probes have built so far (encoders, stores), kept for the next call."""
+
+    def __init__(self, args, backend: str, out: Out):
+        import numpy as np
+
+        self.np, self.args, self.backend, self.out = np, args, backend, out
+        self.model_dir = args.model
+        cfg = json.loads((self.model_dir / "config.json").read_text())
+        self.pre = json.loads((self.model_dir / "preprocessor_config.json").read_text())
+        self.dim, self.scale = int(cfg["projection_dim"]), float(cfg["logit_scale"])
+        self.size = int(cfg.get("image_size", 224))
+        self.texts = descriptions()
+        self.queries = list(unit_rows(np.random.default_rng(2), 32, self.dim))
+        self.tmp = Path(tempfile.mkdtemp(prefix="bench-python-serve-"))
+        self.built: dict = {}
+        if backend == "torch":
+            import torch
+            import transformers
+
+            torch.set_num_threads(args.threads)
+            torch.set_num_interop_threads(1)
+            transformers.utils.logging.disable_progress_bar()
+
+    def once(self, name, build):
+        if name not in self.built:
+            self.built[name] = build()
+        return self.built[name]
+
+    def encoders(self):
+        """(encode(text) -> vector, run(pixels) -> vectors) of this backend."""
+        np, threads = self.np, self.args.threads
+        if self.backend == "ort":
+            tok = ort_tokenizer(self.model_dir)
+            text = ort_session(self.model_dir / "text_model.onnx", threads)
+            vision = ort_session(self.model_dir / "vision_model.onnx", threads)
+
+            def enc(s):
+                ids = np.array([tok.encode(s).ids], dtype=np.int64)
+                return text.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
+
+            def vis(px):
+                return vision.run(["image_embeds"], {"pixel_values": px})[0]
+
+            return enc, vis
+        if self.backend == "torch":
+            import finetune
+            import torch
+
+            text_t, vision_t = torch_towers(self.model_dir, self.args.torch_attn, self.out)
+            tok_t = finetune.vlloc_tokenizer(self.model_dir)
+            self.out.note(check_parity(ort_tokenizer(self.model_dir), ort_session(self.model_dir / "text_model.onnx", 1),
+                                       ort_session(self.model_dir / "vision_model.onnx", 1), tok_t, text_t, vision_t,
+                                       self.texts[0], self.size))
+
+            def enc(s):
+                e = tok_t(s, return_tensors="pt")
+                with torch.inference_mode():
+                    return text_t(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
+
+            def vis(px):
+                with torch.inference_mode():
+                    return vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
+
+            return enc, vis
+        raise ValueError(f"the {self.backend} backend has no encoders (search probes only)")
+
+    def searcher(self, store, all_scans):
+        """search(q) -> top-10 over `store`, as bench_search's single-query form of this backend."""
+        np = self.np
+        if self.backend == "ort":
+            def search(q):
+                s = store @ q
+                if all_scans:
+                    z = self.scale * s
+                    np.log(np.exp(z - z.max()).sum())
+                return top_k(s, TOP_K)
+            return search
+        if self.backend == "torch":
+            import torch
+
+            ts = torch.from_numpy(store)
+
+            def search(q):
+                with torch.inference_mode():
+                    s = torch.mv(ts, torch.from_numpy(q))
+                    if all_scans:
+                        torch.logsumexp(self.scale * s, 0)
+                    return torch.topk(s, TOP_K)
+            return search
+        import faiss
+
+        faiss.omp_set_num_threads(self.args.threads)
+        index = faiss.IndexFlatIP(self.dim)
+        index.add(store)
+        return lambda q: index.search(q[None], TOP_K)
+
+    def layout(self):
+        scans, poses = mp3d_layout()
+        if scans is None:
+            scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
+        return scans, poses
+
+    def measure(self, probe: str):
+        """(value, unit, timed runs) of one call of `probe`."""
+        np = self.np
+        if probe == "text/p50":
+            enc = self.once("encoders", self.encoders)[0]
+            times = []
+            for i in range(16):
+                t = time.perf_counter()
+                enc(self.texts[i % len(self.texts)])
+                times.append((time.perf_counter() - t) * 1e3)
+            return median(times), "ms", 16
+        if probe.startswith("vision/batch") and probe in PROBES:
+            batch = int(probe[len("vision/batch"):])
+            run = self.once("encoders", self.encoders)[1]
+            px = self.once(probe, lambda: (np.random.default_rng(3).random((batch, 3, self.size, self.size),
+                                                                            dtype=np.float32) * 2 - 1))
+            runs = max(2, 16 // batch)
+            return vision_rate_of(run, px, batch, runs), "images/s", runs
+        if probe == "index/pipeline":
+            run = self.once("encoders", self.encoders)[1]
+            paths = self.once("index-data", lambda: synth_panoramas(self.tmp, 24 if self.args.quick else 64, self.out))
+            return index_pipeline(paths, self.pre, run, INDEX_BATCH, self.args.threads, self.tmp / "vectors.f32"), \
+                "views/s", 1
+        if probe == "search/10k":
+            def build():
+                n10k = sum(n for _, n in self.layout()[0])
+                return self.searcher(unit_rows(np.random.default_rng(1), n10k, self.dim), True)
+            search = self.once(probe, build)
+            times = []
+            for i in range(256):
+                q = self.queries[i % len(self.queries)]
+                t = time.perf_counter()
+                search(q)
+                times.append((time.perf_counter() - t) * 1e3)
+            return 1e3 / median(times), "queries/s", 256
+        if probe == "search/1M":
+            rows = 200_000 if self.args.quick else 1_000_000
+            search = self.once(probe, lambda: self.searcher(unit_rows(np.random.default_rng(1), rows, self.dim), False))
+            times = []
+            for q in self.queries[:5]:
+                t = time.perf_counter()
+                search(q)
+                times.append((time.perf_counter() - t) * 1e3)
+            return 1e3 / median(times), "queries/s", 5
+        if probe in ("locate/warm-scan", "locate/warm-all"):
+            enc = self.once("encoders", self.encoders)[0]
+            kw = self.once("locate", self.locate_data)[probe]
+            times = []
+            for i in range(12):
+                t = time.perf_counter()
+                locate_once(enc, self.scale, self.texts[i % len(self.texts)], **kw)
+                times.append((time.perf_counter() - t) * 1e3)
+            return median(times), "ms", 12
+        raise ValueError(f"unknown probe {probe!r}: expected one of {', '.join(PROBES)}")
+
+    def locate_data(self):
+        """locate_once's arguments per locate probe, as the locate section builds them."""
+        np = self.np
+        scans, poses = self.layout()
+        n10k = sum(n for _, n in scans)
+        largest, n_largest = max(scans, key=lambda s: (s[1], s[0]))
+        store = unit_rows(np.random.default_rng(7), n10k, self.dim)
+        start = 0
+        for s, n in scans:
+            if s == largest:
+                break
+            start += n
+        scan_vecs = np.ascontiguousarray(store[start:start + n_largest])
+        p = (np.asarray(poses[largest], dtype=np.float64) if poses is not None
+             else np.random.default_rng(7).random((n_largest, 3)) * 30)
+        dist = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).astype(np.float32)
+        return {"locate/warm-scan": dict(scan_vecs=scan_vecs, dist=dist),
+                "locate/warm-all": dict(scan_vecs=None, dist=None, store=store)}
+
+
+def serve(args, backend: str) -> int:
+    """Probe names on stdin, one JSON line per answer on stdout (as vlloc bench --serve)."""
+    probes = Probes(args, backend, Out(True))
+    try:
+        for line in sys.stdin:
+            probe = line.strip()
+            if not probe:
+                continue
+            try:
+                value, unit, runs = probes.measure(probe)
+                answer = {"probe": probe, "value": float(value), "unit": unit, "runs": runs}
+            except Exception as e:  # noqa: BLE001 (reported to the driver, which stops)
+                answer = {"probe": probe, "error": f"{type(e).__name__}: {e}"}
+            sys.stdout.write(json.dumps(answer) + "\n")
+            sys.stdout.flush()
+    finally:
+        shutil.rmtree(probes.tmp, ignore_errors=True)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 def main() -> int:
@@ -526,6 +736,9 @@ def main() -> int:
     ap.add_argument("--sections", default=",".join(SECTIONS), help="some of " + ", ".join(SECTIONS))
     ap.add_argument("--torch-attn", default="sdpa", choices=["sdpa", "eager"],
                     help="transformers attention implementation (sdpa: what from_pretrained picks by default)")
+    ap.add_argument("--serve", action="store_true",
+                    help="answer probes (names on stdin, one JSON line each on stdout) for one backend, as "
+                         "`vlloc bench --serve`; tools/bench_paired.py drives both")
     ap.add_argument("--one-shot", help=argparse.SUPPRESS)
     ap.add_argument("--one-shot-store", help=argparse.SUPPRESS)
     ap.add_argument("--one-shot-backend", help=argparse.SUPPRESS)
@@ -542,6 +755,10 @@ def main() -> int:
     for b in backends:
         if b not in BACKENDS:
             ap.error(f"unknown backend {b!r}: expected some of {', '.join(BACKENDS)}")
+    if args.serve:
+        if len(backends) != 1:
+            ap.error("--serve answers for one backend: give --backends ort, torch or faiss")
+        return serve(args, backends[0])
     for s in sections:
         if s not in SECTIONS:
             ap.error(f"unknown section {s!r}: expected some of {', '.join(SECTIONS)}")
