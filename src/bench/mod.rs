@@ -292,9 +292,7 @@ pub fn top_k_rows(file: &VectorFile, query: &[f32], k: usize) -> Vec<(usize, f32
                 let to = (at + SCAN_BLOCK_ROWS).min(end);
                 let dots = &mut dots[..to - at];
                 file.dot_rows(at, to, query, dots);
-                for (i, &d) in dots.iter().enumerate() {
-                    best.offer(d, at + i);
-                }
+                best.offer_all(dots, at);
                 at = to;
             }
             best.into_vec()

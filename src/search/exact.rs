@@ -3,8 +3,8 @@
 //! The scans are scored in parallel by the calling thread and the current rayon pool (each
 //! scan's slice is one contiguous read of its segment), then merged in scan order, so the
 //! result is the same, bit for bit, whatever the number of threads.
-use std::sync::OnceLock;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock};
 
 use super::{Pooling, lse, pool};
 use crate::store::index_dir::{ScanSlice, Snapshot};
@@ -52,12 +52,30 @@ pub fn search_all_scans(
     logit_scale: f32,
 ) -> (Vec<ScanHit>, f32) {
     let names: Vec<&String> = snapshot.scans.keys().collect();
-    // Each scan is reduced on its own (its k best views and its share of the log-sum-exp), in
-    // parallel; the merge below is then over ~k hits per scan instead of every view.
     let slices: Vec<&ScanSlice> = snapshot.scans.values().collect();
-    let per_scan = share_out(slices.len(), |scratch: &mut Scratch, i| {
-        ScanSummary::of(slices[i], query, pooling, logit_scale, k, scratch)
-    });
+    // Views are numbered across scans (scan order, then view order), so one top-k per thread
+    // can span every scan that thread takes: its floor rises early and stays high, and almost
+    // no later score is inserted (a top-k per scan would insert ~k ln(views/k) times per scan).
+    let mut first_view = Vec::with_capacity(slices.len() + 1);
+    first_view.push(0);
+    for slice in &slices {
+        first_view.push(first_view.last().copied().unwrap_or(0) + slice.rows.len());
+    }
+    let (per_scan, per_thread) = share_out(
+        slices.len(),
+        || (Scratch::default(), TopK::new(k)),
+        |(scratch, best), i| {
+            ScanSummary::of(
+                slices[i],
+                query,
+                pooling,
+                logit_scale,
+                first_view[i],
+                best,
+                scratch,
+            )
+        },
+    );
     // log-sum-exp over every view = M + ln(sum over scans of sum_s * exp(max_s - M)), merged
     // in scan order, so bit-identical whatever the number of threads.
     let max = per_scan
@@ -69,17 +87,17 @@ pub fn search_all_scans(
         .filter(|s| s.sum > 0.0)
         .map(|s| s.sum * ((s.max - max) as f64).exp())
         .sum();
-    let mut hits: Vec<BestFirst> = per_scan
-        .iter()
-        .enumerate()
-        .flat_map(|(si, s)| {
-            s.best
-                .iter()
-                .map(move |&(score, vi)| BestFirst(score, si, vi))
+    // Every one of the k best is in the top-k of the thread that scored it; BestFirst
+    // (score, then view number) is a total order, so the k best of their union are the same,
+    // in the same order, however the scans were shared out.
+    let mut hits: Vec<BestFirst> = per_thread
+        .into_iter()
+        .flat_map(|(_, best)| best.into_vec())
+        .map(|(score, global)| {
+            let si = first_view.partition_point(|&f| f <= global) - 1;
+            BestFirst(score, si, global - first_view[si])
         })
         .collect();
-    // BestFirst is a total order, so selecting then sorting the first k gives exactly the k
-    // best, in order.
     if k > 0 && hits.len() > k {
         hits.select_nth_unstable(k - 1);
     }
@@ -96,25 +114,35 @@ pub fn search_all_scans(
     (hits, max + (sum.ln() as f32))
 }
 
-/// `work(0..n)` on the calling thread and the rayon pool's other threads together, each
-/// taking the next index from a shared counter (and reusing its own scratch buffers),
-/// results in index order.
+/// `work(state, i)` for every i in `0..n`, on the calling thread and the rayon pool's other
+/// threads together, each taking the next index from a shared counter (so each sees its
+/// indices in increasing order) with a state of its own from `init`: the results in index
+/// order, and every participant's final state.
 ///
 /// The caller starts at once instead of handing everything to the pool and sleeping: a query
 /// is well under a millisecond of work, and waking an idle pool thread (slow on a VM) would
 /// otherwise add its latency to every query. Helpers that wake late simply find less left.
-fn share_out<T: Send + Sync>(n: usize, work: impl Fn(&mut Scratch, usize) -> T + Sync) -> Vec<T> {
+fn share_out<S: Send, T: Send + Sync>(
+    n: usize,
+    init: impl Fn() -> S + Sync,
+    work: impl Fn(&mut S, usize) -> T + Sync,
+) -> (Vec<T>, Vec<S>) {
     let slots: Vec<OnceLock<T>> = (0..n).map(|_| OnceLock::new()).collect();
+    let states = Mutex::new(Vec::new());
     let next = AtomicUsize::new(0);
     let run = || {
-        let mut scratch = Scratch::default();
+        let mut state = init();
         loop {
             let i = next.fetch_add(1, Ordering::Relaxed);
             if i >= n {
                 break;
             }
-            let _ = slots[i].set(work(&mut scratch, i));
+            let _ = slots[i].set(work(&mut state, i));
         }
+        states
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .push(state);
     };
     let helpers = rayon::current_num_threads()
         .saturating_sub(1)
@@ -125,10 +153,16 @@ fn share_out<T: Send + Sync>(n: usize, work: impl Fn(&mut Scratch, usize) -> T +
         }
         run();
     });
-    slots
+    let results = slots
         .into_iter()
         .map(|slot| slot.into_inner().expect("every index was taken once"))
-        .collect()
+        .collect();
+    (
+        results,
+        states
+            .into_inner()
+            .unwrap_or_else(|poisoned| poisoned.into_inner()),
+    )
 }
 
 /// The `k` best of scores offered in increasing index order: best first, and of equal scores
@@ -149,7 +183,6 @@ impl TopK {
     }
 
     /// Offers `score` for `index` (indices must come in increasing order).
-    #[inline]
     pub fn offer(&mut self, score: f32, index: usize) {
         let k = self.k;
         if k == 0 || (self.best.len() == k && score <= self.best[k - 1].0) {
@@ -167,16 +200,37 @@ impl TopK {
         }
     }
 
+    /// Offers `scores[i]` for `first + i`, every i in order: the same as offering them one
+    /// by one, but blocks of 16 scores that cannot enter (none beats the weakest kept) are
+    /// passed over in one vectorised comparison, which is almost all of them once the
+    /// buffer is full.
+    pub fn offer_all(&mut self, scores: &[f32], first: usize) {
+        if self.k == 0 {
+            return;
+        }
+        for (b, block) in scores.chunks(16).enumerate() {
+            let floor = if self.best.len() == self.k {
+                self.best[self.k - 1].0
+            } else {
+                f32::NEG_INFINITY
+            };
+            // `|` rather than `any`: no early exit, so the comparison vectorises.
+            if block.iter().fold(false, |hit, &s| hit | (s > floor)) || floor == f32::NEG_INFINITY {
+                for (i, &s) in block.iter().enumerate() {
+                    self.offer(s, first + b * 16 + i);
+                }
+            }
+        }
+    }
+
     /// The kept (score, index), best first.
     pub fn into_vec(self) -> Vec<(f32, usize)> {
         self.best
     }
 }
 
-/// One scan's part of a cross-scan search.
+/// One scan's share of the log-sum-exp of a cross-scan search.
 struct ScanSummary {
-    /// Its `k` best (score, view), best first.
-    best: Vec<(f32, usize)>,
     /// The largest `logit_scale * score` (-inf without a scored view).
     max: f32,
     /// Sum of `exp(logit_scale * score - max)` over its scored views.
@@ -193,25 +247,24 @@ struct Scratch {
 }
 
 impl ScanSummary {
-    /// Scores every view of `slice` and keeps what the merge needs: its k best in the pass
-    /// that pools the dot products, then the log-sum-exp in two vectorised passes.
+    /// Scores every view of `slice`, offers each to `best` as view number `first + view`
+    /// (in the pass that pools the dot products), then takes the log-sum-exp in two
+    /// vectorised passes.
     fn of(
         slice: &ScanSlice,
         query: &[f32],
         pooling: Pooling,
         scale: f32,
-        k: usize,
+        first: usize,
+        best: &mut TopK,
         scratch: &mut Scratch,
     ) -> Self {
         let total = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
         let Scratch { dots, scores } = scratch;
         dots.resize(total, 0.0);
         slice.vectors.dot_rows(0, total, query, &mut dots[..total]);
-        let mut best = TopK::new(k);
         let scores: &[f32] = if slice.one_row_per_view {
-            for (vi, &s) in dots.iter().enumerate() {
-                best.offer(s, vi);
-            }
+            best.offer_all(dots, first);
             dots
         } else {
             scores.clear();
@@ -222,7 +275,7 @@ impl ScanSummary {
                     _ => pool(&dots[rows.clone()], pooling),
                 };
                 scores.push(s);
-                best.offer(s, vi);
+                best.offer(s, first + vi);
             }
             scores
         };
@@ -232,11 +285,7 @@ impl ScanSummary {
         } else {
             lse::sum_exp_scaled(scores, scale, max)
         };
-        ScanSummary {
-            best: best.into_vec(),
-            max,
-            sum,
-        }
+        ScanSummary { max, sum }
     }
 }
 
@@ -276,6 +325,30 @@ mod tests {
             .collect();
         let max = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         max + z.iter().map(|x| (x - max).exp()).sum::<f64>().ln()
+    }
+
+    #[test]
+    fn offering_a_slice_keeps_what_offering_one_by_one_keeps() {
+        // Ties, a -inf, and runs longer than a block that cannot enter.
+        let scores: Vec<f32> = (0..500)
+            .map(|i| match i % 97 {
+                0 => 0.5,
+                1 => f32::NEG_INFINITY,
+                _ => ((i * 7919) % 1013) as f32 / 1013.0 - 0.5,
+            })
+            .collect();
+        for k in [0, 1, 3, 10, 40, 600] {
+            for first in [0, 5] {
+                let mut one = TopK::new(k);
+                for (i, &s) in scores.iter().enumerate() {
+                    one.offer(s, first + i);
+                }
+                let mut all = TopK::new(k);
+                all.offer_all(&scores[..123], first);
+                all.offer_all(&scores[123..], first + 123);
+                assert_eq!(all.into_vec(), one.into_vec(), "k {k}");
+            }
+        }
     }
 
     #[test]
