@@ -85,7 +85,9 @@ struct Probes<'a> {
     model: Option<ModelDir>,
     tmp: tempfile::TempDir,
     text: Option<TextEncoder>,
-    vision: HashMap<usize, (VisionEncoder, Vec<f32>)>,
+    /// One session for every batch size, as the Python baseline has.
+    vision: Option<VisionEncoder>,
+    pixels: HashMap<usize, Vec<f32>>,
     small: Option<(Snapshot, Vec<Vec<f32>>)>,
     big: Option<VectorFile>,
     index_data: Option<PathBuf>,
@@ -106,7 +108,8 @@ pub fn serve(
         model: opts.model.as_deref().map(ModelDir::open).transpose()?,
         tmp: tempfile::tempdir()?,
         text: None,
-        vision: HashMap::new(),
+        vision: None,
+        pixels: HashMap::new(),
         small: None,
         big: None,
         index_data: None,
@@ -174,12 +177,15 @@ impl Probes<'_> {
             }
             "vision/batch1" | "vision/batch8" | "vision/batch32" => {
                 let batch: usize = probe["vision/batch".len()..].parse()?;
-                if !self.vision.contains_key(&batch) {
-                    let enc = self.model()?.vision_encoder(&self.encoder_options(batch))?;
-                    let pixels = random_pixels(&enc, batch);
-                    self.vision.insert(batch, (enc, pixels));
+                if self.vision.is_none() {
+                    let enc = self.model()?.vision_encoder(&self.encoder_options(32))?;
+                    self.vision = Some(enc);
                 }
-                let (enc, pixels) = &self.vision[&batch];
+                let enc = self.vision.as_ref().expect("built above");
+                let pixels = self
+                    .pixels
+                    .entry(batch)
+                    .or_insert_with(|| random_pixels(enc, batch));
                 let runs = (16 / batch).max(2);
                 Ok((vision_rate_of(enc, pixels, batch, runs)?, "images/s", runs))
             }
