@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test lint build ort venv fixtures bench-model bench demo-model bench-criterion
+.PHONY: demo test lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -113,6 +113,17 @@ bench: build ort bench-model
 	done
 	$(PYTHON) tools/bench_compare.py $$(for i in $$(seq 1 $(BENCH_ROUNDS)); do echo $(BENCH_OUT)/vlloc-$$i.json $(BENCH_OUT)/python-$$i.json; done) > $(BENCH_OUT)/compare.txt
 	cat $(BENCH_OUT)/compare.txt
+
+# vlloc and each Python baseline kept loaded and asked in turn for the same short probe, in
+# BENCH_PAIRED_ROUNDS rotating rounds: per probe and baseline, the median ratio with a sign-test
+# interval and a verdict, robust to this machine's drift (tools/bench_paired.py):
+# target/bench-paired/paired.txt and paired.json. BENCH_FLAGS=--quick for the smaller stores.
+BENCH_PAIRED_ROUNDS ?= 10
+BENCH_PAIRED_OUT := target/bench-paired
+bench-paired: build ort bench-model
+	mkdir -p $(BENCH_PAIRED_OUT)
+	$(PYTHON) tools/bench_paired.py $(BENCH_MODEL) --rounds $(BENCH_PAIRED_ROUNDS) $(BENCH_FLAGS) \
+		--python $(VENV)/bin/python --json $(BENCH_PAIRED_OUT)/paired.json | tee $(BENCH_PAIRED_OUT)/paired.txt
 
 # The criterion micro-benchmarks (benches/), on the same model.
 bench-criterion: ort bench-model

@@ -45,7 +45,10 @@ class Party:
     def __init__(self, name: str, argv: list[str]):
         self.name = name
         self.argv = argv
-        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        try:
+            self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        except OSError as e:
+            raise SystemExit(f"bench_paired: cannot start {name} ({' '.join(argv)}): {e}") from e
 
     def ask(self, probe: str) -> dict:
         try:
@@ -54,6 +57,11 @@ class Party:
             line = self.proc.stdout.readline()
         except BrokenPipeError:
             line = ""
+        if not line:
+            try:
+                self.proc.wait(timeout=10)  # for its exit status
+            except subprocess.TimeoutExpired:
+                pass
         if not line:
             raise SystemExit(f"bench_paired: {self.name} ({' '.join(self.argv)}) stopped "
                              f"(exit status {self.proc.poll()}) before answering {probe}")

@@ -634,11 +634,11 @@ class Probes:
         if probe == "text/p50":
             enc = self.once("encoders", self.encoders)[0]
             times = []
-            for i in range(16):
+            for i in range(64):
                 t = time.perf_counter()
                 enc(self.texts[i % len(self.texts)])
                 times.append((time.perf_counter() - t) * 1e3)
-            return median(times), "ms", 16
+            return median(times), "ms", 64
         if probe.startswith("vision/batch") and probe in PROBES:
             batch = int(probe[len("vision/batch"):])
             run = self.once("encoders", self.encoders)[1]

@@ -168,12 +168,12 @@ impl Probes<'_> {
                 }
                 let enc = self.text.as_ref().expect("built above");
                 let mut times = Vec::new();
-                for i in 0..16 {
+                for i in 0..64 {
                     let t = Instant::now();
                     enc.encode(DESCRIPTIONS[i % DESCRIPTIONS.len()])?;
                     times.push(ms(t));
                 }
-                Ok((median(times), "ms", 16))
+                Ok((median(times), "ms", 64))
             }
             "vision/batch1" | "vision/batch8" | "vision/batch32" => {
                 let batch: usize = probe["vision/batch".len()..].parse()?;
@@ -317,7 +317,7 @@ mod tests {
             b"text/p50\nno/such\n\nvision/batch1\ntext/p50\n",
         );
         assert_eq!(lines.len(), 4, "{lines:?}");
-        for (i, unit, runs) in [(0, "ms", 16), (2, "images/s", 16), (3, "ms", 16)] {
+        for (i, unit, runs) in [(0, "ms", 64), (2, "images/s", 16), (3, "ms", 64)] {
             assert_eq!(lines[i]["unit"], unit, "{lines:?}");
             assert!(lines[i]["value"].as_f64().unwrap() > 0.0);
             assert_eq!(lines[i]["runs"], runs);
