@@ -18,7 +18,8 @@ Report: per probe and baseline, the median of the rounds' ratios (oriented so th
 is faster: other/vlloc for ms, vlloc/other for rates), a distribution-free confidence interval of
 that median (order statistics of the ratios, the binomial sign-test interval, --confidence), how
 many rounds vlloc won, and a verdict: "ahead" (the interval is above 1), "behind" (below 1),
-"even" (it holds 1), or "too few rounds" (fewer than 5 rounds for a 90 % interval). The first round of every probe is a warm-up, left out. Standard library only.
+"even" (it holds 1), or "too few rounds" (fewer than 5 rounds for a 90 % interval). The first
+round of every probe is a warm-up, left out. Standard library only.
 """
 
 from __future__ import annotations

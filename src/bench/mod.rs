@@ -9,6 +9,8 @@
 //! whole indexing pipeline on 1024x512 JPEG panoramas vs the vision encoder alone), and
 //! `locate` (warm end-to-end latency split into encode / search / rerank, and the cold
 //! one-shot CLI). Synthetic data is written under a temporary directory and removed.
+//! [`probes`] serves the same measurements one at a time (`vlloc bench --serve`), for paired
+//! comparisons with the Python baselines.
 pub mod probes;
 
 use std::path::{Path, PathBuf};
