@@ -343,12 +343,12 @@ fn encode_todo(
                     })
                 })
                 .collect();
-            let pixels: Vec<f32> = items
-                .iter()
-                .filter_map(|r| r.as_ref().ok())
-                .flatten()
-                .copied()
-                .collect();
+            // One copy into a buffer of the right size (a flattening iterator grows it by
+            // doubling: about 20 reallocations for a batch of 8 images).
+            let mut pixels: Vec<f32> = Vec::with_capacity(items.len() * k * per);
+            for prepared in items.iter().flatten() {
+                pixels.extend_from_slice(prepared);
+            }
             let n = pixels.len() / per;
             let embeddings = if n > 0 {
                 Some(encoder.encode_pixels(&pixels, n)?)
