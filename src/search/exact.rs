@@ -42,8 +42,9 @@ impl PartialOrd for BestFirst {
 }
 
 /// The `k` best views over all scans of the snapshot (best first), and the log-sum-exp of
-/// `logit_scale * score` over every view (pass the model's scale divided by any temperature), so callers can turn scores into probabilities
-/// over the whole index: `p = exp(logit_scale * score - log_norm)`.
+/// `logit_scale * score` over every view (pass the model's scale divided by any
+/// temperature), so callers can turn scores into probabilities over the whole index:
+/// `p = exp(logit_scale * score - log_norm)`.
 pub fn search_all_scans(
     snapshot: &Snapshot,
     query: &[f32],
