@@ -136,18 +136,13 @@ fn bench_all_scans(c: &mut Criterion) {
                 search_all_scans(&snap, black_box(&qs[i]), 10, Pooling::Max, 100.0)
             })
         });
-        let longest = snap
-            .scans
-            .values()
-            .map(|s| s.rows.iter().map(|r| r.end).max().unwrap_or(0))
-            .max()
-            .unwrap_or(0);
+        let longest = snap.scans.values().map(|s| s.row_end).max().unwrap_or(0);
         let mut dots = vec![0f32; longest];
         g.bench_function(BenchmarkId::new("segments_dot_rows", dtype.name()), |b| {
             b.iter(|| {
                 i = (i + 1) % qs.len();
                 for slice in snap.scans.values() {
-                    let end = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
+                    let end = slice.row_end;
                     slice
                         .vectors
                         .dot_rows(0, end, black_box(&qs[i]), &mut dots[..end]);

@@ -356,12 +356,7 @@ impl Locator {
                     .into(),
             ));
         }
-        let total: usize = self
-            .snapshot
-            .scans
-            .values()
-            .map(|s| s.scan.views.len())
-            .sum();
+        let total = self.snapshot.views();
         let k = if request.top == 0 { total } else { request.top };
         let mut warnings = Vec::new();
         // Every view asked for: nothing to approximate.

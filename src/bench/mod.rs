@@ -499,14 +499,11 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
     let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
-    let views: usize = snap.scans.values().map(|s| s.scan.views.len()).sum();
+    let views = snap.views();
     let parts: Vec<&[u8]> = snap
         .scans
         .values()
-        .map(|s| {
-            let end = s.rows.iter().map(|r| r.end).max().unwrap_or(0);
-            s.vectors.encoded_rows(0, end)
-        })
+        .map(|s| s.vectors.encoded_rows(0, s.row_end))
         .collect();
     let store_bytes: usize = parts.iter().map(|p| p.len()).sum();
     let small_bound = read_bandwidth(&parts, usize::MAX, if quick { 20 } else { 50 });
@@ -887,12 +884,7 @@ fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateR
 
 fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
     let (dir, locator, largest) = bench_locator(tmp, model, opts.threads)?;
-    let views: usize = locator
-        .snapshot
-        .scans
-        .values()
-        .map(|s| s.scan.views.len())
-        .sum();
+    let views = locator.snapshot.views();
     let mut out = Vec::new();
     for (label, scan, rerank) in [
         (

@@ -260,7 +260,7 @@ impl ScanSummary {
         best: &mut TopK,
         scratch: &mut Scratch,
     ) -> Self {
-        let total = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
+        let total = slice.row_end;
         let Scratch { dots, scores } = scratch;
         dots.resize(total, 0.0);
         slice.vectors.dot_rows(0, total, query, &mut dots[..total]);

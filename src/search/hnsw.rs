@@ -330,10 +330,7 @@ impl HnswIndex {
         // The rows as f32: borrowed from the map for f32 stores, converted for f16. Each
         // scan's rows are contiguous from 0 (checked by `scan_layout`).
         let slices: Vec<&ScanSlice> = snapshot.scans.values().collect();
-        let ends: Vec<usize> = slices
-            .iter()
-            .map(|s| s.rows.iter().map(|r| r.end).max().unwrap_or(0))
-            .collect();
+        let ends: Vec<usize> = slices.iter().map(|s| s.row_end).collect();
         let converted: Vec<Option<Vec<f32>>> = slices
             .iter()
             .zip(&ends)

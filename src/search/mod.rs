@@ -28,7 +28,7 @@ pub enum Pooling {
 /// Cosine similarity of `query` (L2-normalised) with every view of a scan, pooled over the
 /// view's vectors; `None` for views without a vector.
 pub fn score_views(slice: &ScanSlice, query: &[f32], pooling: Pooling) -> Vec<Option<f32>> {
-    let total = slice.rows.iter().map(|r| r.end).max().unwrap_or(0);
+    let total = slice.row_end;
     let mut dots = vec![0.0f32; total];
     slice.vectors.dot_rows(0, total, query, &mut dots);
     slice

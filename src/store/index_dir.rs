@@ -682,9 +682,18 @@ pub struct ScanSlice {
     pub vectors: Arc<VectorFile>,
     /// Per view, its rows in `vectors` as `start..end` (empty: no vector).
     pub rows: Vec<std::ops::Range<usize>>,
+    /// The end of the last row any view uses: a query scores rows `0..row_end`.
+    pub row_end: usize,
     /// Whether view `i` is row `i` and nothing else (one vector per view, none missing): the
     /// rows' dot products are then the views' scores as they are.
     pub one_row_per_view: bool,
+}
+
+impl Snapshot {
+    /// Views of every loaded scan, with or without a vector.
+    pub fn views(&self) -> usize {
+        self.scans.values().map(|s| s.scan.views.len()).sum()
+    }
 }
 
 impl ScanSlice {
@@ -815,11 +824,12 @@ impl IndexReader {
                 }
                 let vectors = VectorFile::open(&self.root.join(&file))?;
                 let rows: Vec<_> = rows.iter().map(|(_, s, n)| (*s as usize)..((s + n) as usize)).collect();
-                if rows.iter().any(|r| r.end > vectors.rows()) || vectors.dim() != config.model.dim {
+                let row_end = rows.iter().map(|r| r.end).max().unwrap_or(0);
+                if row_end > vectors.rows() || vectors.dim() != config.model.dim {
                     return Err(StoreError::corrupt(vectors.path(), "rows or dimension do not match the catalog"));
                 }
                 let one_row_per_view = rows.iter().enumerate().all(|(i, r)| *r == (i..i + 1));
-                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows, one_row_per_view });
+                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows, row_end, one_row_per_view });
             }
             let mut stmt = conn
                 .prepare("SELECT scan, view, path, reason FROM failures WHERE generation = ?1 ORDER BY scan, view")
