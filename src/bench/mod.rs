@@ -152,13 +152,7 @@ pub fn run(opts: &BenchOptions, report: &mut dyn FnMut(&Row)) -> anyhow::Result<
         for d in DESCRIPTIONS.iter().take(3) {
             enc.encode(d)?;
         }
-        let mut times = Vec::new();
-        for i in 0..if opts.quick { 16 } else { 64 } {
-            let t = Instant::now();
-            enc.encode(DESCRIPTIONS[i % DESCRIPTIONS.len()])?;
-            times.push(ms(t));
-        }
-        let l = Latency::of(times);
+        let l = Latency::of(text_times(&enc, if opts.quick { 16 } else { 64 })?);
         emit(Row {
             section: "text",
             name: "encode one 20-25 word description (p50)".into(),
@@ -262,6 +256,75 @@ fn sum_f32(c: &[f32]) -> f32 {
         }
     }
     lanes(c)
+}
+
+/// Milliseconds of each of `n` encodes, the DESCRIPTIONS in turn.
+fn text_times(enc: &crate::model::TextEncoder, n: usize) -> anyhow::Result<Vec<f64>> {
+    let mut times = Vec::with_capacity(n);
+    for i in 0..n {
+        let t = Instant::now();
+        enc.encode(DESCRIPTIONS[i % DESCRIPTIONS.len()])?;
+        times.push(ms(t));
+    }
+    Ok(times)
+}
+
+/// The 32 query vectors of the search benchmarks (seed 1).
+fn bench_queries(dim: usize) -> Vec<Vec<f32>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    (0..32).map(|_| random_unit(&mut rng, dim)).collect()
+}
+
+/// Milliseconds of each of `n` exact all-scans top-10 searches, `queries` in turn.
+fn all_scans_times(
+    snap: &crate::store::index_dir::Snapshot,
+    queries: &[Vec<f32>],
+    n: usize,
+) -> Vec<f64> {
+    queries
+        .iter()
+        .cycle()
+        .take(n)
+        .map(|q| {
+            let t = Instant::now();
+            std::hint::black_box(crate::search::search_all_scans(
+                snap,
+                q,
+                10,
+                Pooling::Max,
+                100.0,
+            ));
+            ms(t)
+        })
+        .collect()
+}
+
+/// Milliseconds of each top-10 scan over every row of `file`, one per query.
+fn top_k_times(file: &VectorFile, queries: &[Vec<f32>]) -> Vec<f64> {
+    queries
+        .iter()
+        .map(|q| {
+            let t = Instant::now();
+            std::hint::black_box(top_k_rows(file, q, 10));
+            ms(t)
+        })
+        .collect()
+}
+
+/// A new vector file at `path` of `rows` random unit vectors (seed 2), opened for search.
+fn write_random_store(
+    path: &Path,
+    rows: usize,
+    dim: usize,
+    dtype: Dtype,
+) -> anyhow::Result<VectorFile> {
+    let mut w = VectorWriter::create(path, dim, dtype, [0; 32])?;
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for _ in 0..rows {
+        w.push(&random_unit(&mut rng, dim))?;
+    }
+    w.finish()?;
+    Ok(VectorFile::open(path)?)
 }
 
 fn random_unit(rng: &mut ChaCha8Rng, dim: usize) -> Vec<f32> {
@@ -495,7 +558,6 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
     let kernel = crate::store::vectors::Kernel::best().name();
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
     let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
@@ -517,27 +579,13 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
             store_bytes as f64 / 1e6
         ),
     });
-    let queries: Vec<Vec<f32>> = (0..32).map(|_| random_unit(&mut rng, dim)).collect();
-    let mut times = Vec::new();
-    for (i, q) in queries
-        .iter()
-        .cycle()
-        .take(if quick { 64 } else { 256 } + 8)
-        .enumerate()
-    {
-        let t = Instant::now();
-        std::hint::black_box(crate::search::search_all_scans(
-            &snap,
-            q,
-            10,
-            Pooling::Max,
-            100.0,
-        ));
-        if i >= 8 {
-            times.push(ms(t));
-        }
-    }
-    let exact_ms = median(times);
+    let queries = bench_queries(dim);
+    all_scans_times(&snap, &queries, 8); // warm-up
+    let exact_ms = median(all_scans_times(
+        &snap,
+        &queries,
+        if quick { 64 } else { 256 },
+    ));
     let (fraction, detail) = against_bound(store_bytes, exact_ms, small_bound);
     out.push(Row {
         section: "search",
@@ -558,13 +606,7 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
     let rows = if quick { 200_000 } else { 1_000_000 };
     for dtype in [Dtype::F32, Dtype::F16] {
         let path = tmp.join(format!("big-{}.vec", dtype.name()));
-        let mut w = VectorWriter::create(&path, dim, dtype, [0; 32])?;
-        let mut wrng = ChaCha8Rng::seed_from_u64(2);
-        for _ in 0..rows {
-            w.push(&random_unit(&mut wrng, dim))?;
-        }
-        w.finish()?;
-        let file = VectorFile::open(&path)?;
+        let file = write_random_store(&path, rows, dim, dtype)?;
         let body = file.encoded_rows(0, rows);
         let bound = read_bandwidth(
             &[body],
@@ -583,13 +625,7 @@ fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>>
         });
         let top = top_k_rows(&file, &queries[0], 10);
         check_top_k(&file, &queries[0], &top)?;
-        let mut times = Vec::new();
-        for q in queries.iter().take(if quick { 5 } else { 15 }) {
-            let t = Instant::now();
-            std::hint::black_box(top_k_rows(&file, q, 10));
-            times.push(ms(t));
-        }
-        let t = median(times);
+        let t = median(top_k_times(&file, &queries[..if quick { 5 } else { 15 }]));
         let (fraction, detail) = against_bound(body.len(), t, bound);
         out.push(Row {
             section: "search",

@@ -17,28 +17,25 @@ use std::path::Path;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::{
-    BenchOptions, DESCRIPTIONS, bench_locator, build_index_of_random_vectors, fake_model,
-    index_data, index_pipeline_rate, locate_request, median, ms, random_pixels, random_unit,
-    top_k_rows, vision_rate_of,
+    BenchOptions, all_scans_times, bench_locator, bench_queries, build_index_of_random_vectors,
+    fake_model, index_data, index_pipeline_rate, locate_request, median, ms, random_pixels,
+    text_times, top_k_times, vision_rate_of, write_random_store,
 };
 use crate::locate::Locator;
 use crate::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
 use crate::rerank::RerankMode;
-use crate::search::Pooling;
 use crate::store::index_dir::Snapshot;
-use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
+use crate::store::vectors::{Dtype, VectorFile};
 
 /// Every probe, with what one call measures. `tools/bench_python.py` uses the same names
 /// and sizes.
 pub const PROBE_SIZES: [(&str, &str); 9] = [
     (
         "text/p50",
-        "median ms of 16 encodes, the 8 DESCRIPTIONS twice",
+        "median ms of 64 encodes, the 8 DESCRIPTIONS 8 times",
     ),
     ("vision/batch1", "median images/s of 16 batches of 1"),
     ("vision/batch8", "median images/s of 2 batches of 8"),
@@ -89,7 +86,7 @@ struct Probes<'a> {
     vision: Option<VisionEncoder>,
     pixels: HashMap<usize, Vec<f32>>,
     small: Option<(Snapshot, Vec<Vec<f32>>)>,
-    big: Option<VectorFile>,
+    big: Option<(VectorFile, Vec<Vec<f32>>)>,
     index_data: Option<PathBuf>,
     locator: Option<(Locator, String)>,
 }
@@ -167,13 +164,7 @@ impl Probes<'_> {
                     self.text = Some(enc);
                 }
                 let enc = self.text.as_ref().expect("built above");
-                let mut times = Vec::new();
-                for i in 0..64 {
-                    let t = Instant::now();
-                    enc.encode(DESCRIPTIONS[i % DESCRIPTIONS.len()])?;
-                    times.push(ms(t));
-                }
-                Ok((median(times), "ms", 64))
+                Ok((median(text_times(enc, 64)?), "ms", 64))
             }
             "vision/batch1" | "vision/batch8" | "vision/batch32" => {
                 let batch: usize = probe["vision/batch".len()..].parse()?;
@@ -215,44 +206,29 @@ impl Probes<'_> {
                         None,
                     )?;
                     let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
-                    self.small = Some((snap, queries(dim)));
+                    self.small = Some((snap, bench_queries(dim)));
                 }
                 let (snap, queries) = self.small.as_ref().expect("built above");
-                let mut times = Vec::new();
-                for q in queries.iter().cycle().take(256) {
-                    let t = Instant::now();
-                    std::hint::black_box(crate::search::search_all_scans(
-                        snap,
-                        q,
-                        10,
-                        Pooling::Max,
-                        100.0,
-                    ));
-                    times.push(ms(t));
-                }
-                Ok((1e3 / median(times), "queries/s", 256))
+                Ok((
+                    1e3 / median(all_scans_times(snap, queries, 256)),
+                    "queries/s",
+                    256,
+                ))
             }
             "search/1M" => {
                 let dim = self.model.as_ref().map_or(512, |m| m.dim());
                 if self.big.is_none() {
                     let rows = if self.opts.quick { 200_000 } else { 1_000_000 };
                     let path = self.tmp.path().join("probe-big-f32.vec");
-                    let mut w = VectorWriter::create(&path, dim, Dtype::F32, [0; 32])?;
-                    let mut rng = ChaCha8Rng::seed_from_u64(2);
-                    for _ in 0..rows {
-                        w.push(&random_unit(&mut rng, dim))?;
-                    }
-                    w.finish()?;
-                    self.big = Some(VectorFile::open(&path)?);
+                    let file = write_random_store(&path, rows, dim, Dtype::F32)?;
+                    self.big = Some((file, bench_queries(dim)));
                 }
-                let file = self.big.as_ref().expect("built above");
-                let mut times = Vec::new();
-                for q in queries(dim).iter().take(5) {
-                    let t = Instant::now();
-                    std::hint::black_box(top_k_rows(file, q, 10));
-                    times.push(ms(t));
-                }
-                Ok((1e3 / median(times), "queries/s", 5))
+                let (file, queries) = self.big.as_ref().expect("built above");
+                Ok((
+                    1e3 / median(top_k_times(file, &queries[..5])),
+                    "queries/s",
+                    5,
+                ))
             }
             "locate/warm-scan" | "locate/warm-all" => {
                 if self.locator.is_none() {
@@ -281,12 +257,6 @@ impl Probes<'_> {
             ),
         }
     }
-}
-
-/// The 32 query vectors the search section uses (seed 1), in its order.
-fn queries(dim: usize) -> Vec<Vec<f32>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    (0..32).map(|_| random_unit(&mut rng, dim)).collect()
 }
 
 #[cfg(test)]
