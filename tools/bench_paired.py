@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PROBES = ["text/p50", "vision/batch1", "vision/batch8", "vision/batch32", "index/pipeline", "search/10k",
-          "search/1M", "locate/warm-scan", "locate/warm-all"]
+sys.path.insert(0, str(ROOT / "tools"))
+from bench_python import PROBES  # noqa: E402 (the probe names both servers answer; stdlib-only import)
 # Which probes each baseline answers (faiss: search only).
 BACKEND_PROBES = {"ort": set(PROBES), "torch": set(PROBES), "faiss": {"search/10k", "search/1M"}}
 BACKEND_LABEL = {"ort": "onnxruntime+numpy", "torch": "transformers-torch", "faiss": "faiss IndexFlatIP"}

@@ -58,30 +58,21 @@ INDEX_BATCH = 8  # src/bench/mod.rs index section
 TOP_K = 10
 QUERY_BATCH = 32
 
-# Fallback only: the descriptions are read from src/bench/mod.rs so that both sides time the same texts.
-_DESCRIPTIONS_FALLBACK = [
-    "i am in a small bathroom with white tiles, there is a mirror above the sink and a towel next to the shower",
-    "i am standing in a bright kitchen with white cabinets, a steel fridge and a wooden table near the big window",
-    "the room has a big grey sofa facing a television, a plant in the corner and a framed picture on the wall",
-    "i see a double bed with blue sheets, a lamp on the nightstand and the wallpaper is ugly with green stripes",
-    "i am in a long hallway with wooden floor, there are doors on both sides and a painting at the far end",
-    "this looks like an office with a desk, a black chair, a bookshelf full of books and a window behind me",
-    "there is a dining table with six chairs under a chandelier and through the doorway i can see the kitchen",
-    "i am at the bottom of the stairs next to the front door, there is a coat rack and a small mirror",
-]
+DESCRIPTIONS_SOURCE = ROOT / "src" / "bench" / "mod.rs"
 
 
 def descriptions() -> list[str]:
+    """vlloc bench's DESCRIPTIONS, read from its source so that both sides time the same texts (one
+    copy: a stale second copy here would compare different work without a word)."""
     try:
-        src = (ROOT / "src" / "bench" / "mod.rs").read_text()
+        src = DESCRIPTIONS_SOURCE.read_text()
         body = re.search(r"pub const DESCRIPTIONS: \[&str; \d+\] = \[(.*?)\];", src, re.S).group(1)
         found = [json.loads(s) for s in re.findall(r'"(?:[^"\\]|\\.)*"', body)]
-        if found:
-            return found
-    except (OSError, AttributeError, ValueError):
-        pass
-    print("bench_python: could not read DESCRIPTIONS from src/bench/mod.rs; using the built-in copy", file=sys.stderr)
-    return _DESCRIPTIONS_FALLBACK
+    except (OSError, AttributeError, ValueError) as e:
+        raise SystemExit(f"bench_python: cannot read DESCRIPTIONS from {DESCRIPTIONS_SOURCE}: {e}") from e
+    if not found:
+        raise SystemExit(f"bench_python: DESCRIPTIONS in {DESCRIPTIONS_SOURCE} is empty")
+    return found
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,6 +210,55 @@ def check_parity(tok_ort, text_ort, vision_ort, tok_torch, text_t, vision_t, tex
     return f"torch vs onnxruntime max |diff|: text {dt:.1e}, vision {dv:.1e}"
 
 
+def torch_setup(threads: int):
+    """torch on `threads` intra-op threads and one inter-op thread, transformers quiet."""
+    import torch
+    import transformers
+
+    torch.set_num_threads(threads)
+    torch.set_num_interop_threads(1)
+    transformers.utils.logging.disable_progress_bar()
+
+
+def ort_encoders(model_dir: Path, threads: int):
+    """(tokenizer, text session, vision session, encode(text) -> vector, run(pixels) -> vectors)."""
+    import numpy as np
+
+    tok = ort_tokenizer(model_dir)
+    text = ort_session(model_dir / "text_model.onnx", threads)
+    vision = ort_session(model_dir / "vision_model.onnx", threads)
+
+    def encode(s):
+        ids = np.array([tok.encode(s).ids], dtype=np.int64)
+        return text.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
+
+    def run(px):
+        return vision.run(["image_embeds"], {"pixel_values": px})[0]
+
+    return tok, text, vision, encode, run
+
+
+def torch_encoders(model_dir: Path, attn: str, out: Out):
+    """(tokenizer, text tower, vision tower, encode(text) -> vector, run(pixels) -> vectors), rebuilt
+    from the ONNX files' weights; check them with check_parity before timing."""
+    import finetune
+    import torch
+
+    text_t, vision_t = torch_towers(model_dir, attn, out)
+    tok = finetune.vlloc_tokenizer(model_dir)
+
+    def encode(s):
+        e = tok(s, return_tensors="pt")
+        with torch.inference_mode():
+            return text_t(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
+
+    def run(px):
+        with torch.inference_mode():
+            return vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
+
+    return tok, text_t, vision_t, encode, run
+
+
 # ---------------------------------------------------------------------------------------------
 # Data: the stores of vlloc bench
 
@@ -253,6 +293,34 @@ def unit_rows(rng, n: int, dim: int):
     return out
 
 
+def store_layout(out: Out):
+    """mp3d_layout, or without ../shared a 10,000-row store whose largest scan has 349 views."""
+    scans, poses = mp3d_layout()
+    if scans is None:
+        out.note("../shared/data/mp3d not found: a 10,000-row store and a 349-view scan instead")
+        scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
+    return scans, poses
+
+
+def locate_inputs(scans, poses, dim: int):
+    """(largest scan, its vectors, its pose distances, the whole store) of the locate benchmarks: a
+    10k-view store (seed 7) and the largest scan's slice of it with Euclidean pose distances."""
+    import numpy as np
+
+    store = unit_rows(np.random.default_rng(7), sum(n for _, n in scans), dim)
+    largest, n_largest = max(scans, key=lambda s: (s[1], s[0]))
+    start = 0
+    for s, n in scans:
+        if s == largest:
+            break
+        start += n
+    scan_vecs = np.ascontiguousarray(store[start:start + n_largest])
+    p = (np.asarray(poses[largest], dtype=np.float64) if poses is not None
+         else np.random.default_rng(7).random((n_largest, 3)) * 30)
+    dist = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).astype(np.float32)
+    return largest, scan_vecs, dist, store
+
+
 def synth_panoramas(tmp: Path, views: int, out: Out) -> list[Path]:
     """1024x512 JPEG panoramas as src/bench/mod.rs index_bench makes them (vlloc synth, seed 11)."""
     data = tmp / "index-data"
@@ -285,15 +353,20 @@ def synth_panoramas(tmp: Path, views: int, out: Out) -> list[Path]:
 # Sections
 
 
-def bench_text(out, backend, encode, texts, quick):
-    for d in texts[:3]:
-        encode(d)
+def text_times(encode, texts, n):
+    """Milliseconds of each of n encodes, `texts` in turn."""
     times = []
-    for i in range(16 if quick else 64):
+    for i in range(n):
         t = time.perf_counter()
         encode(texts[i % len(texts)])
         times.append((time.perf_counter() - t) * 1e3)
-    p = percentiles(times)
+    return times
+
+
+def bench_text(out, backend, encode, texts, quick):
+    for d in texts[:3]:
+        encode(d)
+    p = percentiles(text_times(encode, texts, 16 if quick else 64))
     what = {"ort": "tokenizers + onnxruntime", "torch": "transformers tokenizer + CLIPTextModelWithProjection"}[backend]
     for q in ("p50", "p90", "p99"):
         out.row("text", backend, f"text/{q}", f"encode one 20-25 word description ({q})", p[q], "ms",
@@ -363,6 +436,54 @@ def top_k(scores, k):
     return idx[np.argsort(-scores[idx], kind="stable")]
 
 
+def searchers(backend: str, store, all_scans: bool, logit_scale: float, threads: int):
+    """(one query -> top-10, a batch of queries -> top-10 each) over `store` for one backend: numpy
+    ("ort", the onnxruntime + numpy stack; matmul + argpartition), torch (mv / matmul + topk) or
+    FAISS IndexFlatIP. With all_scans, one query also takes the softmax normaliser (log-sum-exp),
+    as search_all_scans does."""
+    import numpy as np
+
+    if backend == "ort":
+        def single(q):
+            s = store @ q
+            if all_scans:
+                z = logit_scale * s
+                np.log(np.exp(z - z.max()).sum())
+            return top_k(s, TOP_K)
+
+        def batched(qs):
+            s = qs @ store.T
+            idx = np.argpartition(-s, TOP_K, axis=1)[:, :TOP_K]
+            return np.take_along_axis(idx, np.argsort(-np.take_along_axis(s, idx, 1), 1), 1)
+
+        return single, batched
+    if backend == "torch":
+        import torch
+
+        ts = torch.from_numpy(store)
+
+        def single(q):
+            with torch.inference_mode():
+                s = torch.mv(ts, torch.from_numpy(q))
+                if all_scans:
+                    torch.logsumexp(logit_scale * s, 0)
+                return torch.topk(s, TOP_K)
+
+        def batched(qs):
+            with torch.inference_mode():
+                return torch.topk(torch.from_numpy(qs) @ ts.T, TOP_K, dim=1)
+
+        return single, batched
+    if backend == "faiss":
+        import faiss
+
+        faiss.omp_set_num_threads(threads)
+        index = faiss.IndexFlatIP(store.shape[1])
+        index.add(store)
+        return (lambda q: index.search(q[None], TOP_K)), (lambda qs: index.search(qs, TOP_K))
+    raise ValueError(f"unknown backend {backend!r}")
+
+
 def bench_search(out, backends, store, name, unit, queries, repeats, logit_scale, all_scans):
     """One query at a time and batched; numpy and FAISS. unit: queries/s (10k) or GB/s (1M), as vlloc."""
     import numpy as np
@@ -380,87 +501,38 @@ def bench_search(out, backends, store, name, unit, queries, repeats, logit_scale
             out.row("search", backend, key + suffix, name + suffix, qps, "queries/s",
                     f"{ms / batch:.3f} ms/query, {gbs:.1f} GB/s{extra}")
 
-    def single_numpy(q):
-        s = store @ q
-        if all_scans:  # as search_all_scans: top-k and the softmax normaliser (log-sum-exp)
-            z = logit_scale * s
-            m = z.max()
-            np.log(np.exp(z - m).sum())
-        return top_k(s, TOP_K)
-
-    def batched_numpy(qs):
-        s = qs @ store.T
-        idx = np.argpartition(-s, TOP_K, axis=1)[:, :TOP_K]
-        return np.take_along_axis(idx, np.argsort(-np.take_along_axis(s, idx, 1), 1), 1)
-
     qs = np.stack(queries[:QUERY_BATCH])
-    if "ort" in backends:  # the onnxruntime + numpy stack
-        single_numpy(queries[0])
+    what = {"ort": ("numpy", ", matmul + argpartition"), "torch": ("torch", ", torch.mv + topk"),
+            "faiss": ("faiss", ", IndexFlatIP")}
+    for backend in ("ort", "torch", "faiss"):
+        if backend not in backends:
+            continue
+        if backend == "faiss":
+            try:
+                import faiss
+            except ImportError:
+                out.note("faiss is not installed (pip install faiss-cpu, see tools/requirements.txt): FAISS rows skipped")
+                continue
+        single, batched = searchers(backend, store, all_scans, logit_scale, out.threads)
+        label, extra = what[backend]
+        single(queries[0])
         t = []
         for i in range(repeats):
+            q = queries[i % len(queries)]
             t0 = time.perf_counter()
-            single_numpy(queries[i % len(queries)])
+            single(q)
             t.append((time.perf_counter() - t0) * 1e3)
-        report("numpy", median(t), extra=", matmul + argpartition")
-        batched_numpy(qs)
+        version = f", faiss {faiss.__version__}" if backend == "faiss" else ""
+        report(label, median(t), extra=extra + version)
+        batched(qs)
         t = []
         for _ in range(max(3, repeats // 16)):
             t0 = time.perf_counter()
-            batched_numpy(qs)
+            batched(qs)
             t.append((time.perf_counter() - t0) * 1e3)
-        report("numpy", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", matmul + argpartition")
-    if "torch" in backends:
-        import torch
-
-        ts = torch.from_numpy(store)
-        tq = [torch.from_numpy(q) for q in queries]
-        tqs = torch.from_numpy(qs)
-
-        def single_torch(q):
-            s = torch.mv(ts, q)
-            if all_scans:
-                torch.logsumexp(logit_scale * s, 0)
-            return torch.topk(s, TOP_K)
-
-        with torch.inference_mode():
-            single_torch(tq[0])
-            t = []
-            for i in range(repeats):
-                t0 = time.perf_counter()
-                single_torch(tq[i % len(tq)])
-                t.append((time.perf_counter() - t0) * 1e3)
-            report("torch", median(t), extra=", torch.mv + topk")
-            torch.topk(tqs @ ts.T, TOP_K, dim=1)
-            t = []
-            for _ in range(max(3, repeats // 16)):
-                t0 = time.perf_counter()
-                torch.topk(tqs @ ts.T, TOP_K, dim=1)
-                t.append((time.perf_counter() - t0) * 1e3)
-            report("torch", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", matmul + topk")
-    if "faiss" in backends:
-        try:
-            import faiss
-        except ImportError:
-            out.note("faiss is not installed (pip install faiss-cpu, see tools/requirements.txt): FAISS rows skipped")
-            return
-        faiss.omp_set_num_threads(out.threads)
-        index = faiss.IndexFlatIP(dim)
-        index.add(store)
-        index.search(qs[:1], TOP_K)
-        t = []
-        for i in range(repeats):
-            q = queries[i % len(queries)][None]
-            t0 = time.perf_counter()
-            index.search(q, TOP_K)
-            t.append((time.perf_counter() - t0) * 1e3)
-        report("faiss", median(t), extra=f", IndexFlatIP, faiss {faiss.__version__}")
-        t = []
-        for _ in range(max(3, repeats // 16)):
-            t0 = time.perf_counter()
-            index.search(qs, TOP_K)
-            t.append((time.perf_counter() - t0) * 1e3)
-        report("faiss", median(t), f", batch {QUERY_BATCH}", QUERY_BATCH, ", IndexFlatIP")
-        del index
+        report(label, median(t), f", batch {QUERY_BATCH}", QUERY_BATCH,
+               ", matmul + topk" if backend == "torch" else extra)
+        del single, batched
 
 
 def locate_once(encode, scale, text, scan_vecs, dist, store=None):
@@ -491,13 +563,9 @@ def one_shot(args) -> int:
     scale = json.loads((model / "config.json").read_text())["logit_scale"]
     if args.one_shot_backend == "torch":
         import torch
-        import transformers
         from transformers import CLIPTextModelWithProjection, PreTrainedTokenizerFast
 
-        transformers.utils.logging.disable_progress_bar()
-
-        torch.set_num_threads(args.threads)
-        torch.set_num_interop_threads(1)
+        torch_setup(args.threads)
         tok = PreTrainedTokenizerFast.from_pretrained(str(store / "text-tower"))
         text = CLIPTextModelWithProjection.from_pretrained(str(store / "text-tower")).eval()
 
@@ -542,12 +610,7 @@ class Probes:
         self.tmp = Path(tempfile.mkdtemp(prefix="bench-python-serve-"))
         self.built: dict = {}
         if backend == "torch":
-            import torch
-            import transformers
-
-            torch.set_num_threads(args.threads)
-            torch.set_num_interop_threads(1)
-            transformers.utils.logging.disable_progress_bar()
+            torch_setup(args.threads)
 
     def once(self, name, build):
         if name not in self.built:
@@ -556,89 +619,25 @@ class Probes:
 
     def encoders(self):
         """(encode(text) -> vector, run(pixels) -> vectors) of this backend."""
-        np, threads = self.np, self.args.threads
         if self.backend == "ort":
-            tok = ort_tokenizer(self.model_dir)
-            text = ort_session(self.model_dir / "text_model.onnx", threads)
-            vision = ort_session(self.model_dir / "vision_model.onnx", threads)
-
-            def enc(s):
-                ids = np.array([tok.encode(s).ids], dtype=np.int64)
-                return text.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
-
-            def vis(px):
-                return vision.run(["image_embeds"], {"pixel_values": px})[0]
-
-            return enc, vis
+            return ort_encoders(self.model_dir, self.args.threads)[3:]
         if self.backend == "torch":
-            import finetune
-            import torch
-
-            text_t, vision_t = torch_towers(self.model_dir, self.args.torch_attn, self.out)
-            tok_t = finetune.vlloc_tokenizer(self.model_dir)
-            self.out.note(check_parity(ort_tokenizer(self.model_dir), ort_session(self.model_dir / "text_model.onnx", 1),
-                                       ort_session(self.model_dir / "vision_model.onnx", 1), tok_t, text_t, vision_t,
-                                       self.texts[0], self.size))
-
-            def enc(s):
-                e = tok_t(s, return_tensors="pt")
-                with torch.inference_mode():
-                    return text_t(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
-
-            def vis(px):
-                with torch.inference_mode():
-                    return vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
-
+            tok_t, text_t, vision_t, enc, vis = torch_encoders(self.model_dir, self.args.torch_attn, self.out)
+            tok, text, vision = ort_encoders(self.model_dir, 1)[:3]
+            self.out.note(check_parity(tok, text, vision, tok_t, text_t, vision_t, self.texts[0], self.size))
             return enc, vis
         raise ValueError(f"the {self.backend} backend has no encoders (search probes only)")
 
     def searcher(self, store, all_scans):
-        """search(q) -> top-10 over `store`, as bench_search's single-query form of this backend."""
-        np = self.np
-        if self.backend == "ort":
-            def search(q):
-                s = store @ q
-                if all_scans:
-                    z = self.scale * s
-                    np.log(np.exp(z - z.max()).sum())
-                return top_k(s, TOP_K)
-            return search
-        if self.backend == "torch":
-            import torch
-
-            ts = torch.from_numpy(store)
-
-            def search(q):
-                with torch.inference_mode():
-                    s = torch.mv(ts, torch.from_numpy(q))
-                    if all_scans:
-                        torch.logsumexp(self.scale * s, 0)
-                    return torch.topk(s, TOP_K)
-            return search
-        import faiss
-
-        faiss.omp_set_num_threads(self.args.threads)
-        index = faiss.IndexFlatIP(self.dim)
-        index.add(store)
-        return lambda q: index.search(q[None], TOP_K)
-
-    def layout(self):
-        scans, poses = mp3d_layout()
-        if scans is None:
-            scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
-        return scans, poses
+        """One query -> top-10 over `store`, as the search section times this backend."""
+        return searchers(self.backend, store, all_scans, self.scale, self.args.threads)[0]
 
     def measure(self, probe: str):
         """(value, unit, timed runs) of one call of `probe`."""
         np = self.np
         if probe == "text/p50":
             enc = self.once("encoders", self.encoders)[0]
-            times = []
-            for i in range(64):
-                t = time.perf_counter()
-                enc(self.texts[i % len(self.texts)])
-                times.append((time.perf_counter() - t) * 1e3)
-            return median(times), "ms", 64
+            return median(text_times(enc, self.texts, 64)), "ms", 64
         if probe.startswith("vision/batch") and probe in PROBES:
             batch = int(probe[len("vision/batch"):])
             run = self.once("encoders", self.encoders)[1]
@@ -653,7 +652,7 @@ class Probes:
                 "views/s", 1
         if probe == "search/10k":
             def build():
-                n10k = sum(n for _, n in self.layout()[0])
+                n10k = sum(n for _, n in store_layout(self.out)[0])
                 return self.searcher(unit_rows(np.random.default_rng(1), n10k, self.dim), True)
             search = self.once(probe, build)
             times = []
@@ -685,20 +684,7 @@ class Probes:
 
     def locate_data(self):
         """locate_once's arguments per locate probe, as the locate section builds them."""
-        np = self.np
-        scans, poses = self.layout()
-        n10k = sum(n for _, n in scans)
-        largest, n_largest = max(scans, key=lambda s: (s[1], s[0]))
-        store = unit_rows(np.random.default_rng(7), n10k, self.dim)
-        start = 0
-        for s, n in scans:
-            if s == largest:
-                break
-            start += n
-        scan_vecs = np.ascontiguousarray(store[start:start + n_largest])
-        p = (np.asarray(poses[largest], dtype=np.float64) if poses is not None
-             else np.random.default_rng(7).random((n_largest, 3)) * 30)
-        dist = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).astype(np.float32)
+        _, scan_vecs, dist, store = locate_inputs(*store_layout(self.out), self.dim)
         return {"locate/warm-scan": dict(scan_vecs=scan_vecs, dist=dist),
                 "locate/warm-all": dict(scan_vecs=None, dist=None, store=store)}
 
@@ -785,40 +771,17 @@ def main() -> int:
         import torch
         import transformers
 
-        torch.set_num_threads(args.threads)
-        torch.set_num_interop_threads(1)
-        transformers.utils.logging.disable_progress_bar()
+        torch_setup(args.threads)
         versions.update(torch=torch.__version__, transformers=transformers.__version__)
     tok_ort = text_ort = vision_ort = tok_torch = text_t = vision_t = None
     enc_ort = enc_torch = None
     if need_ort or need_torch:
-        tok_ort = ort_tokenizer(model_dir)
-        text_ort = ort_session(model_dir / "text_model.onnx", args.threads)
-        vision_ort = ort_session(model_dir / "vision_model.onnx", args.threads)
-
-        def enc_ort(s):
-            ids = np.array([tok_ort.encode(s).ids], dtype=np.int64)
-            return text_ort.run(["text_embeds"], {"input_ids": ids, "attention_mask": np.ones_like(ids)})[0][0]
-
-        def vis_ort(px):
-            return vision_ort.run(["image_embeds"], {"pixel_values": px})[0]
+        tok_ort, text_ort, vision_ort, enc_ort, vis_ort = ort_encoders(model_dir, args.threads)
     if need_torch:
-        import finetune
-
         t0 = time.perf_counter()
-        text_t, vision_t = torch_towers(model_dir, args.torch_attn, out)
-        tok_torch = finetune.vlloc_tokenizer(model_dir)
+        tok_torch, text_t, vision_t, enc_torch, vis_torch = torch_encoders(model_dir, args.torch_attn, out)
         parity = check_parity(tok_ort, text_ort, vision_ort, tok_torch, text_t, vision_t, texts[0], size)
         out.note(f"torch model rebuilt from the ONNX weights in {time.perf_counter() - t0:.1f} s; {parity}")
-
-        def enc_torch(s):
-            e = tok_torch(s, return_tensors="pt")
-            with torch.inference_mode():
-                return text_t(input_ids=e["input_ids"], attention_mask=e["attention_mask"]).text_embeds[0].numpy()
-
-        def vis_torch(px):
-            with torch.inference_mode():
-                return vision_t(pixel_values=torch.from_numpy(px)).image_embeds.numpy()
     encoders = {k: v for k, v in (("ort", enc_ort), ("torch", enc_torch)) if v is not None and k in backends}
     visions = {}
     if "ort" in backends and vision_ort is not None:
@@ -829,12 +792,8 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench-python-"))
     try:
         rng = np.random.default_rng(1)
-        scans, poses = mp3d_layout()
-        if scans is None:
-            out.note("../shared/data/mp3d not found: a 10,000-row store and a 349-view scan instead")
-            scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
+        scans, poses = store_layout(out)
         n10k = sum(n for _, n in scans)
-        largest, n_largest = max(scans, key=lambda s: (s[1], s[0]))
         queries = list(unit_rows(np.random.default_rng(2), 32, dim))
 
         if "search" in sections:
@@ -872,18 +831,7 @@ def main() -> int:
                         f"(ThreadPoolExecutor, PIL): {100 * rate / enc:.1f}% of the encoder alone")
 
         if "locate" in sections and encoders:
-            store = unit_rows(np.random.default_rng(7), n10k, dim)
-            start = 0
-            for s, n in scans:
-                if s == largest:
-                    break
-                start += n
-            scan_vecs = np.ascontiguousarray(store[start:start + n_largest])
-            if poses is not None:
-                p = np.asarray(poses[largest], dtype=np.float64)
-            else:
-                p = np.random.default_rng(7).random((n_largest, 3)) * 30
-            dist = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)).astype(np.float32)
+            largest, scan_vecs, dist, store = locate_inputs(scans, poses, dim)
             np.save(tmp / "scan.npy", scan_vecs)
             np.save(tmp / "dist.npy", dist)
             for b, enc in encoders.items():

@@ -86,3 +86,16 @@ def test_a_party_that_dies_stops_the_run_with_the_party_and_probe_named():
         capture_output=True, text=True, timeout=120)
     assert run.returncode != 0
     assert "vlloc" in run.stderr and "stopped" in run.stderr and "text/p50" in run.stderr, run.stderr
+
+
+def test_the_python_side_times_the_descriptions_of_vlloc_bench():
+    import bench_python
+
+    texts = bench_python.descriptions()
+    src = bench_python.DESCRIPTIONS_SOURCE.read_text()
+    assert len(texts) == 8 and all(f'"{t}"' in src for t in texts)
+
+
+def test_vlloc_answers_every_probe_the_python_side_names():
+    src = (ROOT / "src" / "bench" / "probes.rs").read_text()
+    assert all(f'"{p}"' in src for p in bench_paired.PROBES)
