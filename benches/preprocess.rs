@@ -6,6 +6,10 @@
 //! the same as OpenAI CLIP's).
 //!
 //! - `preprocess/decode_1024x512`: decode alone (`index::prepare::decode_image`).
+//! - `preprocess/resize_crop/{whole_then_crop,crop_only}`: CLIP's resize (1024x512 to 448x224,
+//!   bicubic) and centre crop of the decoded panorama, as two steps (the baseline: every
+//!   resized pixel, then the crop) and as `Preprocessor::resize_and_crop_rgb8` does it (only the
+//!   pixels the crop keeps). Both give the same bytes (asserted here).
 //! - `preprocess/prepare/{pano,squash,crops:4:90}`: decode + project + resize + normalise
 //!   for each view mode (`crops:4:90` writes four 224x224 perspective crops).
 //!
@@ -20,6 +24,7 @@ use vlloc::dataset::panorama::{Lookup, Panorama};
 use vlloc::index::ViewMode;
 use vlloc::index::prepare::{decode_image, prepare, read_panorama};
 use vlloc::model::ModelDir;
+use vlloc::model::preprocess::{Filter, center_crop, resize_rgb8};
 use vlloc::synth::{SynthOptions, generate};
 
 fn bench_preprocess(c: &mut Criterion) {
@@ -63,6 +68,14 @@ fn bench_preprocess(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(4));
     g.bench_function("decode_1024x512", |b| {
         b.iter(|| decode_image(&path, black_box(&bytes)).expect("decode"))
+    });
+    let (w, h) = pre.resized_size(decoded.width(), decoded.height());
+    let (ch, cw) = pre.output_size();
+    let whole_then_crop = || center_crop(&resize_rgb8(&decoded, w, h, Filter::Bicubic), cw, ch);
+    assert_eq!(whole_then_crop(), pre.resize_and_crop_rgb8(&decoded));
+    g.bench_function("resize_crop/whole_then_crop", |b| b.iter(whole_then_crop));
+    g.bench_function("resize_crop/crop_only", |b| {
+        b.iter(|| pre.resize_and_crop_rgb8(black_box(&decoded)))
     });
     for mode in ["pano", "squash", "crops:4:90"] {
         let mode: ViewMode = mode.parse().expect("view mode");

@@ -406,12 +406,15 @@ def preprocess_one(path, pre):
 
 
 def index_pipeline(paths, pre, run, batch, workers, vec_path):
-    """views/s between the first and the last finished batch; decode in a thread pool meanwhile."""
+    """views/s from the start (model loaded) to the last finished batch, every image's reading,
+    decoding and preprocessing inside; decode in a thread pool meanwhile. (Timing from the first
+    finished batch instead would leave out the pool's head start: the pool takes every path at
+    once, and by the first batch's end it has preprocessed nearly all of a small set.)"""
     from concurrent.futures import ThreadPoolExecutor
 
     import numpy as np
 
-    stamps = []
+    started = time.perf_counter()
     with ThreadPoolExecutor(max_workers=workers) as pool, open(vec_path, "wb") as f:
         images = pool.map(preprocess_one, paths, [pre] * len(paths))
         buf = []
@@ -421,12 +424,8 @@ def index_pipeline(paths, pre, run, batch, workers, vec_path):
                 v = run(np.stack(buf))
                 v = v / np.linalg.norm(v, axis=1, keepdims=True)
                 f.write(np.ascontiguousarray(v, dtype=np.float32).tobytes())
-                stamps.append((time.perf_counter(), len(buf)))
                 buf = []
-    if len(stamps) < 3:
-        raise SystemExit(f"bench_python: too few batches to time ({len(paths)} views)")
-    n = sum(s[1] for s in stamps[1:])
-    return n / (stamps[-1][0] - stamps[0][0])
+    return len(paths) / (time.perf_counter() - started)
 
 
 def top_k(scores, k):

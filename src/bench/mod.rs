@@ -792,12 +792,21 @@ fn vision_rate_of(
 }
 
 /// Records when each batch finished.
-struct Stamps(Mutex<Vec<(Instant, usize)>>);
+/// When the indexer started encoding, and when each batch came out of the model.
+#[derive(Default)]
+struct Stamps {
+    started: Mutex<Option<Instant>>,
+    batches: Mutex<Vec<(Instant, usize)>>,
+}
 
 impl Progress for Stamps {
+    fn encoding(&self, _views: usize) {
+        let mut started = self.started.lock().unwrap_or_else(|p| p.into_inner());
+        started.get_or_insert_with(Instant::now);
+    }
     fn advance(&self, n: usize, encoded: bool) {
         if encoded {
-            self.0
+            self.batches
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .push((Instant::now(), n));
@@ -805,8 +814,9 @@ impl Progress for Stamps {
     }
 }
 
-/// Images/s of the indexing pipeline (between the first and the last batch, so model
-/// loading is left out) and of the encoder alone at the same batch size.
+/// Images/s of the indexing pipeline (from the start of encoding, with the model loaded, to
+/// the last batch: every image's reading, decoding and preprocessing is inside) and of the
+/// encoder alone at the same batch size.
 fn index_bench(
     tmp: &Path,
     model: &ModelDir,
@@ -836,8 +846,9 @@ fn index_data(tmp: &Path, views: usize) -> anyhow::Result<PathBuf> {
     Ok(data)
 }
 
-/// Images/s of one `vlloc index` run over `data` into a fresh index (between the first and
-/// the last batch, so model loading is left out).
+/// Images/s of one `vlloc index` run over `data` into a fresh index, from the start of encoding
+/// to the last batch. Model loading is left out; the hashing pass before it (every file read
+/// and hashed once, to find what is already stored) too, a few ms for this data.
 fn index_pipeline_rate(
     tmp: &Path,
     model: &ModelDir,
@@ -852,7 +863,7 @@ fn index_pipeline_rate(
         // A second run into the same index would resume: nothing left to encode.
         std::fs::remove_dir_all(&index)?;
     }
-    let stamps = Stamps(Mutex::new(Vec::new()));
+    let stamps = Stamps::default();
     let options = IndexOptions {
         data: data.to_path_buf(),
         scans,
@@ -866,19 +877,19 @@ fn index_pipeline_rate(
         workers: threads,
     };
     crate::index::run(&options, &stamps)?;
-    let stamps = stamps.0.into_inner().unwrap_or_default();
-    anyhow::ensure!(
-        stamps.len() >= 3,
-        "too few batches to time ({} batches of {batch})",
-        stamps.len()
-    );
-    let images: usize = stamps[1..].iter().map(|s| s.1).sum();
-    Ok(images as f64
-        / stamps
-            .last()
-            .map(|s| s.0 - stamps[0].0)
-            .unwrap_or_default()
-            .as_secs_f64())
+    let started = stamps
+        .started
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner());
+    let batches = stamps
+        .batches
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner());
+    let (Some(started), Some(&(last, _))) = (started, batches.last()) else {
+        anyhow::bail!("the index run encoded nothing: no batch to time");
+    };
+    let images: usize = batches.iter().map(|b| b.1).sum();
+    Ok(images as f64 / (last - started).as_secs_f64())
 }
 
 /// A warm locator over a 10,000-view index of random vectors under `model`, and the id of

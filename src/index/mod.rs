@@ -63,6 +63,8 @@ pub trait Progress: Sync {
     fn start(&self, _views: usize) {}
     /// Starting scan `scan`.
     fn scan(&self, _scan: &str) {}
+    /// The model is loaded, and `views` views of the current scan go through it now.
+    fn encoding(&self, _views: usize) {}
     /// `n` more views done; `encoded` ones went through the model.
     fn advance(&self, _n: usize, _encoded: bool) {}
 }
@@ -191,6 +193,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
                 };
                 encoder = Some(model.vision_encoder(&opts)?);
             }
+            progress.encoding(todo.len());
             let encoded = encode_todo(
                 encoder.as_ref().expect("loaded above"),
                 &todo,

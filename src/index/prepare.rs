@@ -5,12 +5,12 @@
 //! and go on with the rest of the scan.
 use std::path::{Path, PathBuf};
 
-use image::{DynamicImage, RgbImage};
+use image::RgbImage;
 use sha2::{Digest, Sha256};
 
 use super::view_mode::ViewMode;
 use crate::dataset::panorama::Panorama;
-use crate::model::preprocess::{Filter, resize_rgb8, to_rgb8};
+use crate::model::preprocess::{Filter, into_rgb8, resize_rgb8};
 use crate::model::{ModelError, Preprocessor};
 use crate::projection::{equirect_from_skybox, perspective_from_equirect, split_skybox_strip};
 
@@ -72,7 +72,7 @@ pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<RgbImage, PrepareError>
         ModelError::Image { reason, .. } => fail(reason),
         other => fail(other.to_string()),
     })?;
-    Ok(to_rgb8(&img))
+    Ok(into_rgb8(img))
 }
 
 /// The panorama as images: one equirect, or six skybox faces.
@@ -148,7 +148,7 @@ pub fn prepare(
     };
     match mode {
         ViewMode::Pano => {
-            let rgb = pre.resize_and_crop(&DynamicImage::ImageRgb8(equirect(decoded)));
+            let rgb = pre.resize_and_crop_rgb8(&equirect(decoded));
             pre.normalize_into(&rgb, &mut out[..per]);
         }
         ViewMode::Squash => {

@@ -36,6 +36,7 @@ mod ftfy;
 #[rustfmt::skip]
 mod ftfy_tables;
 pub mod preprocess;
+pub mod resample;
 pub mod runtime;
 pub mod tokenize;
 

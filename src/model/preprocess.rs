@@ -17,8 +17,10 @@
 //! 4. **Rescale** (`u8 * rescale_factor`, in f64, then f32) and **normalise**
 //!    (`(x - mean) / std` in f32), channel-first: `[3, H, W]`.
 //!
-//! On PNG inputs the result is bit-identical to `CLIPImageProcessorPil`; on JPEGs the decoders
-//! differ (zune-jpeg vs libjpeg-turbo) by a level here and there.
+//! The result is bit-identical to `CLIPImageProcessorPil` on PNGs and, since JPEGs are decoded
+//! by libjpeg-turbo's code as in PIL, on JPEGs too (`tools/image_cases.py` checks both on
+//! random sizes, modes and JPEG variants). Steps 2 and 3 are one: only the pixels that the crop
+//! keeps are resized ([`super::resample::resize_region_rgb8`]).
 //!
 //! [`load_image`] decodes a file and applies its EXIF orientation, as
 //! `transformers.image_utils.load_image` does (a photo taken sideways is encoded upright);
@@ -29,6 +31,7 @@ use std::path::Path;
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 use serde::Deserialize;
 
+pub use super::resample::{Filter, Region, crop_rgb8, resize_region_rgb8, resize_rgb8};
 use super::{ModelError, Result};
 
 /// `size` / `crop_size` of a preprocessor config: `{"shortest_edge": n}`, `{"height", "width"}`
@@ -182,237 +185,6 @@ impl PreprocessorConfig {
     }
 }
 
-/// PIL's resampling filters (the convolution ones).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Filter {
-    /// PIL.Image.BOX (4).
-    Box,
-    /// PIL.Image.BILINEAR (2).
-    Bilinear,
-    /// PIL.Image.HAMMING (5).
-    Hamming,
-    /// PIL.Image.BICUBIC (3), a = -0.5.
-    Bicubic,
-    /// PIL.Image.LANCZOS (1), a = 3.
-    Lanczos,
-}
-
-impl Filter {
-    /// From PIL's resample number.
-    pub fn from_pil(n: u32) -> std::result::Result<Self, String> {
-        Ok(match n {
-            1 => Self::Lanczos,
-            2 => Self::Bilinear,
-            3 => Self::Bicubic,
-            4 => Self::Box,
-            5 => Self::Hamming,
-            0 => {
-                return Err(
-                    "resample 0 (nearest) is not supported; use 3 (bicubic) as CLIP does".into(),
-                );
-            }
-            n => return Err(format!("unknown PIL resample filter {n}")),
-        })
-    }
-
-    fn support(self) -> f64 {
-        match self {
-            Self::Box => 0.5,
-            Self::Bilinear | Self::Hamming => 1.0,
-            Self::Bicubic => 2.0,
-            Self::Lanczos => 3.0,
-        }
-    }
-
-    /// PIL's filter functions (libImaging/Resample.c).
-    fn eval(self, x: f64) -> f64 {
-        fn sinc(x: f64) -> f64 {
-            if x == 0.0 {
-                1.0
-            } else {
-                let x = x * std::f64::consts::PI;
-                x.sin() / x
-            }
-        }
-        match self {
-            Self::Box => {
-                if x > -0.5 && x <= 0.5 {
-                    1.0
-                } else {
-                    0.0
-                }
-            }
-            Self::Bilinear => {
-                let x = x.abs();
-                if x < 1.0 { 1.0 - x } else { 0.0 }
-            }
-            Self::Hamming => {
-                let x = x.abs();
-                if x == 0.0 {
-                    1.0
-                } else if x >= 1.0 {
-                    0.0
-                } else {
-                    let x = x * std::f64::consts::PI;
-                    x.sin() / x * (f64::from(0.54f32) + f64::from(0.46f32) * x.cos())
-                }
-            }
-            Self::Bicubic => {
-                const A: f64 = -0.5;
-                let x = x.abs();
-                if x < 1.0 {
-                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
-                } else if x < 2.0 {
-                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
-                } else {
-                    0.0
-                }
-            }
-            Self::Lanczos => {
-                if (-3.0..3.0).contains(&x) {
-                    sinc(x) * sinc(x / 3.0)
-                } else {
-                    0.0
-                }
-            }
-        }
-    }
-}
-
-/// PIL's fixed-point precision for 8-bit resampling: `32 - 8 - 2`.
-const PRECISION_BITS: u32 = 22;
-
-/// Resampling coefficients of one axis, as PIL's `precompute_coeffs` + `normalize_coeffs_8bpc`.
-struct Coeffs {
-    ksize: usize,
-    /// Per output pixel: first input pixel and number of taps.
-    bounds: Vec<(usize, usize)>,
-    /// `ksize` fixed-point weights per output pixel.
-    k: Vec<i32>,
-}
-
-fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coeffs {
-    let scale = in_size as f64 / out_size as f64;
-    let filterscale = scale.max(1.0);
-    let support = filter.support() * filterscale;
-    let ksize = support.ceil() as usize * 2 + 1;
-    let mut bounds = Vec::with_capacity(out_size);
-    let mut k = vec![0i32; out_size * ksize];
-    let mut w = vec![0f64; ksize];
-    for xx in 0..out_size {
-        let center = (xx as f64 + 0.5) * scale;
-        let ss = 1.0 / filterscale;
-        // C's (int) cast truncates toward zero, as `as i64` does.
-        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
-        let n = xmax.saturating_sub(xmin);
-        let mut total = 0.0;
-        for (x, wx) in w.iter_mut().enumerate().take(n) {
-            *wx = filter.eval((x as f64 + xmin as f64 - center + 0.5) * ss);
-            total += *wx;
-        }
-        for (x, wx) in w.iter().enumerate().take(n) {
-            let v = if total != 0.0 { wx / total } else { *wx };
-            let fixed = v * f64::from(1u32 << PRECISION_BITS);
-            k[xx * ksize + x] = if v < 0.0 {
-                (fixed - 0.5) as i32
-            } else {
-                (fixed + 0.5) as i32
-            };
-        }
-        bounds.push((xmin, n));
-    }
-    Coeffs { ksize, bounds, k }
-}
-
-#[inline]
-fn clip8(v: i32) -> u8 {
-    (v >> PRECISION_BITS).clamp(0, 255) as u8
-}
-
-/// PIL's `Image.resize` of an 8-bit RGB image with a convolution filter: two separable passes,
-/// each rounded to u8, a pass skipped when its axis keeps its size. The order is Pillow 13's:
-/// vertical first when the height shrinks by more than twice what the width does, else
-/// horizontal first (older Pillow always went horizontal first; the two orders differ by a
-/// level here and there).
-pub fn resize_rgb8(src: &RgbImage, width: u32, height: u32, filter: Filter) -> RgbImage {
-    let (w0, h0) = (i64::from(src.width()), i64::from(src.height()));
-    let (w1, h1) = (i64::from(width), i64::from(height));
-    if (w0, h0) == (w1, h1) {
-        return src.clone();
-    }
-    let vertical_first = h0 - h1 > 0 && h0 - h1 > (w0 - w1) * 2;
-    let horizontal = |img: RgbImage| {
-        if w1 != w0 {
-            resample_horizontal(&img, width, filter)
-        } else {
-            img
-        }
-    };
-    let vertical = |img: RgbImage| {
-        if h1 != h0 {
-            resample_vertical(&img, height, filter)
-        } else {
-            img
-        }
-    };
-    if vertical_first {
-        horizontal(vertical(src.clone()))
-    } else {
-        vertical(horizontal(src.clone()))
-    }
-}
-
-/// PIL's `ImagingResampleHorizontal_8bpc` for 3 bands.
-fn resample_horizontal(src: &RgbImage, width: u32, filter: Filter) -> RgbImage {
-    let (w0, h) = (src.width() as usize, src.height() as usize);
-    let w1 = width as usize;
-    let c = precompute_coeffs(w0, w1, filter);
-    let mut out = vec![0u8; w1 * h * 3];
-    let inp = src.as_raw();
-    let half = 1i32 << (PRECISION_BITS - 1);
-    for (row, orow) in inp.chunks_exact(w0 * 3).zip(out.chunks_exact_mut(w1 * 3)) {
-        for (xx, &(xmin, n)) in c.bounds.iter().enumerate() {
-            let k = &c.k[xx * c.ksize..xx * c.ksize + n];
-            let (mut s0, mut s1, mut s2) = (half, half, half);
-            for (p, &kx) in row[xmin * 3..(xmin + n) * 3].chunks_exact(3).zip(k) {
-                s0 += i32::from(p[0]) * kx;
-                s1 += i32::from(p[1]) * kx;
-                s2 += i32::from(p[2]) * kx;
-            }
-            orow[xx * 3] = clip8(s0);
-            orow[xx * 3 + 1] = clip8(s1);
-            orow[xx * 3 + 2] = clip8(s2);
-        }
-    }
-    RgbImage::from_raw(width, h as u32, out).expect("buffer size")
-}
-
-/// PIL's `ImagingResampleVertical_8bpc` for 3 bands.
-fn resample_vertical(src: &RgbImage, height: u32, filter: Filter) -> RgbImage {
-    let (w, h0) = (src.width() as usize, src.height() as usize);
-    let h1 = height as usize;
-    let c = precompute_coeffs(h0, h1, filter);
-    let inp = src.as_raw();
-    let stride = w * 3;
-    let mut out = vec![0u8; stride * h1];
-    let mut acc = vec![0i32; stride];
-    for (yy, &(ymin, n)) in c.bounds.iter().enumerate() {
-        let k = &c.k[yy * c.ksize..yy * c.ksize + n];
-        acc.fill(1i32 << (PRECISION_BITS - 1));
-        for (y, &ky) in k.iter().enumerate() {
-            let row = &inp[(ymin + y) * stride..(ymin + y + 1) * stride];
-            for (a, &p) in acc.iter_mut().zip(row) {
-                *a += i32::from(p) * ky;
-            }
-        }
-        for (o, &a) in out[yy * stride..(yy + 1) * stride].iter_mut().zip(&acc) {
-            *o = clip8(a);
-        }
-    }
-    RgbImage::from_raw(w as u32, height, out).expect("buffer size")
-}
-
 /// PIL's `Image.alpha_composite(white, image).convert("RGB")` for one pixel.
 #[inline]
 fn over_white(r: u8, g: u8, b: u8, a: u8) -> [u8; 3] {
@@ -431,6 +203,14 @@ fn over_white(r: u8, g: u8, b: u8, a: u8) -> [u8; 3] {
         (div255(tmp + (0x80 << PREC)) >> PREC) as u8
     };
     [ch(r), ch(g), ch(b)]
+}
+
+/// [`to_rgb8`] of an owned image, without a copy when it is RGB already (a decoded JPEG).
+pub fn into_rgb8(img: DynamicImage) -> RgbImage {
+    match img {
+        DynamicImage::ImageRgb8(rgb) => rgb,
+        other => to_rgb8(&other),
+    }
 }
 
 /// The RGB image the reference works on (see the module docs for alpha and 16-bit inputs).
@@ -664,16 +444,34 @@ impl Preprocessor {
 
     /// The resized and centre-cropped RGB image (before rescale and normalisation).
     pub fn resize_and_crop(&self, img: &DynamicImage) -> RgbImage {
-        let mut rgb = to_rgb8(img);
-        if self.config.do_resize {
-            let (w, h) = self.resized_size(rgb.width(), rgb.height());
-            rgb = resize_rgb8(&rgb, w, h, self.filter);
+        match img {
+            DynamicImage::ImageRgb8(rgb) => self.resize_and_crop_rgb8(rgb),
+            other => self.resize_and_crop_rgb8(&to_rgb8(other)),
         }
-        if self.config.do_center_crop {
+    }
+
+    /// [`Self::resize_and_crop`] of an RGB image. Only the pixels that the crop keeps are
+    /// resized: the same bytes as resizing all and cropping, at about half the work for a 2:1
+    /// panorama.
+    pub fn resize_and_crop_rgb8(&self, rgb: &RgbImage) -> RgbImage {
+        let (w, h) = if self.config.do_resize {
+            self.resized_size(rgb.width(), rgb.height())
+        } else {
+            rgb.dimensions()
+        };
+        let (crop_w, crop_h) = if self.config.do_center_crop {
             let (ch, cw) = self.output_size();
-            rgb = center_crop(&rgb, cw, ch);
-        }
-        rgb
+            (cw, ch)
+        } else {
+            (w, h)
+        };
+        let window = CropWindow::centred(w, h, crop_w, crop_h);
+        let inside = if self.config.do_resize {
+            resize_region_rgb8(rgb, w, h, self.filter, window.inside)
+        } else {
+            crop_rgb8(rgb, window.inside)
+        };
+        window.pad(inside)
     }
 
     /// `pixel_values` of one image: `[3, H, W]` row-major.
@@ -730,32 +528,61 @@ impl Preprocessor {
 /// transformers' `center_crop`: offsets `(size - crop) // 2`, zero padding (centred, the extra
 /// pixel after) on a side shorter than the crop.
 pub fn center_crop(src: &RgbImage, crop_w: u32, crop_h: u32) -> RgbImage {
-    let (w, h) = (src.width() as i64, src.height() as i64);
-    let offset = |size: i64, crop: i64| -> i64 {
-        if size >= crop {
-            (size - crop).div_euclid(2)
-        } else {
-            -(crop - size + 1) / 2 // -ceil((crop - size) / 2)
-        }
-    };
-    let (ox, oy) = (offset(w, i64::from(crop_w)), offset(h, i64::from(crop_h)));
-    if ox == 0 && oy == 0 && w == i64::from(crop_w) && h == i64::from(crop_h) {
-        return src.clone();
-    }
-    let mut out = RgbImage::new(crop_w, crop_h);
-    for y in 0..i64::from(crop_h) {
-        let sy = y + oy;
-        if !(0..h).contains(&sy) {
-            continue;
-        }
-        for x in 0..i64::from(crop_w) {
-            let sx = x + ox;
-            if (0..w).contains(&sx) {
-                out.put_pixel(x as u32, y as u32, *src.get_pixel(sx as u32, sy as u32));
+    let window = CropWindow::centred(src.width(), src.height(), crop_w, crop_h);
+    window.pad(crop_rgb8(src, window.inside))
+}
+
+/// Where a centre crop falls on an image.
+struct CropWindow {
+    /// The crop's top-left corner in the image (negative: that side is padded).
+    offset: (i64, i64),
+    /// The crop's size.
+    size: (u32, u32),
+    /// The part of the crop inside the image.
+    inside: Region,
+}
+
+impl CropWindow {
+    fn centred(w: u32, h: u32, crop_w: u32, crop_h: u32) -> Self {
+        let offset = |size: u32, crop: u32| -> i64 {
+            let (size, crop) = (i64::from(size), i64::from(crop));
+            if size >= crop {
+                (size - crop).div_euclid(2)
+            } else {
+                -(crop - size + 1) / 2 // -ceil((crop - size) / 2)
             }
+        };
+        let (ox, oy) = (offset(w, crop_w), offset(h, crop_h));
+        // The crop's span [o, o + crop) clipped to the image's [0, size).
+        let clip = |o: i64, crop: u32, size: u32| -> (u32, u32) {
+            let start = o.max(0);
+            let end = (o + i64::from(crop)).min(i64::from(size));
+            (start as u32, (end - start).max(0) as u32)
+        };
+        let ((x, width), (y, height)) = (clip(ox, crop_w, w), clip(oy, crop_h, h));
+        Self {
+            offset: (ox, oy),
+            size: (crop_w, crop_h),
+            inside: Region {
+                x,
+                y,
+                width,
+                height,
+            },
         }
     }
-    out
+
+    /// The crop, given the pixels of [`Self::inside`]: those pixels framed by zeros.
+    fn pad(&self, inside: RgbImage) -> RgbImage {
+        if inside.dimensions() == self.size {
+            return inside;
+        }
+        let mut out = RgbImage::new(self.size.0, self.size.1);
+        let dx = (i64::from(self.inside.x) - self.offset.0) as u32;
+        let dy = (i64::from(self.inside.y) - self.offset.1) as u32;
+        image::imageops::replace(&mut out, &inside, i64::from(dx), i64::from(dy));
+        out
+    }
 }
 
 #[cfg(test)]
@@ -785,29 +612,6 @@ mod tests {
         assert_eq!(p.get_pixel(2, 2).0, [1, 1, 9]);
         assert_eq!(p.get_pixel(6, 4).0, [5, 3, 9]);
         assert_eq!(p.get_pixel(7, 5).0, [0, 0, 0]);
-    }
-
-    #[test]
-    fn resize_keeps_flat_images_flat_and_coefficients_sum_to_one() {
-        let img = RgbImage::from_pixel(300, 200, image::Rgb([10, 128, 250]));
-        for f in [
-            Filter::Bicubic,
-            Filter::Bilinear,
-            Filter::Lanczos,
-            Filter::Box,
-            Filter::Hamming,
-        ] {
-            let r = resize_rgb8(&img, 97, 333, f);
-            assert!(r.pixels().all(|p| p.0 == [10, 128, 250]), "{f:?}");
-            let c = precompute_coeffs(300, 97, f);
-            for (i, &(_, n)) in c.bounds.iter().enumerate() {
-                let s: i64 = c.k[i * c.ksize..i * c.ksize + n]
-                    .iter()
-                    .map(|&k| i64::from(k))
-                    .sum();
-                assert!((s - (1 << PRECISION_BITS)).abs() < 64, "{f:?} {s}");
-            }
-        }
     }
 
     #[test]
