@@ -115,10 +115,10 @@ bench: build ort bench-model
 	cat $(BENCH_OUT)/compare.txt
 
 # vlloc and each Python baseline kept loaded and asked in turn for the same short probe, in
-# BENCH_PAIRED_ROUNDS rotating rounds: per probe and baseline, the median ratio with a sign-test
+# BENCH_PAIRED_ROUNDS rounds (orders balanced for who comes after whom): per probe and baseline, the median ratio with a sign-test
 # interval and a verdict, robust to this machine's drift (tools/bench_paired.py):
 # target/bench-paired/paired.txt and paired.json. BENCH_FLAGS=--quick for the smaller stores.
-BENCH_PAIRED_ROUNDS ?= 10
+BENCH_PAIRED_ROUNDS ?= 12
 BENCH_PAIRED_OUT := target/bench-paired
 bench-paired: build ort bench-model
 	mkdir -p $(BENCH_PAIRED_OUT)

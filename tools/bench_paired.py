@@ -9,7 +9,9 @@ Why: on a shared VM the speed drifts by 20-40 % over minutes. `make bench` runs 
 minutes apart, so its ratios move with the machine as much as with the programs. Here every party
 (`vlloc bench --serve`, and `tools/bench_python.py --serve --backends B` for each backend) is started
 once and stays loaded; each round asks every party in turn for the same short probe (a second or
-two of work; src/bench/probes.rs PROBE_SIZES), in an order that rotates from round to round, with
+two of work; src/bench/probes.rs PROBE_SIZES), in orders that change from round to round so
+that each party comes right after each other one equally often (a Williams design; a rotation
+of three parties always put vlloc right after torch, and ort after vlloc), with
 --gap seconds of idle between calls (so no party's spinning worker threads overlap the next
 party's run). The two figures of a pair are thus seconds apart, and a round's ratio is little
 moved by the drift.
@@ -155,6 +157,31 @@ def table(rows: list[dict], header: str) -> str:
     return "\n".join(out)
 
 
+def call_orders(names: list[str]) -> list[list[str]]:
+    """One cycle of call orders: a Williams design. Over the cycle every party takes every place
+    once (twice for an odd number of parties) and comes right after every other party equally
+    often, in n orders for n parties (2n when n is odd). A rotation does not balance the second:
+    of three parties, each always comes right after the same one."""
+    n = len(names)
+    first, low, high = [0], 1, n - 1
+    while len(first) < n:
+        first.append(low)
+        low += 1
+        if len(first) < n:
+            first.append(high)
+            high -= 1
+    rows = [[(x + i) % n for x in first] for i in range(n)]
+    if n % 2 == 1:
+        rows += [row[::-1] for row in rows]
+    return [[names[x] for x in row] for row in rows]
+
+
+def call_order(names: list[str], round_no: int) -> list[str]:
+    """The parties' order in round `round_no`: the orders of `call_orders` in turn."""
+    orders = call_orders(names)
+    return orders[round_no % len(orders)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", type=Path)
@@ -192,8 +219,7 @@ def main() -> int:
         for r in range(args.rounds + 1):
             for p in probes:
                 names = ["vlloc"] + [b for b in backends if p in BACKEND_PROBES[b]]
-                shift = r % len(names)
-                for name in names[shift:] + names[:shift]:
+                for name in call_order(names, r):
                     answer = parties[name].ask(p)
                     if r > 0:  # round 0 builds and warms up
                         cell = results[p].setdefault(name, {"unit": answer["unit"], "values": []})

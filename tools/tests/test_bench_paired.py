@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -60,6 +61,22 @@ def vlloc_binary() -> Path | None:
 
 
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
+def test_every_party_comes_right_after_every_other_equally_often():
+    for names in (["vlloc", "ort"], ["vlloc", "ort", "torch"], ["vlloc", "ort", "torch", "faiss"],
+                  list("abcde"), list("abcdef")):
+        orders = bench_paired.call_orders(names)
+        assert len(orders) == len(names) * (2 if len(names) % 2 else 1)
+        assert [bench_paired.call_order(names, r) for r in range(2 * len(orders))] == orders * 2
+        follows, places = Counter(), Counter()
+        for order in orders:
+            assert sorted(order) == sorted(names)
+            follows.update(zip(order, order[1:]))
+            places.update(enumerate(order))
+        assert set(follows) == {(a, b) for a in names for b in names if a != b}, names
+        assert len(set(follows.values())) == 1, follows
+        assert len(places) == len(names) ** 2 and len(set(places.values())) == 1, places
+
+
 def test_one_paired_round_against_onnxruntime_on_the_tiny_model(tmp_path):
     out = tmp_path / "paired.json"
     run = subprocess.run(
