@@ -791,7 +791,6 @@ fn vision_rate_of(
     Ok(median(rates))
 }
 
-/// Records when each batch finished.
 /// When the indexer started encoding, and when each batch came out of the model.
 #[derive(Default)]
 struct Stamps {

@@ -615,6 +615,50 @@ mod tests {
     }
 
     #[test]
+    fn resizing_only_the_crop_matches_resizing_all_then_cropping() {
+        let mut seed = 11u32;
+        let img = RgbImage::from_fn(90, 41, |_, _| {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            image::Rgb([(seed >> 24) as u8, (seed >> 16) as u8, (seed >> 8) as u8])
+        });
+        let hw = |height, width| SizeSpec::HeightWidth { height, width };
+        // (size, crop_size): crop inside the resized image, crop larger on one side and on
+        // both (zero padding), no resize, no crop.
+        let cases = [
+            (
+                SizeSpec::ShortestEdge { shortest_edge: 24 },
+                hw(24, 24),
+                true,
+                true,
+            ),
+            (hw(20, 30), hw(24, 16), true, true),
+            (hw(10, 12), hw(15, 17), true, true),
+            (hw(41, 90), hw(30, 100), false, true),
+            (hw(33, 50), hw(33, 50), true, false),
+        ];
+        for (size, crop_size, do_resize, do_center_crop) in cases {
+            let config = PreprocessorConfig {
+                size,
+                crop_size,
+                do_resize,
+                do_center_crop,
+                ..PreprocessorConfig::default()
+            };
+            let p = Preprocessor::from_config(&config);
+            let mut want = img.clone();
+            if do_resize {
+                let (w, h) = p.resized_size(img.width(), img.height());
+                want = resize_rgb8(&img, w, h, Filter::Bicubic);
+            }
+            if do_center_crop {
+                let (ch, cw) = p.output_size();
+                want = center_crop(&want, cw, ch);
+            }
+            assert_eq!(p.resize_and_crop_rgb8(&img), want, "{config:?}");
+        }
+    }
+
+    #[test]
     fn alpha_over_white() {
         assert_eq!(over_white(0, 0, 0, 0), [255, 255, 255]);
         assert_eq!(over_white(10, 20, 30, 255), [10, 20, 30]);
