@@ -71,7 +71,8 @@ fn bench_preprocess(c: &mut Criterion) {
     });
     let (w, h) = pre.resized_size(decoded.width(), decoded.height());
     let (ch, cw) = pre.output_size();
-    let whole_then_crop = || center_crop(&resize_rgb8(&decoded, w, h, Filter::Bicubic), cw, ch);
+    let filter = Filter::from_pil(pre.config().resample).expect("the fixture's filter");
+    let whole_then_crop = || center_crop(&resize_rgb8(&decoded, w, h, filter), cw, ch);
     assert_eq!(whole_then_crop(), pre.resize_and_crop_rgb8(&decoded));
     g.bench_function("resize_crop/whole_then_crop", |b| b.iter(whole_then_crop));
     g.bench_function("resize_crop/crop_only", |b| {

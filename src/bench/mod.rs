@@ -14,7 +14,7 @@
 pub mod probes;
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -794,14 +794,13 @@ fn vision_rate_of(
 /// When the indexer started encoding, and when each batch came out of the model.
 #[derive(Default)]
 struct Stamps {
-    started: Mutex<Option<Instant>>,
+    started: OnceLock<Instant>,
     batches: Mutex<Vec<(Instant, usize)>>,
 }
 
 impl Progress for Stamps {
     fn encoding(&self, _views: usize) {
-        let mut started = self.started.lock().unwrap_or_else(|p| p.into_inner());
-        started.get_or_insert_with(Instant::now);
+        self.started.get_or_init(Instant::now);
     }
     fn advance(&self, n: usize, encoded: bool) {
         if encoded {
@@ -876,10 +875,7 @@ fn index_pipeline_rate(
         workers: threads,
     };
     crate::index::run(&options, &stamps)?;
-    let started = stamps
-        .started
-        .into_inner()
-        .unwrap_or_else(|p| p.into_inner());
+    let started = stamps.started.into_inner();
     let batches = stamps
         .batches
         .into_inner()

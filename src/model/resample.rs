@@ -155,6 +155,9 @@ fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coeffs 
     Coeffs { ksize, bounds, k }
 }
 
+/// One half in that fixed point: the sums start from it, so that the shift rounds.
+const HALF: i32 = 1 << (PRECISION_BITS - 1);
+
 #[inline]
 fn clip8(v: i32) -> u8 {
     (v >> PRECISION_BITS).clamp(0, 255) as u8
@@ -191,6 +194,13 @@ impl Region {
     fn rows(&self) -> Range<usize> {
         self.y as usize..(self.y + self.height) as usize
     }
+
+    fn check_inside(&self, width: u32, height: u32) {
+        assert!(
+            self.x + self.width <= width && self.y + self.height <= height,
+            "region {self:?} outside the {width}x{height} image"
+        );
+    }
 }
 
 /// PIL's `Image.resize` of an 8-bit RGB image with a convolution filter: two separable passes,
@@ -213,10 +223,7 @@ pub fn resize_region_rgb8(
     filter: Filter,
     region: Region,
 ) -> RgbImage {
-    assert!(
-        region.x + region.width <= width && region.y + region.height <= height,
-        "region {region:?} outside the {width}x{height} image"
-    );
+    region.check_inside(width, height);
     let (w0, h0) = (src.width() as usize, src.height() as usize);
     let (w1, h1) = (width as usize, height as usize);
     let (cols, rows) = (region.columns(), region.rows());
@@ -243,14 +250,17 @@ pub fn resize_region_rgb8(
             (None, None) => whole.crop(cols, rows),
         }
     };
-    RgbImage::from_raw(region.width, region.height, out.pixels.into_owned()).expect("buffer size")
+    out.into_image(region)
 }
 
 /// The pixels of `region` of `src`, copied.
 ///
 /// Panics if `region` is not inside `src`.
 pub fn crop_rgb8(src: &RgbImage, region: Region) -> RgbImage {
-    resize_region_rgb8(src, src.width(), src.height(), Filter::Box, region)
+    region.check_inside(src.width(), src.height());
+    Plane::of(src)
+        .crop(region.columns(), region.rows())
+        .into_image(region)
 }
 
 /// A rectangle of RGB pixels at (`x0`, `y0`) of a larger (virtual) image.
@@ -286,17 +296,31 @@ impl<'a> Plane<'a> {
         &self.pixels[start..start + cols.len() * 3]
     }
 
+    /// The plane as an image; `region` is where it lies (its size is the plane's).
+    fn into_image(self, region: Region) -> RgbImage {
+        RgbImage::from_raw(region.width, region.height, self.pixels.into_owned())
+            .expect("buffer size")
+    }
+
     fn crop(&self, cols: Range<usize>, rows: Range<usize>) -> Plane<'static> {
         let mut out = Plane::empty(cols.start, rows.start, cols.len(), rows.len());
         let stride = cols.len() * 3;
-        for (y, orow) in rows.zip(out.pixels.to_mut().chunks_exact_mut(stride)) {
-            orow.copy_from_slice(self.row(y, &cols));
+        if stride > 0 {
+            for (y, orow) in rows.zip(out.pixels.to_mut().chunks_exact_mut(stride)) {
+                orow.copy_from_slice(self.row(y, &cols));
+            }
         }
         out
     }
 }
 
 impl Coeffs {
+    /// Output pixel `i`'s first input pixel and its weights, one per input pixel from there.
+    fn taps(&self, i: usize) -> (usize, &[i32]) {
+        let (first, n) = self.bounds[i];
+        (first, &self.k[i * self.ksize..i * self.ksize + n])
+    }
+
     /// The input pixels that the output pixels `out` read.
     fn input_span(&self, out: &Range<usize>) -> Range<usize> {
         let (start, end) = self.bounds[out.clone()]
@@ -317,16 +341,14 @@ fn resample_horizontal(
 ) -> Plane<'static> {
     let mut out = Plane::empty(cols.start, rows.start, cols.len(), rows.len());
     let span = c.input_span(&cols);
-    let half = 1i32 << (PRECISION_BITS - 1);
     let stride = cols.len() * 3;
     for (y, orow) in rows.zip(out.pixels.to_mut().chunks_exact_mut(stride)) {
         let row = src.row(y, &span);
         for (opx, xx) in orow.chunks_exact_mut(3).zip(cols.clone()) {
-            let (xmin, n) = c.bounds[xx];
-            let k = &c.k[xx * c.ksize..xx * c.ksize + n];
-            let (mut s0, mut s1, mut s2) = (half, half, half);
-            let taps = &row[(xmin - span.start) * 3..(xmin - span.start + n) * 3];
-            for (p, &kx) in taps.chunks_exact(3).zip(k) {
+            let (xmin, k) = c.taps(xx);
+            let (mut s0, mut s1, mut s2) = (HALF, HALF, HALF);
+            let pixels = &row[(xmin - span.start) * 3..(xmin - span.start + k.len()) * 3];
+            for (p, &kx) in pixels.chunks_exact(3).zip(k) {
                 s0 += i32::from(p[0]) * kx;
                 s1 += i32::from(p[1]) * kx;
                 s2 += i32::from(p[2]) * kx;
@@ -348,10 +370,9 @@ fn resample_vertical(
     let stride = cols.len() * 3;
     let mut acc = vec![0i32; stride];
     for (yy, orow) in rows.zip(out.pixels.to_mut().chunks_exact_mut(stride)) {
-        let (ymin, n) = c.bounds[yy];
-        let k = &c.k[yy * c.ksize..yy * c.ksize + n];
-        acc.fill(1i32 << (PRECISION_BITS - 1));
-        for (y, &ky) in (ymin..ymin + n).zip(k) {
+        let (ymin, k) = c.taps(yy);
+        acc.fill(HALF);
+        for (y, &ky) in (ymin..).zip(k) {
             for (a, &p) in acc.iter_mut().zip(src.row(y, &cols)) {
                 *a += i32::from(p) * ky;
             }
@@ -380,11 +401,8 @@ mod tests {
             let r = resize_rgb8(&img, 97, 333, f);
             assert!(r.pixels().all(|p| p.0 == [10, 128, 250]), "{f:?}");
             let c = precompute_coeffs(300, 97, f);
-            for (i, &(_, n)) in c.bounds.iter().enumerate() {
-                let s: i64 = c.k[i * c.ksize..i * c.ksize + n]
-                    .iter()
-                    .map(|&k| i64::from(k))
-                    .sum();
+            for i in 0..c.bounds.len() {
+                let s: i64 = c.taps(i).1.iter().map(|&k| i64::from(k)).sum();
                 assert!((s - (1 << PRECISION_BITS)).abs() < 64, "{f:?} {s}");
             }
         }
@@ -447,6 +465,7 @@ mod tests {
                 ] {
                     let part = resize_region_rgb8(&img, w, h, f, region);
                     assert_eq!(part.dimensions(), (region.width, region.height));
+                    assert_eq!(crop_rgb8(&whole, region), part, "{f:?} {w}x{h} {region:?}");
                     for (x, y, p) in part.enumerate_pixels() {
                         assert_eq!(
                             p,
