@@ -25,10 +25,10 @@ use vlloc::index::ViewMode;
 use vlloc::index::prepare::{decode_image, prepare, read_panorama};
 use vlloc::model::ModelDir;
 use vlloc::model::preprocess::{Filter, center_crop, resize_rgb8};
-use vlloc::synth::{SynthOptions, generate};
+use vlloc_synth::{SynthOptions, generate};
 
 fn bench_preprocess(c: &mut Criterion) {
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip");
+    let model = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
     let pre = ModelDir::open(&model)
         .expect("the tiny-clip fixture")
         .preprocessor();

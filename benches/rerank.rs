@@ -26,7 +26,7 @@ use vlloc::search::probabilities;
 
 /// The median-sized and the largest real scan, or nothing (with a message) without them.
 fn real_scans() -> Vec<Scan> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mp3d");
+    let root = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("../shared/data/mp3d");
     let dataset = match Dataset::open(&root) {
         Ok(d) => d,
         Err(e) => {

@@ -14,18 +14,26 @@ use std::path::Path;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use vlloc::bench::DESCRIPTIONS;
 use vlloc::model::{ClipTokenizer, ModelDir};
 
+/// vlloc bench's descriptions (one file, read by every benchmark of the text encoder).
+fn descriptions() -> Vec<&'static str> {
+    include_str!("descriptions.txt")
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .collect()
+}
+
 fn bench_tokenize(c: &mut Criterion) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip");
+    let descriptions = descriptions();
+    let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
     let tokenizer = ModelDir::open(&dir)
         .and_then(|m| m.tokenizer())
         .expect("the tiny-clip fixture's tokenizer");
-    let long = DESCRIPTIONS.join(" and ");
+    let long = descriptions.join(" and ");
     let unicode = "I\u{2019}m in the \u{201c}o\u{fb03}ce\u{201d}: a ＤＥＳＫ, two chairs &amp; a lamp \
                    next to the window, the wallpaper is ugly";
-    let first = tokenizer.encode(DESCRIPTIONS[0]).expect("tokens");
+    let first = tokenizer.encode(descriptions[0]).expect("tokens");
     assert!(first.ids.len() > 20 && !first.truncated);
     assert!(tokenizer.encode(&long).expect("tokens").truncated);
     let mut g = c.benchmark_group("tokenize");
@@ -36,16 +44,16 @@ fn bench_tokenize(c: &mut Criterion) {
     g.throughput(Throughput::Elements(1));
     g.bench_function("one_description", |b| {
         b.iter(|| {
-            i = (i + 1) % DESCRIPTIONS.len();
+            i = (i + 1) % descriptions.len();
             tokenizer
-                .encode(black_box(DESCRIPTIONS[i]))
+                .encode(black_box(descriptions[i]))
                 .expect("tokens")
         })
     });
     g.bench_function("clean_only", |b| {
         b.iter(|| {
-            i = (i + 1) % DESCRIPTIONS.len();
-            ClipTokenizer::clean(black_box(DESCRIPTIONS[i]))
+            i = (i + 1) % descriptions.len();
+            ClipTokenizer::clean(black_box(descriptions[i]))
         })
     });
     g.bench_function("long_truncated", |b| {
@@ -54,11 +62,11 @@ fn bench_tokenize(c: &mut Criterion) {
     g.bench_function("unicode", |b| {
         b.iter(|| tokenizer.encode(black_box(unicode)).expect("tokens"))
     });
-    g.throughput(Throughput::Elements(DESCRIPTIONS.len() as u64));
+    g.throughput(Throughput::Elements(descriptions.len() as u64));
     g.bench_function("batch_8", |b| {
         b.iter(|| {
             tokenizer
-                .encode_batch(black_box(&DESCRIPTIONS))
+                .encode_batch(black_box(&descriptions))
                 .expect("tokens")
         })
     });

@@ -11,9 +11,7 @@
 //! Modules depend one way: `dataset`, `graph` -> `store`; nothing imports `cli`.
 #![warn(missing_docs)]
 
-pub mod bench;
-pub mod cli;
-pub mod dataset;
+pub use vlloc_dataset as dataset;
 pub mod eval;
 pub mod graph;
 pub mod index;
@@ -23,6 +21,5 @@ pub mod output;
 pub mod projection;
 pub mod rerank;
 pub mod search;
-pub mod serve;
 pub mod store;
-pub mod synth;
+pub mod wire;

@@ -8,14 +8,14 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-use crate::model::{EncoderOptions, MODEL_FILES, ModelDir, ModelError, TextEncoder};
+use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
 use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
 use crate::search::{Pooling, probabilities, score_views, search_all_scans};
 use crate::store::StoreError;
-use crate::store::index_dir::{IndexReader, ModelLocation, Snapshot};
+use crate::store::index_dir::{IndexReader, Snapshot};
 
 /// Why a query failed.
 #[derive(Debug, thiserror::Error)]
@@ -32,29 +32,6 @@ pub enum LocateError {
     /// A request the index cannot answer.
     #[error("{0}")]
     Invalid(String),
-}
-
-/// A signature of the model files' sizes and modification times (cheap to compute).
-pub fn model_stat_signature(dir: &Path) -> std::io::Result<String> {
-    let mut parts = Vec::new();
-    for name in MODEL_FILES {
-        let meta = std::fs::metadata(dir.join(name))?;
-        let mtime = meta
-            .modified()?
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        parts.push(format!("{name}:{}:{mtime}", meta.len()));
-    }
-    Ok(parts.join(";"))
-}
-
-/// Where a model directory is, and its stat signature, for the index to record.
-pub fn model_location(dir: &Path) -> std::io::Result<ModelLocation> {
-    let path = std::fs::canonicalize(dir)?;
-    Ok(ModelLocation {
-        stat: model_stat_signature(&path)?,
-        path: path.display().to_string(),
-    })
 }
 
 /// Opens the model an index was built with: `explicit` if given, else the directory the
@@ -77,10 +54,7 @@ pub fn open_index_model(
         }
     };
     let model = ModelDir::open(&dir)?;
-    let unchanged = recorded.is_some_and(|loc| {
-        std::fs::canonicalize(&dir).is_ok_and(|p| p.display().to_string() == loc.path)
-            && model_stat_signature(&dir).is_ok_and(|s| s == loc.stat)
-    });
+    let unchanged = recorded.is_some_and(|loc| loc.is_unchanged(&dir));
     let expected = &snapshot.config.model;
     if !unchanged && model.fingerprint()? != expected.fingerprint {
         return Err(StoreError::ModelMismatch {
@@ -135,7 +109,7 @@ pub struct Hit {
 }
 
 /// Time spent per stage, milliseconds.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
 pub struct Timings {
     /// Tokenising and running the text model.
     pub encode_ms: f64,

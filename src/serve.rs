@@ -18,41 +18,18 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
 use tiny_http::{Header, Method, Request, Response, Server};
 
-use crate::locate::{LocateError, LocateRequest, Locator, Timings};
-use crate::rerank::RerankMode;
-use crate::search::Pooling;
-use crate::store::index_dir::IndexReader;
+use vlloc::locate::{LocateError, LocateRequest, Locator};
+use vlloc::rerank::RerankMode;
+use vlloc::search::Pooling;
+use vlloc::store::index_dir::IndexReader;
+use vlloc::wire::{Answer, ErrorJson, LocateBody, LocateJson, TimingsJson};
 
 /// Largest request body accepted, bytes.
 pub const MAX_BODY: usize = 64 * 1024;
 /// Longest description accepted, characters.
 pub const MAX_TEXT: usize = 4096;
-
-/// A `POST /locate` body.
-#[derive(Debug, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct LocateBody {
-    /// The description.
-    pub text: String,
-    /// Scan to search (all when absent).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scan: Option<String>,
-    /// Number of results (default 5, 0 = all).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub top: Option<usize>,
-    /// Rerank mode (default none).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub rerank: Option<String>,
-    /// Softmax temperature (default 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub temperature: Option<f32>,
-    /// Without a scan: search through the HNSW graph (`locate --approx`; default false).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub approx: Option<bool>,
-}
 
 struct State {
     index: PathBuf,
@@ -121,22 +98,10 @@ fn json_response(status: u16, body: String) -> Response<std::io::Cursor<Vec<u8>>
 }
 
 fn error_body(message: &str) -> String {
-    serde_json::json!({ "error": message }).to_string()
-}
-
-#[derive(Serialize)]
-struct Answer<'a> {
-    #[serde(flatten)]
-    locate: crate::cli::locate::LocateJson<'a>,
-    generation: i64,
-    timings: TimingsJson,
-}
-
-#[derive(Serialize)]
-struct TimingsJson {
-    #[serde(flatten)]
-    stages: Timings,
-    total_ms: f64,
+    serde_json::to_string(&ErrorJson {
+        error: message.to_string(),
+    })
+    .unwrap_or_default()
 }
 
 fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure> {
@@ -193,7 +158,7 @@ fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure
         }
     }
     let answer = Answer {
-        locate: crate::cli::locate::to_json(&req, &result),
+        locate: LocateJson::new(&req, &result),
         generation: result.generation,
         timings: TimingsJson {
             stages: result.timings,
@@ -268,35 +233,4 @@ pub fn serve(
         }
     });
     Ok(())
-}
-
-/// Client side of `vlloc locate --server URL`: posts one request, returns the answer's
-/// JSON (`Err` carries the server's message).
-pub fn post_locate(server: &str, body: &LocateBody) -> anyhow::Result<serde_json::Value> {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(120)))
-        .build()
-        .into();
-    let url = format!("{}/locate", server.trim_end_matches('/'));
-    let mut response = agent
-        .post(&url)
-        .send_json(body)
-        .map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
-    let status = response.status().as_u16();
-    let text = response
-        .body_mut()
-        .read_to_string()
-        .map_err(|e| anyhow::anyhow!("{url}: {e}"))?;
-    let value: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{url}: answer is not JSON ({e}): {text}"))?;
-    if status != 200 {
-        let message = value
-            .get("error")
-            .and_then(|m| m.as_str())
-            .unwrap_or(&text)
-            .to_string();
-        anyhow::bail!("{url}: {status}: {message}");
-    }
-    Ok(value)
 }

@@ -10,8 +10,8 @@ interop 1; faiss.omp_set_num_threads(N); OMP/OpenBLAS/MKL_NUM_THREADS = N for nu
 Sizes and repeat counts follow src/bench/mod.rs, --quick included.
 
 Sections (rows mirror vlloc bench's: section, name, value, unit, detail, plus backend and key):
-  text    one description per call, tokenise + run, over src/bench/mod.rs DESCRIPTIONS (read from that
-          file): ort = tokenizers (the model's tokenizer.json) + onnxruntime; torch = the
+  text    one description per call, tokenise + run, over the lines of benches/descriptions.txt (vlloc
+          bench reads the same file): ort = tokenizers (the model's tokenizer.json) + onnxruntime; torch = the
           transformers fast tokenizer + CLIPTextModelWithProjection. p50/p90/p99 ms.
   vision  images/s at batch 1, 8, 32 on preprocessed tensors (random pixels in [-1, 1]).
   index   end to end on 1024x512 JPEG panoramas written by `vlloc synth` (as src/bench/mod.rs makes
@@ -58,20 +58,18 @@ INDEX_BATCH = 8  # src/bench/mod.rs index section
 TOP_K = 10
 QUERY_BATCH = 32
 
-DESCRIPTIONS_SOURCE = ROOT / "src" / "bench" / "mod.rs"
+DESCRIPTIONS_SOURCE = ROOT / "benches" / "descriptions.txt"
 
 
 def descriptions() -> list[str]:
-    """vlloc bench's DESCRIPTIONS, read from its source so that both sides time the same texts (one
-    copy: a stale second copy here would compare different work without a word)."""
+    """vlloc bench's descriptions, one per line of the file it reads too, so that both sides time
+    the same texts (one copy: a stale second copy here would compare different work without a word)."""
     try:
-        src = DESCRIPTIONS_SOURCE.read_text()
-        body = re.search(r"pub const DESCRIPTIONS: \[&str; \d+\] = \[(.*?)\];", src, re.S).group(1)
-        found = [json.loads(s) for s in re.findall(r'"(?:[^"\\]|\\.)*"', body)]
-    except (OSError, AttributeError, ValueError) as e:
-        raise SystemExit(f"bench_python: cannot read DESCRIPTIONS from {DESCRIPTIONS_SOURCE}: {e}") from e
+        found = [line for line in DESCRIPTIONS_SOURCE.read_text().splitlines() if line.strip()]
+    except OSError as e:
+        raise SystemExit(f"bench_python: cannot read the descriptions {DESCRIPTIONS_SOURCE}: {e}") from e
     if not found:
-        raise SystemExit(f"bench_python: DESCRIPTIONS in {DESCRIPTIONS_SOURCE} is empty")
+        raise SystemExit(f"bench_python: {DESCRIPTIONS_SOURCE} is empty")
     return found
 
 

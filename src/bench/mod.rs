@@ -14,7 +14,7 @@
 pub mod probes;
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, OnceLock};
+use std::sync::{LazyLock, Mutex, OnceLock};
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -22,29 +22,26 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::dataset::Dataset;
-use crate::graph::DistMatrix;
-use crate::index::{IndexOptions, Progress, ViewMode};
-use crate::locate::{LocateRequest, Locator};
-use crate::model::{EncoderOptions, ModelDir};
-use crate::rerank::RerankMode;
-use crate::search::Pooling;
-use crate::search::exact::TopK;
-use crate::search::hnsw::synthetic::{add, gaussian, normalize};
-use crate::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
-use crate::store::vectors::{Dtype, VectorFile, VectorWriter};
+use vlloc::dataset::Dataset;
+use vlloc::graph::DistMatrix;
+use vlloc::index::{IndexOptions, Progress, ViewMode};
+use vlloc::locate::{LocateRequest, Locator};
+use vlloc::model::{EncoderOptions, ModelDir};
+use vlloc::rerank::RerankMode;
+use vlloc::search::Pooling;
+use vlloc::search::exact::TopK;
+use vlloc::search::hnsw::synthetic::{add, gaussian, normalize};
+use vlloc::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
+use vlloc::store::vectors::{Dtype, VectorFile, VectorWriter};
 
-/// Realistic descriptions of 20-25 words, in the style of the paper's.
-pub const DESCRIPTIONS: [&str; 8] = [
-    "i am in a small bathroom with white tiles, there is a mirror above the sink and a towel next to the shower",
-    "i am standing in a bright kitchen with white cabinets, a steel fridge and a wooden table near the big window",
-    "the room has a big grey sofa facing a television, a plant in the corner and a framed picture on the wall",
-    "i see a double bed with blue sheets, a lamp on the nightstand and the wallpaper is ugly with green stripes",
-    "i am in a long hallway with wooden floor, there are doors on both sides and a painting at the far end",
-    "this looks like an office with a desk, a black chair, a bookshelf full of books and a window behind me",
-    "there is a dining table with six chairs under a chandelier and through the doorway i can see the kitchen",
-    "i am at the bottom of the stairs next to the front door, there is a coat rack and a small mirror",
-];
+/// Realistic descriptions of 20-25 words, in the style of the paper's: the lines of
+/// benches/descriptions.txt, which the criterion benches and the Python baseline read too.
+pub static DESCRIPTIONS: LazyLock<Vec<&'static str>> = LazyLock::new(|| {
+    include_str!("../../benches/descriptions.txt")
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .collect()
+});
 
 /// Latency statistics, milliseconds.
 #[derive(Debug, Clone, Serialize)]
@@ -259,7 +256,7 @@ fn sum_f32(c: &[f32]) -> f32 {
 }
 
 /// Milliseconds of each of `n` encodes, the DESCRIPTIONS in turn.
-fn text_times(enc: &crate::model::TextEncoder, n: usize) -> anyhow::Result<Vec<f64>> {
+fn text_times(enc: &vlloc::model::TextEncoder, n: usize) -> anyhow::Result<Vec<f64>> {
     let mut times = Vec::with_capacity(n);
     for i in 0..n {
         let t = Instant::now();
@@ -277,7 +274,7 @@ fn bench_queries(dim: usize) -> Vec<Vec<f32>> {
 
 /// Milliseconds of each of `n` exact all-scans top-10 searches, `queries` in turn.
 fn all_scans_times(
-    snap: &crate::store::index_dir::Snapshot,
+    snap: &vlloc::store::index_dir::Snapshot,
     queries: &[Vec<f32>],
     n: usize,
 ) -> Vec<f64> {
@@ -287,7 +284,7 @@ fn all_scans_times(
         .take(n)
         .map(|q| {
             let t = Instant::now();
-            std::hint::black_box(crate::search::search_all_scans(
+            std::hint::black_box(vlloc::search::search_all_scans(
                 snap,
                 q,
                 10,
@@ -451,7 +448,7 @@ fn sum_words(bytes: &[u8]) -> u64 {
 
 /// A 10,000-view index over the 90 real Matterport3D graphs, or the first scans of it;
 /// returns its directory. The vectors are clustered as CLIP embeddings of a building are
-/// (as [`crate::search::hnsw::synthetic`] makes them): a direction shared by everything, one
+/// (as [`vlloc::search::hnsw::synthetic`] makes them): a direction shared by everything, one
 /// per scan, one per "room" (a 5 m x 5 m x 3 m cell of view positions) and per-view noise,
 /// so that the HNSW rows measure a graph on structured data; exact search does not depend
 /// on the values.
@@ -486,7 +483,7 @@ fn build_index_of_random_vectors(
             dtype: Dtype::F32,
         },
     )?;
-    if let Some(location) = model_dir.and_then(|d| crate::locate::model_location(d).ok()) {
+    if let Some(location) = model_dir.and_then(|d| vlloc::model::ModelLocation::of(d).ok()) {
         // As `vlloc index` does: `locate` then trusts the model by its file metadata.
         writer.set_model_location(location);
     }
@@ -557,10 +554,10 @@ fn against_bound(bytes: usize, ms_per_query: f64, bound_gbs: f64) -> (f64, Strin
 fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>> {
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
-    let kernel = crate::store::vectors::Kernel::best().name();
+    let kernel = vlloc::store::vectors::Kernel::best().name();
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
-    let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
+    let snap = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
     let views = snap.views();
     let parts: Vec<&[u8]> = snap
         .scans
@@ -687,12 +684,12 @@ fn check_top_k(file: &VectorFile, query: &[f32], top: &[(usize, f32)]) -> anyhow
 /// HNSW over the same 10,000-view store, with the crate's default parameters: build time,
 /// recall@10 of `--approx` against exact search, and its query time.
 fn hnsw_bench(
-    snap: &crate::store::index_dir::Snapshot,
+    snap: &vlloc::store::index_dir::Snapshot,
     views: usize,
     exact_ms: f64,
     quick: bool,
 ) -> anyhow::Result<Vec<Row>> {
-    use crate::search::hnsw::{self, HnswIndex, HnswParams};
+    use vlloc::search::hnsw::{self, HnswIndex, HnswParams};
     let params = HnswParams::default();
     let threads = rayon::current_num_threads();
     let t = Instant::now();
@@ -712,7 +709,7 @@ fn hnsw_bench(
     let queries = hnsw::synthetic::queries(snap, if quick { 100 } else { 400 }, 1.0, 5);
     let (mut recall, mut times) = (0.0, Vec::new());
     for q in &queries {
-        let (exact, _) = crate::search::search_all_scans(snap, q, 10, Pooling::Max, 100.0);
+        let (exact, _) = vlloc::search::search_all_scans(snap, q, 10, Pooling::Max, 100.0);
         let t = Instant::now();
         let (approx, _) = hnsw::search_all_scans_approx(snap, &graph, q, 10, Pooling::Max, 100.0)?;
         times.push(ms(t));
@@ -767,7 +764,7 @@ fn vision_rate(
 
 /// `batch` preprocessed images of random pixels in [-1, 1] (the encoder's cost does not
 /// depend on them).
-fn random_pixels(enc: &crate::model::VisionEncoder, batch: usize) -> Vec<f32> {
+fn random_pixels(enc: &vlloc::model::VisionEncoder, batch: usize) -> Vec<f32> {
     let per = enc.preprocessor().output_len();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     (0..batch * per)
@@ -777,7 +774,7 @@ fn random_pixels(enc: &crate::model::VisionEncoder, batch: usize) -> Vec<f32> {
 
 /// Images/s of a warm encoder: the median over `repeats` timed batches.
 fn vision_rate_of(
-    enc: &crate::model::VisionEncoder,
+    enc: &vlloc::model::VisionEncoder,
     pixels: &[f32],
     batch: usize,
     repeats: usize,
@@ -832,7 +829,7 @@ fn index_bench(
 /// Python baseline indexes the same files).
 fn index_data(tmp: &Path, views: usize) -> anyhow::Result<PathBuf> {
     let data = tmp.join("index-data");
-    let synth = crate::synth::SynthOptions {
+    let synth = vlloc_synth::SynthOptions {
         scans: 1,
         seed: 11,
         width: 1024,
@@ -840,7 +837,7 @@ fn index_data(tmp: &Path, views: usize) -> anyhow::Result<PathBuf> {
         force: true,
         ..Default::default()
     };
-    crate::synth::generate(&synth, &data)?;
+    vlloc_synth::generate(&synth, &data)?;
     Ok(data)
 }
 
@@ -874,7 +871,7 @@ fn index_pipeline_rate(
         threads,
         workers: threads,
     };
-    crate::index::run(&options, &stamps)?;
+    vlloc::index::run(&options, &stamps)?;
     let started = stamps.started.into_inner();
     let batches = stamps
         .batches

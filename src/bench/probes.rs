@@ -24,11 +24,11 @@ use super::{
     fake_model, index_data, index_pipeline_rate, locate_request, median, ms, random_pixels,
     text_times, top_k_times, vision_rate_of, write_random_store,
 };
-use crate::locate::Locator;
-use crate::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
-use crate::rerank::RerankMode;
-use crate::store::index_dir::Snapshot;
-use crate::store::vectors::{Dtype, VectorFile};
+use vlloc::locate::Locator;
+use vlloc::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
+use vlloc::rerank::RerankMode;
+use vlloc::store::index_dir::Snapshot;
+use vlloc::store::vectors::{Dtype, VectorFile};
 
 /// Every probe, with what one call measures. `tools/bench_python.py` uses the same names
 /// and sizes.
@@ -205,7 +205,7 @@ impl Probes<'_> {
                         10_000,
                         None,
                     )?;
-                    let snap = crate::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
+                    let snap = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
                     self.small = Some((snap, bench_queries(dim)));
                 }
                 let (snap, queries) = self.small.as_ref().expect("built above");

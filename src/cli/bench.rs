@@ -1,31 +1,31 @@
 //! `vlloc bench`: how fast each stage runs on this machine (see [`crate::bench`]).
 use std::io::Write;
-use std::path::PathBuf;
 
 use anyhow::{Result, bail};
+
+use super::args::{ModelChoice, Output};
 
 use crate::bench::{BenchOptions, Row, SECTIONS, run as run_bench};
 
 /// Arguments of `vlloc bench`.
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Model directory for the text, vision, index and locate sections (default: the bundled
-    /// demo model, as every command; `$VLLOC_MODEL` overrides it).
-    #[arg(long, value_name = "DIR")]
-    pub model: Option<PathBuf>,
+    /// The model of the text, vision, index and locate sections.
+    #[command(flatten)]
+    pub model: ModelChoice,
     /// Sections to run, comma-separated (default: all of them):
     /// memory, search, text, vision, index, locate.
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub sections: Vec<String>,
-    /// Threads for ONNX Runtime and search.
+    /// Threads for ONNX Runtime and search (2 by default, not all cores, so that figures
+    /// compare across machines and with the Python baselines).
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub threads: usize,
     /// Smaller sizes, a quick look.
     #[arg(long)]
     pub quick: bool,
-    /// Print JSON (one object with every row).
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub output: Output,
     /// Answer probes instead of running sections: read probe names from stdin, one per
     /// line, and print one JSON line per measurement. For paired comparisons against the
     /// Python baselines (tools/bench_paired.py); the probes are text/p50,
@@ -39,7 +39,7 @@ pub struct BenchArgs {
 pub fn run(args: BenchArgs) -> Result<()> {
     if args.serve {
         let opts = BenchOptions {
-            model: Some(crate::model::bundled::resolve(args.model.as_deref())?),
+            model: Some(args.model.resolve()?),
             sections: Vec::new(),
             threads: args.threads,
             quick: args.quick,
@@ -66,8 +66,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let needs_model = sections
         .iter()
         .any(|s| !matches!(s.as_str(), "memory" | "search"));
-    let model = if needs_model || args.model.is_some() {
-        Some(crate::model::bundled::resolve(args.model.as_deref())?)
+    let model = if needs_model || args.model.dir.is_some() {
+        Some(args.model.resolve()?)
     } else {
         None
     };
@@ -78,7 +78,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         quick: args.quick,
         exe: std::env::current_exe()?,
     };
-    let json = args.json;
+    let json = args.output.json;
     if !json {
         println!(
             "{:<8} {:<66} {:>12} {:<10} detail",

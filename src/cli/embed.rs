@@ -12,15 +12,14 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use crate::model::{EncoderOptions, ModelDir, bundled, clip::check_same_space};
+use super::args::{ModelChoice, Output, Threads};
+use vlloc::model::{EncoderOptions, ModelDir, clip::check_same_space};
 
 /// Arguments of `vlloc embed`.
 #[derive(Debug, clap::Args)]
 pub struct EmbedArgs {
-    /// Model directory, in the layout tools/export_clip.py writes (default: $VLLOC_MODEL, else
-    /// the bundled demo model models/demo).
-    #[arg(long, value_name = "DIR")]
-    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelChoice,
     /// A description to embed (repeatable).
     #[arg(long = "text", value_name = "T")]
     pub texts: Vec<String>,
@@ -30,12 +29,10 @@ pub struct EmbedArgs {
     /// An image file to embed (repeatable). PNG or JPEG; EXIF orientation is applied.
     #[arg(long = "image", value_name = "PATH")]
     pub images: Vec<PathBuf>,
-    /// Print one JSON object per line instead of plain lines.
-    #[arg(long)]
-    pub json: bool,
-    /// ONNX Runtime intra-op threads.
-    #[arg(long, default_value_t = 2, hide = true)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub output: Output,
+    #[command(flatten)]
+    pub threads: Threads,
     /// Largest number of inputs per ONNX Runtime run.
     #[arg(long, default_value_t = 32, hide = true)]
     pub batch: usize,
@@ -90,9 +87,9 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
     if texts.is_empty() && args.images.is_empty() {
         bail!("nothing to embed: give --text, --text-file or --image");
     }
-    let model = ModelDir::open(bundled::resolve(args.model.as_deref())?)?;
+    let model = ModelDir::open(args.model.resolve()?)?;
     let options = EncoderOptions {
-        intra_threads: args.threads.max(1),
+        intra_threads: args.threads.get(),
         max_batch: args.batch.max(1),
     };
     let text_encoder = if texts.is_empty() {
@@ -124,7 +121,7 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
                     preview(text)
                 )?;
             }
-            if args.json {
+            if args.output.json {
                 serde_json::to_writer(
                     &mut *out,
                     &TextOut {
@@ -142,7 +139,7 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
     if let Some(encoder) = &vision_encoder {
         let embeddings = encoder.encode_paths(&args.images)?;
         for (path, e) in args.images.iter().zip(embeddings.rows()) {
-            if args.json {
+            if args.output.json {
                 serde_json::to_writer(
                     &mut *out,
                     &ImageOut {
@@ -188,12 +185,14 @@ mod tests {
     #[test]
     fn nothing_to_embed_is_an_error_before_loading_anything() {
         let args = EmbedArgs {
-            model: Some(PathBuf::from("/nonexistent")),
+            model: super::super::args::ModelChoice {
+                dir: Some(PathBuf::from("/nonexistent")),
+            },
             texts: vec![],
             text_file: None,
             images: vec![],
-            json: false,
-            threads: 2,
+            output: Default::default(),
+            threads: Default::default(),
             batch: 32,
         };
         let e = run_to(args, &mut Vec::new(), &mut Vec::new()).unwrap_err();

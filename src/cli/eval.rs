@@ -7,16 +7,16 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::eval::run::{EvalReport, EvalRun, run as run_eval};
-use crate::eval::{EvalOptions, Metrics, Protocol};
-use crate::rerank::RerankMode;
+use super::args::{IndexDir, IndexModel, Output, Threads};
+use vlloc::eval::run::{EvalReport, EvalRun, run as run_eval};
+use vlloc::eval::{EvalOptions, Metrics, Protocol};
+use vlloc::rerank::RerankMode;
 
 /// Arguments of `vlloc eval`.
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// Index directory.
-    #[arg(long, value_name = "DIR", default_value = "index")]
-    pub index: PathBuf,
+    #[command(flatten)]
+    pub index: IndexDir,
     /// Queries: JSON Lines of {"scan", "view", "text", optional "id"}.
     #[arg(long, value_name = "FILE.jsonl")]
     pub queries: PathBuf,
@@ -33,27 +33,24 @@ pub struct EvalArgs {
     /// "close" means a guess strictly nearer than this many metres (graph distance).
     #[arg(long, value_name = "M", default_value_t = 3.0)]
     pub close: f32,
-    /// Print JSON (fractions) instead of a table.
-    #[arg(long, conflicts_with = "markdown")]
-    pub json: bool,
-    /// Print Markdown tables (percent, as in the paper).
-    #[arg(long)]
+    #[command(flatten)]
+    pub output: Output,
+    /// Print Markdown tables (percent, as in the paper; --json gives fractions).
+    #[arg(long, conflicts_with = "json")]
     pub markdown: bool,
     /// Write one JSON line per query and mode to this file.
     #[arg(long, value_name = "OUT.jsonl")]
     pub per_query: Option<PathBuf>,
-    /// Model directory (default: the one the index was built with).
-    #[arg(long, value_name = "DIR")]
-    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: IndexModel,
     /// Softmax temperature.
     #[arg(long, value_name = "T", default_value_t = 1.0)]
     pub temperature: f32,
     /// Descriptions per text-encoder batch.
     #[arg(long, value_name = "N", default_value_t = 16, hide = true)]
     pub batch: usize,
-    /// ONNX Runtime threads.
-    #[arg(long, value_name = "N", hide = true)]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub threads: Threads,
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
@@ -94,7 +91,7 @@ const RULES: &str = "close = graph distance < threshold; a guess that cannot rea
 `unreachable`); same_room is over queries whose target has a region (same_room_n); random = \
 exact expectation of a uniform guess among the same candidates";
 
-fn metrics_json(b: &crate::eval::Breakdown) -> Option<MetricsJson> {
+fn metrics_json(b: &vlloc::eval::Breakdown) -> Option<MetricsJson> {
     b.overall.metrics().as_ref().map(MetricsJson::from)
 }
 
@@ -275,7 +272,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         args.rerank.clone()
     };
     let config = EvalRun {
-        index: args.index.clone(),
+        index: args.index.dir.clone(),
         queries: args.queries.clone(),
         protocol: args.protocol,
         seed: args.seed,
@@ -284,11 +281,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
             close_threshold_m: args.close,
             ..EvalOptions::default()
         },
-        model: args.model.clone(),
+        model: args.model.dir.clone(),
         batch: args.batch,
-        threads: args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())),
+        threads: args.threads.get(),
         temperature: args.temperature,
     };
     let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
@@ -327,7 +322,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     let mut out = std::io::stdout().lock();
-    if args.json {
+    if args.output.json {
         serde_json::to_writer(&mut out, &to_json(&report, &args))?;
         writeln!(out)?;
     } else {

@@ -5,10 +5,11 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::dataset::Dataset;
-use crate::index::{self, IndexOptions, Progress, Quiet, ViewMode};
-use crate::model::bundled;
-use crate::store::vectors::Dtype;
+use super::args::{IndexDir, ModelChoice, Output, Threads};
+use vlloc::dataset::Dataset;
+use vlloc::index::{self, IndexOptions, Progress, Quiet, ViewMode};
+use vlloc::model::bundled;
+use vlloc::store::vectors::Dtype;
 
 /// Arguments of `vlloc index`.
 #[derive(Debug, clap::Args)]
@@ -23,13 +24,10 @@ pub struct IndexArgs {
     /// Index every scan of the dataset.
     #[arg(long)]
     pub all: bool,
-    /// Model directory (the layout tools/export_clip.py writes; default: $VLLOC_MODEL, else the
-    /// bundled demo model models/demo, which knows only synthetic buildings).
-    #[arg(long, value_name = "DIR")]
-    pub model: Option<PathBuf>,
-    /// Index directory (created if needed).
-    #[arg(long, value_name = "DIR", default_value = "index")]
-    pub index: PathBuf,
+    #[command(flatten)]
+    pub model: ModelChoice,
+    #[command(flatten)]
+    pub index: IndexDir,
     /// Views per ONNX Runtime batch.
     #[arg(long, value_name = "N", default_value_t = 8)]
     pub batch: usize,
@@ -38,8 +36,8 @@ pub struct IndexArgs {
     /// `view_mode` file (the mode it was trained on), else pano.
     #[arg(long, value_name = "MODE")]
     pub view_mode: Option<ViewMode>,
-    /// Storage type of the vectors.
-    #[arg(long, value_enum, default_value_t = Dtype::F32)]
+    /// Storage type of the vectors: f32 or f16.
+    #[arg(long, value_name = "DTYPE", default_value_t = Dtype::F32)]
     pub dtype: Dtype,
     /// Fail on any bad panorama, keeping the previous generation.
     #[arg(long)]
@@ -47,12 +45,10 @@ pub struct IndexArgs {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
-    /// Print the summary as JSON.
-    #[arg(long)]
-    pub json: bool,
-    /// ONNX Runtime threads (default: all cores).
-    #[arg(long, value_name = "N")]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub output: Output,
+    #[command(flatten)]
+    pub threads: Threads,
     /// Image decoding threads (default: all cores).
     #[arg(long, value_name = "N", hide = true)]
     pub workers: Option<usize>,
@@ -82,7 +78,7 @@ pub fn run(args: IndexArgs) -> Result<()> {
     if scans.is_empty() {
         bail!("{}: no scans to index", args.data.display());
     }
-    let model = bundled::resolve(args.model.as_deref())?;
+    let model = args.model.resolve()?;
     let view_mode = match args.view_mode {
         Some(mode) => mode,
         None => match bundled::recommended_view_mode(&model)? {
@@ -96,16 +92,16 @@ pub fn run(args: IndexArgs) -> Result<()> {
     let options = IndexOptions {
         data: args.data.clone(),
         scans,
-        index: args.index.clone(),
+        index: args.index.dir.clone(),
         model,
         batch: args.batch.max(1),
         view_mode,
         dtype: args.dtype,
         strict: args.strict,
-        threads: args.threads.unwrap_or(cores),
+        threads: args.threads.get(),
         workers: args.workers.unwrap_or(cores),
     };
-    let show_bar = !args.quiet && !args.json && std::io::stderr().is_terminal();
+    let show_bar = !args.quiet && !args.output.json && std::io::stderr().is_terminal();
     let summary = if show_bar {
         let bar = ProgressBar::new(0).with_style(
             ProgressStyle::with_template(
@@ -119,8 +115,11 @@ pub fn run(args: IndexArgs) -> Result<()> {
     } else {
         index::run(&options, &Quiet)?
     };
+    for warning in &summary.warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
     let mut out = std::io::stdout().lock();
-    if args.json {
+    if args.output.json {
         serde_json::to_writer(&mut out, &summary)?;
         writeln!(out)?;
     } else {

@@ -6,10 +6,11 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use crate::dataset::Dataset;
-use crate::dataset::panorama::Lookup;
-use crate::graph::{DistMatrix, components};
-use crate::store::index_dir::{Failure, IndexReader};
+use vlloc::dataset::Dataset;
+use vlloc::dataset::panorama::Lookup;
+use vlloc::graph::{DistMatrix, components};
+use super::args::Output;
+use vlloc::store::index_dir::{Failure, IndexReader};
 
 /// Arguments of `vlloc info`.
 #[derive(Debug, clap::Args)]
@@ -27,9 +28,8 @@ pub struct InfoArgs {
     /// Print the scan's all-pairs graph distances as JSON (needs exactly one --scan).
     #[arg(long)]
     pub distances: bool,
-    /// Print JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub output: Output,
 }
 
 /// One scan's counts, as `--json` prints them.
@@ -113,7 +113,7 @@ pub fn run(args: InfoArgs) -> Result<()> {
             components: components(scan.views.len(), &scan.edges),
         });
     }
-    if args.json {
+    if args.output.json {
         serde_json::to_writer(&mut out, &InfoOut { scans: &infos })?;
         writeln!(out)?;
     } else {
@@ -233,7 +233,7 @@ fn index_info(args: InfoArgs) -> Result<()> {
         failed: &failed,
     };
     let mut out = std::io::stdout().lock();
-    if args.json {
+    if args.output.json {
         serde_json::to_writer(&mut out, &info)?;
         writeln!(out)?;
         return Ok(());

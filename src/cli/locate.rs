@@ -3,12 +3,13 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use serde::Serialize;
 
-use crate::locate::{Hit, LocateRequest, LocateResult, Locator};
-use crate::output::svg::{MapSpec, write_map};
-use crate::rerank::RerankMode;
-use crate::search::Pooling;
+use super::args::{IndexDir, IndexModel, Output, Threads};
+use vlloc::locate::{LocateRequest, Locator};
+use vlloc::wire::{HitJson, LocateBody, LocateJson, post_locate};
+use vlloc::output::svg::{MapSpec, write_map};
+use vlloc::rerank::RerankMode;
+use vlloc::search::Pooling;
 
 /// Arguments of `vlloc locate`.
 #[derive(Debug, clap::Args)]
@@ -16,9 +17,8 @@ pub struct LocateArgs {
     /// What the person says about where they are.
     #[arg(value_name = "DESCRIPTION")]
     pub text: String,
-    /// Index directory.
-    #[arg(long, value_name = "DIR", default_value = "index")]
-    pub index: PathBuf,
+    #[command(flatten)]
+    pub index: IndexDir,
     /// The building to search; without it, every scan of the index.
     #[arg(long, value_name = "SCAN")]
     pub scan: Option<String>,
@@ -31,18 +31,16 @@ pub struct LocateArgs {
     /// Softmax temperature (probabilities ∝ exp(logit_scale · score / T)).
     #[arg(long, value_name = "T", default_value_t = 1.0)]
     pub temperature: f32,
-    /// Print JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub output: Output,
     /// Write a top-down SVG map of the scan's probabilities (needs --scan).
     #[arg(long, value_name = "OUT.svg", requires = "scan")]
     pub map: Option<PathBuf>,
     /// The true view, starred on the map and reported in the table.
     #[arg(long, value_name = "VIEW", requires = "scan")]
     pub target: Option<String>,
-    /// Model directory (default: the one the index was built with).
-    #[arg(long, value_name = "DIR")]
-    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: IndexModel,
     /// Ask a running `vlloc serve` (e.g. http://127.0.0.1:7878) instead of loading the
     /// model and index here: warm latency.
     #[arg(long, value_name = "URL", conflicts_with_all = ["map", "target", "model"])]
@@ -57,60 +55,10 @@ pub struct LocateArgs {
     #[arg(long, conflicts_with_all = ["scan", "map", "target"])]
     pub approx: bool,
     /// Pooling over a view's crops (crops view mode).
-    #[arg(long, value_enum, default_value_t = Pooling::Max, hide = true)]
+    #[arg(long, value_name = "max|mean", default_value_t = Pooling::Max, hide = true)]
     pub pooling: Pooling,
-    /// ONNX Runtime threads.
-    #[arg(long, value_name = "N", hide = true)]
-    pub threads: Option<usize>,
-}
-
-/// `--json` output.
-#[derive(Serialize)]
-pub struct LocateJson<'a> {
-    /// The scan searched (null: all).
-    pub scan: Option<&'a str>,
-    /// The description.
-    pub text: &'a str,
-    /// The rerank mode.
-    pub rerank: String,
-    /// Ranked results.
-    pub results: Vec<HitJson<'a>>,
-}
-
-/// One result in `--json` output.
-#[derive(Serialize)]
-pub struct HitJson<'a> {
-    rank: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    scan: Option<&'a str>,
-    view: &'a str,
-    region: Option<&'a str>,
-    score: f32,
-    probability: f32,
-    position: [f64; 3],
-}
-
-/// The JSON document of one answer (shared with `serve`).
-pub fn to_json<'a>(request: &'a LocateRequest, result: &'a LocateResult) -> LocateJson<'a> {
-    let cross_scan = request.scan.is_none();
-    LocateJson {
-        scan: request.scan.as_deref(),
-        text: &request.text,
-        rerank: request.rerank.to_string(),
-        results: result
-            .results
-            .iter()
-            .map(|h: &'a Hit| HitJson {
-                rank: h.rank,
-                scan: cross_scan.then_some(h.scan.as_str()),
-                view: &h.view,
-                region: h.region.as_deref(),
-                score: h.score,
-                probability: h.probability,
-                position: h.position,
-            })
-            .collect(),
-    }
+    #[command(flatten)]
+    pub threads: Threads,
 }
 
 /// Runs `vlloc locate`.
@@ -119,14 +67,11 @@ pub fn run(args: LocateArgs) -> Result<()> {
         return run_remote(server, &args);
     }
     let scans = args.scan.clone().map(|s| vec![s]);
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
     let locator = Locator::open(
-        &args.index,
+        &args.index.dir,
         scans.as_deref(),
-        args.model.as_deref(),
-        threads,
+        args.model.dir.as_deref(),
+        args.threads.get(),
     )?
     .with_approx(args.approx);
     let target = match (&args.target, &args.scan) {
@@ -165,11 +110,12 @@ pub fn run(args: LocateArgs) -> Result<()> {
         bail!("no view of the index has a vector to rank");
     }
     let mut out = std::io::stdout().lock();
-    if args.json {
-        serde_json::to_writer(&mut out, &to_json(&request, &result))?;
+    let doc = LocateJson::new(&request, &result);
+    if args.output.json {
+        serde_json::to_writer(&mut out, &doc)?;
         writeln!(out)?;
     } else {
-        print_table(&mut out, &result, args.scan.is_none())?;
+        print_table(&mut out, &doc.results, args.scan.is_none())?;
     }
     let mut note = None;
     if let (Some(scan), Some(t)) = (&args.scan, target) {
@@ -184,7 +130,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
             .get(result.order[0], t)
             .map_or("unreachable".to_string(), |d| format!("{d:.2} m"));
         let line = format!("target rank {rank}, best guess {dist} from it (graph distance)");
-        if !args.json {
+        if !args.output.json {
             writeln!(
                 out,
                 "target {}: rank {rank}, best guess {dist} away",
@@ -216,7 +162,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
-    let body = crate::serve::LocateBody {
+    let body = LocateBody {
         text: args.text.clone(),
         scan: args.scan.clone(),
         top: Some(args.top),
@@ -224,66 +170,18 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         temperature: Some(args.temperature),
         approx: args.approx.then_some(true),
     };
-    let answer = crate::serve::post_locate(server, &body)?;
+    let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();
-    if args.json {
-        // Exactly the fields `locate --json` prints, in its order.
-        let mut doc = serde_json::Map::new();
-        for key in ["scan", "text", "rerank", "results"] {
-            doc.insert(
-                key.into(),
-                answer.get(key).cloned().unwrap_or(serde_json::Value::Null),
-            );
-        }
-        serde_json::to_writer(&mut out, &doc)?;
+    if args.output.json {
+        serde_json::to_writer(&mut out, &answer.locate)?;
         writeln!(out)?;
-        return Ok(());
+    } else {
+        print_table(&mut out, &answer.locate.results, args.scan.is_none())?;
     }
-    let results: Vec<RemoteHit> = serde_json::from_value(answer["results"].clone())
-        .context("unexpected answer from the server")?;
-    let result = LocateResult {
-        results: results
-            .into_iter()
-            .map(|h| Hit {
-                rank: h.rank,
-                scan: h.scan.or_else(|| args.scan.clone()).unwrap_or_default(),
-                view: h.view,
-                index: 0,
-                region: h.region,
-                score: h.score,
-                probability: h.probability,
-                position: h.position,
-            })
-            .collect(),
-        probabilities: Vec::new(),
-        order: Vec::new(),
-        truncated: false,
-        views_without_vectors: 0,
-        timings: Default::default(),
-        generation: answer["generation"].as_i64().unwrap_or(0),
-        warnings: Vec::new(),
-    };
-    print_table(&mut out, &result, args.scan.is_none())?;
     Ok(())
 }
 
-#[derive(serde::Deserialize)]
-struct RemoteHit {
-    rank: usize,
-    #[serde(default)]
-    scan: Option<String>,
-    view: String,
-    region: Option<String>,
-    score: f32,
-    probability: f32,
-    position: [f64; 3],
-}
-
-fn print_table(
-    out: &mut impl Write,
-    result: &LocateResult,
-    with_scan: bool,
-) -> std::io::Result<()> {
+fn print_table(out: &mut impl Write, hits: &[HitJson], with_scan: bool) -> std::io::Result<()> {
     let scan_col = if with_scan {
         format!("{:<13}", "scan")
     } else {
@@ -294,9 +192,9 @@ fn print_table(
         "{:>4}  {scan_col}{:<32}  {:<14} {:>24}  {:>7}  {:>11}",
         "rank", "view", "region", "position (m)", "score", "probability"
     )?;
-    for h in &result.results {
+    for h in hits {
         let scan = if with_scan {
-            format!("{:<13}", h.scan)
+            format!("{:<13}", h.scan.as_deref().unwrap_or("-"))
         } else {
             String::new()
         };

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand};
 
+mod args;
 pub mod bench;
 pub mod embed;
 pub mod eval;

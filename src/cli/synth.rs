@@ -1,13 +1,13 @@
 //! `vlloc synth`: write a synthetic dataset in the Matterport3D layout (connectivity JSON,
 //! `.house`, panoramas) plus `queries.jsonl`, for tests, the demo, benchmarks and finetuning.
-//! The work is in [`crate::synth`]; this file maps flags to [`SynthOptions`] and prints a
+//! The work is in [`vlloc_synth`]; this file maps flags to [`SynthOptions`] and prints a
 //! short summary.
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 
-use crate::synth::{PanoFormat, SynthOptions, generate};
+use vlloc_synth::{PanoFormat, SynthOptions, generate};
 
 /// Panorama layout on disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

@@ -99,6 +99,10 @@ pub struct IndexSummary {
     /// JSON summary.
     #[serde(skip)]
     pub hnsw: Option<crate::search::hnsw::BuildReport>,
+    /// Problems that did not stop the run (cleaning up old segments, building the HNSW
+    /// graph), for the caller to report. Not in the JSON summary.
+    #[serde(skip)]
+    pub warnings: Vec<String>,
 }
 
 /// Why a run failed.
@@ -144,7 +148,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         .map(|id| dataset.load_scan(id))
         .collect::<Result<Vec<_>, _>>()?;
     let mut writer = Writer::begin(&options.index, config)?;
-    if let Ok(location) = crate::locate::model_location(&options.model) {
+    if let Ok(location) = crate::model::ModelLocation::of(&options.model) {
         writer.set_model_location(location);
     }
     let mut encoder: Option<VisionEncoder> = None;
@@ -160,6 +164,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         views_per_second: 0.0,
         failures: Vec::new(),
         hnsw: None,
+        warnings: Vec::new(),
     };
     for scan in &scans {
         progress.scan(&scan.id);
@@ -245,21 +250,20 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     summary.seconds = started.elapsed().as_secs_f64();
     summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
     crate::store::failpoint::hit("before-commit");
-    let generation = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
-    summary.generation = generation;
+    let commit = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
+    summary.generation = commit.generation;
+    summary.warnings.extend(commit.warnings);
     // Derived data, after the commit and outside it: a failure or a crash here leaves the
     // committed generation intact (see `crate::search::hnsw`).
     let params = crate::search::hnsw::HnswParams::default();
     match crate::search::hnsw::build_for_live(&options.index, &params) {
         Ok(report) => {
-            for w in &report.warnings {
-                eprintln!("vlloc: warning: {w}");
-            }
+            summary.warnings.extend(report.warnings.iter().cloned());
             summary.hnsw = Some(report);
         }
-        Err(e) => eprintln!(
-            "vlloc: warning: the HNSW graph for `locate --approx` was not built ({e}); --approx searches exactly until the next `vlloc index`"
-        ),
+        Err(e) => summary.warnings.push(format!(
+            "the HNSW graph for `locate --approx` was not built ({e}); --approx searches exactly until the next `vlloc index`"
+        )),
     }
     Ok(summary)
 }

@@ -2,13 +2,16 @@
 //!
 //! The checkout ships `models/demo`, a small CLIP trained only on `vlloc synth` buildings (see
 //! its README). Commands that take `--model` fall back to it so that a fresh clone works end to
-//! end, and they say so on stderr, because that model knows nothing of real buildings.
+//! end, and the CLI says so on stderr ([`bundled_notice`]), because that model knows nothing
+//! of real buildings.
 //!
 //! Looked up in order: `$VLLOC_MODEL`, then `models/demo` in the directories above the
 //! executable (so `target/release/vlloc` finds the checkout's), then in the source checkout the
 //! binary was built from.
 
 use std::path::{Path, PathBuf};
+
+use super::ModelError;
 
 /// Environment variable naming the model used when `--model` is not given.
 pub const MODEL_ENV: &str = "VLLOC_MODEL";
@@ -37,38 +40,57 @@ pub fn search_paths() -> Vec<PathBuf> {
     out
 }
 
-/// The model to use: `explicit` if given, else the default. The error says where it looked.
-pub fn resolve(explicit: Option<&Path>) -> anyhow::Result<PathBuf> {
-    if let Some(p) = explicit {
-        return Ok(p.to_path_buf());
-    }
-    if let Some(p) = std::env::var_os(MODEL_ENV).filter(|p| !p.is_empty()) {
-        return Ok(PathBuf::from(p));
-    }
-    let candidates = search_paths();
-    if let Some(found) = candidates.iter().find(|p| p.join(super::CONFIG).is_file()) {
-        eprintln!(
-            "vlloc: no --model: using the bundled demo model {} (trained on synthetic buildings \
-             only; for real scans export CLIP with tools/export_clip.py and pass --model)",
-            found.display()
-        );
-        return Ok(found.clone());
-    }
-    let looked: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-    anyhow::bail!(
-        "no --model given, ${MODEL_ENV} is not set, and no bundled model was found (looked in {}); \
-         pass --model DIR (a directory written by tools/export_clip.py)",
-        looked.join(", ")
+/// The model a command runs on, and whether it is the bundled demo model (the CLI then says
+/// so on stderr, because that model knows nothing of real buildings).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChosenModel {
+    /// The model directory.
+    pub path: PathBuf,
+    /// Found by the fallback search, not named by `--model` or `$VLLOC_MODEL`.
+    pub bundled: bool,
+}
+
+/// What the CLI says when it falls back to the bundled model.
+pub fn bundled_notice(path: &Path) -> String {
+    format!(
+        "no --model: using the bundled demo model {} (trained on synthetic buildings only; for \
+         real scans export CLIP with tools/export_clip.py and pass --model)",
+        path.display()
     )
 }
 
+/// The model to use: `explicit` if given, else the default. The error says where it looked.
+pub fn resolve(explicit: Option<&Path>) -> Result<ChosenModel, ModelError> {
+    let named = |path: PathBuf| ChosenModel {
+        path,
+        bundled: false,
+    };
+    if let Some(p) = explicit {
+        return Ok(named(p.to_path_buf()));
+    }
+    if let Some(p) = std::env::var_os(MODEL_ENV).filter(|p| !p.is_empty()) {
+        return Ok(named(PathBuf::from(p)));
+    }
+    let candidates = search_paths();
+    if let Some(found) = candidates.iter().find(|p| p.join(super::CONFIG).is_file()) {
+        return Ok(ChosenModel {
+            path: found.clone(),
+            bundled: true,
+        });
+    }
+    let looked: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+    Err(ModelError::NoModel {
+        looked: looked.join(", "),
+    })
+}
+
 /// The view mode a model directory recommends (its `view_mode` file), if it has one.
-pub fn recommended_view_mode(model: &Path) -> anyhow::Result<Option<String>> {
+pub fn recommended_view_mode(model: &Path) -> Result<Option<String>, ModelError> {
     let path = model.join(VIEW_MODE_FILE);
     match std::fs::read_to_string(&path) {
         Ok(s) => Ok(Some(s.trim().to_string()).filter(|s| !s.is_empty())),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(anyhow::anyhow!("{}: {e}", path.display())),
+        Err(source) => Err(ModelError::Io { path, source }),
     }
 }
 
@@ -79,7 +101,7 @@ mod tests {
     #[test]
     fn explicit_model_wins() {
         let p = Path::new("/some/model");
-        assert_eq!(resolve(Some(p)).unwrap(), p);
+        assert_eq!(resolve(Some(p)).unwrap().path, p);
     }
 
     #[test]

@@ -76,6 +76,15 @@ pub enum ModelError {
         /// Why it could not be used.
         reason: String,
     },
+    /// No `--model`, no `$VLLOC_MODEL`, and no bundled model where one is looked for.
+    #[error(
+        "no --model given, $VLLOC_MODEL is not set, and no bundled model was found (looked in {looked}); \
+         pass --model DIR (a directory written by tools/export_clip.py)"
+    )]
+    NoModel {
+        /// The places searched, comma-separated.
+        looked: String,
+    },
     /// Input to an encoder that it cannot take.
     #[error("{0}")]
     BadInput(String),

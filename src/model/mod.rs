@@ -32,6 +32,7 @@ use sha2::{Digest, Sha256};
 pub mod bundled;
 pub mod clip;
 mod error;
+pub mod identity;
 mod ftfy;
 #[rustfmt::skip]
 mod ftfy_tables;
@@ -42,6 +43,7 @@ pub mod tokenize;
 
 pub use clip::{Embeddings, EncoderOptions, TextEncoder, VisionEncoder};
 pub use error::ModelError;
+pub use identity::ModelLocation;
 pub use preprocess::{Preprocessor, PreprocessorConfig, load_image};
 pub use tokenize::{ClipTokenizer, Tokens};
 

@@ -16,13 +16,34 @@ pub mod lse;
 pub use exact::{ScanHit, search_all_scans};
 
 /// How the scores of a view's several vectors (crops) become one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Pooling {
     /// The best-matching crop: a description usually names what is in one direction.
     #[default]
     Max,
     /// The mean over crops (the score of the mean vector).
     Mean,
+}
+
+impl std::fmt::Display for Pooling {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Pooling::Max => "max",
+            Pooling::Mean => "mean",
+        })
+    }
+}
+
+impl std::str::FromStr for Pooling {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Pooling, String> {
+        match s {
+            "max" => Ok(Pooling::Max),
+            "mean" => Ok(Pooling::Mean),
+            _ => Err(format!("unknown pooling {s:?}: expected max or mean")),
+        }
+    }
 }
 
 /// Cosine similarity of `query` (L2-normalised) with every view of a scan, pooled over the

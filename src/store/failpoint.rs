@@ -1,10 +1,14 @@
 //! Crash-test hooks. With `VLLOC_FAILPOINT=NAME` (or `NAME:N`, the N-th time it is reached)
 //! the process announces `vlloc: failpoint NAME reached` on stderr and then waits forever,
 //! so a test can SIGKILL it at exactly that point. Without the variable a hook costs one
-//! cached lookup.
+//! cached lookup. Compiled in only with the `failpoints` feature (the crash tests enable
+//! it); otherwise [`hit`] is an empty function.
+#[cfg(feature = "failpoints")]
 use std::collections::HashMap;
+#[cfg(feature = "failpoints")]
 use std::sync::{Mutex, OnceLock};
 
+#[cfg(feature = "failpoints")]
 fn target() -> Option<&'static (String, usize)> {
     static TARGET: OnceLock<Option<(String, usize)>> = OnceLock::new();
     TARGET
@@ -19,7 +23,13 @@ fn target() -> Option<&'static (String, usize)> {
         .as_ref()
 }
 
+/// Marks a point where a crash test may stop the process (a no-op without the feature).
+#[cfg(not(feature = "failpoints"))]
+#[inline(always)]
+pub fn hit(_name: &str) {}
+
 /// Marks a point where a crash test may stop the process.
+#[cfg(feature = "failpoints")]
 pub fn hit(name: &str) {
     let Some((wanted, nth)) = target() else {
         return;

@@ -28,6 +28,7 @@ use super::error::StoreError;
 use super::vectors::{Dtype, VectorFile, VectorWriter};
 use crate::dataset::Scan;
 use crate::graph::DistMatrix;
+pub use crate::model::ModelLocation;
 
 /// The catalog file inside an index directory.
 pub const CATALOG_FILE: &str = "catalog.sqlite";
@@ -121,17 +122,6 @@ pub struct Writer {
     model_location: Option<ModelLocation>,
 }
 
-/// Where the index's model was found when it was built, and a cheap signature of its files
-/// (sizes and modification times), so `locate` can find the model without `--model` and
-/// trust its identity without hashing hundreds of megabytes on every query.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelLocation {
-    /// The model directory (absolute).
-    pub path: String,
-    /// Signature of the model files' metadata.
-    pub stat: String,
-}
-
 fn catalog_err(e: rusqlite::Error, path: &Path) -> StoreError {
     StoreError::Catalog(super::catalog::CatalogError::Sqlite {
         path: path.to_path_buf(),
@@ -147,6 +137,15 @@ pub fn fingerprint_bytes(hex_digest: &str) -> Result<[u8; 32], StoreError> {
     bytes.try_into().map_err(|_| {
         StoreError::Invalid(format!("model fingerprint {hex_digest:?} is not 32 bytes"))
     })
+}
+
+/// What [`Writer::commit`] did.
+#[derive(Debug, Clone)]
+pub struct Commit {
+    /// The generation now live.
+    pub generation: i64,
+    /// Problems after the commit that did not undo it (for the caller to report).
+    pub warnings: Vec<String>,
 }
 
 impl Writer {
@@ -404,8 +403,10 @@ impl Writer {
         Ok(reusable.then_some(segment))
     }
 
-    /// Commits the generation: one transaction, after which readers see it. Returns its number.
-    pub fn commit(mut self, summary: &serde_json::Value) -> Result<i64, StoreError> {
+    /// Commits the generation: one transaction, after which readers see it. Then removes the
+    /// files no generation needs; a failure there is a warning in the result (the next run
+    /// retries), never an error, since the commit itself has happened.
+    pub fn commit(mut self, summary: &serde_json::Value) -> Result<Commit, StoreError> {
         let cpath = self.catalog.path().to_path_buf();
         let e = |err| catalog_err(err, &cpath);
         self.catalog
@@ -418,12 +419,16 @@ impl Writer {
         self.catalog.connection().execute_batch(end).map_err(e)?;
         result?;
         super::failpoint::hit("after-commit");
+        let mut warnings = Vec::new();
         if let Err(err) = self.collect_garbage() {
-            eprintln!(
-                "vlloc: warning: cleaning up old segments failed (will retry next run): {err}"
-            );
+            warnings.push(format!(
+                "cleaning up old segments failed (will retry next run): {err}"
+            ));
         }
-        Ok(self.generation)
+        Ok(Commit {
+            generation: self.generation,
+            warnings,
+        })
     }
 
     fn commit_inside(&mut self, summary: &serde_json::Value) -> Result<(), StoreError> {
@@ -929,7 +934,7 @@ mod tests {
         let mut w = Writer::begin(root, config(1)).unwrap();
         write(&mut w, &a, 0.0);
         write(&mut w, &b, 0.0);
-        let g = w.commit(&serde_json::json!({"ok": true})).unwrap();
+        let g = w.commit(&serde_json::json!({"ok": true})).unwrap().generation;
         let r = IndexReader::open(root).unwrap();
         let snap = r.snapshot(None).unwrap();
         assert_eq!(snap.generation, g);
@@ -956,7 +961,7 @@ mod tests {
         let a = scan("A", 3);
         let mut w = Writer::begin(root, config(1)).unwrap();
         write(&mut w, &a, 0.0);
-        let g1 = w.commit(&serde_json::json!({})).unwrap();
+        let g1 = w.commit(&serde_json::json!({})).unwrap().generation;
         // A second run writes a changed scan, then dies before committing.
         let mut w = Writer::begin(root, config(1)).unwrap();
         write(&mut w, &a, 10.0);
@@ -977,7 +982,7 @@ mod tests {
         );
         assert!(w.stored_vectors("nope").unwrap().is_none());
         write(&mut w, &a, 10.0);
-        let g3 = w.commit(&serde_json::json!({})).unwrap();
+        let g3 = w.commit(&serde_json::json!({})).unwrap().generation;
         let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
         assert_eq!(snap.generation, g3);
         assert_eq!(snap.scans["A"].vectors.row(0)[0], 10.0);

@@ -110,7 +110,9 @@ def test_the_python_side_times_the_descriptions_of_vlloc_bench():
 
     texts = bench_python.descriptions()
     src = bench_python.DESCRIPTIONS_SOURCE.read_text()
-    assert len(texts) == 8 and all(f'"{t}"' in src for t in texts)
+    assert len(texts) == 8 and all(t in src.splitlines() for t in texts)
+    rust = (ROOT / "src" / "bench" / "mod.rs").read_text()
+    assert 'include_str!("../../benches/descriptions.txt")' in rust
 
 
 def test_vlloc_answers_every_probe_the_python_side_names():

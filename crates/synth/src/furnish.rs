@@ -2362,7 +2362,7 @@ fn place_decal(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::plan::native_layout;
+    use crate::plan::native_layout;
     use rand::SeedableRng;
 
     #[test]

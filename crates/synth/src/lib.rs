@@ -26,6 +26,12 @@ mod render;
 mod scene;
 mod write;
 
+/// The direction each pixel of a rendered panorama shows (equirect `u, v` of `w x h`;
+/// skybox `face, i, j` of `n x n`): the indexer's projection must agree with these.
+pub use render::{equirect_dir, skybox_dir};
+/// The renderer's 3-D vector.
+pub use geom::V3;
+
 use std::path::{Path, PathBuf};
 
 use rand::seq::IndexedRandom;
@@ -33,8 +39,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::dataset::DatasetError;
-use crate::dataset::connectivity::read_connectivity;
+use vlloc_dataset::DatasetError;
+use vlloc_dataset::connectivity::read_connectivity;
 use graph_from::RealView;
 use render::Tracer;
 use scene::{View, World};

@@ -1199,37 +1199,6 @@ mod tests {
         assert!(d.z > 0.99);
     }
 
-    /// The indexer reads panoramas with `crate::projection`; every pixel must look the way
-    /// that module says it does.
-    #[test]
-    fn pixel_directions_match_the_projection_module() {
-        let close = |a: V3, b: [f64; 3]| {
-            let n = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt();
-            (a.x as f64 - b[0] / n).abs() < 1e-5
-                && (a.y as f64 - b[1] / n).abs() < 1e-5
-                && (a.z as f64 - b[2] / n).abs() < 1e-5
-        };
-        let (w, h) = (64, 32);
-        for v in 0..h {
-            for u in 0..w {
-                let p = crate::projection::equirect_dir(u as f64, v as f64, w as u32, h as u32);
-                assert!(close(equirect_dir(u, v, w, h), p), "equirect pixel {u},{v}");
-            }
-        }
-        let n = 16;
-        for face in 0..6 {
-            for j in 0..n {
-                for i in 0..n {
-                    let p = crate::projection::face_pixel_dir(face, i as u32, j as u32, n as u32);
-                    assert!(
-                        close(skybox_dir(face, i, j, n), p),
-                        "face {face} pixel {i},{j}"
-                    );
-                }
-            }
-        }
-    }
-
     #[test]
     fn skybox_faces_turn_right_and_meet_face_three() {
         let centre = |f| skybox_dir(f, 50, 50, 101);

@@ -725,7 +725,7 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::catalog::Colour;
+    use crate::catalog::Colour;
     use rand::SeedableRng;
 
     fn facts() -> Facts {

@@ -4,7 +4,7 @@
 //! views and navigable edges exactly as the simulator's `NavGraph.cpp` and the R2R evaluation
 //! define them: i–j is an edge iff `included[i] && included[j] && unobstructed[i][j]`, i ≠ j,
 //! weighted by the 3-D Euclidean distance between the pose translations. Used by
-//! [`crate::dataset::Dataset::load_scan`] and by `vlloc synth --graph-from`.
+//! [`crate::Dataset::load_scan`] and by `vlloc synth --graph-from`.
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -1,0 +1,66 @@
+//! Argument groups that several commands share, each with one help text and one default.
+use std::path::PathBuf;
+
+use anyhow::Result;
+use vlloc::model::bundled;
+
+/// `--index DIR`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct IndexDir {
+    /// Index directory (`vlloc index` creates it).
+    #[arg(id = "index", long = "index", value_name = "DIR", default_value = "index")]
+    pub dir: PathBuf,
+}
+
+/// `--model DIR` for commands that encode with any model: embed, index, bench.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ModelChoice {
+    /// Model directory, as tools/export_clip.py writes it (default: $VLLOC_MODEL, else the
+    /// bundled demo model models/demo, which knows only synthetic buildings).
+    #[arg(id = "model", long = "model", value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+}
+
+impl ModelChoice {
+    /// The model to use; says on stderr when it is the bundled demo model.
+    pub fn resolve(&self) -> Result<PathBuf> {
+        let chosen = bundled::resolve(self.dir.as_deref())?;
+        if chosen.bundled {
+            eprintln!("vlloc: {}", bundled::bundled_notice(&chosen.path));
+        }
+        Ok(chosen.path)
+    }
+}
+
+/// `--model DIR` for commands that query an index: locate, eval, serve.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct IndexModel {
+    /// Model directory (default: the one the index was built with).
+    #[arg(id = "model", long = "model", value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+}
+
+/// `--threads N`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct Threads {
+    /// ONNX Runtime and search threads (default: all cores).
+    #[arg(id = "threads", long = "threads", value_name = "N")]
+    pub count: Option<usize>,
+}
+
+impl Threads {
+    /// The number asked for, or every core.
+    pub fn get(&self) -> usize {
+        self.count
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .max(1)
+    }
+}
+
+/// `--json`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct Output {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
