@@ -1,11 +1,12 @@
 //! The indexing pipeline: dataset scans -> panoramas -> CLIP vectors -> a new index generation.
 //!
-//! Per scan: read the graph and regions, compute all-pairs distances, look up every view's
-//! panorama and hash its files. Views whose content hash is already stored (by an earlier
-//! run, or by a killed one) are copied, not encoded. The rest go through a bounded pipeline:
-//! worker threads read, decode, project and normalise images (`prepare`) while the calling
-//! thread runs batched ONNX inference, so both cores stay busy and at most a few batches of
-//! pixels are in memory. Batches are fixed slices of the scan's to-do list in catalog order,
+//! Per scan: read the graph and regions, compute all-pairs distances and look up every view's
+//! panorama. Worker threads then read each panorama's files once, hash them, and decode,
+//! project and normalise the image (`prepare`) unless vectors for that content hash are
+//! already stored (by an earlier run, or by a killed one): those are copied, not encoded.
+//! The calling thread takes the workers' results in catalog order and runs batched ONNX
+//! inference meanwhile, so both cores stay busy and at most a few batches of pixels are in
+//! memory. Batches are fixed slices of the scan's views left to encode, in catalog order,
 //! whatever the timing, so a resumed run produces the same bytes as an uninterrupted one.
 //! Each finished scan is written to a durable segment at once; the generation is committed at
 //! the end (see [`crate::store::index_dir`]).
@@ -15,7 +16,6 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::time::Instant;
 
-use rayon::prelude::*;
 use serde::Serialize;
 
 pub mod prepare;
@@ -23,7 +23,7 @@ pub mod view_mode;
 
 pub use view_mode::ViewMode;
 
-use crate::dataset::panorama::{Lookup, Panorama};
+use crate::dataset::panorama::Lookup;
 use crate::dataset::{Dataset, DatasetError};
 use crate::graph::DistMatrix;
 use crate::model::{EncoderOptions, ModelDir, ModelError, VisionEncoder};
@@ -170,53 +170,26 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         progress.scan(&scan.id);
         let distances = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
         let lookups = dataset.panoramas(scan)?;
-        let hashed: Vec<Result<(&Panorama, String), PrepareError>> =
-            lookups.par_iter().map(lookup_hash).collect();
-        let mut entries: Vec<Option<ViewEntry>> = vec![None; scan.views.len()];
-        let mut todo: Vec<(usize, Panorama, String)> = Vec::new();
-        for (i, hashed) in hashed.into_iter().enumerate() {
-            match hashed {
-                Err(e) => entries[i] = Some(failed(None, e)),
-                Ok((pano, hash)) => match writer.stored_vectors(&hash)? {
-                    Some(bytes) => {
-                        entries[i] = Some(ViewEntry {
-                            content_hash: Some(hash),
-                            vectors: ViewVectors::Stored(bytes),
-                        });
-                    }
-                    None => todo.push((i, pano.clone(), hash)),
-                },
-            }
+        if encoder.is_none() && lookups.iter().any(|l| matches!(l, Lookup::Found(_))) {
+            // Loaded before the scan's images are read, so that reading, decoding and
+            // encoding overlap from the first view on (and `vlloc bench` times all of it).
+            let opts = EncoderOptions {
+                intra_threads: options.threads.max(1),
+                max_batch: (options.batch * options.view_mode.vectors_per_view()).max(1),
+            };
+            encoder = Some(model.vision_encoder(&opts)?);
         }
-        let reused = entries.iter().filter(|e| e.is_some()).count();
-        progress.advance(reused, false);
-        if !todo.is_empty() {
-            if encoder.is_none() {
-                let opts = EncoderOptions {
-                    intra_threads: options.threads.max(1),
-                    max_batch: (options.batch * options.view_mode.vectors_per_view()).max(1),
-                };
-                encoder = Some(model.vision_encoder(&opts)?);
-            }
-            progress.encoding(todo.len());
-            let encoded = encode_todo(
-                encoder.as_ref().expect("loaded above"),
-                &todo,
-                options,
-                progress,
-            )?;
-            for ((i, _, hash), result) in todo.iter().zip(encoded) {
-                entries[*i] = Some(match result {
-                    Ok(vectors) => ViewEntry {
-                        content_hash: Some(hash.clone()),
-                        vectors: ViewVectors::Encoded(vectors),
-                    },
-                    Err(e) => failed(Some(hash.clone()), e),
-                });
-            }
+        if encoder.is_some() {
+            progress.encoding(lookups.len());
         }
-        // Every view was decided above: failed, stored or encoded.
-        let entries: Vec<ViewEntry> = entries.into_iter().flatten().collect();
+        let entries = index_scan(
+            &mut writer,
+            encoder.as_ref(),
+            &scan.id,
+            &lookups,
+            options,
+            progress,
+        )?;
         let scan_failures: Vec<Failure> = scan
             .views
             .iter()
@@ -268,20 +241,6 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     Ok(summary)
 }
 
-fn lookup_hash(lookup: &Lookup) -> Result<(&Panorama, String), PrepareError> {
-    match lookup {
-        Lookup::Found(pano) => read_panorama(pano).map(|r| (pano, r.hash)),
-        Lookup::Missing => Err(PrepareError {
-            path: None,
-            reason: "no panorama found (equirect or skybox)".into(),
-        }),
-        Lookup::Incomplete(missing) => Err(PrepareError {
-            path: missing.first().cloned(),
-            reason: format!("skybox incomplete: {} of 6 faces missing", missing.len()),
-        }),
-    }
-}
-
 fn failed(hash: Option<String>, e: PrepareError) -> ViewEntry {
     ViewEntry {
         content_hash: hash,
@@ -292,88 +251,217 @@ fn failed(hash: Option<String>, e: PrepareError) -> ViewEntry {
     }
 }
 
-type Prepared = Result<Vec<f32>, PrepareError>;
+fn lookup_error(lookup: &Lookup) -> Option<PrepareError> {
+    match lookup {
+        Lookup::Found(_) => None,
+        Lookup::Missing => Some(PrepareError {
+            path: None,
+            reason: "no panorama found (equirect or skybox)".into(),
+        }),
+        Lookup::Incomplete(missing) => Some(PrepareError {
+            path: missing.first().cloned(),
+            reason: format!("skybox incomplete: {} of 6 faces missing", missing.len()),
+        }),
+    }
+}
 
-/// Encodes the to-do views of one scan; result i belongs to `todo[i]`.
-fn encode_todo(
-    encoder: &VisionEncoder,
-    todo: &[(usize, Panorama, String)],
+/// What a worker made of one view: its files are read once, hashed, and decoded only when
+/// the hash has no stored vectors.
+enum Worked {
+    /// No usable panorama (missing, unreadable or undecodable), with the hash if it was read.
+    Failed(Option<String>, PrepareError),
+    /// Read and hashed; vectors with this hash are stored, so it was not decoded.
+    Known(String),
+    /// Read, hashed, decoded and prepared: the model input.
+    Prepared(String, Vec<f32>),
+}
+
+/// One view's input waiting in the current batch.
+struct Pending {
+    view: usize,
+    hash: String,
+    pixels: Vec<f32>,
+}
+
+/// Decides every view of one scan: failed, stored (copied) or encoded. Worker threads read
+/// each panorama once, hash it and decode it unless its vectors are stored; this thread
+/// takes their results in catalog order, copies stored vectors and runs the model on fixed
+/// batches of the views left to encode (consecutive in catalog order, whatever the timing,
+/// so a resumed run produces the same bytes as an uninterrupted one).
+fn index_scan(
+    writer: &mut Writer,
+    encoder: Option<&VisionEncoder>,
+    scan: &str,
+    lookups: &[Lookup],
     options: &IndexOptions,
     progress: &dyn Progress,
-) -> Result<Vec<Prepared>, IndexError> {
+) -> Result<Vec<ViewEntry>, IndexError> {
+    let known = writer.stored_hashes(scan)?;
     let k = options.view_mode.vectors_per_view();
-    let pre = encoder.preprocessor();
-    let per = pre.output_len();
     let batch = options.batch.max(1);
     let next = AtomicUsize::new(0);
-    let (tx, rx) = mpsc::sync_channel::<(usize, Prepared)>(2 * batch);
+    let (tx, rx) = mpsc::sync_channel::<(usize, Worked)>(2 * batch);
+    let work = |i: usize| -> Worked {
+        if let Some(e) = lookup_error(&lookups[i]) {
+            return Worked::Failed(None, e);
+        }
+        let Lookup::Found(pano) = &lookups[i] else {
+            return Worked::Failed(None, no_model());
+        };
+        let read = match read_panorama(pano) {
+            Ok(read) => read,
+            Err(e) => return Worked::Failed(None, e),
+        };
+        if known.contains(&read.hash) {
+            return Worked::Known(read.hash);
+        }
+        let Some(encoder) = encoder else {
+            return Worked::Failed(Some(read.hash), no_model());
+        };
+        let pre = encoder.preprocessor();
+        let mut out = vec![0f32; k * pre.output_len()];
+        match prepare(pano, &read, options.view_mode, pre, &mut out) {
+            Ok(()) => Worked::Prepared(read.hash, out),
+            Err(e) => Worked::Failed(Some(read.hash), e),
+        }
+    };
     std::thread::scope(|s| {
         for _ in 0..options.workers.max(1) {
-            let tx = tx.clone();
-            let next = &next;
+            let (tx, next, work) = (tx.clone(), &next, &work);
             s.spawn(move || {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some((_, pano, _)) = todo.get(i) else {
-                        break;
-                    };
-                    let result = read_panorama(pano).and_then(|read| {
-                        let mut out = vec![0f32; k * per];
-                        prepare(pano, &read, options.view_mode, pre, &mut out).map(|()| out)
-                    });
-                    if tx.send((i, result)).is_err() {
+                    if i >= lookups.len() || tx.send((i, work(i))).is_err() {
                         break;
                     }
                 }
             });
         }
         drop(tx);
-        let mut waiting: BTreeMap<usize, Prepared> = BTreeMap::new();
-        let mut results: Vec<Prepared> = Vec::with_capacity(todo.len());
-        for start in (0..todo.len()).step_by(batch) {
-            let end = (start + batch).min(todo.len());
-            while (start..end).any(|i| !waiting.contains_key(&i)) {
+        let mut waiting: BTreeMap<usize, Worked> = BTreeMap::new();
+        let mut entries: Vec<Option<ViewEntry>> = vec![None; lookups.len()];
+        let mut pending: Vec<Pending> = Vec::with_capacity(batch);
+        for i in 0..lookups.len() {
+            while !waiting.contains_key(&i) {
                 match rx.recv() {
-                    Ok((i, r)) => {
-                        waiting.insert(i, r);
+                    Ok((j, w)) => {
+                        waiting.insert(j, w);
                     }
                     Err(_) => break,
                 }
             }
-            let items: Vec<Prepared> = (start..end)
-                .map(|i| {
-                    waiting.remove(&i).unwrap_or_else(|| {
-                        Err(PrepareError {
-                            path: None,
-                            reason: "worker stopped".into(),
-                        })
-                    })
-                })
-                .collect();
-            // One copy into a buffer of the right size (a flattening iterator grows it by
-            // doubling: about 20 reallocations for a batch of 8 images).
-            let mut pixels: Vec<f32> = Vec::with_capacity(items.len() * k * per);
-            for prepared in items.iter().flatten() {
-                pixels.extend_from_slice(prepared);
-            }
-            let n = pixels.len() / per;
-            let embeddings = if n > 0 {
-                Some(encoder.encode_pixels(&pixels, n)?)
-            } else {
-                None
+            let worked = waiting.remove(&i).unwrap_or_else(|| {
+                Worked::Failed(
+                    None,
+                    PrepareError {
+                        path: None,
+                        reason: "worker stopped".into(),
+                    },
+                )
+            });
+            let (hash, pixels) = match worked {
+                Worked::Failed(hash, e) => {
+                    entries[i] = Some(failed(hash, e));
+                    progress.advance(1, false);
+                    continue;
+                }
+                Worked::Known(hash) => (hash, None),
+                Worked::Prepared(hash, pixels) => (hash, Some(pixels)),
             };
-            let mut row = 0;
-            for item in items {
-                results.push(item.map(|_| {
-                    let e = embeddings.as_ref().expect("some images encoded");
-                    let v: Vec<f32> = (row..row + k).flat_map(|r| e.row(r).to_vec()).collect();
-                    row += k;
-                    v
-                }));
+            if let Some(bytes) = writer.stored_vectors(&hash)? {
+                entries[i] = Some(ViewEntry {
+                    content_hash: Some(hash),
+                    vectors: ViewVectors::Stored(bytes),
+                });
+                progress.advance(1, false);
+                continue;
             }
-            progress.advance(end - start, true);
-            crate::store::failpoint::hit("batch-encoded");
+            // Known hashes whose segment fails its checksum are encoded after all.
+            let pixels = match pixels {
+                Some(p) => p,
+                None => match work_again(&lookups[i], encoder, options) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        entries[i] = Some(failed(Some(hash), e));
+                        progress.advance(1, false);
+                        continue;
+                    }
+                },
+            };
+            pending.push(Pending {
+                view: i,
+                hash,
+                pixels,
+            });
+            if pending.len() == batch {
+                encode_batch(encoder, &mut pending, &mut entries, k, progress)?;
+            }
         }
-        Ok(results)
+        if !pending.is_empty() {
+            encode_batch(encoder, &mut pending, &mut entries, k, progress)?;
+        }
+        // Every view was decided above: failed, stored or encoded.
+        Ok(entries.into_iter().flatten().collect())
     })
+}
+
+/// Reads and prepares a view whose stored vectors turned out unusable (rare: a damaged
+/// segment), on the calling thread.
+fn work_again(
+    lookup: &Lookup,
+    encoder: Option<&VisionEncoder>,
+    options: &IndexOptions,
+) -> Result<Vec<f32>, PrepareError> {
+    let (Lookup::Found(pano), Some(encoder)) = (lookup, encoder) else {
+        return Err(lookup_error(lookup).unwrap_or_else(no_model));
+    };
+    let read = read_panorama(pano)?;
+    let pre = encoder.preprocessor();
+    let mut out = vec![0f32; options.view_mode.vectors_per_view() * pre.output_len()];
+    prepare(pano, &read, options.view_mode, pre, &mut out)?;
+    Ok(out)
+}
+
+/// A view prepared without a model (cannot happen: the model is loaded for every scan with
+/// a panorama); a failure of that view rather than a panic.
+fn no_model() -> PrepareError {
+    PrepareError {
+        path: None,
+        reason: "internal: no model loaded".into(),
+    }
+}
+
+/// Runs the model on the pending views (prepared, so a model is loaded) and records their
+/// vectors.
+fn encode_batch(
+    encoder: Option<&VisionEncoder>,
+    pending: &mut Vec<Pending>,
+    entries: &mut [Option<ViewEntry>],
+    k: usize,
+    progress: &dyn Progress,
+) -> Result<(), IndexError> {
+    let Some(encoder) = encoder else {
+        return Err(ModelError::BadInput("internal: views prepared without a model".into()).into());
+    };
+    let count = pending.len();
+    let per = encoder.preprocessor().output_len();
+    // One copy into a buffer of the right size (a flattening iterator grows it by doubling:
+    // about 20 reallocations for a batch of 8 images).
+    let mut pixels: Vec<f32> = Vec::with_capacity(pending.len() * k * per);
+    for p in pending.iter() {
+        pixels.extend_from_slice(&p.pixels);
+    }
+    let embeddings = encoder.encode_pixels(&pixels, pixels.len() / per)?;
+    for (n, p) in pending.drain(..).enumerate() {
+        let vectors: Vec<f32> = (n * k..(n + 1) * k)
+            .flat_map(|r| embeddings.row(r).to_vec())
+            .collect();
+        entries[p.view] = Some(ViewEntry {
+            content_hash: Some(p.hash),
+            vectors: ViewVectors::Encoded(vectors),
+        });
+    }
+    progress.advance(count, true);
+    crate::store::failpoint::hit("batch-encoded");
+    Ok(())
 }

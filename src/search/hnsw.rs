@@ -1144,7 +1144,9 @@ pub mod synthetic {
                 .collect();
             writer.write_scan(&scan, DistMatrix::shortest_paths(n, &scan.edges), entries)?;
         }
-        Ok(writer.commit(&serde_json::json!({ "synthetic": true }))?.generation)
+        Ok(writer
+            .commit(&serde_json::json!({ "synthetic": true }))?
+            .generation)
     }
 
     /// `n` queries like descriptions of stored views: a random row of the snapshot plus

@@ -15,7 +15,7 @@
 //! transaction, so they see either the previous generation or the new one, never a mix.
 //! Old segments are removed after a commit, keeping those of the previous generation for
 //! readers still using it.
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -222,6 +222,29 @@ impl Writer {
     /// The index's configuration.
     pub fn config(&self) -> &IndexConfig {
         &self.config
+    }
+
+    /// The content hashes that segments of `scan` hold vectors of this index's shape for
+    /// (candidates for [`Writer::stored_vectors`], which has the last word: it also finds
+    /// other scans' vectors and checks the segment's checksum), so that the indexer can skip
+    /// decoding those images. Per scan, so the set stays as small as a scan.
+    pub fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError> {
+        let cpath = self.catalog.path().to_path_buf();
+        let e = |err| catalog_err(err, &cpath);
+        let mut stmt = self
+            .catalog
+            .connection()
+            .prepare(
+                "SELECT DISTINCT v.content_hash FROM segment_views v JOIN segments s USING (segment)
+                 WHERE s.scan = ?1 AND v.content_hash IS NOT NULL AND v.row_count = ?2",
+            )
+            .map_err(e)?;
+        let rows = stmt
+            .query_map(params![scan, self.config.vectors_per_view as i64], |r| {
+                r.get(0)
+            })
+            .map_err(e)?;
+        rows.collect::<Result<HashSet<String>, _>>().map_err(e)
     }
 
     /// The vectors already stored (by this or an earlier, perhaps killed, run) for an image
@@ -934,7 +957,10 @@ mod tests {
         let mut w = Writer::begin(root, config(1)).unwrap();
         write(&mut w, &a, 0.0);
         write(&mut w, &b, 0.0);
-        let g = w.commit(&serde_json::json!({"ok": true})).unwrap().generation;
+        let g = w
+            .commit(&serde_json::json!({"ok": true}))
+            .unwrap()
+            .generation;
         let r = IndexReader::open(root).unwrap();
         let snap = r.snapshot(None).unwrap();
         assert_eq!(snap.generation, g);

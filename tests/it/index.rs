@@ -419,3 +419,78 @@ fn readers_never_see_a_torn_generation() {
         "{snapshots} snapshots, generations {generations:?}"
     );
 }
+
+/// Bytes this process has read through read(2) and friends so far (`rchar` of /proc/self/io).
+fn bytes_read() -> u64 {
+    let io = std::fs::read_to_string("/proc/self/io").expect("/proc/self/io");
+    io.lines()
+        .find_map(|l| l.strip_prefix("rchar: "))
+        .and_then(|n| n.trim().parse().ok())
+        .expect("rchar in /proc/self/io")
+}
+
+/// Indexing reads each panorama once: a first run (read, hash, decode, encode) reads no more
+/// than a rerun that only hashes (everything stored), give or take the catalog. Measured with
+/// the process's own read counter, so it runs alone in a child process of this test binary.
+#[test]
+fn indexing_reads_each_panorama_once() {
+    const CHILD: &str = "VLLOC_TEST_READ_ONCE_CHILD";
+    if std::env::var_os(CHILD).is_none() {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "index::indexing_reads_each_panorama_once"])
+            .args(["--nocapture", "--test-threads=1"])
+            .env(CHILD, "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{text}");
+        assert!(text.contains("1 passed"), "the child ran the test: {text}");
+        return;
+    }
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 5);
+    // Large, incompressible panoramas, so that reading them dominates every other read.
+    let pano_dir = data.join(SMALL_SCANS[0]).join("matterport_stitched_images");
+    let mut panorama_bytes = 0u64;
+    for (n, entry) in std::fs::read_dir(&pano_dir).unwrap().enumerate() {
+        let path = entry.unwrap().path();
+        let mut state = 0x9e37_79b9u32.wrapping_add(n as u32);
+        let img = image::RgbImage::from_fn(1024, 512, |_, _| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            image::Rgb([state as u8, (state >> 8) as u8, (state >> 16) as u8])
+        });
+        img.save(&path).unwrap();
+        panorama_bytes += std::fs::metadata(&path).unwrap().len();
+    }
+    let options = vlloc::index::IndexOptions {
+        data: data.clone(),
+        scans: vec![SMALL_SCANS[0].to_string()],
+        index: dir.path().join("index"),
+        model: tiny_model(),
+        batch: 4,
+        view_mode: vlloc::index::ViewMode::Pano,
+        dtype: vlloc::store::vectors::Dtype::F32,
+        strict: true,
+        threads: 1,
+        workers: 2,
+    };
+    let before = bytes_read();
+    let first = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap();
+    let first_read = bytes_read() - before;
+    let before = bytes_read();
+    let rerun = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap();
+    let rerun_read = bytes_read() - before;
+    assert!(first.indexed > 0 && rerun.indexed == 0 && rerun.skipped == first.indexed);
+    assert!(
+        first_read >= panorama_bytes && rerun_read >= panorama_bytes,
+        "both runs read every panorama: {first_read} and {rerun_read} of {panorama_bytes} bytes"
+    );
+    assert!(
+        first_read < rerun_read + panorama_bytes / 4,
+        "the first run read {first_read} bytes, a hashing-only rerun {rerun_read}: panoramas \
+         of {panorama_bytes} bytes were read more than once"
+    );
+}
