@@ -13,9 +13,16 @@ onnxruntime version, the source model's name) added; vlloc ignores both fields.
 Each tower is first pre-processed as ONNX Runtime recommends (quant_pre_process: symbolic shape
 inference, ORT graph optimisation, ONNX shape inference), then quantised with quantize_dynamic:
 weights int8 (signed, symmetric), activations uint8 computed per run, i.e. the u8s8 kernels that
-VNNI (and AMX) accelerate. Defaults, chosen by measurement on ViT-B/32 (README, "Reduced
-precision"): MatMul and Gather (the token embedding) quantised, per-tensor weight scales,
-reduce_range off (only needed on CPUs without VNNI, where u8s8 can saturate).
+VNNI (and AMX) accelerate. Defaults: MatMul and Gather (the token embedding) quantised, per-channel
+weight scales, reduce_range on (7-bit weights). reduce_range is what ONNX Runtime's documentation
+prescribes against the saturation of its u8s8 kernels on x86 CPUs without VNNI (VPMADDUBSW adds two
+u8 x s8 products into a saturating int16; with 7-bit weights the pair cannot overflow), so the
+same file keeps its accuracy on every x86 CPU and still runs the u8s8 kernels that VNNI
+accelerates; per-channel scales win back what the eighth bit gave. Measured on tiny-clip on a
+Xeon without VNNI (cosine to the fp32 towers, text / image): per-tensor 0.99742 / 0.99925,
+reduce_range 0.99868 / 0.99983, per-channel without reduce_range 0.97306 / 0.99855 (saturated),
+per-channel + reduce_range 0.99953 / 0.99984, u8u8 weights 0.99977 / 0.99992 (no saturation either,
+but no VNNI kernel: --weight-type QUInt8 for CPUs that never have VNNI).
 
 After writing, the int8 towers are run against SRC's with onnxruntime on a few descriptions and
 images; the cosine of every pair is printed and the run fails below --min-cosine.
@@ -56,8 +63,8 @@ def _signature(model) -> tuple:
     return io([i for i in model.graph.input if i.name not in inits]), io(model.graph.output)
 
 
-def quantize_tower(src: Path, out: Path, op_types=DEFAULT_OP_TYPES, per_channel: bool = False,
-                   weight_type: str = "QInt8", reduce_range: bool = False, preprocess: bool = True,
+def quantize_tower(src: Path, out: Path, op_types=DEFAULT_OP_TYPES, per_channel: bool = True,
+                   weight_type: str = "QInt8", reduce_range: bool = True, preprocess: bool = True,
                    nodes_to_exclude=None) -> None:
     """One ONNX file -> its dynamically quantised version, signature checked unchanged."""
     import onnx
@@ -140,7 +147,7 @@ def compare(src_dir: Path, out_dir: Path, texts=CHECK_TEXTS, threads: int = 2) -
 
 
 def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=DEFAULT_OP_TYPES,
-                       per_channel: bool = False, weight_type: str = "QInt8", reduce_range: bool = False,
+                       per_channel: bool = True, weight_type: str = "QInt8", reduce_range: bool = True,
                        preprocess: bool = True, min_cosine: float | None = DEFAULT_MIN_COSINE,
                        check: bool = True) -> dict:
     """SRC (a vlloc model directory) -> OUT, the same layout with int8 towers. Returns config.json."""
@@ -189,10 +196,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     """The quantisation settings, shared with export_clip.py --quantize."""
     ap.add_argument("--op-types", default=",".join(DEFAULT_OP_TYPES),
                     help="operator types to quantise, comma-separated (default %(default)s)")
-    ap.add_argument("--per-channel", action="store_true", help="per-channel weight scales (default per-tensor)")
+    ap.add_argument("--per-tensor", dest="per_channel", action="store_false",
+                    help="one weight scale per tensor (default: per output channel)")
     ap.add_argument("--weight-type", choices=["QInt8", "QUInt8"], default="QInt8",
                     help="weight type (default %(default)s: u8s8 kernels, fast with VNNI)")
-    ap.add_argument("--reduce-range", action="store_true", help="7-bit weights (for CPUs without VNNI)")
+    ap.add_argument("--full-range", dest="reduce_range", action="store_false",
+                    help="8-bit weights (default 7-bit: u8s8 products saturate on x86 CPUs without VNNI)")
     ap.add_argument("--no-pre-process", action="store_true", help="skip quant_pre_process")
     ap.add_argument("--min-cosine", type=float, default=DEFAULT_MIN_COSINE,
                     help="fail if an int8 embedding's cosine to the source's is below this (default %(default)s)")
