@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion
+.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -35,13 +35,16 @@ demo: build ort
 
 # The whole test suite, as CI runs it: Rust (lint, unit, integration, benches built) and the
 # Python tools' tests (rxr_pairs, finetune: needs the venv with torch, installed here).
-test: lint ort venv
-	$(CARGO) test --locked --all-targets
+test: test-rust venv
 	$(VENV)/bin/python -m pytest -q tools/tests
+
+# The Rust part alone: no Python venv (ONNX Runtime is still installed, from its wheel).
+test-rust: lint ort
+	$(CARGO) test --locked --workspace --all-targets
 
 lint:
 	$(CARGO) fmt --all -- --check
-	$(CARGO) clippy --locked --all-targets -- -D warnings
+	$(CARGO) clippy --locked --workspace --all-targets -- -D warnings
 
 # ONNX Runtime 1.31.1 (the version ort 2.0.0-rc.15 loads) from the PyPI onnxruntime wheel,
 # into .deps/onnxruntime/lib/ where vlloc looks for it (see src/model/runtime.rs).
@@ -127,4 +130,4 @@ bench-paired: build ort bench-model
 
 # The criterion micro-benchmarks (benches/), on the same model.
 bench-criterion: ort bench-model
-	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked --benches
+	VLLOC_BENCH_MODEL=$(BENCH_MODEL) $(CARGO) bench --locked -p vlloc-benches

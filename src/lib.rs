@@ -1,15 +1,22 @@
 //! vlloc: find where a person is in a mapped building from what they say about it.
 //!
-//! Data flow (see `../shared/docs/design.md`):
+//! This library is the engine; the `vlloc` binary (src/main.rs: `cli`, `serve`, `bench`) is
+//! its only front end, and the library never prints. Data flow (docs/architecture.md):
 //!
 //! ```text
-//! dataset dir (Matterport3D layout) --dataset--> scans, views, edges, regions
-//!        --graph--> all-pairs shortest-path distances per scan
-//!        --store--> SQLite catalog (+ vector store, later)
+//! dataset dir --dataset--> scans, views, edges, regions --graph--> all-pairs distances
+//! panoramas --index (projection, model: CLIP vision)--> vectors --store--> catalog + segments
+//! description --locate (model: CLIP text, search, rerank)--> ranked views --wire--> JSON
+//! queries file --eval (locate's pieces)--> the paper's metrics          --output--> SVG map
 //! ```
 //!
-//! Modules depend one way: `dataset`, `graph` -> `store`; nothing imports `cli`.
+//! Modules depend one way (tests/it/architecture.rs checks it): `dataset` (the
+//! `vlloc-dataset` crate), `graph`, `model` and `projection` import nothing else of the
+//! engine; `store` builds on `graph` and `model`; `search` on `store`; `rerank` on `graph`;
+//! `locate`, `index` and `eval` put them together; `wire` is the JSON of `locate`.
 #![warn(missing_docs)]
+// The library never prints: warnings travel in return values and the binary prints them.
+#![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
 
 pub use vlloc_dataset as dataset;
 pub mod eval;

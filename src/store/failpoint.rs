@@ -30,6 +30,7 @@ pub fn hit(_name: &str) {}
 
 /// Marks a point where a crash test may stop the process.
 #[cfg(feature = "failpoints")]
+#[allow(clippy::print_stderr)] // the crash tests wait for this line
 pub fn hit(name: &str) {
     let Some((wanted, nth)) = target() else {
         return;

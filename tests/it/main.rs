@@ -1,6 +1,7 @@
 //! vlloc's integration tests: one binary, topic modules, a shared harness in `util`.
 mod util;
 
+mod architecture;
 mod demo_model;
 mod embed;
 mod eval;
