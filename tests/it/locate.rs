@@ -3,30 +3,9 @@
 use std::path::Path;
 
 use serde::Deserialize;
+use vlloc::wire::LocateJson;
 
 use crate::util::{SMALL_SCANS, image_dataset, run_err, run_ok, tempdir, tiny_model};
-
-#[derive(Deserialize, Debug)]
-#[serde(deny_unknown_fields)]
-struct LocateJson {
-    scan: Option<String>,
-    text: String,
-    rerank: String,
-    results: Vec<HitJson>,
-}
-
-#[derive(Deserialize, Debug)]
-#[serde(deny_unknown_fields)]
-struct HitJson {
-    rank: usize,
-    #[serde(default)]
-    scan: Option<String>,
-    view: String,
-    region: Option<String>,
-    score: f32,
-    probability: f32,
-    position: [f64; 3],
-}
 
 #[derive(Deserialize)]
 struct EmbedLine {
