@@ -105,14 +105,18 @@ $(BENCH_MODEL)/config.json: | venv
 # ...), then one table of the per-cell medians with ratios: target/bench/compare.txt.
 # BENCH_FLAGS=--quick BENCH_ROUNDS=1 for a short look.
 BENCH_OUT := target/bench
+# The buildings of the search and locate stores: the real Matterport3D graphs when ../shared has
+# them (the figures in docs/benchmarks.md), else vlloc bench's generated ones.
+BENCH_DATA ?= $(wildcard ../shared/data/mp3d)
+BENCH_DATA_FLAG := $(if $(BENCH_DATA),--data $(BENCH_DATA))
 BENCH_FLAGS ?=
 BENCH_ROUNDS ?= 3
 BENCH_SECTIONS ?= memory,search,text,vision,index,locate
 bench: build ort bench-model
 	rm -rf $(BENCH_OUT) && mkdir -p $(BENCH_OUT)
 	for i in $$(seq 1 $(BENCH_ROUNDS)); do \
-	  $(VLLOC) bench --model $(BENCH_MODEL) --sections $(BENCH_SECTIONS) $(BENCH_FLAGS) --json > $(BENCH_OUT)/vlloc-$$i.json && \
-	  $(VENV)/bin/python tools/bench_python.py $(BENCH_MODEL) --sections $$(echo $(BENCH_SECTIONS) | sed 's/memory,*//') $(BENCH_FLAGS) --json > $(BENCH_OUT)/python-$$i.json || exit 1; \
+	  $(VLLOC) bench --model $(BENCH_MODEL) --sections $(BENCH_SECTIONS) $(BENCH_DATA_FLAG) $(BENCH_FLAGS) --json > $(BENCH_OUT)/vlloc-$$i.json && \
+	  $(VENV)/bin/python tools/bench_python.py $(BENCH_MODEL) --sections $$(echo $(BENCH_SECTIONS) | sed 's/memory,*//') $(BENCH_DATA_FLAG) $(BENCH_FLAGS) --json > $(BENCH_OUT)/python-$$i.json || exit 1; \
 	done
 	$(PYTHON) tools/bench_compare.py $$(for i in $$(seq 1 $(BENCH_ROUNDS)); do echo $(BENCH_OUT)/vlloc-$$i.json $(BENCH_OUT)/python-$$i.json; done) > $(BENCH_OUT)/compare.txt
 	cat $(BENCH_OUT)/compare.txt
@@ -125,7 +129,7 @@ BENCH_PAIRED_ROUNDS ?= 12
 BENCH_PAIRED_OUT := target/bench-paired
 bench-paired: build ort bench-model
 	mkdir -p $(BENCH_PAIRED_OUT)
-	$(PYTHON) tools/bench_paired.py $(BENCH_MODEL) --rounds $(BENCH_PAIRED_ROUNDS) $(BENCH_FLAGS) \
+	$(PYTHON) tools/bench_paired.py $(BENCH_MODEL) --rounds $(BENCH_PAIRED_ROUNDS) $(BENCH_DATA_FLAG) $(BENCH_FLAGS) \
 		--python $(VENV)/bin/python --json $(BENCH_PAIRED_OUT)/paired.json | tee $(BENCH_PAIRED_OUT)/paired.txt
 
 # The criterion micro-benchmarks (benches/), on the same model.

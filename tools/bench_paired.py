@@ -2,7 +2,7 @@
 """vlloc against its Python baselines in paired rounds: which is faster, with a confidence interval.
 
     python3 tools/bench_paired.py MODEL_DIR [--rounds 12] [--backends ort,torch,faiss]
-        [--probes text/p50,vision/batch8,...] [--threads 2] [--quick] [--json OUT]
+        [--probes text/p50,vision/batch8,...] [--threads 2] [--quick] [--data DIR] [--json OUT]
         [--vlloc target/release/vlloc] [--python .venv/bin/python]
 
 Why: on a shared VM the speed drifts by 20-40 % over minutes. `make bench` runs whole sections
@@ -190,6 +190,7 @@ def main() -> int:
     ap.add_argument("--probes", default=",".join(PROBES))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="the smaller stores of --quick (200,000-row big store)")
+    ap.add_argument("--data", type=Path, help="dataset whose buildings both sides' stores take (vlloc bench --data)")
     ap.add_argument("--gap", type=float, default=0.3, help="idle seconds between two calls")
     ap.add_argument("--confidence", type=float, default=0.9)
     ap.add_argument("--vlloc", type=Path, default=ROOT / "target" / "release" / "vlloc")
@@ -208,7 +209,8 @@ def main() -> int:
         ap.error("--rounds must be at least 1")
     if not args.vlloc.is_file():
         ap.error(f"{args.vlloc}: no vlloc binary (cargo build --release)")
-    common = ["--threads", str(args.threads)] + (["--quick"] if args.quick else [])
+    common = (["--threads", str(args.threads)] + (["--quick"] if args.quick else [])
+              + (["--data", str(args.data)] if args.data else []))
     parties = {"vlloc": Party("vlloc", [str(args.vlloc), "bench", "--serve", "--model", str(args.model)] + common)}
     try:
         for b in backends:

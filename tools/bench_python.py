@@ -21,7 +21,7 @@ Sections (rows mirror vlloc bench's: section, name, value, unit, detail, plus ba
           appends the vectors to a file. Timed from the first batch to the last, as vlloc bench does.
   search  exact top-10 inner product, one query at a time as locate does and in batches of 32:
           numpy (matmul + argpartition) and FAISS IndexFlatIP, over the 10,000-view store (as many
-          rows as vlloc bench's index over ../shared/data/mp3d) and a 1,000,000-row store
+          rows as vlloc bench's index: the buildings of --data DIR, else generated ones) and a 1,000,000-row store
           (200,000 with --quick, as vlloc bench).
   locate  warm end to end (encode + score + softmax [+ expected-distance rerank over the largest
           scan]) and cold one-shot (a fresh interpreter per query: imports, model load, answer).
@@ -261,13 +261,16 @@ def torch_encoders(model_dir: Path, attn: str, out: Out):
 # Data: the stores of vlloc bench
 
 
-def mp3d_layout(limit: int = 10_000):
+LAYOUT_DATA: Path | None = None  # --data: the dataset whose buildings the stores take their layout from
+
+
+def dataset_layout(data: Path, limit: int = 10_000):
     """(included views per scan, in vlloc's scan order, up to the first scan that reaches `limit`; poses).
 
-    As src/bench/mod.rs build_index_of_random_vectors over ../shared/data/mp3d; (None, None) without it."""
-    d = ROOT.parent / "shared" / "data" / "mp3d" / "connectivity"
+    As src/bench/mod.rs layout_scans over `vlloc bench --data DIR`."""
+    d = data / "connectivity"
     if not d.is_dir():
-        return None, None
+        raise SystemExit(f"bench_python: --data {data}: no connectivity/ folder")
     ids = sorted(f.name[: -len("_connectivity.json")] for f in d.iterdir() if f.name.endswith("_connectivity.json"))
     scans, poses, total = [], {}, 0
     for s in ids:
@@ -277,6 +280,14 @@ def mp3d_layout(limit: int = 10_000):
         scans.append((s, len(recs)))
         poses[s] = [(r["pose"][3], r["pose"][7], r["pose"][11]) for r in recs]
         total += len(recs)
+    return scans, poses
+
+
+def generated_layout(limit: int = 10_000):
+    """vlloc bench's buildings without --data (src/bench/mod.rs generated_layout): a scan of 349 views
+    and one of the rest, on a 2 m grid of 20 columns."""
+    scans = [(s, n) for s, n in (("scan", min(349, limit)), ("rest", max(limit - 349, 0))) if n > 0]
+    poses = {s: [(2.0 * (i % 20), 2.0 * (i // 20), 1.5) for i in range(n)] for s, n in scans}
     return scans, poses
 
 
@@ -292,12 +303,8 @@ def unit_rows(rng, n: int, dim: int):
 
 
 def store_layout(out: Out):
-    """mp3d_layout, or without ../shared a 10,000-row store whose largest scan has 349 views."""
-    scans, poses = mp3d_layout()
-    if scans is None:
-        out.note("../shared/data/mp3d not found: a 10,000-row store and a 349-view scan instead")
-        scans, poses = [("scan", 349)] + [("rest", 10_000 - 349)], None
-    return scans, poses
+    """The buildings of the 10k-view stores: those of --data, else vlloc bench's generated ones."""
+    return dataset_layout(LAYOUT_DATA) if LAYOUT_DATA is not None else generated_layout()
 
 
 def locate_inputs(scans, poses, dim: int):
@@ -715,6 +722,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (rows as vlloc bench --json)")
     ap.add_argument("--quick", action="store_true", help="the sizes of vlloc bench --quick")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--data", type=Path, help="dataset whose buildings the stores take (as vlloc bench --data)")
     ap.add_argument("--backends", default="ort,torch,faiss", help="some of ort, torch, faiss")
     ap.add_argument("--sections", default=",".join(SECTIONS), help="some of " + ", ".join(SECTIONS))
     ap.add_argument("--torch-attn", default="sdpa", choices=["sdpa", "eager"],
@@ -726,6 +734,8 @@ def main() -> int:
     ap.add_argument("--one-shot-store", help=argparse.SUPPRESS)
     ap.add_argument("--one-shot-backend", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    global LAYOUT_DATA
+    LAYOUT_DATA = args.data
     for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[v] = str(args.threads)  # before numpy / torch / faiss load their thread pools
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")

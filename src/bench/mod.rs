@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use vlloc::dataset::Dataset;
+use vlloc::dataset::{Dataset, Edge, Scan, View};
 use vlloc::graph::DistMatrix;
 use vlloc::index::{IndexOptions, Progress, ViewMode};
 use vlloc::locate::{LocateRequest, Locator};
@@ -98,6 +98,9 @@ pub struct BenchOptions {
     pub quick: bool,
     /// The `vlloc` binary for the cold-start measurement.
     pub exe: PathBuf,
+    /// A dataset whose buildings (views, positions, graphs) the search and locate stores take
+    /// their layout from; `None`: [`generated_layout`].
+    pub layout: Option<PathBuf>,
 }
 
 /// All section names, in run order.
@@ -136,7 +139,7 @@ pub fn run(opts: &BenchOptions, report: &mut dyn FnMut(&Row)) -> anyhow::Result<
         });
     }
     if want("search") {
-        for r in pool.install(|| search_bench(tmp.path(), dim, opts.quick))? {
+        for r in pool.install(|| search_bench(tmp.path(), dim, opts))? {
             emit(r);
         }
     }
@@ -446,8 +449,75 @@ fn sum_words(bytes: &[u8]) -> u64 {
     lanes(bytes)
 }
 
-/// A 10,000-view index over the 90 real Matterport3D graphs, or the first scans of it;
-/// returns its directory. The vectors are clustered as CLIP embeddings of a building are
+/// The buildings of the search and locate stores without `--data`: a scan of 349 views (the
+/// largest Matterport3D scan's size) and one of the rest, views on a 2 m grid joined to their
+/// grid neighbours. tools/bench_python.py builds the same layout.
+pub fn generated_layout(max_views: usize) -> Vec<Scan> {
+    let sizes = [
+        ("scan", 349.min(max_views)),
+        ("rest", max_views.saturating_sub(349)),
+    ];
+    sizes
+        .into_iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(id, n)| {
+            const COLUMNS: usize = 20;
+            let views: Vec<View> = (0..n)
+                .map(|i| View {
+                    id: format!("{id}_{i:05}"),
+                    record: i,
+                    position: [2.0 * (i % COLUMNS) as f64, 2.0 * (i / COLUMNS) as f64, 1.5],
+                    height: None,
+                    region: None,
+                })
+                .collect();
+            let mut edges = Vec::new();
+            for i in 0..n {
+                for j in [i + 1, i + COLUMNS] {
+                    if j < n && (j == i + COLUMNS || j % COLUMNS != 0) {
+                        edges.push(Edge {
+                            a: i,
+                            b: j,
+                            length: 2.0,
+                        });
+                    }
+                }
+            }
+            Scan {
+                id: id.to_string(),
+                records: n,
+                views,
+                edges,
+                levels: vec![],
+                regions: vec![],
+                region_source: None,
+            }
+        })
+        .collect()
+}
+
+/// The scans of `layout` (a dataset directory; `None`: [`generated_layout`]) up to the first
+/// that reaches `max_views` views.
+fn layout_scans(layout: Option<&Path>, max_views: usize) -> anyhow::Result<Vec<Scan>> {
+    let Some(data) = layout else {
+        return Ok(generated_layout(max_views));
+    };
+    let dataset = Dataset::open(data)?;
+    let mut scans = Vec::new();
+    let mut total = 0;
+    for id in dataset.scan_ids()? {
+        if total >= max_views {
+            break;
+        }
+        let scan = dataset.load_scan(&id)?;
+        total += scan.views.len();
+        scans.push(scan);
+    }
+    Ok(scans)
+}
+
+/// A 10,000-view index over the buildings of `layout` (the first scans of a dataset, e.g. the
+/// 90 real Matterport3D graphs, or [`generated_layout`]); returns its directory. The vectors are clustered as CLIP embeddings of a building are
 /// (as [`vlloc::search::hnsw::synthetic`] makes them): a direction shared by everything, one
 /// per scan, one per "room" (a 5 m x 5 m x 3 m cell of view positions) and per-view noise,
 /// so that the HNSW rows measure a graph on structured data; exact search does not depend
@@ -458,14 +528,9 @@ fn build_index_of_random_vectors(
     model: ModelInfo,
     max_views: usize,
     model_dir: Option<&Path>,
+    layout: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
-    let mp3d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mp3d");
-    let dataset = Dataset::open(&mp3d).map_err(|e| {
-        anyhow::anyhow!(
-            "{e}: the search and locate benchmarks need the real Matterport3D graphs in {}",
-            mp3d.display()
-        )
-    })?;
+    let scans = layout_scans(layout, max_views)?;
     // One directory per store: the search and locate sections each build one (under their
     // own model) in the same temporary root.
     let label: String = model
@@ -489,13 +554,8 @@ fn build_index_of_random_vectors(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let common = gaussian(&mut rng, dim, 0.6);
-    let mut total = 0;
-    for id in dataset.scan_ids()? {
-        let scan = dataset.load_scan(&id)?;
-        if total >= max_views {
-            break;
-        }
-        total += scan.views.len();
+    for scan in &scans {
+        let id = &scan.id;
         let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
         let scan_dir = add(&gaussian(&mut rng, dim, 0.8), &common);
         let mut rooms: std::collections::HashMap<[i64; 3], Vec<f32>> = Default::default();
@@ -521,7 +581,7 @@ fn build_index_of_random_vectors(
                 }
             })
             .collect();
-        writer.write_scan(&scan, d, entries)?;
+        writer.write_scan(scan, d, entries)?;
     }
     writer.commit(&serde_json::json!({ "bench": true }))?;
     Ok(dir)
@@ -551,12 +611,20 @@ fn against_bound(bytes: usize, ms_per_query: f64, bound_gbs: f64) -> (f64, Strin
     )
 }
 
-fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>> {
+fn search_bench(tmp: &Path, dim: usize, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
+    let quick = opts.quick;
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
     let kernel = vlloc::store::vectors::Kernel::best().name();
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
-    let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
+    let dir = build_index_of_random_vectors(
+        tmp,
+        dim,
+        fake_model(dim),
+        10_000,
+        None,
+        opts.layout.as_deref(),
+    )?;
     let snap = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
     let views = snap.views();
     let parts: Vec<&[u8]> = snap
@@ -889,15 +957,23 @@ fn index_pipeline_rate(
 fn bench_locator(
     tmp: &Path,
     model: &ModelDir,
-    threads: usize,
+    opts: &BenchOptions,
 ) -> anyhow::Result<(PathBuf, Locator, String)> {
+    let threads = opts.threads;
     let info = ModelInfo {
         name: model.name(),
         fingerprint: model.fingerprint()?.to_string(),
         dim: model.dim(),
         logit_scale: model.logit_scale(),
     };
-    let dir = build_index_of_random_vectors(tmp, model.dim(), info, 10_000, Some(model.path()))?;
+    let dir = build_index_of_random_vectors(
+        tmp,
+        model.dim(),
+        info,
+        10_000,
+        Some(model.path()),
+        opts.layout.as_deref(),
+    )?;
     let locator = Locator::open(&dir, None, Some(model.path()), threads)?;
     let (largest, _) = locator
         .snapshot
@@ -922,7 +998,7 @@ fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateR
 }
 
 fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
-    let (dir, locator, largest) = bench_locator(tmp, model, opts.threads)?;
+    let (dir, locator, largest) = bench_locator(tmp, model, opts)?;
     let views = locator.snapshot.views();
     let mut out = Vec::new();
     for (label, scan, rerank) in [
@@ -1043,5 +1119,21 @@ mod tests {
             assert_eq!(sum_words(&bytes), 10_004);
         }
         assert!(read_bandwidth(&[&bytes[..], &bytes[1..]], 1 << 12, 2) > 0.0);
+    }
+
+    #[test]
+    fn the_generated_layout_has_the_stores_size_and_connected_buildings() {
+        let scans = generated_layout(10_000);
+        assert_eq!(scans.iter().map(|s| s.views.len()).sum::<usize>(), 10_000);
+        assert_eq!(scans[0].views.len(), 349);
+        for scan in &generated_layout(1_000) {
+            let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+            let last = scan.views.len() - 1;
+            assert!(d.get(0, last).is_some(), "{} is one connected building", scan.id);
+            // Grid neighbours are 2 m apart, and rows do not wrap around.
+            assert_eq!(d.get(0, 1), Some(2.0));
+            assert_eq!(d.get(19, 20), Some(2.0 * 20.0));
+        }
+        assert_eq!(generated_layout(100).len(), 1);
     }
 }

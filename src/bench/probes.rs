@@ -204,6 +204,7 @@ impl Probes<'_> {
                         fake_model(dim),
                         10_000,
                         None,
+                        self.opts.layout.as_deref(),
                     )?;
                     let snap = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
                     self.small = Some((snap, bench_queries(dim)));
@@ -233,7 +234,7 @@ impl Probes<'_> {
             "locate/warm-scan" | "locate/warm-all" => {
                 if self.locator.is_none() {
                     let (_, locator, largest) =
-                        bench_locator(self.tmp.path(), self.model()?, self.opts.threads)?;
+                        bench_locator(self.tmp.path(), self.model()?, self.opts)?;
                     self.locator = Some((locator, largest));
                 }
                 let (locator, largest) = self.locator.as_ref().expect("built above");
@@ -272,6 +273,7 @@ mod tests {
             threads: 1,
             quick: true,
             exe: PathBuf::new(),
+            layout: None,
         };
         let answers = |opts: &BenchOptions, input: &[u8]| -> Vec<serde_json::Value> {
             let mut out = Vec::new();

@@ -1,5 +1,6 @@
 //! `vlloc bench`: how fast each stage runs on this machine (see [`crate::bench`]).
 use std::io::Write;
+use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 
@@ -21,6 +22,11 @@ pub struct BenchArgs {
     /// compare across machines and with the Python baselines).
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub threads: usize,
+    /// A dataset whose buildings (views, positions, graphs) the search and locate stores take
+    /// their layout from, e.g. the real Matterport3D graphs (default: generated buildings, a
+    /// scan of 349 views and one of the rest on a 2 m grid).
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
     /// Smaller sizes, a quick look.
     #[arg(long)]
     pub quick: bool,
@@ -44,6 +50,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             threads: args.threads,
             quick: args.quick,
             exe: std::env::current_exe()?,
+            layout: args.data.clone(),
         };
         return crate::bench::probes::serve(
             &opts,
@@ -77,6 +84,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         threads: args.threads,
         quick: args.quick,
         exe: std::env::current_exe()?,
+        layout: args.data.clone(),
     };
     let json = args.output.json;
     if !json {

@@ -125,7 +125,10 @@ fn library_modules_import_each_other_without_a_circle() {
         let to: Vec<&str> = to.iter().map(String::as_str).collect();
         eprintln!("  {from:<11} -> {}", to.join(", "));
     }
-    assert!(graph.len() >= 10, "lib.rs declares the engine modules: {graph:?}");
+    assert!(
+        graph.len() >= 10,
+        "lib.rs declares the engine modules: {graph:?}"
+    );
     assert_eq!(find_cycle(&graph), None, "an import circle");
     // A circle is found when there is one.
     let mut with_cycle = graph.clone();
@@ -147,7 +150,10 @@ fn the_library_never_names_the_binary_or_its_crates() {
     }
     let main = code_of(&root().join("src/main.rs"));
     for front in ["cli", "serve", "bench"] {
-        assert!(main.contains(&format!("mod {front};")), "main.rs declares {front}");
+        assert!(
+            main.contains(&format!("mod {front};")),
+            "main.rs declares {front}"
+        );
     }
     // What only the binary may use: argument parsing, error chains, progress bars, the HTTP
     // server, and printing (warnings travel in return values; the CLI prints them).
@@ -193,7 +199,11 @@ fn the_library_never_names_the_binary_or_its_crates() {
             }
         }
     }
-    assert!(found.is_empty(), "the library uses binary-only things:\n{}", found.join("\n"));
+    assert!(
+        found.is_empty(),
+        "the library uses binary-only things:\n{}",
+        found.join("\n")
+    );
 }
 
 #[test]
@@ -201,7 +211,10 @@ fn member_crates_stand_below_the_engine() {
     // The dataset readers and the synthetic world never depend on the engine; the engine
     // depends on the readers; only the root package's binary uses the synthetic world.
     for (crate_dir, may_not) in [
-        ("crates/dataset", &["vlloc ", "vlloc=", "vlloc.", "vlloc-synth"][..]),
+        (
+            "crates/dataset",
+            &["vlloc ", "vlloc=", "vlloc.", "vlloc-synth"][..],
+        ),
         ("crates/synth", &["vlloc ", "vlloc=", "vlloc."][..]),
     ] {
         let manifest = std::fs::read_to_string(root().join(crate_dir).join("Cargo.toml")).unwrap();
@@ -226,5 +239,8 @@ fn member_crates_stand_below_the_engine() {
             !["cli", "serve", "bench", "main"].contains(&m.as_str())
         })
         .any(|f| code_of(&f).contains("vlloc_synth"));
-    assert!(!engine_uses_synth, "an engine module uses the synthetic world");
+    assert!(
+        !engine_uses_synth,
+        "an engine module uses the synthetic world"
+    );
 }
