@@ -16,7 +16,7 @@
 //! Old segments are removed after a commit, keeping those of the previous generation for
 //! readers still using it.
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -25,6 +25,7 @@ use serde::Serialize;
 
 use super::catalog::Catalog;
 use super::error::StoreError;
+use super::fs;
 use super::vectors::{Dtype, VectorFile, VectorWriter};
 use crate::dataset::Scan;
 use crate::graph::DistMatrix;
@@ -32,8 +33,8 @@ pub use crate::model::ModelLocation;
 
 /// The catalog file inside an index directory.
 pub const CATALOG_FILE: &str = "catalog.sqlite";
-/// The writer's lock file.
-pub const LOCK_FILE: &str = "LOCK";
+// moved to store::fs; re-exported for search::hnsw until it uses store::fs.
+pub use super::fs::LOCK_FILE;
 /// The folder of segment files.
 pub const VECTORS_DIR: &str = "vectors";
 
@@ -153,20 +154,7 @@ impl Writer {
     /// and starts a new generation.
     pub fn begin(root: &Path, config: IndexConfig) -> Result<Writer, StoreError> {
         std::fs::create_dir_all(root.join(VECTORS_DIR)).map_err(|e| StoreError::io(root, e))?;
-        let lock_path = root.join(LOCK_FILE);
-        let lock = OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&lock_path)
-            .map_err(|e| StoreError::io(&lock_path, e))?;
-        match lock.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                return Err(StoreError::Locked { path: lock_path });
-            }
-            Err(std::fs::TryLockError::Error(e)) => return Err(StoreError::io(&lock_path, e)),
-        }
+        let lock = fs::lock_writer(root)?;
         let mut catalog = Catalog::open(&root.join(CATALOG_FILE))?;
         if let Some(existing) = read_config(&catalog)? {
             check_config(root, &existing, &config)?;
@@ -934,7 +922,10 @@ mod tests {
         let mut w = Writer::begin(root, config(1)).unwrap();
         write(&mut w, &a, 0.0);
         write(&mut w, &b, 0.0);
-        let g = w.commit(&serde_json::json!({"ok": true})).unwrap().generation;
+        let g = w
+            .commit(&serde_json::json!({"ok": true}))
+            .unwrap()
+            .generation;
         let r = IndexReader::open(root).unwrap();
         let snap = r.snapshot(None).unwrap();
         assert_eq!(snap.generation, g);

@@ -2,6 +2,7 @@
 pub mod catalog;
 mod error;
 pub mod failpoint;
+pub mod fs;
 pub mod index_dir;
 pub mod vectors;
 

@@ -25,6 +25,10 @@ use half::f16;
 use memmap2::Mmap;
 
 use super::error::StoreError;
+use super::fs;
+
+// moved to store::fs; re-exported for search::hnsw until it uses store::fs.
+pub use super::fs::sync_dir;
 
 /// Magic bytes at the start of every vector file.
 pub const MAGIC: [u8; 8] = *b"VLLOCVEC";
@@ -191,7 +195,7 @@ impl VectorWriter {
         dtype: Dtype,
         fingerprint: [u8; 32],
     ) -> Result<VectorWriter, StoreError> {
-        let tmp = temp_name(path);
+        let tmp = fs::temp_name(path);
         let file = File::create(&tmp).map_err(|e| StoreError::io(&tmp, e))?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         out.write_all(&[0u8; HEADER_LEN])
@@ -275,30 +279,9 @@ impl VectorWriter {
         file.write_all(&header.encode()).map_err(io)?;
         file.sync_all().map_err(io)?;
         drop(file);
-        std::fs::rename(&tmp, &path).map_err(|e| StoreError::io(&path, e))?;
-        sync_dir(&path)?;
+        fs::rename_durably(&tmp, &path)?;
         Ok(header)
     }
-}
-
-/// A temporary name next to `path` (same directory, so the rename is atomic).
-fn temp_name(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
-/// fsyncs the directory holding `path`, so a rename in it is durable.
-pub fn sync_dir(path: &Path) -> Result<(), StoreError> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(|e| StoreError::io(dir, e))
 }
 
 /// An open, memory-mapped vector file.
