@@ -26,7 +26,8 @@ use half::f16;
 use vlloc::search::hnsw::synthetic::{Spec, queries, write_store};
 use vlloc::search::{Pooling, probabilities, ranked, search_all_scans};
 use vlloc::store::index_dir::IndexReader;
-use vlloc::store::vectors::{Dtype, Kernel, VectorFile, VectorWriter};
+use vlloc::store::kernels::Kernel;
+use vlloc::store::vectors::{Dtype, VectorFile, VectorWriter};
 
 const ROWS: usize = 10_000;
 const DIM: usize = 512;

@@ -554,7 +554,7 @@ fn against_bound(bytes: usize, ms_per_query: f64, bound_gbs: f64) -> (f64, Strin
 fn search_bench(tmp: &Path, dim: usize, quick: bool) -> anyhow::Result<Vec<Row>> {
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
-    let kernel = vlloc::store::vectors::Kernel::best().name();
+    let kernel = vlloc::store::kernels::Kernel::best().name();
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(tmp, dim, fake_model(dim), 10_000, None)?;
     let snap = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;

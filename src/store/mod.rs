@@ -4,6 +4,7 @@ mod error;
 pub mod failpoint;
 pub mod fs;
 pub mod index_dir;
+pub mod kernels;
 pub mod vectors;
 
 pub use catalog::{Catalog, CatalogError};
