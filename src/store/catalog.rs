@@ -4,11 +4,18 @@
 //! applied as numbered migrations (`PRAGMA user_version`), in WAL mode so readers are never
 //! blocked by a writer. Ingesting a scan is idempotent: its content hash is stored, the same
 //! content is a no-op, and changed content replaces the scan's rows in one transaction.
+//!
+//! Every SQL statement of the store is in this file: [`super::index_dir`] keeps its
+//! generations, segments and configuration through the methods of the second `impl Catalog`
+//! block, which name what they do and say which transaction they run in.
+use std::collections::{BTreeMap, BTreeSet};
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use rusqlite::{Connection, OptionalExtension, params};
 use sha2::{Digest, Sha256};
 
+use super::index_dir::{Failure, ModelInfo};
 use crate::dataset::{Edge, REGION_LABELS, Scan, View, house};
 use crate::graph::{DistMatrix, components};
 
@@ -368,6 +375,483 @@ impl Catalog {
                 ),
             })
     }
+}
+
+/// One view's place in a segment, in the segment's view order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SegmentView {
+    /// View id.
+    pub view: String,
+    /// sha256 of the view's image files (None without an image).
+    pub content_hash: Option<String>,
+    /// Rows the view has in the segment (0: it failed).
+    pub row_count: usize,
+}
+
+/// A scan of a generation with the segment file that holds its rows.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GenerationScan {
+    /// Scan id.
+    pub scan: String,
+    /// The segment's id.
+    pub segment: i64,
+    /// The segment file, relative to the index directory.
+    pub file: String,
+}
+
+/// The new generation [`Catalog::begin_generation`] started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NewGeneration {
+    /// Its number.
+    pub generation: i64,
+    /// The live (last committed) generation when it started, if any.
+    pub previous: Option<i64>,
+}
+
+/// The tables of an index directory's generations (`generations`, `models`, `segments`,
+/// `segment_views`, `generation_scans`, `failures`, `index_config`): every statement
+/// [`super::index_dir`] runs. Methods that run their own transaction say so; the others run
+/// in whatever transaction the caller has open ([`Catalog::begin_write`],
+/// [`Catalog::read_snapshot`]) or on their own.
+impl Catalog {
+    /// Starts a generation in one transaction: generations left `building` by a killed
+    /// run are marked `aborted` (the caller holds the writer lock), the model is recorded
+    /// if new, and a `building` generation is inserted.
+    pub fn begin_generation(&mut self, model: &ModelInfo) -> Result<NewGeneration, CatalogError> {
+        let path = self.path.clone();
+        let s = |e| sqlite(&path, e);
+        let tx = self.conn.transaction().map_err(s)?;
+        tx.execute(
+            "UPDATE generations SET state = 'aborted' WHERE state = 'building'",
+            [],
+        )
+        .map_err(s)?;
+        tx.execute(
+            "INSERT OR IGNORE INTO models (fingerprint, name, dim, logit_scale) VALUES (?1, ?2, ?3, ?4)",
+            params![model.fingerprint, model.name, model.dim as i64, model.logit_scale as f64],
+        )
+        .map_err(s)?;
+        let previous = live_generation(&tx).map_err(s)?;
+        tx.execute(
+            "INSERT INTO generations (state, model) VALUES ('building', ?1)",
+            [&model.fingerprint],
+        )
+        .map_err(s)?;
+        let generation = tx.last_insert_rowid();
+        tx.commit().map_err(s)?;
+        Ok(NewGeneration {
+            generation,
+            previous,
+        })
+    }
+
+    /// The number of the live (last committed) generation, if any.
+    pub fn live_generation(&self) -> Result<Option<i64>, CatalogError> {
+        live_generation(&self.conn).map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// The newest segment rows of a view with this content hash and this many rows: the
+    /// segment file and the rows in it.
+    pub fn stored_rows(
+        &self,
+        content_hash: &str,
+        row_count: usize,
+    ) -> Result<Option<(String, Range<usize>)>, CatalogError> {
+        let hit: Option<(String, i64, i64)> = self
+            .conn
+            .query_row(
+                "SELECT s.file, v.row_start, v.row_count FROM segment_views v JOIN segments s USING (segment)
+                 WHERE v.content_hash = ?1 AND v.row_count = ?2 ORDER BY s.segment DESC LIMIT 1",
+                params![content_hash, row_count as i64],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .optional()
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(hit.map(|(file, start, count)| (file, start as usize..(start + count) as usize)))
+    }
+
+    /// Records a durable segment file of `scan` written by `generation` and its views (in
+    /// order, their rows consecutive from row 0), in one transaction. Returns its id.
+    pub fn record_segment(
+        &mut self,
+        scan: &str,
+        file: &str,
+        generation: i64,
+        rows: usize,
+        checksum: u32,
+        views: &[SegmentView],
+    ) -> Result<i64, CatalogError> {
+        let path = self.path.clone();
+        let s = |e| sqlite(&path, e);
+        let tx = self.conn.transaction().map_err(s)?;
+        tx.execute(
+            "INSERT INTO segments (scan, file, generation, rows, checksum) VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![scan, file, generation, rows as i64, checksum as i64],
+        )
+        .map_err(s)?;
+        let segment = tx.last_insert_rowid();
+        let mut row = 0usize;
+        for (ord, v) in views.iter().enumerate() {
+            tx.execute(
+                "INSERT INTO segment_views (segment, ord, view, content_hash, row_start, row_count)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![
+                    segment,
+                    ord as i64,
+                    v.view,
+                    v.content_hash,
+                    row as i64,
+                    v.row_count as i64
+                ],
+            )
+            .map_err(s)?;
+            row += v.row_count;
+        }
+        tx.commit().map_err(s)?;
+        Ok(segment)
+    }
+
+    /// The segment `generation` maps `scan` to, if it has the scan.
+    pub fn generation_segment(
+        &self,
+        generation: i64,
+        scan: &str,
+    ) -> Result<Option<i64>, CatalogError> {
+        self.conn
+            .query_row(
+                "SELECT segment FROM generation_scans WHERE generation = ?1 AND scan = ?2",
+                params![generation, scan],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// A segment's views, in order.
+    pub fn segment_views(&self, segment: i64) -> Result<Vec<SegmentView>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT view, content_hash, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
+            .map_err(s)?;
+        stmt.query_map([segment], |r| {
+            Ok(SegmentView {
+                view: r.get(0)?,
+                content_hash: r.get(1)?,
+                row_count: r.get::<_, i64>(2)? as usize,
+            })
+        })
+        .map_err(s)?
+        .collect::<Result<_, _>>()
+        .map_err(s)
+    }
+
+    /// A segment's views with their rows, in order.
+    pub fn segment_rows(&self, segment: i64) -> Result<Vec<(String, Range<usize>)>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT view, row_start, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
+            .map_err(s)?;
+        let rows: Vec<(String, i64, i64)> = stmt
+            .query_map([segment], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)?;
+        Ok(rows
+            .into_iter()
+            .map(|(view, start, count)| (view, start as usize..(start + count) as usize))
+            .collect())
+    }
+
+    /// Starts a write transaction that takes SQLite's write lock at once (`BEGIN
+    /// IMMEDIATE`); end it with [`Catalog::end_write`].
+    pub fn begin_write(&self) -> Result<(), CatalogError> {
+        self.conn
+            .execute_batch("BEGIN IMMEDIATE")
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// Ends the transaction [`Catalog::begin_write`] started: commits it if `commit`, else
+    /// rolls it back.
+    pub fn end_write(&self, commit: bool) -> Result<(), CatalogError> {
+        let end = if commit { "COMMIT" } else { "ROLLBACK" };
+        self.conn
+            .execute_batch(end)
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// Maps `scan` to `segment` in `generation`, replacing an earlier mapping.
+    pub fn set_generation_scan(
+        &self,
+        generation: i64,
+        scan: &str,
+        segment: i64,
+    ) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
+                params![generation, scan, segment],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// The scans of `generation` and their segments.
+    pub fn generation_scans(&self, generation: i64) -> Result<Vec<(String, i64)>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT scan, segment FROM generation_scans WHERE generation = ?1")
+            .map_err(s)?;
+        stmt.query_map([generation], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
+    }
+
+    /// The scans of `generation` with their segment files, by scan id.
+    pub fn generation_segment_files(
+        &self,
+        generation: i64,
+    ) -> Result<Vec<GenerationScan>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT g.scan, s.segment, s.file FROM generation_scans g JOIN segments s USING (segment)
+                     WHERE g.generation = ?1 ORDER BY g.scan",
+            )
+            .map_err(s)?;
+        stmt.query_map([generation], |r| {
+            Ok(GenerationScan {
+                scan: r.get(0)?,
+                segment: r.get(1)?,
+                file: r.get(2)?,
+            })
+        })
+        .map_err(s)?
+        .collect::<Result<_, _>>()
+        .map_err(s)
+    }
+
+    /// Carries `scan` (its segment and its failures) over from `previous` into `generation`.
+    pub fn carry_scan(
+        &self,
+        generation: i64,
+        previous: i64,
+        scan: &str,
+        segment: i64,
+    ) -> Result<(), CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        self.conn
+            .execute(
+                "INSERT INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
+                params![generation, scan, segment],
+            )
+            .map_err(s)?;
+        self.conn
+            .execute(
+                "INSERT INTO failures (generation, scan, view, path, reason)
+                     SELECT ?1, scan, view, path, reason FROM failures WHERE generation = ?2 AND scan = ?3",
+                params![generation, previous, scan],
+            )
+            .map_err(s)?;
+        Ok(())
+    }
+
+    /// Records that a view has no vector in `generation`.
+    pub fn record_failure(&self, generation: i64, f: &Failure) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO failures (generation, scan, view, path, reason) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![generation, f.scan, f.view, f.path, f.reason],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// The views without a vector in `generation`, by scan and view.
+    pub fn failures(&self, generation: i64) -> Result<Vec<Failure>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT scan, view, path, reason FROM failures WHERE generation = ?1 ORDER BY scan, view")
+            .map_err(s)?;
+        stmt.query_map([generation], |r| {
+            Ok(Failure {
+                scan: r.get(0)?,
+                view: r.get(1)?,
+                path: r.get(2)?,
+                reason: r.get(3)?,
+            })
+        })
+        .map_err(s)?
+        .collect::<Result<_, _>>()
+        .map_err(s)
+    }
+
+    /// Sets an index configuration value unless it is set already (the first generation
+    /// fixes it).
+    pub fn init_config_value(&self, key: &str, value: &str) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "INSERT OR IGNORE INTO index_config (key, value) VALUES (?1, ?2)",
+                params![key, value],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// Sets an index configuration value, replacing the one there.
+    pub fn set_config_value(&self, key: &str, value: &str) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO index_config (key, value) VALUES (?1, ?2)",
+                params![key, value],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// One index configuration value.
+    pub fn config_value(&self, key: &str) -> Result<Option<String>, CatalogError> {
+        self.conn
+            .query_row(
+                "SELECT value FROM index_config WHERE key = ?1",
+                [key],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// Every index configuration value, by key.
+    pub fn config_values(&self) -> Result<BTreeMap<String, String>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT key, value FROM index_config")
+            .map_err(s)?;
+        stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
+    }
+
+    /// The model with this fingerprint, if recorded.
+    pub fn model(&self, fingerprint: &str) -> Result<Option<ModelInfo>, CatalogError> {
+        self.conn
+            .query_row(
+                "SELECT name, dim, logit_scale FROM models WHERE fingerprint = ?1",
+                [fingerprint],
+                |r| {
+                    Ok(ModelInfo {
+                        name: r.get(0)?,
+                        fingerprint: fingerprint.to_string(),
+                        dim: r.get::<_, i64>(1)? as usize,
+                        logit_scale: r.get::<_, f64>(2)? as f32,
+                    })
+                },
+            )
+            .optional()
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
+    /// Marks `generation` committed now, with the run's summary.
+    pub fn mark_committed(&self, generation: i64, summary: &str) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "UPDATE generations SET state = 'committed', committed_at = strftime('%Y-%m-%dT%H:%M:%SZ', 'now'),
+             summary = ?2 WHERE generation = ?1",
+                params![generation, summary],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// Marks `generation` aborted.
+    pub fn mark_aborted(&self, generation: i64) -> Result<(), CatalogError> {
+        self.conn
+            .execute(
+                "UPDATE generations SET state = 'aborted' WHERE generation = ?1",
+                [generation],
+            )
+            .map_err(|e| sqlite(&self.path, e))?;
+        Ok(())
+    }
+
+    /// The two newest committed generations (the live one and the previous), newest first.
+    pub fn kept_generations(&self) -> Result<Vec<i64>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT generation FROM generations WHERE state = 'committed' ORDER BY generation DESC LIMIT 2")
+            .map_err(s)?;
+        stmt.query_map([], |r| r.get(0))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
+    }
+
+    /// In one write transaction (`BEGIN IMMEDIATE`), forgets the scans and failures of the
+    /// generations before `oldest_kept`, then every segment no generation maps a scan to.
+    pub fn forget_generations_before(&self, oldest_kept: i64) -> Result<(), CatalogError> {
+        let conn = &self.conn;
+        let s = |e| sqlite(&self.path, e);
+        conn.execute_batch("BEGIN IMMEDIATE").map_err(s)?;
+        let cleanup = (|| {
+            conn.execute(
+                "DELETE FROM generation_scans WHERE generation < ?1",
+                [oldest_kept],
+            )?;
+            conn.execute("DELETE FROM failures WHERE generation < ?1", [oldest_kept])?;
+            conn.execute(
+                "DELETE FROM segments WHERE segment NOT IN (SELECT segment FROM generation_scans)",
+                [],
+            )
+        })();
+        conn.execute_batch(if cleanup.is_ok() {
+            "COMMIT"
+        } else {
+            "ROLLBACK"
+        })
+        .map_err(s)?;
+        cleanup.map_err(s)?;
+        Ok(())
+    }
+
+    /// The files of every segment still recorded, relative to the index directory.
+    pub fn segment_files(&self) -> Result<BTreeSet<String>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self.conn.prepare("SELECT file FROM segments").map_err(s)?;
+        stmt.query_map([], |r| r.get(0))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
+    }
+
+    /// Every generation and its state, oldest first (for tests).
+    #[cfg(test)]
+    pub(super) fn generation_states(&self) -> Result<Vec<(i64, String)>, CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT generation, state FROM generations ORDER BY generation")
+            .map_err(s)?;
+        stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
+    }
+}
+
+fn live_generation(conn: &Connection) -> rusqlite::Result<Option<i64>> {
+    conn.query_row(
+        "SELECT max(generation) FROM generations WHERE state = 'committed'",
+        [],
+        |r| r.get(0),
+    )
 }
 
 fn insert_scan(

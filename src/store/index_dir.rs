@@ -20,10 +20,9 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use rusqlite::{OptionalExtension, params};
 use serde::Serialize;
 
-use super::catalog::Catalog;
+use super::catalog::{Catalog, GenerationScan, NewGeneration, SegmentView};
 use super::error::StoreError;
 use super::fs;
 use super::vectors::{Dtype, VectorFile, VectorWriter};
@@ -123,13 +122,6 @@ pub struct Writer {
     model_location: Option<ModelLocation>,
 }
 
-fn catalog_err(e: rusqlite::Error, path: &Path) -> StoreError {
-    StoreError::Catalog(super::catalog::CatalogError::Sqlite {
-        path: path.to_path_buf(),
-        source: e,
-    })
-}
-
 /// Decodes a hex sha256 fingerprint.
 pub fn fingerprint_bytes(hex_digest: &str) -> Result<[u8; 32], StoreError> {
     let bytes = hex::decode(hex_digest).map_err(|e| {
@@ -160,28 +152,11 @@ impl Writer {
             check_config(root, &existing, &config)?;
         }
         let fingerprint = fingerprint_bytes(&config.model.fingerprint)?;
-        let cpath = catalog.path().to_path_buf();
-        let e = |err| catalog_err(err, &cpath);
-        let tx = catalog.connection_mut().transaction().map_err(e)?;
         // A generation left 'building' by a killed run is dead: we hold the lock now.
-        tx.execute(
-            "UPDATE generations SET state = 'aborted' WHERE state = 'building'",
-            [],
-        )
-        .map_err(e)?;
-        tx.execute(
-            "INSERT OR IGNORE INTO models (fingerprint, name, dim, logit_scale) VALUES (?1, ?2, ?3, ?4)",
-            params![config.model.fingerprint, config.model.name, config.model.dim as i64, config.model.logit_scale as f64],
-        )
-        .map_err(e)?;
-        let previous = live_generation(&tx).map_err(e)?;
-        tx.execute(
-            "INSERT INTO generations (state, model) VALUES ('building', ?1)",
-            [&config.model.fingerprint],
-        )
-        .map_err(e)?;
-        let generation = tx.last_insert_rowid();
-        tx.commit().map_err(e)?;
+        let NewGeneration {
+            generation,
+            previous,
+        } = catalog.begin_generation(&config.model)?;
         Ok(Writer {
             root: root.to_path_buf(),
             catalog,
@@ -216,19 +191,10 @@ impl Writer {
     /// with this content hash, as encoded bytes. A segment whose file fails its checksum is
     /// never reused.
     pub fn stored_vectors(&mut self, content_hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        let cpath = self.catalog.path().to_path_buf();
-        let hit: Option<(String, i64, i64)> = self
+        let hit = self
             .catalog
-            .connection()
-            .query_row(
-                "SELECT s.file, v.row_start, v.row_count FROM segment_views v JOIN segments s USING (segment)
-                 WHERE v.content_hash = ?1 AND v.row_count = ?2 ORDER BY s.segment DESC LIMIT 1",
-                params![content_hash, self.config.vectors_per_view as i64],
-                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
-            )
-            .optional()
-            .map_err(|e| catalog_err(e, &cpath))?;
-        let Some((file, start, count)) = hit else {
+            .stored_rows(content_hash, self.config.vectors_per_view)?;
+        let Some((file, rows)) = hit else {
             return Ok(None);
         };
         let root = self.root.clone();
@@ -237,10 +203,9 @@ impl Writer {
             f.verify().ok()?;
             Some(Arc::new(f))
         });
-        Ok(vectors.as_ref().map(|f| {
-            let (start, end) = (start as usize, (start + count) as usize);
-            f.encoded_rows(start, end).to_vec()
-        }))
+        Ok(vectors
+            .as_ref()
+            .map(|f| f.encoded_rows(rows.start, rows.end).to_vec()))
     }
 
     /// Writes one scan's vectors (one entry per view, catalog order) to a durable segment.
@@ -276,11 +241,15 @@ impl Writer {
                 });
             }
         }
-        let layout: Vec<(String, Option<String>, usize)> = scan
+        let layout: Vec<SegmentView> = scan
             .views
             .iter()
             .zip(&views)
-            .map(|(v, e)| (v.id.clone(), e.content_hash.clone(), row_count(e)))
+            .map(|(v, e)| SegmentView {
+                view: v.id.clone(),
+                content_hash: e.content_hash.clone(),
+                row_count: row_count(e),
+            })
             .collect();
         if let Some(segment) = self.live_segment_with_layout(&scan.id, &layout)? {
             self.pending.push(PendingScan {
@@ -326,26 +295,14 @@ impl Writer {
             }
         }
         let header = w.finish()?;
-        let cpath = self.catalog.path().to_path_buf();
-        let e = |err| catalog_err(err, &cpath);
-        let tx = self.catalog.connection_mut().transaction().map_err(e)?;
-        tx.execute(
-            "INSERT INTO segments (scan, file, generation, rows, checksum) VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![scan.id, rel, self.generation, header.rows as i64, header.checksum as i64],
-        )
-        .map_err(e)?;
-        let segment = tx.last_insert_rowid();
-        let mut row = 0usize;
-        for (ord, (view, hash, count)) in layout.iter().enumerate() {
-            tx.execute(
-                "INSERT INTO segment_views (segment, ord, view, content_hash, row_start, row_count)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-                params![segment, ord as i64, view, hash, row as i64, *count as i64],
-            )
-            .map_err(e)?;
-            row += count;
-        }
-        tx.commit().map_err(e)?;
+        let segment = self.catalog.record_segment(
+            &scan.id,
+            &rel,
+            self.generation,
+            header.rows,
+            header.checksum,
+            &layout,
+        )?;
         super::failpoint::hit("segment-written");
         self.pending.push(PendingScan {
             scan: scan.clone(),
@@ -358,36 +315,20 @@ impl Writer {
     fn live_segment_with_layout(
         &self,
         scan: &str,
-        layout: &[(String, Option<String>, usize)],
+        layout: &[SegmentView],
     ) -> Result<Option<i64>, StoreError> {
         let Some(previous) = self.previous else {
             return Ok(None);
         };
-        let conn = self.catalog.connection();
-        let e = |err| catalog_err(err, self.catalog.path());
-        let segment: Option<i64> = conn
-            .query_row(
-                "SELECT segment FROM generation_scans WHERE generation = ?1 AND scan = ?2",
-                params![previous, scan],
-                |r| r.get(0),
-            )
-            .optional()
-            .map_err(e)?;
-        let Some(segment) = segment else {
+        let Some(segment) = self.catalog.generation_segment(previous, scan)? else {
             return Ok(None);
         };
-        let mut stmt = conn
-            .prepare("SELECT view, content_hash, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
-            .map_err(e)?;
-        let stored: Vec<(String, Option<String>, usize)> = stmt
-            .query_map([segment], |r| {
-                Ok((r.get(0)?, r.get(1)?, r.get::<_, i64>(2)? as usize))
-            })
-            .map_err(e)?
-            .collect::<Result<_, _>>()
-            .map_err(e)?;
+        let stored = self.catalog.segment_views(segment)?;
         // Failed views are retried every run, so a layout with failures is never reused.
-        let reusable = stored == layout && layout.iter().all(|(_, h, n)| h.is_some() && *n > 0);
+        let reusable = stored == layout
+            && layout
+                .iter()
+                .all(|v| v.content_hash.is_some() && v.row_count > 0);
         Ok(reusable.then_some(segment))
     }
 
@@ -395,16 +336,10 @@ impl Writer {
     /// files no generation needs; a failure there is a warning in the result (the next run
     /// retries), never an error, since the commit itself has happened.
     pub fn commit(mut self, summary: &serde_json::Value) -> Result<Commit, StoreError> {
-        let cpath = self.catalog.path().to_path_buf();
-        let e = |err| catalog_err(err, &cpath);
-        self.catalog
-            .connection()
-            .execute_batch("BEGIN IMMEDIATE")
-            .map_err(e)?;
+        self.catalog.begin_write()?;
         let result = self.commit_inside(summary);
         super::failpoint::hit("inside-commit");
-        let end = if result.is_ok() { "COMMIT" } else { "ROLLBACK" };
-        self.catalog.connection().execute_batch(end).map_err(e)?;
+        self.catalog.end_write(result.is_ok())?;
         result?;
         super::failpoint::hit("after-commit");
         let mut warnings = Vec::new();
@@ -420,52 +355,24 @@ impl Writer {
     }
 
     fn commit_inside(&mut self, summary: &serde_json::Value) -> Result<(), StoreError> {
-        let cpath = self.catalog.path().to_path_buf();
-        let e = |err| catalog_err(err, &cpath);
         let generation = self.generation;
         let pending = std::mem::take(&mut self.pending);
         let mut written = BTreeSet::new();
         for p in &pending {
             self.catalog.ingest_scan(&p.scan, &p.distances)?;
             self.catalog
-                .connection()
-                .execute(
-                    "INSERT OR REPLACE INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
-                    params![generation, p.scan.id, p.segment],
-                )
-                .map_err(e)?;
+                .set_generation_scan(generation, &p.scan.id, p.segment)?;
             written.insert(p.scan.id.clone());
         }
-        let conn = self.catalog.connection();
+        let catalog = &self.catalog;
         if let Some(previous) = self.previous {
-            let mut stmt = conn
-                .prepare("SELECT scan, segment FROM generation_scans WHERE generation = ?1")
-                .map_err(e)?;
-            let carried: Vec<(String, i64)> = stmt
-                .query_map([previous], |r| Ok((r.get(0)?, r.get(1)?)))
-                .map_err(e)?
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
+            let carried = catalog.generation_scans(previous)?;
             for (scan, segment) in carried.into_iter().filter(|(s, _)| !written.contains(s)) {
-                conn.execute(
-                    "INSERT INTO generation_scans (generation, scan, segment) VALUES (?1, ?2, ?3)",
-                    params![generation, scan, segment],
-                )
-                .map_err(e)?;
-                conn.execute(
-                    "INSERT INTO failures (generation, scan, view, path, reason)
-                     SELECT ?1, scan, view, path, reason FROM failures WHERE generation = ?2 AND scan = ?3",
-                    params![generation, previous, scan],
-                )
-                .map_err(e)?;
+                catalog.carry_scan(generation, previous, &scan, segment)?;
             }
         }
         for f in &self.failures {
-            conn.execute(
-                "INSERT OR REPLACE INTO failures (generation, scan, view, path, reason) VALUES (?1, ?2, ?3, ?4, ?5)",
-                params![generation, f.scan, f.view, f.path, f.reason],
-            )
-            .map_err(e)?;
+            catalog.record_failure(generation, f)?;
         }
         let c = &self.config;
         for (key, value) in [
@@ -474,83 +381,31 @@ impl Writer {
             ("vectors_per_view", c.vectors_per_view.to_string()),
             ("dtype", c.dtype.name().to_string()),
         ] {
-            conn.execute(
-                "INSERT OR IGNORE INTO index_config (key, value) VALUES (?1, ?2)",
-                params![key, value],
-            )
-            .map_err(e)?;
+            catalog.init_config_value(key, &value)?;
         }
         if let Some(loc) = &self.model_location {
             for (key, value) in [("model_path", &loc.path), ("model_stat", &loc.stat)] {
-                conn.execute(
-                    "INSERT OR REPLACE INTO index_config (key, value) VALUES (?1, ?2)",
-                    params![key, value],
-                )
-                .map_err(e)?;
+                catalog.set_config_value(key, value)?;
             }
         }
-        conn.execute(
-            "UPDATE generations SET state = 'committed', committed_at = strftime('%Y-%m-%dT%H:%M:%SZ', 'now'),
-             summary = ?2 WHERE generation = ?1",
-            params![generation, summary.to_string()],
-        )
-        .map_err(e)?;
+        catalog.mark_committed(generation, &summary.to_string())?;
         Ok(())
     }
 
     /// Ends the run without committing: readers keep the previous generation; segments
     /// already written stay available to the next run.
     pub fn abort(self) -> Result<(), StoreError> {
-        let cpath = self.catalog.path().to_path_buf();
-        self.catalog
-            .connection()
-            .execute(
-                "UPDATE generations SET state = 'aborted' WHERE generation = ?1",
-                [self.generation],
-            )
-            .map_err(|e| catalog_err(e, &cpath))?;
+        self.catalog.mark_aborted(self.generation)?;
         Ok(())
     }
 
     /// Removes segments that neither the live nor the previous committed generation uses,
     /// and files in `vectors/` that no segment row names (leftovers of killed runs).
     fn collect_garbage(&self) -> Result<(), StoreError> {
-        let conn = self.catalog.connection();
-        let e = |err| catalog_err(err, self.catalog.path());
-        let mut stmt = conn
-            .prepare("SELECT generation FROM generations WHERE state = 'committed' ORDER BY generation DESC LIMIT 2")
-            .map_err(e)?;
-        let keep: Vec<i64> = stmt
-            .query_map([], |r| r.get(0))
-            .map_err(e)?
-            .collect::<Result<_, _>>()
-            .map_err(e)?;
+        let keep = self.catalog.kept_generations()?;
         let oldest_kept = keep.last().copied().unwrap_or(self.generation);
-        conn.execute_batch("BEGIN IMMEDIATE").map_err(e)?;
-        let cleanup = (|| {
-            conn.execute(
-                "DELETE FROM generation_scans WHERE generation < ?1",
-                [oldest_kept],
-            )?;
-            conn.execute("DELETE FROM failures WHERE generation < ?1", [oldest_kept])?;
-            conn.execute(
-                "DELETE FROM segments WHERE segment NOT IN (SELECT segment FROM generation_scans)",
-                [],
-            )
-        })();
-        conn.execute_batch(if cleanup.is_ok() {
-            "COMMIT"
-        } else {
-            "ROLLBACK"
-        })
-        .map_err(e)?;
-        cleanup.map_err(e)?;
-        let mut stmt = conn.prepare("SELECT file FROM segments").map_err(e)?;
-        let live: BTreeSet<String> = stmt
-            .query_map([], |r| r.get(0))
-            .map_err(e)?
-            .collect::<Result<_, _>>()
-            .map_err(e)?;
+        self.catalog.forget_generations_before(oldest_kept)?;
+        let live = self.catalog.segment_files()?;
         let dir = self.root.join(VECTORS_DIR);
         for entry in std::fs::read_dir(&dir).map_err(|err| StoreError::io(&dir, err))? {
             let entry = entry.map_err(|err| StoreError::io(&dir, err))?;
@@ -564,25 +419,8 @@ impl Writer {
     }
 }
 
-fn live_generation(conn: &rusqlite::Connection) -> rusqlite::Result<Option<i64>> {
-    conn.query_row(
-        "SELECT max(generation) FROM generations WHERE state = 'committed'",
-        [],
-        |r| r.get(0),
-    )
-}
-
 fn read_config(catalog: &Catalog) -> Result<Option<IndexConfig>, StoreError> {
-    let conn = catalog.connection();
-    let e = |err| catalog_err(err, catalog.path());
-    let mut stmt = conn
-        .prepare("SELECT key, value FROM index_config")
-        .map_err(e)?;
-    let kv: BTreeMap<String, String> = stmt
-        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
-        .map_err(e)?
-        .collect::<Result<_, _>>()
-        .map_err(e)?;
+    let kv = catalog.config_values()?;
     let Some(fingerprint) = kv.get("model") else {
         return Ok(None);
     };
@@ -592,21 +430,8 @@ fn read_config(catalog: &Catalog) -> Result<Option<IndexConfig>, StoreError> {
             format!("index_config: bad or missing {what}"),
         )
     };
-    let model = conn
-        .query_row(
-            "SELECT name, dim, logit_scale FROM models WHERE fingerprint = ?1",
-            [fingerprint],
-            |r| {
-                Ok(ModelInfo {
-                    name: r.get(0)?,
-                    fingerprint: fingerprint.clone(),
-                    dim: r.get::<_, i64>(1)? as usize,
-                    logit_scale: r.get::<_, f64>(2)? as f32,
-                })
-            },
-        )
-        .optional()
-        .map_err(e)?
+    let model = catalog
+        .model(fingerprint)?
         .ok_or_else(|| corrupt("model row"))?;
     let dtype = match kv.get("dtype").map(String::as_str) {
         Some("f32") => Dtype::F32,
@@ -748,7 +573,7 @@ impl IndexReader {
     /// The number of the live (last committed) generation, if any: one small query, for
     /// readers that poll for new commits.
     pub fn live_generation(&self) -> Result<Option<i64>, StoreError> {
-        live_generation(self.catalog.connection()).map_err(|e| catalog_err(e, self.catalog.path()))
+        Ok(self.catalog.live_generation()?)
     }
 
     /// Reads the live generation; `scans` limits which scans are loaded (None = all).
@@ -765,24 +590,16 @@ impl IndexReader {
 
     fn try_snapshot(&self, wanted: Option<&[String]>) -> Result<Snapshot, StoreError> {
         self.catalog.read_snapshot(|catalog| {
-            let conn = catalog.connection();
-            let e = |err| catalog_err(err, catalog.path());
-            let generation = live_generation(conn).map_err(e)?.ok_or_else(|| {
-                StoreError::Invalid(format!("{}: the index has no committed generation yet", self.root.display()))
+            let generation = catalog.live_generation()?.ok_or_else(|| {
+                StoreError::Invalid(format!(
+                    "{}: the index has no committed generation yet",
+                    self.root.display()
+                ))
             })?;
-            let config = read_config(catalog)?.ok_or_else(|| StoreError::corrupt(catalog.path(), "no index_config"))?;
-            let mut stmt = conn
-                .prepare(
-                    "SELECT g.scan, s.segment, s.file FROM generation_scans g JOIN segments s USING (segment)
-                     WHERE g.generation = ?1 ORDER BY g.scan",
-                )
-                .map_err(e)?;
-            let entries: Vec<(String, i64, String)> = stmt
-                .query_map([generation], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
-                .map_err(e)?
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
-            let all_scans: Vec<String> = entries.iter().map(|(s, _, _)| s.clone()).collect();
+            let config = read_config(catalog)?
+                .ok_or_else(|| StoreError::corrupt(catalog.path(), "no index_config"))?;
+            let entries = catalog.generation_segment_files(generation)?;
+            let all_scans: Vec<String> = entries.iter().map(|g| g.scan.clone()).collect();
             if let Some(wanted) = wanted
                 && let Some(missing) = wanted.iter().find(|w| !all_scans.contains(w))
             {
@@ -793,55 +610,74 @@ impl IndexReader {
                 )));
             }
             let mut scans = BTreeMap::new();
-            for (scan_id, segment, file) in entries {
+            for GenerationScan {
+                scan: scan_id,
+                segment,
+                file,
+            } in entries
+            {
                 if wanted.is_some_and(|w| !w.contains(&scan_id)) {
                     continue;
                 }
-                let scan = catalog
-                    .load_scan(&scan_id)?
-                    .ok_or_else(|| StoreError::corrupt(catalog.path(), format!("generation {generation} names scan {scan_id}, which has no rows")))?;
-                let distances = catalog
-                    .distances(&scan_id)?
-                    .ok_or_else(|| StoreError::corrupt(catalog.path(), format!("scan {scan_id} has no distance matrix")))?;
-                let mut stmt = conn
-                    .prepare("SELECT view, row_start, row_count FROM segment_views WHERE segment = ?1 ORDER BY ord")
-                    .map_err(e)?;
-                let rows: Vec<(String, i64, i64)> = stmt
-                    .query_map([segment], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
-                    .map_err(e)?
-                    .collect::<Result<_, _>>()
-                    .map_err(e)?;
-                let same_views = rows.len() == scan.views.len() && rows.iter().zip(&scan.views).all(|(r, v)| r.0 == v.id);
+                let scan = catalog.load_scan(&scan_id)?.ok_or_else(|| {
+                    StoreError::corrupt(
+                        catalog.path(),
+                        format!("generation {generation} names scan {scan_id}, which has no rows"),
+                    )
+                })?;
+                let distances = catalog.distances(&scan_id)?.ok_or_else(|| {
+                    StoreError::corrupt(
+                        catalog.path(),
+                        format!("scan {scan_id} has no distance matrix"),
+                    )
+                })?;
+                let rows = catalog.segment_rows(segment)?;
+                let same_views = rows.len() == scan.views.len()
+                    && rows.iter().zip(&scan.views).all(|(r, v)| r.0 == v.id);
                 if !same_views {
-                    return Err(StoreError::corrupt(catalog.path(), format!("segment {file} does not list the views of scan {scan_id}")));
+                    return Err(StoreError::corrupt(
+                        catalog.path(),
+                        format!("segment {file} does not list the views of scan {scan_id}"),
+                    ));
                 }
                 let vectors = VectorFile::open(&self.root.join(&file))?;
-                let rows: Vec<_> = rows.iter().map(|(_, s, n)| (*s as usize)..((s + n) as usize)).collect();
+                let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect();
                 let row_end = rows.iter().map(|r| r.end).max().unwrap_or(0);
                 if row_end > vectors.rows() || vectors.dim() != config.model.dim {
-                    return Err(StoreError::corrupt(vectors.path(), "rows or dimension do not match the catalog"));
+                    return Err(StoreError::corrupt(
+                        vectors.path(),
+                        "rows or dimension do not match the catalog",
+                    ));
                 }
                 let one_row_per_view = rows.iter().enumerate().all(|(i, r)| *r == (i..i + 1));
-                scans.insert(scan_id, ScanSlice { scan, distances, vectors: Arc::new(vectors), rows, row_end, one_row_per_view });
+                scans.insert(
+                    scan_id,
+                    ScanSlice {
+                        scan,
+                        distances,
+                        vectors: Arc::new(vectors),
+                        rows,
+                        row_end,
+                        one_row_per_view,
+                    },
+                );
             }
-            let mut stmt = conn
-                .prepare("SELECT scan, view, path, reason FROM failures WHERE generation = ?1 ORDER BY scan, view")
-                .map_err(e)?;
-            let failures = stmt
-                .query_map([generation], |r| Ok(Failure { scan: r.get(0)?, view: r.get(1)?, path: r.get(2)?, reason: r.get(3)? }))
-                .map_err(e)?
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
-            let location = |key: &str| -> Result<Option<String>, StoreError> {
-                conn.query_row("SELECT value FROM index_config WHERE key = ?1", [key], |r| r.get(0))
-                    .optional()
-                    .map_err(e)
-            };
-            let model_location = match (location("model_path")?, location("model_stat")?) {
+            let failures = catalog.failures(generation)?;
+            let model_location = match (
+                catalog.config_value("model_path")?,
+                catalog.config_value("model_stat")?,
+            ) {
                 (Some(path), Some(stat)) => Some(ModelLocation { path, stat }),
                 _ => None,
             };
-            Ok(Snapshot { generation, config, scans, failures, all_scans, model_location })
+            Ok(Snapshot {
+                generation,
+                config,
+                scans,
+                failures,
+                all_scans,
+                model_location,
+            })
         })
     }
 }
@@ -977,17 +813,10 @@ mod tests {
         let snap = IndexReader::open(root).unwrap().snapshot(None).unwrap();
         assert_eq!(snap.generation, g3);
         assert_eq!(snap.scans["A"].vectors.row(0)[0], 10.0);
-        let gens: Vec<(i64, String)> = {
-            let c = Catalog::open(&root.join(CATALOG_FILE)).unwrap();
-            let mut st = c
-                .connection()
-                .prepare("SELECT generation, state FROM generations ORDER BY generation")
-                .unwrap();
-            st.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
-                .unwrap()
-                .map(|x| x.unwrap())
-                .collect()
-        };
+        let gens = Catalog::open(&root.join(CATALOG_FILE))
+            .unwrap()
+            .generation_states()
+            .unwrap();
         assert_eq!(
             gens,
             vec![
