@@ -615,7 +615,7 @@ fn search_bench(tmp: &Path, dim: usize, opts: &BenchOptions) -> anyhow::Result<V
     let quick = opts.quick;
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
-    let kernel = vlloc::store::vectors::Kernel::best().name();
+    let kernel = vlloc::store::kernels::Kernel::best().name();
     // 10,000 views across the real scans, through the index and snapshot like `locate`.
     let dir = build_index_of_random_vectors(
         tmp,
@@ -1129,7 +1129,11 @@ mod tests {
         for scan in &generated_layout(1_000) {
             let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
             let last = scan.views.len() - 1;
-            assert!(d.get(0, last).is_some(), "{} is one connected building", scan.id);
+            assert!(
+                d.get(0, last).is_some(),
+                "{} is one connected building",
+                scan.id
+            );
             // Grid neighbours are 2 m apart, and rows do not wrap around.
             assert_eq!(d.get(0, 1), Some(2.0));
             assert_eq!(d.get(19, 20), Some(2.0 * 20.0));

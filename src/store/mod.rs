@@ -2,7 +2,9 @@
 pub mod catalog;
 mod error;
 pub mod failpoint;
+pub mod fs;
 pub mod index_dir;
+pub mod kernels;
 pub mod vectors;
 
 pub use catalog::{Catalog, CatalogError};
