@@ -23,9 +23,9 @@ use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use half::f16;
-use vlloc::search::hnsw::synthetic::{Spec, queries, write_store};
 use vlloc::search::{Pooling, probabilities, ranked, search_all_scans};
 use vlloc::store::index_dir::IndexReader;
+use vlloc::store::synthetic::{Spec, queries, write_store};
 use vlloc::store::vectors::{Dtype, Kernel, VectorFile, VectorWriter};
 
 const ROWS: usize = 10_000;

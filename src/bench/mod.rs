@@ -30,8 +30,8 @@ use vlloc::model::{EncoderOptions, ModelDir};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
 use vlloc::search::exact::TopK;
-use vlloc::search::hnsw::synthetic::{add, gaussian, normalize};
 use vlloc::store::index_dir::{IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
+use vlloc::store::synthetic::{add, gaussian, normalize};
 use vlloc::store::vectors::{Dtype, VectorFile, VectorWriter};
 
 /// Realistic descriptions of 20-25 words, in the style of the paper's: the lines of
@@ -448,7 +448,7 @@ fn sum_words(bytes: &[u8]) -> u64 {
 
 /// A 10,000-view index over the 90 real Matterport3D graphs, or the first scans of it;
 /// returns its directory. The vectors are clustered as CLIP embeddings of a building are
-/// (as [`vlloc::search::hnsw::synthetic`] makes them): a direction shared by everything, one
+/// (as [`vlloc::store::synthetic`] makes them): a direction shared by everything, one
 /// per scan, one per "room" (a 5 m x 5 m x 3 m cell of view positions) and per-view noise,
 /// so that the HNSW rows measure a graph on structured data; exact search does not depend
 /// on the values.
@@ -706,7 +706,7 @@ fn hnsw_bench(
         detail: format!("{} rows, {threads} threads", graph.rows()),
     }];
     // Queries like descriptions of stored views: a stored row plus as much noise again.
-    let queries = hnsw::synthetic::queries(snap, if quick { 100 } else { 400 }, 1.0, 5);
+    let queries = vlloc::store::synthetic::queries(snap, if quick { 100 } else { 400 }, 1.0, 5);
     let (mut recall, mut times) = (0.0, Vec::new());
     for q in &queries {
         let (exact, _) = vlloc::search::search_all_scans(snap, q, 10, Pooling::Max, 100.0);

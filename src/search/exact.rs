@@ -293,9 +293,9 @@ impl ScanSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::search::hnsw::synthetic::{Spec, queries, write_store};
     use crate::search::score_views;
     use crate::store::index_dir::IndexReader;
+    use crate::store::synthetic::{Spec, queries, write_store};
     use crate::store::vectors::Dtype;
 
     /// Every view scored one by one, sorted: what the parallel, heap-bounded search must give.

@@ -3,6 +3,7 @@ pub mod catalog;
 mod error;
 pub mod failpoint;
 pub mod index_dir;
+pub mod synthetic;
 pub mod vectors;
 
 pub use catalog::{Catalog, CatalogError};

@@ -8,9 +8,10 @@ use std::process::Stdio;
 use std::time::Instant;
 
 use serde::Deserialize;
-use vlloc::search::hnsw::{self, HnswIndex, HnswParams, synthetic};
+use vlloc::search::hnsw::{self, HnswIndex, HnswParams};
 use vlloc::search::{Pooling, ScanHit, search_all_scans};
 use vlloc::store::index_dir::IndexReader;
+use vlloc::store::synthetic;
 
 use crate::util::{SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model, vlloc};
 
