@@ -27,7 +27,8 @@ fn model_dir() -> Option<PathBuf> {
     let dir = std::env::var_os("VLLOC_BENCH_MODEL")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
-            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("target/models/vit-b-32-random")
+            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+                .join("target/models/vit-b-32-random")
         });
     if dir.join("config.json").is_file() {
         Some(dir)

@@ -28,7 +28,8 @@ use vlloc::model::preprocess::{Filter, center_crop, resize_rgb8};
 use vlloc_synth::{SynthOptions, generate};
 
 fn bench_preprocess(c: &mut Criterion) {
-    let model = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
+    let model =
+        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
     let pre = ModelDir::open(&model)
         .expect("the tiny-clip fixture")
         .preprocessor();

@@ -26,7 +26,8 @@ fn descriptions() -> Vec<&'static str> {
 
 fn bench_tokenize(c: &mut Criterion) {
     let descriptions = descriptions();
-    let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
+    let dir =
+        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).join("tests/fixtures/tiny-clip");
     let tokenizer = ModelDir::open(&dir)
         .and_then(|m| m.tokenizer())
         .expect("the tiny-clip fixture's tokenizer");

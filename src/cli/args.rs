@@ -8,7 +8,12 @@ use vlloc::model::bundled;
 #[derive(Debug, Clone, clap::Args)]
 pub struct IndexDir {
     /// Index directory (`vlloc index` creates it).
-    #[arg(id = "index", long = "index", value_name = "DIR", default_value = "index")]
+    #[arg(
+        id = "index",
+        long = "index",
+        value_name = "DIR",
+        default_value = "index"
+    )]
     pub dir: PathBuf,
 }
 

@@ -6,10 +6,10 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
+use super::args::Output;
 use vlloc::dataset::Dataset;
 use vlloc::dataset::panorama::Lookup;
 use vlloc::graph::{DistMatrix, components};
-use super::args::Output;
 use vlloc::store::index_dir::{Failure, IndexReader};
 
 /// Arguments of `vlloc info`.

@@ -6,10 +6,10 @@ use anyhow::{Context, Result, bail};
 
 use super::args::{IndexDir, IndexModel, Output, Threads};
 use vlloc::locate::{LocateRequest, Locator};
-use vlloc::wire::{HitJson, LocateBody, LocateJson, post_locate};
 use vlloc::output::svg::{MapSpec, write_map};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
+use vlloc::wire::{HitJson, LocateBody, LocateJson, post_locate};
 
 /// Arguments of `vlloc locate`.
 #[derive(Debug, clap::Args)]

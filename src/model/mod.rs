@@ -32,8 +32,8 @@ use sha2::{Digest, Sha256};
 pub mod bundled;
 pub mod clip;
 mod error;
-pub mod identity;
 mod ftfy;
+pub mod identity;
 #[rustfmt::skip]
 mod ftfy_tables;
 pub mod preprocess;

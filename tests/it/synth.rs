@@ -386,4 +386,3 @@ fn pixel_directions_match_the_projection_module() {
         }
     }
 }
-

@@ -26,11 +26,11 @@ mod render;
 mod scene;
 mod write;
 
+/// The renderer's 3-D vector.
+pub use geom::V3;
 /// The direction each pixel of a rendered panorama shows (equirect `u, v` of `w x h`;
 /// skybox `face, i, j` of `n x n`): the indexer's projection must agree with these.
 pub use render::{equirect_dir, skybox_dir};
-/// The renderer's 3-D vector.
-pub use geom::V3;
 
 use std::path::{Path, PathBuf};
 
@@ -39,11 +39,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use vlloc_dataset::DatasetError;
-use vlloc_dataset::connectivity::read_connectivity;
 use graph_from::RealView;
 use render::Tracer;
 use scene::{View, World};
+use vlloc_dataset::DatasetError;
+use vlloc_dataset::connectivity::read_connectivity;
 use write::Images;
 
 /// Panorama image layout.
