@@ -31,8 +31,6 @@ pub use crate::model::ModelLocation;
 
 /// The catalog file inside an index directory.
 pub const CATALOG_FILE: &str = "catalog.sqlite";
-// moved to store::fs; re-exported for search::hnsw until it uses store::fs.
-pub use super::fs::LOCK_FILE;
 /// The folder of segment files.
 pub const VECTORS_DIR: &str = "vectors";
 

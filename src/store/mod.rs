@@ -5,6 +5,7 @@ pub mod failpoint;
 pub mod fs;
 pub mod index_dir;
 pub mod kernels;
+pub mod synthetic;
 pub mod vectors;
 
 pub use catalog::{Catalog, CatalogError};

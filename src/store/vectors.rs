@@ -28,11 +28,6 @@ use super::error::StoreError;
 use super::fs;
 use super::kernels::{dot_many, dot_many_f16};
 
-// moved to store::fs; re-exported for search::hnsw until it uses store::fs.
-pub use super::fs::sync_dir;
-// moved to store::kernels; re-exported for search::hnsw until it uses store::kernels.
-pub use super::kernels::dot_f32;
-
 /// Magic bytes at the start of every vector file.
 pub const MAGIC: [u8; 8] = *b"VLLOCVEC";
 /// Version of the layout this module writes and reads.

@@ -7,34 +7,13 @@ use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Instant;
 
-use serde::Deserialize;
-use vlloc::search::hnsw::{self, HnswIndex, HnswParams, synthetic};
+use vlloc::search::hnsw::{self, HnswIndex, HnswParams};
 use vlloc::search::{Pooling, ScanHit, search_all_scans};
 use vlloc::store::index_dir::IndexReader;
+use vlloc::wire::LocateJson;
+use vlloc::store::synthetic;
 
 use crate::util::{SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model, vlloc};
-
-#[derive(Deserialize, Debug, PartialEq)]
-#[serde(deny_unknown_fields)]
-struct LocateJson {
-    scan: Option<String>,
-    text: String,
-    rerank: String,
-    results: Vec<HitJson>,
-}
-
-#[derive(Deserialize, Debug, PartialEq)]
-#[serde(deny_unknown_fields)]
-struct HitJson {
-    rank: usize,
-    #[serde(default)]
-    scan: Option<String>,
-    view: String,
-    region: Option<String>,
-    score: f32,
-    probability: f32,
-    position: [f64; 3],
-}
 
 fn index_args<'a>(
     data: &'a Path,
