@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
 use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
-use crate::search::{Pooling, probabilities, score_views, search_all_scans};
+use crate::search::{Pooling, probabilities, ranked, score_views, search_all_scans};
 use crate::store::StoreError;
 use crate::store::index_dir::{IndexReader, Snapshot};
 
@@ -68,6 +68,14 @@ pub fn open_index_model(
     }
     Ok(model)
 }
+
+/// The lowest softmax temperature accepted: at CLIP's logit scale of 100, a cosine 0.001
+/// below the best view already weighs e^-100 of it, so a lower one changes nothing but the
+/// floating point.
+pub const MIN_TEMPERATURE: f32 = 1e-3;
+/// The highest softmax temperature accepted: at 1e6 the scale is 1e-4 and scores spanning
+/// the whole cosine range move a probability by 0.02 %, a uniform distribution.
+pub const MAX_TEMPERATURE: f32 = 1e6;
 
 /// One query.
 #[derive(Debug, Clone)]
@@ -221,6 +229,11 @@ impl Locator {
 
     /// Answers one query.
     pub fn locate(&self, request: &LocateRequest) -> Result<LocateResult, LocateError> {
+        if request.text.trim().is_empty() {
+            return Err(LocateError::Invalid(
+                "the description is empty: say what you see".into(),
+            ));
+        }
         let t0 = Instant::now();
         let (tokens, query) = self.encoder.encode(&request.text)?;
         let encode_ms = ms(t0);
@@ -236,9 +249,10 @@ impl Locator {
         request: &LocateRequest,
         query: &[f32],
     ) -> Result<LocateResult, LocateError> {
-        if !(request.temperature.is_finite() && request.temperature > 0.0) {
+        if !(MIN_TEMPERATURE..=MAX_TEMPERATURE).contains(&request.temperature) {
             return Err(LocateError::Invalid(format!(
-                "temperature must be a positive number, got {}",
+                "temperature must be from {MIN_TEMPERATURE} to {MAX_TEMPERATURE}, got {} (below, \
+                 the distribution is already all on the best view; above, uniform to four digits)",
                 request.temperature
             )));
         }
@@ -268,9 +282,16 @@ impl Locator {
         let search_ms = ms(t1);
         let t2 = Instant::now();
         let reranked = rerank(&probs, &slice.distances, &request.rerank)?;
+        // Without reranking the ranking is the scores' (the probabilities' order, and still
+        // right where a low temperature underflows many probabilities to the same 0).
+        let ranking = if request.rerank == RerankMode::None {
+            let keys: Vec<f32> = scores.iter().map(|s| s.unwrap_or(f32::NAN)).collect();
+            ranked(&keys)
+        } else {
+            reranked.order
+        };
         // Views without a vector cannot be answers: keep them out of the ranking.
-        let order: Vec<usize> = reranked
-            .order
+        let order: Vec<usize> = ranking
             .into_iter()
             .filter(|&v| scores[v].is_some())
             .collect();
@@ -331,7 +352,12 @@ impl Locator {
             ));
         }
         let total = self.snapshot.views();
-        let k = if request.top == 0 { total } else { request.top };
+        // More results than views asks for every view (and must not size a buffer).
+        let k = if request.top == 0 {
+            total
+        } else {
+            request.top.min(total)
+        };
         let mut warnings = Vec::new();
         // Every view asked for: nothing to approximate.
         let graph = if self.approx && k < total {

@@ -69,3 +69,19 @@ pub struct Output {
     #[arg(long)]
     pub json: bool,
 }
+
+/// Parses a batch size: inputs per model run, 1 to [`vlloc::index::MAX_BATCH`] (a larger one
+/// would only allocate more; the model's speed stops growing long before).
+pub fn batch_size(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a whole number"))?;
+    if (1..=vlloc::index::MAX_BATCH).contains(&n) {
+        Ok(n)
+    } else {
+        Err(format!(
+            "{n} is out of range: 1 to {}",
+            vlloc::index::MAX_BATCH
+        ))
+    }
+}

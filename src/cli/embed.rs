@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use super::args::{ModelChoice, Output, Threads};
+use super::args::{ModelChoice, Output, Threads, batch_size};
 use vlloc::model::{EncoderOptions, ModelDir, clip::check_same_space};
 
 /// Arguments of `vlloc embed`.
@@ -33,8 +33,8 @@ pub struct EmbedArgs {
     pub output: Output,
     #[command(flatten)]
     pub threads: Threads,
-    /// Largest number of inputs per ONNX Runtime run.
-    #[arg(long, default_value_t = 32, hide = true)]
+    /// Largest number of inputs per ONNX Runtime run (1 to 1024).
+    #[arg(long, default_value_t = 32, hide = true, value_parser = batch_size)]
     pub batch: usize,
 }
 

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use super::args::{IndexDir, IndexModel, Output, Threads};
+use super::args::{IndexDir, IndexModel, Output, Threads, batch_size};
 use vlloc::eval::run::{EvalReport, EvalRun, run as run_eval};
 use vlloc::eval::{EvalOptions, Metrics, Protocol};
 use vlloc::rerank::RerankMode;
@@ -46,8 +46,8 @@ pub struct EvalArgs {
     /// Softmax temperature.
     #[arg(long, value_name = "T", default_value_t = 1.0)]
     pub temperature: f32,
-    /// Descriptions per text-encoder batch.
-    #[arg(long, value_name = "N", default_value_t = 16, hide = true)]
+    /// Descriptions per text-encoder batch (1 to 1024).
+    #[arg(long, value_name = "N", default_value_t = 16, hide = true, value_parser = batch_size)]
     pub batch: usize,
     #[command(flatten)]
     pub threads: Threads,

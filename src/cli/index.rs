@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::args::{IndexDir, ModelChoice, Output, Threads};
+use super::args::{IndexDir, ModelChoice, Output, Threads, batch_size};
 use vlloc::dataset::Dataset;
 use vlloc::index::{self, IndexOptions, Progress, Quiet, ViewMode};
 use vlloc::model::bundled;
@@ -28,8 +28,8 @@ pub struct IndexArgs {
     pub model: ModelChoice,
     #[command(flatten)]
     pub index: IndexDir,
-    /// Views per ONNX Runtime batch.
-    #[arg(long, value_name = "N", default_value_t = 8)]
+    /// Views per ONNX Runtime batch (1 to 1024).
+    #[arg(long, value_name = "N", default_value_t = 8, value_parser = batch_size)]
     pub batch: usize,
     /// How a panorama becomes model input: pano (centre crop, the paper's), squash, or
     /// crops[:K[:FOV]] (K perspective views, pooled at query time). Default: the model's

@@ -182,7 +182,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
     let model = open_index_model(&snapshot, &config.index, config.model.as_deref())?;
     let encoder = model.text_encoder(&EncoderOptions {
         intra_threads: config.threads.max(1),
-        max_batch: config.batch.max(1),
+        max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
     })?;
     // Encode each distinct text once, in batches of similar token length (a batch is
     // padded to its longest member, so sorting by length wastes almost nothing).
@@ -197,7 +197,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
     report.truncated = tokenized.iter().filter(|(_, t)| t.truncated).count();
     let mut vectors: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
     let mut done = 0;
-    for chunk in tokenized.chunks(config.batch.max(1)) {
+    for chunk in tokenized.chunks(config.batch.clamp(1, crate::index::MAX_BATCH)) {
         let tokens: Vec<crate::model::Tokens> = chunk.iter().map(|(_, t)| t.clone()).collect();
         let embeddings = encoder.encode_tokens(&tokens)?;
         for ((text, _), row) in chunk.iter().zip(embeddings.rows()) {

@@ -32,6 +32,9 @@ use crate::store::index_dir::{Failure, IndexConfig, ModelInfo, ViewEntry, ViewVe
 use crate::store::vectors::Dtype;
 use prepare::{PrepareError, prepare, read_panorama};
 
+/// The largest batch (views per model run) a caller may ask for.
+pub const MAX_BATCH: usize = 1024;
+
 /// Settings of one indexing run.
 #[derive(Debug, Clone)]
 pub struct IndexOptions {
@@ -117,6 +120,9 @@ pub enum IndexError {
     /// Reading or writing the index failed.
     #[error(transparent)]
     Store(#[from] StoreError),
+    /// Options out of range.
+    #[error("{0}")]
+    Options(String),
     /// `--strict` and some panoramas could not be used; nothing was committed.
     #[error("--strict: {} view(s) have no usable panorama (first: {} {} {}: {}); the index keeps its previous generation", failures.len(), failures[0].scan, failures[0].view, failures[0].path.as_deref().unwrap_or("-"), failures[0].reason)]
     Strict {
@@ -128,6 +134,12 @@ pub enum IndexError {
 /// Indexes `options.scans` into a new generation of `options.index`.
 pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSummary, IndexError> {
     let started = Instant::now();
+    if !(1..=MAX_BATCH).contains(&options.batch) {
+        return Err(IndexError::Options(format!(
+            "batch {} is out of range: 1 to {MAX_BATCH} views per model run",
+            options.batch
+        )));
+    }
     let dataset = Dataset::open(&options.data)?;
     let model = ModelDir::open(&options.model)?;
     let config = IndexConfig {

@@ -423,6 +423,8 @@ pub struct GenerationScan {
     pub segment: i64,
     /// The segment file, relative to the index directory.
     pub file: String,
+    /// CRC-32 of the segment's body, as recorded when it was written.
+    pub checksum: u32,
 }
 
 /// The new generation [`Catalog::begin_generation`] started.
@@ -665,7 +667,7 @@ impl Catalog {
         let mut stmt = self
             .conn
             .prepare(
-                "SELECT g.scan, s.segment, s.file FROM generation_scans g JOIN segments s USING (segment)
+                "SELECT g.scan, s.segment, s.file, s.checksum FROM generation_scans g JOIN segments s USING (segment)
                      WHERE g.generation = ?1 ORDER BY g.scan",
             )
             .map_err(s)?;
@@ -674,6 +676,7 @@ impl Catalog {
                 scan: r.get(0)?,
                 segment: r.get(1)?,
                 file: r.get(2)?,
+                checksum: r.get::<_, i64>(3)? as u32,
             })
         })
         .map_err(s)?

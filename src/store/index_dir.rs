@@ -18,7 +18,7 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use super::catalog::{Catalog, GenerationScan, NewGeneration, SegmentView};
 pub use super::catalog::{Failure, ModelInfo};
@@ -471,6 +471,38 @@ fn check_config(
     Ok(())
 }
 
+/// Checks a segment before its rows are first used in this process: the body against the
+/// header's CRC-32, and the header's CRC against the one the catalog recorded when the
+/// segment was written, so that a damaged or swapped vector file is an error naming it, never
+/// a silent wrong answer. Segment files are immutable, so each is read once per process (a
+/// CRC-32 runs at several GB/s: a few milliseconds for 10,000 views).
+fn verify_once(vectors: &VectorFile, recorded: u32) -> Result<(), StoreError> {
+    static VERIFIED: Mutex<BTreeSet<(PathBuf, u32)>> = Mutex::new(BTreeSet::new());
+    let key = (vectors.path().to_path_buf(), vectors.header().checksum);
+    if VERIFIED
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .contains(&key)
+    {
+        return Ok(());
+    }
+    if vectors.header().checksum != recorded {
+        return Err(StoreError::corrupt(
+            vectors.path(),
+            format!(
+                "header checksum {:08x} is not the {recorded:08x} the catalog recorded for this segment",
+                vectors.header().checksum
+            ),
+        ));
+    }
+    vectors.verify()?;
+    VERIFIED
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .insert(key);
+    Ok(())
+}
+
 /// A scan as a snapshot sees it: metadata, distances and its slice of vectors.
 pub struct ScanSlice {
     /// Views in catalog order, edges, regions.
@@ -595,6 +627,7 @@ impl IndexReader {
                 scan: scan_id,
                 segment,
                 file,
+                checksum,
             } in entries
             {
                 if wanted.is_some_and(|w| !w.contains(&scan_id)) {
@@ -622,6 +655,7 @@ impl IndexReader {
                     ));
                 }
                 let vectors = VectorFile::open(&self.root.join(&file))?;
+                verify_once(&vectors, checksum)?;
                 let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect();
                 let row_end = rows.iter().map(|r| r.end).max().unwrap_or(0);
                 if row_end > vectors.rows() || vectors.dim() != config.model.dim {
@@ -666,32 +700,9 @@ impl IndexReader {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::{Edge, View};
 
     fn scan(id: &str, n: usize) -> Scan {
-        Scan {
-            id: id.into(),
-            records: n,
-            views: (0..n)
-                .map(|i| View {
-                    id: format!("{id}v{i}"),
-                    record: i,
-                    position: [i as f64, 0.0, 1.5],
-                    height: None,
-                    region: None,
-                })
-                .collect(),
-            edges: (1..n)
-                .map(|i| Edge {
-                    a: i - 1,
-                    b: i,
-                    length: 1.0,
-                })
-                .collect(),
-            levels: vec![],
-            regions: vec![],
-            region_source: None,
-        }
+        crate::store::synthetic::chain_scan(id, n, 1.5, |i| format!("{id}v{i}"))
     }
 
     fn config(fp: u8) -> IndexConfig {

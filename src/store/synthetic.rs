@@ -56,6 +56,34 @@ impl Default for Spec {
     }
 }
 
+/// A building of `n` views in a line 1 m apart at height `z` (`view_id(i)` names view `i`),
+/// each joined to the next: the smallest real-looking scan, for synthetic stores and tests.
+pub fn chain_scan(id: &str, n: usize, z: f64, view_id: impl Fn(usize) -> String) -> Scan {
+    Scan {
+        id: id.into(),
+        records: n,
+        views: (0..n)
+            .map(|i| View {
+                id: view_id(i),
+                record: i,
+                position: [i as f64, 0.0, z],
+                height: None,
+                region: None,
+            })
+            .collect(),
+        edges: (1..n)
+            .map(|i| Edge {
+                a: i - 1,
+                b: i,
+                length: 1.0,
+            })
+            .collect(),
+        levels: vec![],
+        regions: vec![],
+        region_source: None,
+    }
+}
+
 /// `dim` normal values of standard deviation `scale / sqrt(dim)` (norm ≈ `scale`).
 pub fn gaussian(rng: &mut ChaCha8Rng, dim: usize, scale: f32) -> Vec<f32> {
     let sd = scale / (dim as f32).sqrt();
@@ -120,29 +148,7 @@ pub fn write_store(root: &Path, spec: &Spec) -> Result<i64, StoreError> {
             .map(|_| add(&scan_dir, &gaussian(&mut rng, spec.dim, 0.8)))
             .collect();
         let n = spec.views_per_scan;
-        let scan = Scan {
-            id: id.clone(),
-            records: n,
-            views: (0..n)
-                .map(|i| View {
-                    id: format!("{id}_v{i:04}"),
-                    record: i,
-                    position: [i as f64, 0.0, 1.5],
-                    height: None,
-                    region: None,
-                })
-                .collect(),
-            edges: (1..n)
-                .map(|i| Edge {
-                    a: i - 1,
-                    b: i,
-                    length: 1.0,
-                })
-                .collect(),
-            levels: vec![],
-            regions: vec![],
-            region_source: None,
-        };
+        let scan = chain_scan(&id, n, 1.5, |i| format!("{id}_v{i:04}"));
         let entries = (0..n)
             .map(|i| {
                 let room = &rooms[i * rooms.len() / n.max(1)];

@@ -10,8 +10,8 @@ use std::time::Instant;
 use vlloc::search::hnsw::{self, HnswIndex, HnswParams};
 use vlloc::search::{Pooling, ScanHit, search_all_scans};
 use vlloc::store::index_dir::IndexReader;
-use vlloc::wire::LocateJson;
 use vlloc::store::synthetic;
+use vlloc::wire::LocateJson;
 
 use crate::util::{SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model, vlloc};
 

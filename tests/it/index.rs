@@ -238,6 +238,40 @@ fn bad_panoramas_are_listed_the_rest_indexed_and_strict_keeps_the_old_generation
 }
 
 #[test]
+fn batch_sizes_out_of_range_are_refused_before_anything_runs() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 1);
+    let idx = dir.path().join("index");
+    for batch in ["0", "1025", "100000000000"] {
+        let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
+        let e = run_err(&[
+            "index", "--data", d, "--all", "--index", i, "--batch", batch,
+        ]);
+        assert!(
+            e.contains("out of range") || e.contains("not a whole number"),
+            "{batch}: {e}"
+        );
+    }
+    assert!(!idx.exists(), "nothing was written");
+    // The library refuses it too, naming the bound.
+    let options = vlloc::index::IndexOptions {
+        data: data.clone(),
+        scans: vec![SMALL_SCANS[0].to_string()],
+        index: idx.clone(),
+        model: tiny_model(),
+        batch: 100_000_000_000,
+        view_mode: vlloc::index::ViewMode::Pano,
+        dtype: vlloc::store::vectors::Dtype::F32,
+        strict: false,
+        threads: 1,
+        workers: 1,
+    };
+    let e = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap_err();
+    assert!(e.to_string().contains("1 to 1024"), "{e}");
+    assert!(!idx.exists());
+}
+
+#[test]
 fn a_different_model_is_refused() {
     let dir = tempdir();
     let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 1);

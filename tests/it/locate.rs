@@ -159,6 +159,36 @@ fn rerank_modes_and_cross_scan_search() {
         (sum - 1.0).abs() < 1e-4,
         "cross-scan probabilities sum to {sum}"
     );
+    // More results than views is every view, not a buffer of that size (it used to abort).
+    for scan_args in [&[][..], &["--scan", scan][..]] {
+        let mut args = scan_args.to_vec();
+        args.extend(["--top", "100000000000", text]);
+        let huge = locate(&idx, &args);
+        let every = if scan_args.is_empty() {
+            31
+        } else {
+            plain.results.len()
+        };
+        assert_eq!(huge.results.len(), every, "{args:?}");
+    }
+    // At a low temperature most probabilities underflow to the same 0: the ranking is still
+    // the scores' (it used to fall back to view order), and temperatures where the softmax
+    // stops meaning anything are refused.
+    let cold = locate(
+        &idx,
+        &["--scan", scan, "--top", "0", "--temperature", "0.001", text],
+    );
+    assert!(cold.results.iter().filter(|h| h.probability == 0.0).count() > 1);
+    assert!(cold.results.windows(2).all(|w| w[0].score >= w[1].score));
+    for t in ["1e-9", "1e10", "0", "-1", "NaN"] {
+        let t = format!("--temperature={t}");
+        let e = run_err(&["locate", "--index", &idx, "--scan", scan, &t, text]);
+        assert!(e.contains("temperature must be from"), "{t}: {e}");
+    }
+    for empty in ["", "  \t "] {
+        let e = run_err(&["locate", "--index", &idx, "--scan", scan, empty]);
+        assert!(e.contains("the description is empty"), "{e}");
+    }
     let e = run_err(&["locate", "--index", &idx, "--rerank", "within:3", text]);
     assert!(e.contains("needs --scan"), "{e}");
     let e = run_err(&["locate", "--index", &idx, "--scan", "NOPE", text]);
@@ -181,6 +211,27 @@ fn rerank_modes_and_cross_scan_search() {
         text,
     ]);
     assert!(e.contains("not a vlloc index"), "{e}");
+    // A damaged vector file is an error naming it, never a silently different ranking: flip
+    // the sign bits of one row of the scan's segment (the header and its CRC untouched).
+    let vec = std::fs::read_dir(Path::new(&idx).join("vectors"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with(scan))
+        .expect("the scan's segment");
+    let mut bytes = std::fs::read(&vec).unwrap();
+    let dim = 48;
+    for value in bytes[128 + 2 * dim * 4..128 + 3 * dim * 4].chunks_mut(4) {
+        value[3] ^= 0x80;
+    }
+    std::fs::write(&vec, &bytes).unwrap();
+    for args in [&["--scan", scan][..], &[][..]] {
+        let mut all = vec!["locate", "--index", &idx];
+        all.extend(args);
+        all.push(text);
+        let e = run_err(&all);
+        let name = vec.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(e.contains(&name) && e.contains("checksum"), "{args:?}: {e}");
+    }
 }
 
 #[test]

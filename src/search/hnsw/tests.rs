@@ -8,7 +8,7 @@ use super::{
     CosineDistance, HNSW_DIR, HnswError, HnswIndex, HnswParams, MANIFEST_FILE, build_for_live,
     generation_dir, open_for, search_all_scans_approx,
 };
-use crate::dataset::{Edge, Scan, View};
+use crate::dataset::Scan;
 use crate::graph::DistMatrix;
 use crate::search::{Pooling, search_all_scans};
 use crate::store::index_dir::{
@@ -102,29 +102,7 @@ fn build_save_load_search_round_trip_with_crops_and_f16() {
 }
 
 fn chain(id: &str, n: usize) -> Scan {
-    Scan {
-        id: id.into(),
-        records: n,
-        views: (0..n)
-            .map(|i| View {
-                id: format!("{id}{i}"),
-                record: i,
-                position: [i as f64, 0.0, 0.0],
-                height: None,
-                region: None,
-            })
-            .collect(),
-        edges: (1..n)
-            .map(|i| Edge {
-                a: i - 1,
-                b: i,
-                length: 1.0,
-            })
-            .collect(),
-        levels: vec![],
-        regions: vec![],
-        region_source: None,
-    }
+    crate::store::synthetic::chain_scan(id, n, 0.0, |i| format!("{id}{i}"))
 }
 
 /// One scan of `n` views, `failed` of which have no vector.
