@@ -278,7 +278,7 @@ pub enum FloorKind {
     Checker,
 }
 
-/// Object kinds. Shapes are built in `furnish.rs`; names and categories are here.
+/// Object kinds. Shapes are built in `shapes.rs`; names and categories are here.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum ObjectKind {
     Bed,

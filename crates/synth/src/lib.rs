@@ -4,8 +4,9 @@
 //! A building is planned (`plan`: hallway, rooms on both sides, big rooms at the ends,
 //! optionally a second storey over a stairwell; or, with `--graph-from`, rooms cut around a
 //! real building's views by `graph_from`), styled and furnished by type (`furnish`:
-//! wall colours and patterns, floors, beds, toilets, sofas, pictures, mirrors, windows...),
-//! given cameras and a navigation graph (`links`), rendered by ray casting (`render`:
+//! wall colours and patterns, floors, beds, toilets, sofas, pictures, mirrors, windows...;
+//! the parts of each kind of furniture are built in `shapes`), given cameras and a
+//! navigation graph (`links`), rendered by ray casting (`render`:
 //! equirectangular or skybox, doorways show the next room, mirrors reflect), described from
 //! what each camera actually sees (`describe`) and written as connectivity JSON, `.house`,
 //! JPEG panoramas and `queries.jsonl` (`write`), which the `dataset` readers read back
@@ -24,6 +25,7 @@ mod links;
 mod plan;
 mod render;
 mod scene;
+mod shapes;
 mod write;
 
 /// The renderer's 3-D vector.
