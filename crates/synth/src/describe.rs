@@ -195,154 +195,99 @@ fn number(n: usize) -> &'static str {
 
 /// Noun phrase for the walls.
 fn walls_np(rng: &mut ChaCha8Rng, w: &WallStyle) -> String {
-    let (c, c2) = (w.colour.name(), w.colour2.name());
-    match w.pattern {
-        WallPattern::Plain => {
-            pick(rng, &["{c} walls", "plain {c} walls", "{c} painted walls"]).replace("{c}", c)
-        }
-        WallPattern::Stripes => pick(
-            rng,
-            &[
-                "{c} walls with {c2} stripes",
-                "{c} and {c2} striped wallpaper",
-                "striped {c} and {c2} walls",
-            ],
-        )
-        .replace("{c2}", c2)
-        .replace("{c}", c),
-        WallPattern::Checks => pick(
-            rng,
-            &[
-                "{c} and {c2} checked walls",
-                "checkered {c} and {c2} wallpaper",
-                "a {c} and {c2} check pattern on the walls",
-            ],
-        )
-        .replace("{c2}", c2)
-        .replace("{c}", c),
-        WallPattern::Dots => pick(
-            rng,
-            &[
-                "{c} wallpaper with {c2} dots",
-                "{c} walls with {c2} polka dots",
-                "polka-dot wallpaper, {c2} on {c}",
-            ],
-        )
-        .replace("{c2}", c2)
-        .replace("{c}", c),
-        WallPattern::Diamonds => pick(
-            rng,
-            &[
-                "{c} wallpaper with a {c2} diamond pattern",
-                "{c} walls with {c2} diamonds",
-            ],
-        )
-        .replace("{c2}", c2)
-        .replace("{c}", c),
-        WallPattern::Wainscot => pick(
-            rng,
-            &[
-                "{c} walls above {c2} panelling",
-                "two-tone walls, {c} above {c2} panelling",
-            ],
-        )
-        .replace("{c2}", c2)
-        .replace("{c}", c),
-        WallPattern::Brick => {
-            pick(rng, &["{c} brick walls", "exposed {c} brick walls"]).replace("{c}", c)
-        }
-    }
+    let templates: &[&str] = match w.pattern {
+        WallPattern::Plain => &["{c} walls", "plain {c} walls", "{c} painted walls"],
+        WallPattern::Stripes => &[
+            "{c} walls with {c2} stripes",
+            "{c} and {c2} striped wallpaper",
+            "striped {c} and {c2} walls",
+        ],
+        WallPattern::Checks => &[
+            "{c} and {c2} checked walls",
+            "checkered {c} and {c2} wallpaper",
+            "a {c} and {c2} check pattern on the walls",
+        ],
+        WallPattern::Dots => &[
+            "{c} wallpaper with {c2} dots",
+            "{c} walls with {c2} polka dots",
+            "polka-dot wallpaper, {c2} on {c}",
+        ],
+        WallPattern::Diamonds => &[
+            "{c} wallpaper with a {c2} diamond pattern",
+            "{c} walls with {c2} diamonds",
+        ],
+        WallPattern::Wainscot => &[
+            "{c} walls above {c2} panelling",
+            "two-tone walls, {c} above {c2} panelling",
+        ],
+        WallPattern::Brick => &["{c} brick walls", "exposed {c} brick walls"],
+    };
+    wall_colours(pick(rng, templates), w)
 }
 
 /// Sentence about the walls.
 fn walls_sentence(rng: &mut ChaCha8Rng, w: &WallStyle) -> String {
-    let (c, c2) = (w.colour.name(), w.colour2.name());
-    let s = match w.pattern {
-        WallPattern::Plain => pick(
-            rng,
-            &[
-                "The walls are {c}.",
-                "The walls are painted {c}.",
-                "The walls are plain {c}.",
-            ],
-        ),
-        WallPattern::Stripes => pick(
-            rng,
-            &[
-                "The walls are {c} with {c2} stripes.",
-                "There's {c} and {c2} striped wallpaper.",
-                "The wallpaper has {c2} stripes on {c}.",
-            ],
-        ),
-        WallPattern::Checks => pick(
-            rng,
-            &[
-                "The walls have a {c} and {c2} check pattern.",
-                "The walls are checkered {c} and {c2}.",
-            ],
-        ),
-        WallPattern::Dots => pick(
-            rng,
-            &[
-                "The wallpaper is {c} with {c2} polka dots.",
-                "The walls are {c} with {c2} dots.",
-            ],
-        ),
-        WallPattern::Diamonds => pick(
-            rng,
-            &[
-                "The wallpaper is {c} with {c2} diamonds.",
-                "The walls have a {c2} diamond pattern on {c}.",
-            ],
-        ),
-        WallPattern::Wainscot => pick(
-            rng,
-            &[
-                "The walls are {c} with {c2} panelling on the lower half.",
-                "The lower part of the walls is {c2} panelling and the rest is {c}.",
-            ],
-        ),
-        WallPattern::Brick => pick(
-            rng,
-            &[
-                "The walls are {c} brick.",
-                "The walls are exposed {c} brick.",
-            ],
-        ),
+    let templates: &[&str] = match w.pattern {
+        WallPattern::Plain => &[
+            "The walls are {c}.",
+            "The walls are painted {c}.",
+            "The walls are plain {c}.",
+        ],
+        WallPattern::Stripes => &[
+            "The walls are {c} with {c2} stripes.",
+            "There's {c} and {c2} striped wallpaper.",
+            "The wallpaper has {c2} stripes on {c}.",
+        ],
+        WallPattern::Checks => &[
+            "The walls have a {c} and {c2} check pattern.",
+            "The walls are checkered {c} and {c2}.",
+        ],
+        WallPattern::Dots => &[
+            "The wallpaper is {c} with {c2} polka dots.",
+            "The walls are {c} with {c2} dots.",
+        ],
+        WallPattern::Diamonds => &[
+            "The wallpaper is {c} with {c2} diamonds.",
+            "The walls have a {c2} diamond pattern on {c}.",
+        ],
+        WallPattern::Wainscot => &[
+            "The walls are {c} with {c2} panelling on the lower half.",
+            "The lower part of the walls is {c2} panelling and the rest is {c}.",
+        ],
+        WallPattern::Brick => &[
+            "The walls are {c} brick.",
+            "The walls are exposed {c} brick.",
+        ],
     };
-    s.replace("{c2}", c2).replace("{c}", c)
+    wall_colours(pick(rng, templates), w)
+}
+
+/// A wall template with its colours filled in (`{c}` the wall, `{c2}` the pattern's).
+fn wall_colours(template: &str, w: &WallStyle) -> String {
+    template
+        .replace("{c2}", w.colour2.name())
+        .replace("{c}", w.colour.name())
 }
 
 /// Noun phrase for the floor ("a dark wood floor", "grey carpet").
 fn floor_np(rng: &mut ChaCha8Rng, f: &FloorStyle) -> String {
-    match f.kind {
+    let templates: &[&str] = match f.kind {
         FloorKind::Wood => {
             let w = wood_word(rng, f.colour);
-            pick(rng, &["a {w} floor", "{w} floorboards"]).replace("{w}", &w)
+            return pick(rng, &["a {w} floor", "{w} floorboards"]).replace("{w}", &w);
         }
-        FloorKind::Tiles => pick(
-            rng,
-            &[
-                "{c} floor tiles",
-                "a {c} tiled floor",
-                "{c} tiles on the floor",
-            ],
-        )
-        .replace("{c}", f.colour.name()),
-        FloorKind::Carpet => pick(
-            rng,
-            &["{c} carpet", "a {c} carpeted floor", "{c} carpeting"],
-        )
-        .replace("{c}", f.colour.name()),
-        FloorKind::Checker => pick(
-            rng,
-            &[
-                "a {c} and white checkered floor",
-                "{c} and white checkerboard tiles",
-            ],
-        )
-        .replace("{c}", f.colour.name()),
-    }
+        FloorKind::Tiles => &[
+            "{c} floor tiles",
+            "a {c} tiled floor",
+            "{c} tiles on the floor",
+        ],
+        FloorKind::Carpet => &["{c} carpet", "a {c} carpeted floor", "{c} carpeting"],
+        FloorKind::Checker => &[
+            "a {c} and white checkered floor",
+            "{c} and white checkerboard tiles",
+        ],
+    };
+    pick(rng, templates).replace("{c}", f.colour.name())
 }
 
 fn wood_word(rng: &mut ChaCha8Rng, c: Colour) -> String {
@@ -355,49 +300,35 @@ fn wood_word(rng: &mut ChaCha8Rng, c: Colour) -> String {
 }
 
 fn floor_sentence(rng: &mut ChaCha8Rng, f: &FloorStyle) -> String {
-    let c = f.colour.name();
-    match f.kind {
+    let templates: &[&str] = match f.kind {
         FloorKind::Wood => {
             let w = wood_word(rng, f.colour);
-            pick(
-                rng,
-                &[
-                    "The floor is {w}.",
-                    "There's a {w} floor.",
-                    "The floor is made of {w} boards.",
-                ],
-            )
-            .replace("{w}", &w)
-            .replace("wooden.", "wood.")
-            .replace("made of wood boards", "made of wooden boards")
+            let templates = [
+                "The floor is {w}.",
+                "There's a {w} floor.",
+                "The floor is made of {w} boards.",
+            ];
+            return pick(rng, &templates)
+                .replace("{w}", &w)
+                .replace("wooden.", "wood.")
+                .replace("made of wood boards", "made of wooden boards");
         }
-        FloorKind::Tiles => pick(
-            rng,
-            &[
-                "The floor is {c} tiles.",
-                "The floor is tiled in {c}.",
-                "There are {c} tiles on the floor.",
-            ],
-        )
-        .replace("{c}", c),
-        FloorKind::Carpet => pick(
-            rng,
-            &[
-                "The floor is {c} carpet.",
-                "There's {c} carpet on the floor.",
-                "The floor is carpeted in {c}.",
-            ],
-        )
-        .replace("{c}", c),
-        FloorKind::Checker => pick(
-            rng,
-            &[
-                "The floor is {c} and white checkered tiles.",
-                "There's a {c} and white checkerboard floor.",
-            ],
-        )
-        .replace("{c}", c),
-    }
+        FloorKind::Tiles => &[
+            "The floor is {c} tiles.",
+            "The floor is tiled in {c}.",
+            "There are {c} tiles on the floor.",
+        ],
+        FloorKind::Carpet => &[
+            "The floor is {c} carpet.",
+            "There's {c} carpet on the floor.",
+            "The floor is carpeted in {c}.",
+        ],
+        FloorKind::Checker => &[
+            "The floor is {c} and white checkered tiles.",
+            "There's a {c} and white checkerboard floor.",
+        ],
+    };
+    pick(rng, templates).replace("{c}", f.colour.name())
 }
 
 /// Noun phrase for a group of objects, with an article or a number.
