@@ -17,7 +17,7 @@ pub struct ServeArgs {
     pub model: IndexModel,
     #[command(flatten)]
     pub threads: Threads,
-    /// Connections handled at once.
+    /// Locate requests computed at once (more connections are accepted and wait).
     #[arg(long, value_name = "N", default_value_t = 4)]
     pub workers: usize,
 }

@@ -161,7 +161,7 @@ fn the_library_never_names_the_binary_or_its_crates() {
         "clap",
         "anyhow",
         "indicatif",
-        "tiny_http",
+        "httparse",
         "println!",
         "eprintln!",
         "print!(",

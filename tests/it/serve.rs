@@ -192,3 +192,112 @@ fn serve_refuses_non_loopback_addresses() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("loopback only"));
 }
+
+/// Sends `raw` on a fresh connection and returns the status of the answer (0: none) and the
+/// answer's text.
+fn raw_request(url: &str, raw: &[u8]) -> (u16, String) {
+    use std::io::{Read, Write};
+    let addr = url.trim_start_matches("http://");
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let _ = stream.write_all(raw);
+    let mut answer = Vec::new();
+    let _ = stream.read_to_end(&mut answer);
+    let text = String::from_utf8_lossy(&answer).into_owned();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    (status, text)
+}
+
+/// One request must not kill or block the server: a huge declared body, a huge `top`, slow
+/// clients, and requests that a web page elsewhere could make through a local browser (other
+/// Host, other Origin, text/plain) are answered or refused, and the server keeps answering.
+#[test]
+fn hostile_requests_are_bounded_and_refused_and_the_server_keeps_answering() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
+    let idx = dir.path().join("index");
+    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
+    run_ok(&[
+        "index",
+        "--data",
+        d,
+        "--all",
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        i,
+        "-q",
+    ]);
+    let server = start(i);
+    let host = server.url.trim_start_matches("http://").to_string();
+    let post = |headers: &str, body: &str| {
+        let raw = format!(
+            "POST /locate HTTP/1.1\r\nHost: {host}\r\n{headers}Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        );
+        raw_request(&server.url, raw.as_bytes())
+    };
+    let json = "Content-Type: application/json\r\n";
+    // A declared body of a terabyte, never sent: refused before reading (it used to abort).
+    let raw = format!(
+        "POST /locate HTTP/1.1\r\nHost: {host}\r\n{json}Content-Length: 1000000000000\r\n\r\n"
+    );
+    assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 413);
+    // More results than views: every view, not a buffer of that size (it used to abort).
+    let (status, text) = post(json, r#"{"text": "kitchen", "top": 100000000000}"#);
+    assert_eq!(status, 200, "{text}");
+    // What a page elsewhere can send: a "simple" text/plain request, another Origin, or
+    // another Host (DNS rebinding).
+    let body = r#"{"text": "kitchen"}"#;
+    assert_eq!(post("Content-Type: text/plain\r\n", body).0, 415);
+    assert_eq!(post("", body).0, 415);
+    let (status, _) = post(&format!("{json}Origin: http://evil.example\r\n"), body);
+    assert_eq!(status, 403);
+    assert_eq!(
+        post(&format!("{json}Origin: http://{host}\r\n"), body).0,
+        200
+    );
+    let raw = format!(
+        "GET /health HTTP/1.1\r\nHost: evil.example:{}\r\nConnection: close\r\n\r\n",
+        host.rsplit(':').next().unwrap()
+    );
+    assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 421);
+    let raw =
+        format!("POST /locate HTTP/1.1\r\nHost: {host}\r\nTransfer-Encoding: chunked\r\n\r\n");
+    assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 411);
+    // Slow clients (a 60 KB body at a byte a second) hold their own connections only.
+    let slow: Vec<std::net::TcpStream> = (0..8)
+        .map(|_| {
+            use std::io::Write;
+            let mut s = std::net::TcpStream::connect(&host).unwrap();
+            let head = format!(
+                "POST /locate HTTP/1.1\r\nHost: {host}\r\n{json}Content-Length: 60000\r\n\r\n{{"
+            );
+            s.write_all(head.as_bytes()).unwrap();
+            s
+        })
+        .collect();
+    let started = Instant::now();
+    assert_eq!(health(&server.url)["status"], "ok");
+    let (status, _) = post(json, r#"{"text": "a kitchen", "top": 1}"#);
+    assert_eq!(status, 200);
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "answers waited for the slow clients: {:?}",
+        started.elapsed()
+    );
+    drop(slow);
+    // A request head that never ends is cut at its bound.
+    let raw = format!(
+        "GET /health HTTP/1.1\r\nHost: {host}\r\nX-Pad: {}",
+        "a".repeat(20_000)
+    );
+    assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 431);
+    assert_eq!(health(&server.url)["status"], "ok");
+}

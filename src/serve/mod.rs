@@ -11,14 +11,19 @@
 //!
 //! Requests cannot name files: the index and model are fixed when the server starts.
 //! Bodies over [`MAX_BODY`] bytes get 413, malformed or unknown fields 400, unknown scans
-//! 404, other paths 404, other methods 405.
-use std::io::Read;
-use std::net::SocketAddr;
+//! 404, other paths 404, other methods 405. Every request must name this server in its Host
+//! header (421 otherwise: DNS rebinding), a POST must be `application/json` (415) from no
+//! Origin or this server's own (403): a web page elsewhere cannot use the server through the
+//! browser of the person running it. The connection-level bounds (head and body sizes,
+//! timeouts, connections) are in [`http`].
+use std::net::{SocketAddr, TcpListener};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex, RwLock};
+use std::sync::{Condvar, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
-use tiny_http::{Header, Method, Request, Response, Server};
+mod http;
+
+use http::{Limits, Request, Response, host_is_local, origin_is_local};
 
 use vlloc::locate::{LocateError, LocateRequest, Locator};
 use vlloc::rerank::RerankMode;
@@ -38,9 +43,34 @@ struct State {
     last_check: Mutex<Instant>,
     /// The generation whose warnings (e.g. no HNSW graph) were last logged.
     warned: Mutex<Option<i64>>,
+    /// Locate computations that may run at once (`--workers`), and how many run now.
+    compute: (Mutex<usize>, Condvar),
+    workers: usize,
 }
 
 impl State {
+    /// Runs `work` when fewer than `workers` computations are running (connections beyond
+    /// that wait here, not on the CPU).
+    fn computing<T>(&self, work: impl FnOnce() -> T) -> T {
+        let (count, freed) = &self.compute;
+        let mut running = count.lock().unwrap_or_else(|p| p.into_inner());
+        while *running >= self.workers {
+            running = freed.wait(running).unwrap_or_else(|p| p.into_inner());
+        }
+        *running += 1;
+        drop(running);
+        /// Gives the slot back even if `work` panics.
+        struct Slot<'a>(&'a (Mutex<usize>, Condvar));
+        impl Drop for Slot<'_> {
+            fn drop(&mut self) {
+                *self.0.0.lock().unwrap_or_else(|p| p.into_inner()) -= 1;
+                self.0.1.notify_one();
+            }
+        }
+        let _slot = Slot(&self.compute);
+        work()
+    }
+
     /// The current locator, reloading the snapshot if a newer generation was committed.
     fn locator(&self) -> Locator {
         let due = {
@@ -89,14 +119,6 @@ impl State {
 /// A served error: HTTP status and message.
 struct Failure(u16, String);
 
-fn json_response(status: u16, body: String) -> Response<std::io::Cursor<Vec<u8>>> {
-    let header =
-        Header::from_bytes(&b"Content-Type"[..], &b"application/json"[..]).expect("static header");
-    Response::from_string(body)
-        .with_status_code(status)
-        .with_header(header)
-}
-
 fn error_body(message: &str) -> String {
     serde_json::to_string(&ErrorJson {
         error: message.to_string(),
@@ -104,22 +126,10 @@ fn error_body(message: &str) -> String {
     .unwrap_or_default()
 }
 
-fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure> {
+fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
-    if request.body_length().is_some_and(|n| n > MAX_BODY) {
-        return Err(Failure(413, format!("request body over {MAX_BODY} bytes")));
-    }
-    let mut body = Vec::new();
-    request
-        .as_reader()
-        .take(MAX_BODY as u64 + 1)
-        .read_to_end(&mut body)
-        .map_err(|e| Failure(400, format!("cannot read the request body: {e}")))?;
-    if body.len() > MAX_BODY {
-        return Err(Failure(413, format!("request body over {MAX_BODY} bytes")));
-    }
     let body: LocateBody =
-        serde_json::from_slice(&body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
+        serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
     if body.text.chars().count() > MAX_TEXT {
         return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
     }
@@ -143,11 +153,13 @@ fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure
         temperature: body.temperature.unwrap_or(1.0),
         pooling: Pooling::Max,
     };
-    let result = locator.locate(&req).map_err(|e| match e {
-        LocateError::Invalid(m) => Failure(400, m),
-        LocateError::Rerank(e) => Failure(400, e.to_string()),
-        other => Failure(500, other.to_string()),
-    })?;
+    let result = state
+        .computing(|| locator.locate(&req))
+        .map_err(|e| match e {
+            LocateError::Invalid(m) => Failure(400, m),
+            LocateError::Rerank(e) => Failure(400, e.to_string()),
+            other => Failure(500, other.to_string()),
+        })?;
     if !result.warnings.is_empty() {
         let mut warned = state.warned.lock().unwrap_or_else(|p| p.into_inner());
         if *warned != Some(result.generation) {
@@ -168,28 +180,62 @@ fn handle_locate(state: &State, request: &mut Request) -> Result<String, Failure
     serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
 }
 
-fn handle(state: &State, mut request: Request) {
-    let path = request.url().split('?').next().unwrap_or("").to_string();
-    let outcome = match (request.method(), path.as_str()) {
-        (Method::Post, "/locate") => handle_locate(state, &mut request),
-        (Method::Get, "/health") => {
-            let l = state.locator();
-            Ok(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string())
+fn handle(state: &State, addr: SocketAddr, request: &Request) -> Response {
+    let path = request.path.as_str();
+    let outcome = if !host_is_local(request.header("host"), addr) {
+        Err(Failure(
+            421,
+            format!(
+                "Host {:?} is not this server: use http://{addr}",
+                request.header("host").unwrap_or_default()
+            ),
+        ))
+    } else {
+        match (request.method.as_str(), path) {
+            ("POST", "/locate") => {
+                post_checks(request, addr).and_then(|()| handle_locate(state, &request.body))
+            }
+            ("GET", "/health") => {
+                let l = state.locator();
+                Ok(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string())
+            }
+            (_, "/locate" | "/health") => Err(Failure(
+                405,
+                format!("{} is not allowed on {path}", request.method),
+            )),
+            _ => Err(Failure(
+                404,
+                format!("no endpoint {path}: use POST /locate or GET /health"),
+            )),
         }
-        (_, "/locate" | "/health") => Err(Failure(
-            405,
-            format!("{} is not allowed on {path}", request.method()),
-        )),
-        _ => Err(Failure(
-            404,
-            format!("no endpoint {path}: use POST /locate or GET /health"),
-        )),
     };
-    let response = match outcome {
-        Ok(body) => json_response(200, body),
-        Err(Failure(status, message)) => json_response(status, error_body(&message)),
-    };
-    let _ = request.respond(response);
+    match outcome {
+        Ok(body) => Response::json(200, body),
+        Err(Failure(status, message)) => Response::json(status, error_body(&message)),
+    }
+}
+
+/// A POST comes from this server's pages or from a program (no Origin), and says it is JSON:
+/// a form or a `text/plain` "simple request" from a page elsewhere is refused.
+fn post_checks(request: &Request, addr: SocketAddr) -> Result<(), Failure> {
+    if !origin_is_local(request.header("origin"), addr) {
+        return Err(Failure(
+            403,
+            format!(
+                "Origin {:?} may not post to this server",
+                request.header("origin").unwrap_or_default()
+            ),
+        ));
+    }
+    let content_type = request.header("content-type").unwrap_or_default();
+    let media = content_type.split(';').next().unwrap_or_default().trim();
+    if !media.eq_ignore_ascii_case("application/json") {
+        return Err(Failure(
+            415,
+            format!("Content-Type must be application/json, not {content_type:?}"),
+        ));
+    }
+    Ok(())
 }
 
 /// Serves until the process is stopped. `ready` is called with the bound address once the
@@ -210,27 +256,25 @@ pub fn serve(
     }
     let locator = Locator::open(index, None, model, threads)?;
     let reader = IndexReader::open(index)?;
-    let server =
-        Server::http(listen).map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
-    let bound = server.server_addr().to_ip().unwrap_or(listen);
-    let state = Arc::new(State {
+    let listener =
+        TcpListener::bind(listen).map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
+    let bound = listener.local_addr().unwrap_or(listen);
+    let state = State {
         index: index.to_path_buf(),
         reader: Mutex::new(reader),
         locator: RwLock::new(locator),
         last_check: Mutex::new(Instant::now()),
         warned: Mutex::new(None),
-    });
-    let server = Arc::new(server);
+        compute: (Mutex::new(0), Condvar::new()),
+        workers: workers.max(1),
+    };
+    let limits = Limits {
+        max_body: MAX_BODY,
+        ..Limits::default()
+    };
     ready(bound);
-    std::thread::scope(|s| {
-        for _ in 0..workers.max(1) {
-            let (server, state) = (Arc::clone(&server), Arc::clone(&state));
-            s.spawn(move || {
-                while let Ok(request) = server.recv() {
-                    handle(&state, request);
-                }
-            });
-        }
+    http::run(listener, limits, move |request| {
+        handle(&state, bound, request)
     });
     Ok(())
 }

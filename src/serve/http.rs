@@ -1,0 +1,417 @@
+//! The HTTP/1.1 side of `vlloc serve`: accepting connections, reading requests within bounds,
+//! writing responses. Request heads are parsed by `httparse`; everything a client can make the
+//! server hold is bounded here, because a loopback server is still reachable from every web
+//! page open in a local browser:
+//!
+//! - a request head is at most [`Limits::max_head`] bytes and a body at most
+//!   [`Limits::max_body`]; a larger declared body is refused with 413 before any of it is read
+//!   (and the connection closed), chunked bodies with 411 (a length is required);
+//! - a request must arrive whole within [`Limits::request_timeout`] from its first byte, and a
+//!   kept-alive connection may idle for [`Limits::idle_timeout`]: a client that sends one byte
+//!   a second holds one connection thread for seconds, never the server;
+//! - at most [`Limits::max_connections`] connections are served at once (each on its own
+//!   thread); one more gets 503 and is closed.
+//!
+//! A response is written in one `write_all` on a socket with `TCP_NODELAY`, so a kept-alive
+//! client never waits on Nagle's algorithm and a delayed ACK.
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+/// The largest refused body that is still read (and dropped) before the 413 goes out.
+const DRAIN_LIMIT: usize = 1 << 20;
+
+/// What a connection may cost the server.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Largest request head (request line and headers), bytes.
+    pub max_head: usize,
+    /// Largest request body, bytes.
+    pub max_body: usize,
+    /// Time for a whole request (head and body) to arrive, from its first byte.
+    pub request_timeout: Duration,
+    /// Time a kept-alive connection may wait for its next request.
+    pub idle_timeout: Duration,
+    /// Connections served at once.
+    pub max_connections: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Limits {
+        Limits {
+            max_head: 16 * 1024,
+            max_body: 64 * 1024,
+            request_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(5),
+            max_connections: 64,
+        }
+    }
+}
+
+/// A request, read whole.
+#[derive(Debug)]
+pub struct Request {
+    /// `GET`, `POST`, ...
+    pub method: String,
+    /// The path, without the query string.
+    pub path: String,
+    /// Header names lower-cased, values trimmed, in order.
+    pub headers: Vec<(String, String)>,
+    /// The body.
+    pub body: Vec<u8>,
+}
+
+impl Request {
+    /// The first value of header `name` (lower case).
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_str())
+    }
+}
+
+/// A response: a status and a JSON (or other) body.
+#[derive(Debug)]
+pub struct Response {
+    /// HTTP status.
+    pub status: u16,
+    /// The Content-Type header.
+    pub content_type: &'static str,
+    /// The body.
+    pub body: Vec<u8>,
+}
+
+impl Response {
+    /// A JSON response.
+    pub fn json(status: u16, body: String) -> Response {
+        Response {
+            status,
+            content_type: "application/json",
+            body: body.into_bytes(),
+        }
+    }
+}
+
+/// Why no request could be read from a connection.
+enum ReadError {
+    /// The client closed the connection (or never sent a byte before the idle timeout).
+    Closed,
+    /// The request is refused: answer this, then close.
+    Refuse(u16, String),
+}
+
+/// Accepts connections on `listener` until the process ends, each served on its own thread
+/// by `handle`.
+pub fn run<H>(listener: TcpListener, limits: Limits, handle: H)
+where
+    H: Fn(&Request) -> Response + Send + Sync + 'static,
+{
+    let handle = Arc::new(handle);
+    let active = Arc::new(AtomicUsize::new(0));
+    for stream in listener.incoming() {
+        let Ok(mut stream) = stream else {
+            continue;
+        };
+        if active.load(Ordering::Acquire) >= limits.max_connections {
+            let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+            let _ = write_response(&mut stream, &refusal(503, "too many connections"), true);
+            continue;
+        }
+        active.fetch_add(1, Ordering::AcqRel);
+        let (handle, count, limits) = (Arc::clone(&handle), Arc::clone(&active), limits.clone());
+        let spawned = std::thread::Builder::new()
+            .name("vlloc-serve-connection".into())
+            .spawn(move || {
+                serve_connection(stream, &limits, handle.as_ref());
+                count.fetch_sub(1, Ordering::AcqRel);
+            });
+        if spawned.is_err() {
+            active.fetch_sub(1, Ordering::AcqRel);
+        }
+    }
+}
+
+fn refusal(status: u16, message: &str) -> Response {
+    let body = serde_json::json!({ "error": message }).to_string();
+    Response::json(status, body)
+}
+
+fn serve_connection(mut stream: TcpStream, limits: &Limits, handle: &dyn Fn(&Request) -> Response) {
+    let _ = stream.set_nodelay(true);
+    let _ = stream.set_write_timeout(Some(limits.request_timeout));
+    let mut pending: Vec<u8> = Vec::new();
+    loop {
+        match read_request(&mut stream, &mut pending, limits) {
+            Ok((request, keep_alive)) => {
+                let response = handle(&request);
+                if write_response(&mut stream, &response, !keep_alive).is_err() || !keep_alive {
+                    return;
+                }
+            }
+            Err(ReadError::Closed) => return,
+            Err(ReadError::Refuse(status, message)) => {
+                let _ = write_response(&mut stream, &refusal(status, &message), true);
+                return;
+            }
+        }
+    }
+}
+
+/// One read into `buf` of at most `room` bytes, waiting no later than `deadline`.
+fn read_some(
+    stream: &mut TcpStream,
+    buf: &mut Vec<u8>,
+    room: usize,
+    deadline: Instant,
+) -> Result<(), ReadError> {
+    let too_slow = || ReadError::Refuse(408, "the request took too long to arrive".into());
+    let mut chunk = [0u8; 8192];
+    let room = room.clamp(1, chunk.len());
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(too_slow());
+        }
+        let _ = stream.set_read_timeout(Some(left));
+        match stream.read(&mut chunk[..room]) {
+            Ok(0) => return Err(ReadError::Closed),
+            Ok(n) => {
+                buf.extend_from_slice(&chunk[..n]);
+                return Ok(());
+            }
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                return Err(too_slow());
+            }
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(_) => return Err(ReadError::Closed),
+        }
+    }
+}
+
+/// Reads into `buf` until it holds `want` bytes (never more) or the deadline passes.
+fn fill(
+    stream: &mut TcpStream,
+    buf: &mut Vec<u8>,
+    want: usize,
+    deadline: Instant,
+) -> Result<(), ReadError> {
+    while buf.len() < want {
+        read_some(stream, buf, want - buf.len(), deadline)?;
+    }
+    Ok(())
+}
+
+/// Reads one request. `pending` holds bytes already read past the previous request
+/// (pipelining) and keeps those past this one. Returns the request and whether the
+/// connection stays open after the response.
+fn read_request(
+    stream: &mut TcpStream,
+    pending: &mut Vec<u8>,
+    limits: &Limits,
+) -> Result<(Request, bool), ReadError> {
+    // Wait for the first byte with the idle timeout, then give the request its own deadline.
+    if pending.is_empty() {
+        let idle = Instant::now() + limits.idle_timeout;
+        match fill(stream, pending, 1, idle) {
+            Ok(()) => {}
+            Err(ReadError::Refuse(..)) => return Err(ReadError::Closed),
+            Err(e) => return Err(e),
+        }
+    }
+    let deadline = Instant::now() + limits.request_timeout;
+    let head_len = loop {
+        if let Some(end) = find_head_end(pending) {
+            break end;
+        }
+        if pending.len() >= limits.max_head {
+            return Err(ReadError::Refuse(
+                431,
+                format!("request head over {} bytes", limits.max_head),
+            ));
+        }
+        read_some(stream, pending, limits.max_head - pending.len(), deadline)?;
+    };
+    let mut headers = [httparse::EMPTY_HEADER; 64];
+    let mut parsed = httparse::Request::new(&mut headers);
+    match parsed.parse(&pending[..head_len]) {
+        Ok(httparse::Status::Complete(_)) => {}
+        Ok(httparse::Status::Partial) | Err(_) => {
+            return Err(ReadError::Refuse(400, "malformed request head".into()));
+        }
+    }
+    let method = parsed.method.unwrap_or_default().to_string();
+    let target = parsed.path.unwrap_or_default();
+    let path = target.split('?').next().unwrap_or_default().to_string();
+    let http10 = parsed.version == Some(0);
+    let headers: Vec<(String, String)> = parsed
+        .headers
+        .iter()
+        .map(|h| {
+            (
+                h.name.to_ascii_lowercase(),
+                String::from_utf8_lossy(h.value).trim().to_string(),
+            )
+        })
+        .collect();
+    let header = |name: &str| {
+        headers
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_str())
+    };
+    if header("transfer-encoding").is_some() {
+        return Err(ReadError::Refuse(
+            411,
+            "chunked bodies are not accepted: send Content-Length".into(),
+        ));
+    }
+    let length = match header("content-length") {
+        None => 0,
+        Some(v) => v
+            .parse::<usize>()
+            .map_err(|_| ReadError::Refuse(400, format!("Content-Length {v:?} is not a number")))?,
+    };
+    if length > limits.max_body {
+        // A body of reasonable size is read and dropped first, so that the client finishes
+        // sending and reads the answer; beyond that the connection is simply closed.
+        if length <= DRAIN_LIMIT {
+            fill(stream, pending, head_len + length, deadline)?;
+        }
+        return Err(ReadError::Refuse(
+            413,
+            format!("request body over {} bytes", limits.max_body),
+        ));
+    }
+    let connection = header("connection").map(str::to_ascii_lowercase);
+    let keep_alive = match connection.as_deref() {
+        Some(c) if c.contains("close") => false,
+        Some(c) if c.contains("keep-alive") => true,
+        _ => !http10,
+    };
+    fill(stream, pending, head_len + length, deadline)?;
+    let body = pending[head_len..head_len + length].to_vec();
+    pending.drain(..head_len + length);
+    Ok((
+        Request {
+            method,
+            path,
+            headers,
+            body,
+        },
+        keep_alive,
+    ))
+}
+
+/// The length of the head (through the blank line) if `buf` holds all of it.
+fn find_head_end(buf: &[u8]) -> Option<usize> {
+    buf.windows(4).position(|w| w == b"\r\n\r\n").map(|i| i + 4)
+}
+
+fn reason(status: u16) -> &'static str {
+    match status {
+        200 => "OK",
+        400 => "Bad Request",
+        403 => "Forbidden",
+        404 => "Not Found",
+        405 => "Method Not Allowed",
+        408 => "Request Timeout",
+        411 => "Length Required",
+        413 => "Content Too Large",
+        415 => "Unsupported Media Type",
+        421 => "Misdirected Request",
+        431 => "Request Header Fields Too Large",
+        500 => "Internal Server Error",
+        503 => "Service Unavailable",
+        _ => "",
+    }
+}
+
+/// Writes the whole response in one call.
+fn write_response(stream: &mut TcpStream, response: &Response, close: bool) -> std::io::Result<()> {
+    let head = format!(
+        "HTTP/1.1 {} {}\r\nContent-Type: {}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\n{}\r\n",
+        response.status,
+        reason(response.status),
+        response.content_type,
+        response.body.len(),
+        if close { "Connection: close\r\n" } else { "" }
+    );
+    let mut out = Vec::with_capacity(head.len() + response.body.len());
+    out.extend_from_slice(head.as_bytes());
+    out.extend_from_slice(&response.body);
+    stream.write_all(&out)?;
+    stream.flush()
+}
+
+/// Whether a request's Host header names this loopback server (DNS rebinding: a page of
+/// evil.example whose name resolves to 127.0.0.1 sends `Host: evil.example`).
+pub fn host_is_local(host: Option<&str>, addr: SocketAddr) -> bool {
+    let Some(host) = host else {
+        return false;
+    };
+    // `name`, `name:port`, `[v6]` or `[v6]:port`.
+    let (name, port) = match host.strip_prefix('[').and_then(|rest| rest.split_once(']')) {
+        Some((inside, after)) => (format!("[{inside}]"), after.strip_prefix(':')),
+        None => match host.rsplit_once(':') {
+            Some((n, p)) => (n.to_string(), Some(p)),
+            None => (host.to_string(), None),
+        },
+    };
+    let port_ok = port.is_none_or(|p| p == addr.port().to_string());
+    port_ok && matches!(name.as_str(), "localhost" | "127.0.0.1" | "[::1]")
+}
+
+/// Whether a request's Origin (if any) is this server's own: browsers send it on every
+/// cross-origin POST, so a page elsewhere cannot post to the server.
+pub fn origin_is_local(origin: Option<&str>, addr: SocketAddr) -> bool {
+    match origin {
+        None => true,
+        Some(o) => o
+            .strip_prefix("http://")
+            .is_some_and(|host| host_is_local(Some(host), addr)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn local_hosts_and_origins() {
+        let addr: SocketAddr = "127.0.0.1:7878".parse().unwrap();
+        for ok in [
+            "127.0.0.1:7878",
+            "localhost:7878",
+            "[::1]:7878",
+            "localhost",
+            "[::1]",
+        ] {
+            assert!(host_is_local(Some(ok), addr), "{ok}");
+        }
+        for bad in [
+            "evil.example:7878",
+            "127.0.0.1:80",
+            "localhost.evil:7878",
+            "",
+        ] {
+            assert!(!host_is_local(Some(bad), addr), "{bad}");
+        }
+        assert!(!host_is_local(None, addr));
+        assert!(origin_is_local(None, addr));
+        assert!(origin_is_local(Some("http://localhost:7878"), addr));
+        assert!(!origin_is_local(Some("http://evil.example"), addr));
+        assert!(!origin_is_local(Some("null"), addr));
+    }
+
+    #[test]
+    fn the_head_ends_at_the_blank_line() {
+        assert_eq!(
+            find_head_end(b"GET / HTTP/1.1\r\nHost: x\r\n\r\nbody"),
+            Some(27)
+        );
+        assert_eq!(find_head_end(b"GET / HTTP/1.1\r\nHost: x\r\n"), None);
+    }
+}
