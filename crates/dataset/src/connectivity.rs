@@ -221,7 +221,20 @@ mod tests {
             let text = EXAMPLE.replacen("0.5", bad, 1);
             let e = err(&text);
             assert!(e.contains("non-finite number"), "{bad}: {e}");
+            assert!(
+                e.contains(&format!("`{bad}`")),
+                "the whole number is named: {e}"
+            );
         }
+    }
+
+    #[test]
+    fn a_missing_field_is_not_called_invalid_json() {
+        let e = err(r#"[{"image_id": "a", "included": true}]"#);
+        assert!(
+            e.contains("missing field `pose`") && !e.contains("invalid JSON"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -67,23 +67,50 @@ pub(crate) fn describe_json_error(text: &str, err: &serde_json::Error) -> String
     let (line, column) = (err.line(), err.column());
     let offset = byte_offset(text, line, column);
     let rest = offset.and_then(|o| text.get(o..)).unwrap_or("");
-    let token: String = rest
-        .trim_start_matches([',', ':', '[', ' '])
+    let trimmed = rest.trim_start_matches([',', ':', '[', ' ']);
+    let mut token: String = trimmed
         .chars()
         .take_while(|c| !matches!(c, ',' | ']' | '}' | ' ' | '\n'))
         .take(24)
         .collect();
+    // serde_json may point just past a leading minus sign.
+    let start = offset.map_or(0, |o| o + rest.len() - trimmed.len());
+    if start > 0 && text.as_bytes().get(start - 1) == Some(&b'-') && !token.starts_with('-') {
+        token.insert(0, '-');
+    }
+    if err.to_string().contains("number out of range") {
+        // serde_json points at the number's last character: show the whole number.
+        let number = offset.map_or(token.clone(), |o| number_around(text, o));
+        return format!(
+            "non-finite number `{number}` at line {line} column {column} (JSON numbers must be finite)"
+        );
+    }
     let non_finite = ["NaN", "Infinity", "-Infinity", "inf", "-inf", "nan"]
         .iter()
-        .any(|t| token.starts_with(t))
-        || err.to_string().contains("number out of range");
+        .any(|t| token.starts_with(t));
     if non_finite {
         format!(
             "non-finite number `{token}` at line {line} column {column} (JSON numbers must be finite)"
         )
+    } else if err.classify() == serde_json::error::Category::Data {
+        // Valid JSON of the wrong shape: a missing field, a string for a number...
+        format!("unexpected content: {err}")
     } else {
         format!("invalid JSON: {err}")
     }
+}
+
+/// The number (digits, sign, point, exponent) that the byte at `offset` belongs to.
+fn number_around(text: &str, offset: usize) -> String {
+    let is_number = |c: char| c.is_ascii_digit() || matches!(c, '+' | '-' | '.' | 'e' | 'E');
+    let offset = offset.min(text.len());
+    let start = text[..offset]
+        .rfind(|c: char| !is_number(c))
+        .map_or(0, |i| i + 1);
+    let end = text[offset..]
+        .find(|c: char| !is_number(c))
+        .map_or(text.len(), |i| offset + i);
+    text[start..end].chars().take(40).collect()
 }
 
 fn byte_offset(text: &str, line: usize, column: usize) -> Option<usize> {
