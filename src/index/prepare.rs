@@ -10,7 +10,7 @@ use sha2::{Digest, Sha256};
 
 use super::view_mode::ViewMode;
 use crate::dataset::panorama::Panorama;
-use crate::model::preprocess::{Filter, into_rgb8, resize_rgb8};
+use crate::model::preprocess::{Filter, into_rgb8, read_image_file, resize_rgb8};
 use crate::model::{ModelError, Preprocessor};
 use crate::projection::{equirect_from_skybox, perspective_from_equirect, split_skybox_strip};
 
@@ -35,9 +35,9 @@ pub fn read_panorama(pano: &Panorama) -> Result<ReadPanorama, PrepareError> {
     let mut h = Sha256::new();
     let mut files = Vec::new();
     for path in pano.files() {
-        let bytes = std::fs::read(path).map_err(|e| PrepareError {
+        let bytes = read_image_file(path).map_err(|reason| PrepareError {
             path: Some(path.to_path_buf()),
-            reason: format!("cannot read: {e}"),
+            reason,
         })?;
         h.update((bytes.len() as u64).to_le_bytes());
         h.update(&bytes);

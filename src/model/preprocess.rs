@@ -249,6 +249,13 @@ pub fn to_rgb8(img: &DynamicImage) -> RgbImage {
     RgbImage::from_raw(w, h, out).expect("buffer size")
 }
 
+/// The most pixels an image may have (8192 x 8192; Matterport panoramas are 4096 x 2048 and
+/// their skybox faces 2048 x 2048): decoding costs 3 bytes a pixel and more.
+pub const MAX_PIXELS: u64 = 8192 * 8192;
+
+/// The largest image file read, bytes.
+pub const MAX_IMAGE_FILE: u64 = 256 << 20;
+
 /// Decode an image file and apply its EXIF orientation.
 ///
 /// JPEGs are decoded by libjpeg-turbo's code (the `mozjpeg` crate, C, built from source), the
@@ -257,11 +264,41 @@ pub fn to_rgb8(img: &DynamicImage) -> RgbImage {
 /// and all other formats go through the `image` crate.
 pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| ModelError::Image {
+    let bytes = read_image_file(path).map_err(|reason| ModelError::Image {
         path: path.to_path_buf(),
-        reason: format!("cannot read: {e}"),
+        reason,
     })?;
     decode_image(path, &bytes)
+}
+
+/// Reads an image file: a regular file (a FIFO or a device would block or never end) of at
+/// most [`MAX_IMAGE_FILE`] bytes. The error is the reason, for the caller to attach the path.
+pub fn read_image_file(path: &Path) -> std::result::Result<Vec<u8>, String> {
+    use std::io::Read;
+    // Checked before opening: opening a FIFO blocks until someone writes to it.
+    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    if meta.len() > MAX_IMAGE_FILE {
+        return Err(format!(
+            "{} bytes, over the {} MiB limit of an image file",
+            meta.len(),
+            MAX_IMAGE_FILE >> 20
+        ));
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    file.take(MAX_IMAGE_FILE + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| format!("cannot read: {e}"))?;
+    if bytes.len() as u64 > MAX_IMAGE_FILE {
+        return Err(format!(
+            "over the {} MiB limit of an image file",
+            MAX_IMAGE_FILE >> 20
+        ));
+    }
+    Ok(bytes)
 }
 
 /// [`load_image`] on bytes already read (`path` names them in errors): the indexer reads
@@ -276,6 +313,17 @@ pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<DynamicImage> {
     }
     let format = image::guess_format(bytes)
         .map_err(|_| err("not an image in a supported format (PNG or JPEG)".into()))?;
+    // The header says how big the image is; a small file can declare a huge one (a
+    // decompression bomb), so refuse before decoding what would not fit.
+    let (w, h) = ImageReader::with_format(std::io::Cursor::new(bytes), format)
+        .into_dimensions()
+        .map_err(|e| err(format!("cannot decode: {e}")))?;
+    if u64::from(w) * u64::from(h) > MAX_PIXELS {
+        return Err(err(format!(
+            "image is {w}x{h}, over the {} megapixel limit",
+            MAX_PIXELS / 1_000_000
+        )));
+    }
     let mut img = if format == image::ImageFormat::Jpeg {
         match decode_jpeg(bytes) {
             Ok(img) => img,
@@ -588,6 +636,58 @@ impl CropWindow {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A real JPEG whose frame header is patched to declare `w x h` (JPEG headers carry no
+    /// checksum): a decompression bomb of a few hundred bytes.
+    fn jpeg_declaring(w: u16, h: u16) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image::RgbImage::from_pixel(8, 8, image::Rgb([200, 30, 30]))
+            .write_to(&mut out, image::ImageFormat::Jpeg)
+            .unwrap();
+        let mut bytes = out.into_inner();
+        let sof = bytes
+            .windows(2)
+            .position(|m| m == [0xFF, 0xC0])
+            .expect("a baseline frame header");
+        bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+        bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+        bytes
+    }
+
+    #[test]
+    fn images_declaring_too_many_pixels_are_refused_before_decoding() {
+        let bomb = jpeg_declaring(65500, 65500);
+        assert!(bomb.len() < 1024);
+        let started = std::time::Instant::now();
+        let e = decode_image(Path::new("bomb.jpg"), &bomb)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("65500x65500") && e.contains("megapixel limit"),
+            "{e}"
+        );
+        // Refused from the header: no 12 GB buffer, no minutes of decoding.
+        assert!(started.elapsed() < std::time::Duration::from_secs(5));
+        // An image within the limit still decodes.
+        let ok = jpeg_declaring(8, 8);
+        assert_eq!(decode_image(Path::new("ok.jpg"), &ok).unwrap().width(), 8);
+    }
+
+    #[test]
+    fn only_regular_files_of_a_bounded_size_are_read_as_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("pano.jpg");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            // Reading a FIFO nobody writes to would block forever.
+            assert_eq!(read_image_file(&fifo).unwrap_err(), "not a regular file");
+        }
+        assert_eq!(
+            read_image_file(Path::new("/dev/zero")).unwrap_err(),
+            "not a regular file"
+        );
+        assert!(read_image_file(dir.path()).is_err());
+    }
 
     #[test]
     fn resized_size_follows_transformers() {

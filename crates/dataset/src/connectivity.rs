@@ -12,6 +12,9 @@ use serde::{Deserialize, Serialize};
 
 use super::error::{DatasetError, describe_json_error, read_text};
 
+/// The largest connectivity file read (the largest of the 90 real scans is 1.5 MB).
+pub const MAX_FILE_BYTES: u64 = 64 << 20;
+
 /// One element of a connectivity file: a panorama, included in the graph or not.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ViewRecord {
@@ -40,7 +43,7 @@ impl ViewRecord {
 
 /// Reads and validates a connectivity file.
 pub fn read_connectivity(path: &Path) -> Result<Vec<ViewRecord>, DatasetError> {
-    let text = read_text(path)?;
+    let text = read_text(path, MAX_FILE_BYTES)?;
     parse_connectivity(&text, path)
 }
 

@@ -47,9 +47,35 @@ impl DatasetError {
     }
 }
 
-/// Reads a whole text file, naming it in the error.
-pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+/// Reads a whole text file of at most `max_bytes`, naming it in the error. Only regular files:
+/// a FIFO or a device (`/dev/zero`) would block or never end.
+pub(crate) fn read_text(path: &Path, max_bytes: u64) -> Result<String, DatasetError> {
+    use std::io::Read;
+    // Checked before opening: opening a FIFO blocks until someone writes to it.
+    let meta = std::fs::metadata(path).map_err(|e| DatasetError::io(path, e))?;
+    if !meta.is_file() {
+        return Err(DatasetError::malformed(path, "not a regular file"));
+    }
+    let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+    let too_big = || {
+        DatasetError::malformed(
+            path,
+            format!(
+                "larger than {} MiB, more than this kind of file holds",
+                max_bytes >> 20
+            ),
+        )
+    };
+    if meta.len() > max_bytes {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    file.take(max_bytes + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| DatasetError::io(path, e))?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(too_big());
+    }
     String::from_utf8(bytes).map_err(|e| {
         DatasetError::malformed(
             path,
@@ -124,4 +150,32 @@ fn byte_offset(text: &str, line: usize, column: usize) -> Option<usize> {
         start += l.len();
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_regular_files_within_the_bound_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let small = dir.path().join("small.json");
+        std::fs::write(&small, "0123456789").unwrap();
+        assert_eq!(read_text(&small, 10).unwrap(), "0123456789");
+        let e = read_text(&small, 9).unwrap_err().to_string();
+        assert!(e.contains("small.json") && e.contains("larger than"), "{e}");
+        let e = read_text(Path::new("/dev/zero"), 1 << 20)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/dev/zero") && e.contains("not a regular file"),
+            "{e}"
+        );
+        let fifo = dir.path().join("fifo.json");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            let e = read_text(&fifo, 1 << 20).unwrap_err().to_string();
+            assert!(e.contains("not a regular file"), "{e}");
+        }
+    }
 }

@@ -9,6 +9,9 @@ use std::path::Path;
 use super::error::{DatasetError, read_text};
 use super::region_name;
 
+/// The largest .house file read (real ones are a few MB).
+pub const MAX_FILE_BYTES: u64 = 256 << 20;
+
 /// One floor of a building.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Level {
@@ -71,7 +74,7 @@ impl House {
 
 /// Reads and validates a `.house` file.
 pub fn read_house(path: &Path) -> Result<House, DatasetError> {
-    parse_house(&read_text(path)?, path)
+    parse_house(&read_text(path, MAX_FILE_BYTES)?, path)
 }
 
 struct Counts {
@@ -286,7 +289,7 @@ impl Fields<'_> {
 ///
 /// Gives regions without levels or geometry; used when a scan has no `.house` file.
 pub fn read_panorama_to_region(path: &Path) -> Result<House, DatasetError> {
-    let text = read_text(path)?;
+    let text = read_text(path, MAX_FILE_BYTES)?;
     let mut house = House::default();
     for (i, line) in text.lines().enumerate() {
         let tokens: Vec<&str> = line.split_whitespace().collect();

@@ -9,6 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use super::error::{DatasetError, describe_json_error, read_text};
 
+/// The largest query file read (a million descriptions fit in far less).
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+
 /// One description of a known place.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Query {
@@ -34,7 +37,7 @@ struct RawQuery {
 
 /// Reads a query file.
 pub fn read_queries(path: &Path) -> Result<Vec<Query>, DatasetError> {
-    parse_queries(&read_text(path)?, path)
+    parse_queries(&read_text(path, MAX_FILE_BYTES)?, path)
 }
 
 /// Parses query JSON Lines; `path` only names the source in errors.
