@@ -271,6 +271,17 @@ pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
     decode_image(path, &bytes)
 }
 
+/// Refuses images of more than [`MAX_PIXELS`].
+fn check_pixels(w: u32, h: u32) -> std::result::Result<(), String> {
+    if u64::from(w) * u64::from(h) > MAX_PIXELS {
+        return Err(format!(
+            "image is {w}x{h}, over the {} megapixel limit",
+            MAX_PIXELS / 1_000_000
+        ));
+    }
+    Ok(())
+}
+
 /// Reads an image file: a regular file (a FIFO or a device would block or never end) of at
 /// most [`MAX_IMAGE_FILE`] bytes. The error is the reason, for the caller to attach the path.
 pub fn read_image_file(path: &Path) -> std::result::Result<Vec<u8>, String> {
@@ -314,15 +325,13 @@ pub fn decode_image(path: &Path, bytes: &[u8]) -> Result<DynamicImage> {
     let format = image::guess_format(bytes)
         .map_err(|_| err("not an image in a supported format (PNG or JPEG)".into()))?;
     // The header says how big the image is; a small file can declare a huge one (a
-    // decompression bomb), so refuse before decoding what would not fit.
-    let (w, h) = ImageReader::with_format(std::io::Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| err(format!("cannot decode: {e}")))?;
-    if u64::from(w) * u64::from(h) > MAX_PIXELS {
-        return Err(err(format!(
-            "image is {w}x{h}, over the {} megapixel limit",
-            MAX_PIXELS / 1_000_000
-        )));
+    // decompression bomb), so refuse before decoding what would not fit. A header this
+    // reader cannot parse is left to the decoder, which says what is wrong (and libjpeg's
+    // path checks the size again before allocating).
+    if let Ok((w, h)) =
+        ImageReader::with_format(std::io::Cursor::new(bytes), format).into_dimensions()
+    {
+        check_pixels(w, h).map_err(err)?;
     }
     let mut img = if format == image::ImageFormat::Jpeg {
         match decode_jpeg(bytes) {
@@ -405,6 +414,7 @@ fn decode_jpeg(bytes: &[u8]) -> std::result::Result<DynamicImage, JpegError> {
         mgr.error_exit = Some(jpeg_error_exit);
         mgr.emit_message = Some(jpeg_emit_message);
         let d = mozjpeg::Decompress::with_err(mgr).from_mem(bytes)?;
+        check_pixels(d.width() as u32, d.height() as u32).map_err(std::io::Error::other)?;
         let mut started = d.rgb()?;
         let (w, h) = (started.width() as u32, started.height() as u32);
         let data = started.read_scanlines::<u8>()?;
