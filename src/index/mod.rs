@@ -23,14 +23,14 @@ pub mod view_mode;
 
 pub use view_mode::ViewMode;
 
-use crate::dataset::panorama::Lookup;
+use crate::dataset::panorama::{Lookup, Panorama};
 use crate::dataset::{Dataset, DatasetError};
 use crate::graph::DistMatrix;
 use crate::model::{EncoderOptions, ModelDir, ModelError, VisionEncoder};
 use crate::store::StoreError;
 use crate::store::index_dir::{Failure, IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
 use crate::store::vectors::Dtype;
-use prepare::{PrepareError, prepare, read_panorama};
+use prepare::{PrepareError, ReadPanorama, prepare, read_panorama};
 
 /// The largest batch (views per model run) a caller may ask for.
 pub const MAX_BATCH: usize = 1024;
@@ -263,18 +263,38 @@ fn failed(hash: Option<String>, e: PrepareError) -> ViewEntry {
     }
 }
 
-fn lookup_error(lookup: &Lookup) -> Option<PrepareError> {
+/// The view's panorama, or why it has none.
+fn found(lookup: &Lookup) -> Result<&Panorama, PrepareError> {
     match lookup {
-        Lookup::Found(_) => None,
-        Lookup::Missing => Some(PrepareError {
+        Lookup::Found(pano) => Ok(pano),
+        Lookup::Missing => Err(PrepareError {
             path: None,
             reason: "no panorama found (equirect or skybox)".into(),
         }),
-        Lookup::Incomplete(missing) => Some(PrepareError {
+        Lookup::Incomplete(missing) => Err(PrepareError {
             path: missing.first().cloned(),
             reason: format!("skybox incomplete: {} of 6 faces missing", missing.len()),
         }),
     }
+}
+
+/// Decodes a read panorama into the model's input (`vectors_per_view` images).
+fn model_input(
+    pano: &Panorama,
+    read: &ReadPanorama,
+    encoder: Option<&VisionEncoder>,
+    mode: ViewMode,
+) -> Result<Vec<f32>, PrepareError> {
+    // Cannot happen (the model is loaded for every scan with a panorama): a failure of the
+    // view rather than a panic.
+    let encoder = encoder.ok_or_else(|| PrepareError {
+        path: None,
+        reason: "internal: no model loaded".into(),
+    })?;
+    let pre = encoder.preprocessor();
+    let mut out = vec![0f32; mode.vectors_per_view() * pre.output_len()];
+    prepare(pano, read, mode, pre, &mut out)?;
+    Ok(out)
 }
 
 /// What a worker made of one view: its files are read once, hashed, and decoded only when
@@ -314,26 +334,16 @@ fn index_scan(
     let next = AtomicUsize::new(0);
     let (tx, rx) = mpsc::sync_channel::<(usize, Worked)>(2 * batch);
     let work = |i: usize| -> Worked {
-        if let Some(e) = lookup_error(&lookups[i]) {
-            return Worked::Failed(None, e);
-        }
-        let Lookup::Found(pano) = &lookups[i] else {
-            return Worked::Failed(None, no_model());
-        };
-        let read = match read_panorama(pano) {
+        let read = found(&lookups[i]).and_then(|pano| Ok((pano, read_panorama(pano)?)));
+        let (pano, read) = match read {
             Ok(read) => read,
             Err(e) => return Worked::Failed(None, e),
         };
         if known.contains(&read.hash) {
             return Worked::Known(read.hash);
         }
-        let Some(encoder) = encoder else {
-            return Worked::Failed(Some(read.hash), no_model());
-        };
-        let pre = encoder.preprocessor();
-        let mut out = vec![0f32; k * pre.output_len()];
-        match prepare(pano, &read, options.view_mode, pre, &mut out) {
-            Ok(()) => Worked::Prepared(read.hash, out),
+        match model_input(pano, &read, encoder, options.view_mode) {
+            Ok(pixels) => Worked::Prepared(read.hash, pixels),
             Err(e) => Worked::Failed(Some(read.hash), e),
         }
     };
@@ -391,7 +401,9 @@ fn index_scan(
             // Known hashes whose segment fails its checksum are encoded after all.
             let pixels = match pixels {
                 Some(p) => p,
-                None => match work_again(&lookups[i], encoder, options) {
+                None => match found(&lookups[i]).and_then(|pano| {
+                    model_input(pano, &read_panorama(pano)?, encoder, options.view_mode)
+                }) {
                     Ok(p) => p,
                     Err(e) => {
                         entries[i] = Some(failed(Some(hash), e));
@@ -415,32 +427,6 @@ fn index_scan(
         // Every view was decided above: failed, stored or encoded.
         Ok(entries.into_iter().flatten().collect())
     })
-}
-
-/// Reads and prepares a view whose stored vectors turned out unusable (rare: a damaged
-/// segment), on the calling thread.
-fn work_again(
-    lookup: &Lookup,
-    encoder: Option<&VisionEncoder>,
-    options: &IndexOptions,
-) -> Result<Vec<f32>, PrepareError> {
-    let (Lookup::Found(pano), Some(encoder)) = (lookup, encoder) else {
-        return Err(lookup_error(lookup).unwrap_or_else(no_model));
-    };
-    let read = read_panorama(pano)?;
-    let pre = encoder.preprocessor();
-    let mut out = vec![0f32; options.view_mode.vectors_per_view() * pre.output_len()];
-    prepare(pano, &read, options.view_mode, pre, &mut out)?;
-    Ok(out)
-}
-
-/// A view prepared without a model (cannot happen: the model is loaded for every scan with
-/// a panorama); a failure of that view rather than a panic.
-fn no_model() -> PrepareError {
-    PrepareError {
-        path: None,
-        reason: "internal: no model loaded".into(),
-    }
 }
 
 /// Runs the model on the pending views (prepared, so a model is loaded) and records their
