@@ -93,6 +93,15 @@ impl Response {
             body: body.into_bytes(),
         }
     }
+
+    /// An error answer: `{"error": message}`, the body of every error of `vlloc serve`.
+    pub fn error(status: u16, message: &str) -> Response {
+        let body = serde_json::to_string(&vlloc::wire::ErrorJson {
+            error: message.to_string(),
+        })
+        .unwrap_or_default();
+        Response::json(status, body)
+    }
 }
 
 /// Why no request could be read from a connection.
@@ -117,7 +126,11 @@ where
         };
         if active.load(Ordering::Acquire) >= limits.max_connections {
             let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
-            let _ = write_response(&mut stream, &refusal(503, "too many connections"), true);
+            let _ = write_response(
+                &mut stream,
+                &Response::error(503, "too many connections"),
+                true,
+            );
             continue;
         }
         active.fetch_add(1, Ordering::AcqRel);
@@ -134,11 +147,6 @@ where
     }
 }
 
-fn refusal(status: u16, message: &str) -> Response {
-    let body = serde_json::json!({ "error": message }).to_string();
-    Response::json(status, body)
-}
-
 fn serve_connection(mut stream: TcpStream, limits: &Limits, handle: &dyn Fn(&Request) -> Response) {
     let _ = stream.set_nodelay(true);
     let _ = stream.set_write_timeout(Some(limits.request_timeout));
@@ -153,7 +161,7 @@ fn serve_connection(mut stream: TcpStream, limits: &Limits, handle: &dyn Fn(&Req
             }
             Err(ReadError::Closed) => return,
             Err(ReadError::Refuse(status, message)) => {
-                let _ = write_response(&mut stream, &refusal(status, &message), true);
+                let _ = write_response(&mut stream, &Response::error(status, &message), true);
                 return;
             }
         }

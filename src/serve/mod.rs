@@ -29,7 +29,7 @@ use vlloc::locate::{LocateError, LocateRequest, Locator};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
 use vlloc::store::index_dir::IndexReader;
-use vlloc::wire::{Answer, ErrorJson, LocateBody, LocateJson, TimingsJson};
+use vlloc::wire::{Answer, LocateBody, LocateJson, TimingsJson};
 
 /// Largest request body accepted, bytes.
 pub const MAX_BODY: usize = 64 * 1024;
@@ -119,13 +119,6 @@ impl State {
 /// A served error: HTTP status and message.
 struct Failure(u16, String);
 
-fn error_body(message: &str) -> String {
-    serde_json::to_string(&ErrorJson {
-        error: message.to_string(),
-    })
-    .unwrap_or_default()
-}
-
 fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
     let body: LocateBody =
@@ -211,7 +204,7 @@ fn handle(state: &State, addr: SocketAddr, request: &Request) -> Response {
     };
     match outcome {
         Ok(body) => Response::json(200, body),
-        Err(Failure(status, message)) => Response::json(status, error_body(&message)),
+        Err(Failure(status, message)) => Response::error(status, &message),
     }
 }
 
