@@ -31,6 +31,8 @@ use std::path::Path;
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 use serde::Deserialize;
 
+use crate::dataset::bounded::{BoundedReadError, read_bounded};
+
 pub use super::resample::{Filter, Region, crop_rgb8, resize_region_rgb8, resize_rgb8};
 use super::{ModelError, Result};
 
@@ -285,31 +287,14 @@ fn check_pixels(w: u32, h: u32) -> std::result::Result<(), String> {
 /// Reads an image file: a regular file (a FIFO or a device would block or never end) of at
 /// most [`MAX_IMAGE_FILE`] bytes. The error is the reason, for the caller to attach the path.
 pub fn read_image_file(path: &Path) -> std::result::Result<Vec<u8>, String> {
-    use std::io::Read;
-    // Checked before opening: opening a FIFO blocks until someone writes to it.
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
-    if !meta.is_file() {
-        return Err("not a regular file".into());
-    }
-    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
-    if meta.len() > MAX_IMAGE_FILE {
-        return Err(format!(
-            "{} bytes, over the {} MiB limit of an image file",
-            meta.len(),
+    read_bounded(path, MAX_IMAGE_FILE).map_err(|e| match e {
+        BoundedReadError::NotRegular => "not a regular file".into(),
+        BoundedReadError::TooLarge { bytes } => format!(
+            "{bytes} bytes, over the {} MiB limit of an image file",
             MAX_IMAGE_FILE >> 20
-        ));
-    }
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    file.take(MAX_IMAGE_FILE + 1)
-        .read_to_end(&mut bytes)
-        .map_err(|e| format!("cannot read: {e}"))?;
-    if bytes.len() as u64 > MAX_IMAGE_FILE {
-        return Err(format!(
-            "over the {} MiB limit of an image file",
-            MAX_IMAGE_FILE >> 20
-        ));
-    }
-    Ok(bytes)
+        ),
+        BoundedReadError::Io(e) => format!("cannot read: {e}"),
+    })
 }
 
 /// [`load_image`] on bytes already read (`path` names them in errors): the indexer reads

@@ -1,6 +1,8 @@
 //! The one error type of the dataset readers: every variant names the file it is about.
 use std::path::{Path, PathBuf};
 
+use crate::bounded::{BoundedReadError, read_bounded};
+
 /// A dataset file could not be read or is not what its format says it must be.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -50,32 +52,17 @@ impl DatasetError {
 /// Reads a whole text file of at most `max_bytes`, naming it in the error. Only regular files:
 /// a FIFO or a device (`/dev/zero`) would block or never end.
 pub(crate) fn read_text(path: &Path, max_bytes: u64) -> Result<String, DatasetError> {
-    use std::io::Read;
-    // Checked before opening: opening a FIFO blocks until someone writes to it.
-    let meta = std::fs::metadata(path).map_err(|e| DatasetError::io(path, e))?;
-    if !meta.is_file() {
-        return Err(DatasetError::malformed(path, "not a regular file"));
-    }
-    let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
-    let too_big = || {
-        DatasetError::malformed(
+    let bytes = read_bounded(path, max_bytes).map_err(|e| match e {
+        BoundedReadError::NotRegular => DatasetError::malformed(path, "not a regular file"),
+        BoundedReadError::TooLarge { .. } => DatasetError::malformed(
             path,
             format!(
                 "larger than {} MiB, more than this kind of file holds",
                 max_bytes >> 20
             ),
-        )
-    };
-    if meta.len() > max_bytes {
-        return Err(too_big());
-    }
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    file.take(max_bytes + 1)
-        .read_to_end(&mut bytes)
-        .map_err(|e| DatasetError::io(path, e))?;
-    if bytes.len() as u64 > max_bytes {
-        return Err(too_big());
-    }
+        ),
+        BoundedReadError::Io(e) => DatasetError::io(path, e),
+    })?;
     String::from_utf8(bytes).map_err(|e| {
         DatasetError::malformed(
             path,

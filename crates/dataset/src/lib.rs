@@ -6,6 +6,7 @@
 //! regions and images are optional, and commands that need them say which are missing.
 use std::path::{Path, PathBuf};
 
+pub mod bounded;
 pub mod connectivity;
 mod error;
 pub mod house;
