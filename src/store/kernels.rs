@@ -407,7 +407,6 @@ mod tests {
         let kernels = Kernel::available();
         assert_eq!(kernels[0], Kernel::Portable);
         assert_eq!(Kernel::best(), *kernels.last().unwrap());
-        eprintln!("kernels on this CPU: {:?}", kernels);
         for dim in [
             1usize, 2, 7, 8, 9, 15, 16, 17, 31, 32, 33, 48, 63, 64, 65, 100, 512, 515, 768,
         ] {
