@@ -53,7 +53,7 @@ pub enum StoreError {
     /// Another process is writing this index.
     #[error("{}: another `vlloc index` is writing this index (lock held); wait for it to finish", path.display())]
     Locked {
-        /// The lock file.
+        /// The index directory (its lock is an flock on the directory itself).
         path: PathBuf,
     },
     /// The catalog failed.

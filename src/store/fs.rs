@@ -3,29 +3,25 @@
 //! it appear whole. Vector segments ([`super::vectors::VectorWriter`]), the index writer
 //! ([`super::index_dir::Writer`]) and the HNSW graphs (`search::hnsw`) all go through here,
 //! so they take the same lock and make files durable the same way.
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use super::error::StoreError;
 
-/// The writer's lock file inside an index directory.
-pub const LOCK_FILE: &str = "LOCK";
-
-/// Takes the writer lock of the index directory `root` (which must exist): opens, creating
-/// it if needed, `root/LOCK` and locks it without waiting. The lock is held until the
-/// returned file is dropped. Another holder gives [`StoreError::Locked`].
+/// Takes the writer lock of the index directory `root` (which must exist): an exclusive
+/// `flock` on the directory itself, taken without waiting and held until the returned handle
+/// is dropped (or the process dies). The lock is on the directory's inode rather than on a
+/// `LOCK` file because a file can be deleted under a running writer, after which a second
+/// writer would create a new file and lock that; the directory cannot vanish while it holds
+/// the index. Another holder gives [`StoreError::Locked`].
 pub fn lock_writer(root: &Path) -> Result<File, StoreError> {
-    let path = root.join(LOCK_FILE);
-    let file = OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(|e| StoreError::io(&path, e))?;
-    match file.try_lock() {
-        Ok(()) => Ok(file),
-        Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::Locked { path }),
-        Err(std::fs::TryLockError::Error(e)) => Err(StoreError::io(&path, e)),
+    let dir = File::open(root).map_err(|e| StoreError::io(root, e))?;
+    match dir.try_lock() {
+        Ok(()) => Ok(dir),
+        Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::Locked {
+            path: root.to_path_buf(),
+        }),
+        Err(std::fs::TryLockError::Error(e)) => Err(StoreError::io(root, e)),
     }
 }
 
@@ -66,11 +62,25 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let held = lock_writer(dir.path()).unwrap();
         match lock_writer(dir.path()) {
-            Err(StoreError::Locked { path }) => assert_eq!(path, dir.path().join(LOCK_FILE)),
+            Err(StoreError::Locked { path }) => assert_eq!(path, dir.path()),
             other => panic!("expected Locked, got {other:?}"),
         }
         drop(held);
         lock_writer(dir.path()).unwrap();
+    }
+
+    #[test]
+    fn the_lock_survives_files_being_deleted_around_it() {
+        // Issue 20 item 7: deleting a LOCK file let a second writer in.
+        let dir = tempfile::tempdir().unwrap();
+        let _held = lock_writer(dir.path()).unwrap();
+        for entry in std::fs::read_dir(dir.path()).unwrap() {
+            std::fs::remove_file(entry.unwrap().path()).unwrap();
+        }
+        assert!(matches!(
+            lock_writer(dir.path()),
+            Err(StoreError::Locked { .. })
+        ));
     }
 
     #[test]
