@@ -2,7 +2,8 @@
 //!
 //! The schema lives in `schema.sql` at the repository root, compiled into the binary and
 //! applied as numbered migrations (`PRAGMA user_version`), in WAL mode so readers are never
-//! blocked by a writer. Ingesting a scan is idempotent: its content hash is stored, the same
+//! blocked by a writer. Readers open the file read-only ([`Catalog::open_read_only`]) and never
+//! migrate or write it, so an index on read-only storage can be queried. Ingesting a scan is idempotent: its content hash is stored, the same
 //! content is a no-op, and changed content replaces the scan's rows in one transaction.
 //!
 //! Every SQL statement of the store is in this file: [`super::index_dir`] keeps its
@@ -58,6 +59,14 @@ pub enum CatalogError {
         path: PathBuf,
         /// What SQLite said.
         source: rusqlite::Error,
+    },
+    /// The catalog file could not be looked at.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The catalog file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
     },
     /// The file was written by a newer vlloc.
     #[error("{}: catalog schema version {found} is newer than this vlloc supports ({supported}); upgrade vlloc", path.display())]
@@ -124,6 +133,71 @@ impl Catalog {
     pub fn open(path: &Path) -> Result<Catalog, CatalogError> {
         let conn = Connection::open(path).map_err(|e| sqlite(path, e))?;
         Catalog::setup(conn, path)
+    }
+
+    /// Opens an existing catalog for reading only: no migration, no `journal_mode` change,
+    /// nothing written, so it works on read-only storage and leaves the file's bytes alone.
+    /// An empty file, a file of an older schema (which only a writer upgrades) and a newer
+    /// one are refused with what to do.
+    pub fn open_read_only(path: &Path) -> Result<Catalog, CatalogError> {
+        use rusqlite::OpenFlags;
+        let flags = OpenFlags::SQLITE_OPEN_READ_ONLY
+            | OpenFlags::SQLITE_OPEN_NO_MUTEX
+            | OpenFlags::SQLITE_OPEN_URI;
+        let s = |e| sqlite(path, e);
+        let io = |source| CatalogError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let len = std::fs::metadata(path).map_err(io)?.len();
+        if len == 0 {
+            return Err(CatalogError::Corrupt {
+                path: path.to_path_buf(),
+                reason: "the file is empty (0 bytes); rebuild the index with `vlloc index`".into(),
+            });
+        }
+        let conn = Connection::open_with_flags(path, flags).map_err(s)?;
+        let conn = match conn.pragma_query_value(None, "user_version", |r| r.get::<_, i64>(0)) {
+            Ok(_) => conn,
+            // A WAL database needs its `-shm` file to be read. Where no connection has it open
+            // (no `-wal`/`-shm` beside it) and it cannot be created (read-only directory),
+            // SQLite refuses even a reader; with no writer to coordinate with, reading it as
+            // immutable is what its documentation prescribes for read-only media.
+            Err(e) if is_read_only_refusal(&e) && !wal_files_exist(path) => {
+                drop(conn);
+                Connection::open_with_flags(immutable_uri(path)?, flags).map_err(s)?
+            }
+            Err(e) => return Err(s(e)),
+        };
+        conn.busy_timeout(std::time::Duration::from_secs(30))
+            .map_err(s)?;
+        let catalog = Catalog {
+            conn,
+            path: path.to_path_buf(),
+        };
+        let found = catalog.user_version()?;
+        let supported = schema_version();
+        if found > supported {
+            return Err(CatalogError::TooNew {
+                path: path.to_path_buf(),
+                found,
+                supported,
+            });
+        }
+        if found < supported {
+            return Err(CatalogError::Corrupt {
+                path: path.to_path_buf(),
+                reason: if found == 0 {
+                    "not a vlloc catalog (it has no vlloc schema)".into()
+                } else {
+                    format!(
+                        "catalog schema version {found} is older than this vlloc's ({supported}); \
+                         readers do not write, so run `vlloc index` on it once to upgrade it"
+                    )
+                },
+            });
+        }
+        Ok(catalog)
     }
 
     /// An in-memory catalog, for tests and one-off computations.
@@ -1029,6 +1103,47 @@ pub fn content_hash(scan: &Scan) -> String {
     hex::encode(h.finalize())
 }
 
+/// SQLite's refusal to read a WAL database whose shared-memory file it may not create.
+fn is_read_only_refusal(e: &rusqlite::Error) -> bool {
+    matches!(
+        e,
+        rusqlite::Error::SqliteFailure(f, _)
+            if matches!(f.code, rusqlite::ErrorCode::ReadOnly | rusqlite::ErrorCode::CannotOpen)
+    )
+}
+
+/// Whether the catalog's WAL companions exist, i.e. some connection may have it open.
+fn wal_files_exist(path: &Path) -> bool {
+    ["-wal", "-shm"].iter().any(|suffix| {
+        let mut name = path.as_os_str().to_owned();
+        name.push(suffix);
+        Path::new(&name).exists()
+    })
+}
+
+/// `file:/abs/path?immutable=1`, with the path percent-encoded as SQLite's URI syntax needs.
+fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
+    use percent_encoding::{AsciiSet, NON_ALPHANUMERIC, utf8_percent_encode};
+    const PATH_BYTES: &AsciiSet = &NON_ALPHANUMERIC
+        .remove(b'/')
+        .remove(b'-')
+        .remove(b'_')
+        .remove(b'.')
+        .remove(b'~');
+    let absolute = std::path::absolute(path).map_err(|source| CatalogError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let text = absolute.to_str().ok_or_else(|| CatalogError::Corrupt {
+        path: path.to_path_buf(),
+        reason: "the path is not UTF-8, which SQLite's read-only URI needs".into(),
+    })?;
+    Ok(format!(
+        "file:{}?immutable=1",
+        utf8_percent_encode(text, PATH_BYTES)
+    ))
+}
+
 fn sqlite(path: &Path, source: rusqlite::Error) -> CatalogError {
     CatalogError::Sqlite {
         path: path.to_path_buf(),
@@ -1086,6 +1201,42 @@ P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
             .query_row("PRAGMA journal_mode", [], |r| r.get(0))
             .unwrap();
         assert_eq!(mode, "wal");
+    }
+
+    #[test]
+    fn read_only_opening_refuses_what_only_a_writer_could_fix_and_writes_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let e = Catalog::open_read_only(&path).err().unwrap().to_string();
+        assert!(
+            e.contains("catalog.sqlite") && e.contains("No such file"),
+            "{e}"
+        );
+        Catalog::open(&path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let c = Catalog::open_read_only(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        drop(c);
+        assert_eq!(std::fs::read(&path).unwrap(), bytes);
+        Catalog::open(&path)
+            .unwrap()
+            .conn
+            .pragma_update(None, "user_version", 1)
+            .unwrap();
+        let e = Catalog::open_read_only(&path).err().unwrap().to_string();
+        assert!(
+            e.contains("version 1 is older") && e.contains("vlloc index"),
+            "{e}"
+        );
+        std::fs::write(&path, b"").unwrap();
+        let e = Catalog::open_read_only(&path).err().unwrap().to_string();
+        assert!(e.contains("empty (0 bytes)"), "{e}");
+    }
+
+    #[test]
+    fn the_immutable_uri_escapes_what_sqlite_would_read_as_syntax() {
+        let uri = immutable_uri(Path::new("/a b/c?d#e%f.sqlite")).unwrap();
+        assert_eq!(uri, "file:/a%20b/c%3Fd%23e%25f.sqlite?immutable=1");
     }
 
     #[test]

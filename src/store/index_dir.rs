@@ -1,8 +1,8 @@
 //! An index directory: the catalog, immutable per-scan segment files, one writer, many readers.
+//! The one writer holds an `flock` on the directory itself ([`fs::lock_writer`]).
 //!
 //! ```text
 //! DIR/catalog.sqlite            scans, views, regions, edges, distances, models, generations
-//! DIR/LOCK                      held (flock) by the one `vlloc index` writing DIR
 //! DIR/vectors/<scan>-g<N>.vec   the vectors of one scan, written by generation N
 //! ```
 //!
@@ -78,7 +78,7 @@ struct PendingScan {
     segment: i64,
 }
 
-/// The single writer of an index directory (holds `LOCK` until dropped).
+/// The single writer of an index directory (holds the directory's lock until dropped).
 pub struct Writer {
     root: PathBuf,
     catalog: Catalog,
@@ -569,7 +569,7 @@ impl IndexReader {
         }
         Ok(IndexReader {
             root: root.to_path_buf(),
-            catalog: Catalog::open(&path)?,
+            catalog: Catalog::open_read_only(&path)?,
         })
     }
 

@@ -528,3 +528,107 @@ fn indexing_reads_each_panorama_once() {
          of {panorama_bytes} bytes were read more than once"
     );
 }
+
+/// Every file under `root` (relative path) with its bytes.
+fn tree_bytes(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let name = path.strip_prefix(root).unwrap().display().to_string();
+                out.insert(name, std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// Sets or clears the write bits of everything under `root`.
+fn set_writable(root: &Path, writable: bool) {
+    use std::os::unix::fs::PermissionsExt;
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(path) = stack.pop() {
+        if path.is_dir() {
+            stack.extend(std::fs::read_dir(&path).unwrap().map(|e| e.unwrap().path()));
+        }
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode();
+        let mode = if writable {
+            mode | 0o200
+        } else {
+            mode & !0o222
+        };
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+    }
+}
+
+/// `vlloc ARGS` as a user the file permissions apply to: as root, `nobody` through
+/// `setpriv` (root ignores missing write bits); otherwise the current user.
+fn run_unprivileged(args: &[&str]) -> std::process::Output {
+    let root = std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.starts_with(b"0\n"));
+    let mut command = if root {
+        let mut c = std::process::Command::new("setpriv");
+        c.args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .arg(env!("CARGO_BIN_EXE_vlloc"));
+        c
+    } else {
+        vlloc()
+    };
+    command.args(args).output().expect("vlloc runs")
+}
+
+#[test]
+fn a_read_only_index_is_queried_and_no_reader_writes_a_byte() {
+    // Issue 20 item 5: `chmod -R a-w` made locate and info fail with "attempt to write a
+    // readonly database", and a 0-byte catalog got a schema written into it by locate.
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempdir();
+    // `nobody` must reach the index and the model (tempdirs are 0700).
+    std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 7);
+    let idx = dir.path().join("index");
+    index(&data, &idx);
+    let before = tree_bytes(&idx);
+    set_writable(&idx, false);
+    let i = idx.to_str().unwrap();
+    let located = run_unprivileged(&["locate", "--index", i, "--json", "a kitchen"]);
+    let informed = run_unprivileged(&["info", "--index", i, "--json"]);
+    set_writable(&idx, true);
+    for (what, out) in [("locate", &located), ("info", &informed)] {
+        assert!(
+            out.status.success(),
+            "{what} on a read-only index failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let answer: vlloc::wire::LocateJson = serde_json::from_slice(&located.stdout).unwrap();
+    assert!(!answer.results.is_empty());
+    // And as the owner, with write access, readers still leave every byte alone.
+    run_ok(&["locate", "--index", i, "--json", "a kitchen"]);
+    run_ok(&["info", "--index", i]);
+    assert_eq!(
+        tree_bytes(&idx),
+        before,
+        "a reader changed the index directory"
+    );
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    std::fs::write(empty.join("catalog.sqlite"), b"").unwrap();
+    let stderr = run_err(&["locate", "--index", empty.to_str().unwrap(), "a kitchen"]);
+    assert!(
+        stderr.contains("catalog.sqlite") && stderr.contains("empty (0 bytes)"),
+        "{stderr}"
+    );
+    assert_eq!(
+        tree_bytes(&empty),
+        BTreeMap::from([("catalog.sqlite".to_string(), Vec::new())]),
+        "locate wrote into a 0-byte catalog"
+    );
+}
