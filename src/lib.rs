@@ -19,6 +19,7 @@
 #![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
 
 pub use vlloc_dataset as dataset;
+pub mod contained;
 pub mod eval;
 pub mod graph;
 pub mod index;

@@ -58,6 +58,13 @@ pub fn mark_partial() {
 
 /// Parse the process arguments, run the command and turn its result into an exit code.
 pub fn main() -> ExitCode {
+    // A panic the library catches and reports as an error is not printed twice.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !vlloc::contained::is_catching() {
+            default_hook(info);
+        }
+    }));
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Info(args) => info::run(args),

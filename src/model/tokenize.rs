@@ -31,6 +31,8 @@ pub struct Tokens {
 #[derive(Debug, Clone)]
 pub struct ClipTokenizer {
     tokenizer: Tokenizer,
+    /// The `tokenizer.json` it was read from, for errors.
+    path: std::path::PathBuf,
     bos: u32,
     eos: u32,
     context: usize,
@@ -64,6 +66,7 @@ impl ClipTokenizer {
         }
         Ok(Self {
             tokenizer,
+            path: path.to_path_buf(),
             bos,
             eos,
             context,
@@ -104,9 +107,13 @@ impl ClipTokenizer {
     /// Tokenize one description.
     pub fn encode(&self, text: &str) -> Result<Tokens> {
         let cleaned = Self::clean(text);
-        let enc = self
-            .tokenizer
-            .encode(cleaned.as_str(), false)
+        // A pathological pattern in tokenizer.json makes the regex engine panic (its
+        // backtracking limit) rather than return an error: that is the file's fault.
+        let enc = crate::contained::catch(|| self.tokenizer.encode(cleaned.as_str(), false))
+            .map_err(|panic| ModelError::BadConfig {
+                path: self.path.clone(),
+                reason: format!("its patterns failed on the text {text:?}: {panic}"),
+            })?
             .map_err(|e| ModelError::BadInput(format!("cannot tokenize {text:?}: {e}")))?;
         let body = enc.get_ids();
         let room = self.context - 2;

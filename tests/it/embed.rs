@@ -201,3 +201,33 @@ fn text_file_from_stdin() {
         .collect();
     assert_eq!(texts, ["a kitchen", "a hallway"]);
 }
+
+#[test]
+fn a_pathological_tokenizer_pattern_is_an_error_naming_the_file_not_a_panic() {
+    // Issue 20 item 7: the regex engine's backtracking limit panicked (exit 101).
+    let dir = tempdir();
+    let copy = dir.path().join("model");
+    std::fs::create_dir(&copy).unwrap();
+    for entry in std::fs::read_dir(model()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), copy.join(entry.file_name())).unwrap();
+    }
+    let path = copy.join("tokenizer.json");
+    let mut json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    // Nested alternation under a star: exponential backtracking before the `$` fails.
+    json["pre_tokenizer"]["pretokenizers"][0]["pattern"]["Regex"] =
+        "(\\p{L}|\\p{L}\\p{L}|\\p{L}\\p{L}\\p{L})*$".into();
+    std::fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+    let text = format!("{}!", "a".repeat(72));
+    let stderr = run_err(&["embed", "--model", copy.to_str().unwrap(), "--text", &text]);
+    assert!(
+        stderr.contains("tokenizer.json") && stderr.contains("retry-limit"),
+        "{stderr}"
+    );
+    assert_eq!(
+        stderr.lines().count(),
+        1,
+        "one line, no panic report:\n{stderr}"
+    );
+}
