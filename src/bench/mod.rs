@@ -8,9 +8,11 @@
 //! (one description's encode latency), `vision` (images/s per batch size), `index` (the
 //! whole indexing pipeline on 1024x512 JPEG panoramas vs the vision encoder alone), and
 //! `locate` (warm end-to-end latency split into encode / search / rerank, and the cold
-//! one-shot CLI). Synthetic data is written under a temporary directory and removed.
+//! one-shot CLI), and `serve` (kept-alive request latency of `vlloc serve` against the work
+//! it reports, for several clients and answer sizes: [`keep_alive`]). Synthetic data is written under a temporary directory and removed.
 //! [`probes`] serves the same measurements one at a time (`vlloc bench --serve`), for paired
 //! comparisons with the Python baselines.
+mod keep_alive;
 pub mod probes;
 
 use std::path::{Path, PathBuf};
@@ -104,7 +106,9 @@ pub struct BenchOptions {
 }
 
 /// All section names, in run order.
-pub const SECTIONS: [&str; 6] = ["memory", "search", "text", "vision", "index", "locate"];
+pub const SECTIONS: [&str; 7] = [
+    "memory", "search", "text", "vision", "index", "locate", "serve",
+];
 
 /// Runs the benchmarks, calling `report` after each row.
 pub fn run(opts: &BenchOptions, report: &mut dyn FnMut(&Row)) -> anyhow::Result<Vec<Row>> {
@@ -203,6 +207,13 @@ pub fn run(opts: &BenchOptions, report: &mut dyn FnMut(&Row)) -> anyhow::Result<
     if want("locate") {
         let m = need_model("locate")?;
         for r in locate_bench(tmp.path(), m, opts)? {
+            emit(r);
+        }
+    }
+    if want("serve") {
+        let m = need_model("serve")?;
+        let (dir, largest) = bench_index(tmp.path(), m, opts)?;
+        for r in keep_alive::serve_bench(&dir, m, &largest, opts)? {
             emit(r);
         }
     }
@@ -953,14 +964,12 @@ fn index_pipeline_rate(
     Ok(images as f64 / (last - started).as_secs_f64())
 }
 
-/// A warm locator over a 10,000-view index of random vectors under `model`, and the id of
-/// its largest scan.
-fn bench_locator(
+/// A 10,000-view index of random vectors under `model`, and the id of its largest scan.
+fn bench_index(
     tmp: &Path,
     model: &ModelDir,
     opts: &BenchOptions,
-) -> anyhow::Result<(PathBuf, Locator, String)> {
-    let threads = opts.threads;
+) -> anyhow::Result<(PathBuf, String)> {
     let info = ModelInfo {
         name: model.name(),
         fingerprint: model.fingerprint()?.to_string(),
@@ -975,14 +984,24 @@ fn bench_locator(
         Some(model.path()),
         opts.layout.as_deref(),
     )?;
-    let locator = Locator::open(&dir, None, Some(model.path()), threads)?;
-    let (largest, _) = locator
-        .snapshot
+    let snapshot = vlloc::store::index_dir::IndexReader::open(&dir)?.snapshot(None)?;
+    let (largest, _) = snapshot
         .scans
         .iter()
         .map(|(id, s)| (id.clone(), s.scan.views.len()))
         .max_by_key(|x| x.1)
         .unwrap_or_default();
+    Ok((dir, largest))
+}
+
+/// A warm locator over [`bench_index`], and the id of its largest scan.
+fn bench_locator(
+    tmp: &Path,
+    model: &ModelDir,
+    opts: &BenchOptions,
+) -> anyhow::Result<(PathBuf, Locator, String)> {
+    let (dir, largest) = bench_index(tmp, model, opts)?;
+    let locator = Locator::open(&dir, None, Some(model.path()), opts.threads)?;
     Ok((dir, locator, largest))
 }
 

@@ -11,11 +11,11 @@ use crate::bench::{BenchOptions, Row, SECTIONS, run as run_bench};
 /// Arguments of `vlloc bench`.
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// The model of the text, vision, index and locate sections.
+    /// The model of the text, vision, index, locate and serve sections.
     #[command(flatten)]
     pub model: ModelChoice,
     /// Sections to run, comma-separated (default: all of them):
-    /// memory, search, text, vision, index, locate.
+    /// memory, search, text, vision, index, locate, serve.
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub sections: Vec<String>,
     /// Threads for ONNX Runtime and search (2 by default, not all cores, so that figures

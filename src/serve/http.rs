@@ -12,8 +12,9 @@
 //! - at most [`Limits::max_connections`] connections are served at once (each on its own
 //!   thread); one more gets 503 and is closed.
 //!
-//! A response is written in one `write_all` on a socket with `TCP_NODELAY`, so a kept-alive
-//! client never waits on Nagle's algorithm and a delayed ACK.
+//! A response is written in one `write_all` on a socket with `TCP_NODELAY`, and requests are
+//! acknowledged at once (`TCP_QUICKACK`), so a kept-alive exchange never waits on Nagle's
+//! algorithm and a delayed ACK, on either side.
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
@@ -184,6 +185,7 @@ fn read_some(
             return Err(too_slow());
         }
         let _ = stream.set_read_timeout(Some(left));
+        acknowledge_at_once(stream);
         match stream.read(&mut chunk[..room]) {
             Ok(0) => return Err(ReadError::Closed),
             Ok(n) => {
@@ -197,6 +199,18 @@ fn read_some(
             Err(_) => return Err(ReadError::Closed),
         }
     }
+}
+
+/// Turns the delayed ACK off for what arrives next (Linux's `TCP_QUICKACK`, which the
+/// kernel itself turns back off, hence before every read). A client that writes a request's
+/// head and body in two writes with Nagle's algorithm on holds the body until the head is
+/// acknowledged; delayed, that is about 40 ms per kept-alive request (measured by
+/// `vlloc bench --sections serve`).
+fn acknowledge_at_once(stream: &TcpStream) {
+    #[cfg(any(target_os = "linux", target_os = "android"))]
+    let _ = socket2::SockRef::from(stream).set_tcp_quickack(true);
+    #[cfg(not(any(target_os = "linux", target_os = "android")))]
+    let _ = stream;
 }
 
 /// Reads into `buf` until it holds `want` bytes (never more) or the deadline passes.

@@ -301,3 +301,82 @@ fn hostile_requests_are_bounded_and_refused_and_the_server_keeps_answering() {
     assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 431);
     assert_eq!(health(&server.url)["status"], "ok");
 }
+
+/// Reads one `Content-Length` response from a kept-alive connection; returns its body.
+fn read_kept_alive_response(stream: &mut std::net::TcpStream) -> String {
+    use std::io::Read;
+    let mut bytes = Vec::new();
+    let mut byte = [0u8; 1];
+    while !bytes.ends_with(b"\r\n\r\n") {
+        assert_eq!(stream.read(&mut byte).unwrap(), 1, "connection closed");
+        bytes.push(byte[0]);
+    }
+    let head = String::from_utf8(bytes).unwrap();
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    let length: usize = head
+        .lines()
+        .find_map(|l| l.strip_prefix("Content-Length: "))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let mut body = vec![0u8; length];
+    stream.read_exact(&mut body).unwrap();
+    String::from_utf8(body).unwrap()
+}
+
+/// Issue 20 item 8: a client that writes head and body separately with Nagle's algorithm on
+/// (as many do) waited about 40 ms per kept-alive request for the server's delayed ACK. The
+/// signature is every request taking 40 ms or more beyond the server's own time; it is
+/// counted, not timed, so that a loaded machine's slow requests do not fail the test.
+#[test]
+fn kept_alive_requests_do_not_wait_for_a_delayed_ack() {
+    use std::io::Write;
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
+    let idx = dir.path().join("index");
+    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
+    run_ok(&[
+        "index",
+        "--data",
+        d,
+        "--all",
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        i,
+        "-q",
+    ]);
+    let server = start(i);
+    let host = server.url.trim_start_matches("http://").to_string();
+    let mut stream = std::net::TcpStream::connect(&host).unwrap();
+    stream.set_nodelay(false).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let requests = 16;
+    let mut stalled = 0;
+    for n in 0..requests + 2 {
+        let body = format!(r#"{{"text": "a kitchen with {n} chairs", "top": 20}}"#);
+        let head = format!(
+            "POST /locate HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+            body.len()
+        );
+        let started = Instant::now();
+        stream.write_all(head.as_bytes()).unwrap();
+        stream.write_all(body.as_bytes()).unwrap();
+        let answer: serde_json::Value =
+            serde_json::from_str(&read_kept_alive_response(&mut stream)).unwrap();
+        let round_trip_ms = started.elapsed().as_secs_f64() * 1e3;
+        let server_ms = answer["timings"]["total_ms"].as_f64().unwrap();
+        // The first two warm the connection (Linux acknowledges a new one's first segments at
+        // once anyway).
+        if n >= 2 && round_trip_ms - server_ms >= 38.0 {
+            stalled += 1;
+        }
+    }
+    assert!(
+        stalled <= requests / 4,
+        "{stalled} of {requests} kept-alive requests waited 38 ms or more beyond the server's work"
+    );
+}
