@@ -6,7 +6,7 @@
 //! `{"text", "token_ids", "embedding"}` or `{"image", "embedding"}`. Without it, one line per
 //! input: `text:"..."` or `image:PATH`, a tab, the values separated by spaces.
 //! A description longer than the model's context is truncated (EOS kept) with a warning.
-use std::io::{BufRead, Write};
+use std::io::{Read, Write};
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
@@ -60,22 +60,42 @@ pub fn run(args: EmbedArgs) -> Result<()> {
     Ok(())
 }
 
+/// The most `--text-file` may hold: 64 MiB of descriptions is some 200,000 of them, and a
+/// stream without end (`/dev/zero`, a runaway pipe) must not grow without bound.
+const MAX_TEXT_FILE: u64 = 64 << 20;
+
 fn read_lines(path: &PathBuf) -> Result<Vec<String>> {
-    let reader: Box<dyn BufRead> = if path.as_os_str() == "-" {
+    let reader: Box<dyn Read> = if path.as_os_str() == "-" {
         Box::new(std::io::stdin().lock())
     } else {
         let f = std::fs::File::open(path)
             .with_context(|| format!("cannot open --text-file {}", path.display()))?;
-        Box::new(std::io::BufReader::new(f))
+        Box::new(f)
     };
-    let mut lines = Vec::new();
-    for line in reader.lines() {
-        let line = line.with_context(|| format!("cannot read --text-file {}", path.display()))?;
-        if !line.trim().is_empty() {
-            lines.push(line);
-        }
+    let mut bounded = reader.take(MAX_TEXT_FILE + 1);
+    let mut bytes = Vec::new();
+    bounded
+        .read_to_end(&mut bytes)
+        .with_context(|| format!("cannot read --text-file {}", path.display()))?;
+    if bytes.len() as u64 > MAX_TEXT_FILE {
+        bail!(
+            "--text-file {}: over {} MiB; split it into smaller files",
+            path.display(),
+            MAX_TEXT_FILE >> 20
+        );
     }
-    Ok(lines)
+    let text = String::from_utf8(bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "--text-file {}: not UTF-8 (at byte {})",
+            path.display(),
+            e.utf8_error().valid_up_to()
+        )
+    })?;
+    Ok(text
+        .lines()
+        .filter(|line| !line.trim().is_empty())
+        .map(str::to_string)
+        .collect())
 }
 
 /// `vlloc embed` writing to `out` (vectors) and `err` (warnings).

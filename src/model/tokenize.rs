@@ -16,6 +16,11 @@ use tokenizers::Tokenizer;
 
 use super::{ModelDir, ModelError, Result, TOKENIZER, ftfy};
 
+/// The longest description accepted, in characters: far past anything a person says about
+/// a room (CLIP reads 77 tokens, some 300 characters), and small enough that the clean-up and
+/// BPE of a hostile text stay in the milliseconds.
+pub const MAX_TEXT_CHARS: usize = 4096;
+
 /// A tokenized description.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Tokens {
@@ -106,6 +111,12 @@ impl ClipTokenizer {
 
     /// Tokenize one description.
     pub fn encode(&self, text: &str) -> Result<Tokens> {
+        let chars = text.chars().count();
+        if chars > MAX_TEXT_CHARS {
+            return Err(ModelError::BadInput(format!(
+                "a description of {chars} characters is over the limit of {MAX_TEXT_CHARS}"
+            )));
+        }
         let cleaned = Self::clean(text);
         // A pathological pattern in tokenizer.json makes the regex engine panic (its
         // backtracking limit) rather than return an error: that is the file's fault.

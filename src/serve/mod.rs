@@ -33,8 +33,9 @@ use vlloc::wire::{Answer, LocateBody, LocateJson, TimingsJson};
 
 /// Largest request body accepted, bytes.
 pub const MAX_BODY: usize = 64 * 1024;
-/// Longest description accepted, characters.
-pub const MAX_TEXT: usize = 4096;
+/// Longest description accepted, characters (the tokenizer's own bound, checked before any
+/// work so that the answer is 413).
+pub const MAX_TEXT: usize = vlloc::model::tokenize::MAX_TEXT_CHARS;
 
 struct State {
     index: PathBuf,

@@ -231,3 +231,20 @@ fn a_pathological_tokenizer_pattern_is_an_error_naming_the_file_not_a_panic() {
         "one line, no panic report:\n{stderr}"
     );
 }
+
+#[test]
+fn descriptions_and_text_files_are_bounded() {
+    // A description over the limit is refused before any tokenizing...
+    let long = "a kitchen with a table. ".repeat(200);
+    let stderr = run_err(&["embed", "--model", &model(), "--text", &long]);
+    assert!(
+        stderr.contains("4800 characters is over the limit of 4096"),
+        "{stderr}"
+    );
+    // ...and a text file without end stops at its bound instead of filling memory.
+    let stderr = run_err(&["embed", "--model", &model(), "--text-file", "/dev/zero"]);
+    assert!(
+        stderr.contains("--text-file /dev/zero: over 64 MiB"),
+        "{stderr}"
+    );
+}
