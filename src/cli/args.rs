@@ -49,7 +49,7 @@ pub struct IndexModel {
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct Threads {
     /// ONNX Runtime and search threads (default: all cores).
-    #[arg(id = "threads", long = "threads", value_name = "N")]
+    #[arg(id = "threads", long = "threads", value_name = "N", value_parser = thread_count)]
     pub count: Option<usize>,
 }
 
@@ -68,6 +68,22 @@ pub struct Output {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The most threads (or serve workers) a command starts: past the cores there is nothing to
+/// gain, and a mistyped 100000000 must be an error, not a process that hangs creating them.
+pub const MAX_THREADS: usize = 1024;
+
+/// Parses a thread (or worker) count: 1 to [`MAX_THREADS`].
+pub fn thread_count(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a whole number"))?;
+    if (1..=MAX_THREADS).contains(&n) {
+        Ok(n)
+    } else {
+        Err(format!("{n} is out of range: 1 to {MAX_THREADS}"))
+    }
 }
 
 /// Parses a batch size: inputs per model run, 1 to [`vlloc::index::MAX_BATCH`] (a larger one

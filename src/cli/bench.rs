@@ -20,7 +20,7 @@ pub struct BenchArgs {
     pub sections: Vec<String>,
     /// Threads for ONNX Runtime and search (2 by default, not all cores, so that figures
     /// compare across machines and with the Python baselines).
-    #[arg(long, value_name = "N", default_value_t = 2)]
+    #[arg(long, value_name = "N", default_value_t = 2, value_parser = super::args::thread_count)]
     pub threads: usize,
     /// A dataset whose buildings (views, positions, graphs) the search and locate stores take
     /// their layout from, e.g. the real Matterport3D graphs (default: generated buildings, a

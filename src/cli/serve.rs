@@ -18,7 +18,7 @@ pub struct ServeArgs {
     #[command(flatten)]
     pub threads: Threads,
     /// Locate requests computed at once (more connections are accepted and wait).
-    #[arg(long, value_name = "N", default_value_t = 4)]
+    #[arg(long, value_name = "N", default_value_t = 4, value_parser = super::args::thread_count)]
     pub workers: usize,
 }
 

@@ -632,3 +632,20 @@ fn a_read_only_index_is_queried_and_no_reader_writes_a_byte() {
         "locate wrote into a 0-byte catalog"
     );
 }
+
+#[test]
+fn thread_and_worker_counts_out_of_range_are_refused() {
+    // `--threads 100000000` hung creating threads; now every count is bounded.
+    let m = tiny_model();
+    let m = m.to_str().unwrap();
+    for n in ["0", "1025", "100000000"] {
+        for args in [
+            vec!["embed", "--model", m, "--text", "hi", "--threads", n],
+            vec!["serve", "--index", "nowhere", "--workers", n],
+            vec!["bench", "--sections", "memory", "--threads", n],
+        ] {
+            let e = run_err(&args);
+            assert!(e.contains("out of range: 1 to 1024"), "{args:?}: {e}");
+        }
+    }
+}
