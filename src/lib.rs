@@ -11,8 +11,8 @@
 //! ```
 //!
 //! Modules depend one way (tests/it/architecture.rs checks it): `dataset` (the
-//! `vlloc-dataset` crate), `graph`, `model` and `projection` import nothing else of the
-//! engine; `store` builds on `graph` and `model`; `search` on `store`; `rerank` on `graph`;
+//! `vlloc-dataset` crate), `graph`, `model`, `projection` and `conversation` (pure text
+//! functions for queries of several turns) import nothing else of the engine; `store` builds on `graph` and `model`; `search` on `store`; `rerank` on `graph`;
 //! `locate`, `index` and `eval` put them together; `wire` is the JSON of `locate`.
 #![warn(missing_docs)]
 // The library never prints: warnings travel in return values and the binary prints them.
@@ -20,6 +20,7 @@
 
 pub use vlloc_dataset as dataset;
 pub mod contained;
+pub mod conversation;
 pub mod eval;
 pub mod graph;
 pub mod index;
