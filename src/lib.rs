@@ -12,8 +12,9 @@
 //!
 //! Modules depend one way (tests/it/architecture.rs checks it): `dataset` (the
 //! `vlloc-dataset` crate), `graph`, `model`, `projection` and `conversation` (pure text
-//! functions for queries of several turns) import nothing else of the engine; `store` builds on `graph` and `model`; `search` on `store`; `rerank` on `graph`;
-//! `locate`, `index` and `eval` put them together; `wire` is the JSON of `locate`.
+//! functions for queries of several turns) import nothing else of the engine; `store` builds
+//! on `graph` and `model`; `search` on `store`; `rerank` on `graph`; `locate`, `index` and
+//! `eval` put them together; `wire` is the JSON of `locate`.
 #![warn(missing_docs)]
 // The library never prints: warnings travel in return values and the binary prints them.
 #![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
