@@ -13,4 +13,15 @@
 //!   parts that each fit, by sentences, then clauses, then word windows, and every part is
 //!   fused as a turn of its own instead of the text being truncated. Each part says how it
 //!   came about; only a clause that is longer than the context on its own is worth a warning.
+//! - [`negation`]: an utterance is read into what it says is there (positive text, to embed
+//!   as evidence for) and what it says is not ("there is no window" → the phrase "a window",
+//!   evidence against: p(v) ∝ 1 − q(phrase | v), with q a calibrated probability that the
+//!   phrase is visible from v), and whether it is a bare "no" to the question asked. CLIP
+//!   does not read negation, so a negated clause embedded as written would count for what it
+//!   denies. An utterance without negation goes through unchanged.
+//!
+//! How they compose for one turn: [`negation::read`] first (its clauses need the whole
+//! utterance), then [`split::split_to_fit`] on the positive text and on each negated phrase
+//! that is too long; each part is encoded and fused as a turn of its own.
+pub mod negation;
 pub mod split;
