@@ -3,7 +3,7 @@
 //! Produces levels, regions (room label code and name) and the panorama -> region map that
 //! gives every view its room. Also reads the simpler `panorama_to_region.txt`. Token
 //! positions follow formats.md §3 (the GAPS reader/writer), not the older documentation.
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use super::error::{DatasetError, read_text};
@@ -184,13 +184,14 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
 }
 
 fn check_references(house: &House) -> Result<(), String> {
+    let levels: BTreeSet<i64> = house.levels.iter().map(|l| l.index).collect();
     let mut regions = BTreeMap::new();
     for r in &house.regions {
         if regions.insert(r.index, r).is_some() {
             return Err(format!("region index {} appears twice", r.index));
         }
         if let Some(level) = r.level
-            && !house.levels.iter().any(|l| l.index == level)
+            && !levels.contains(&level)
         {
             return Err(format!(
                 "region {} is on level {level}, which does not exist",
@@ -289,8 +290,14 @@ impl Fields<'_> {
 ///
 /// Gives regions without levels or geometry; used when a scan has no `.house` file.
 pub fn read_panorama_to_region(path: &Path) -> Result<House, DatasetError> {
-    let text = read_text(path, MAX_FILE_BYTES)?;
+    parse_panorama_to_region(&read_text(path, MAX_FILE_BYTES)?, path)
+}
+
+/// Parses `panorama_to_region.txt`; `path` only names the source in errors.
+pub fn parse_panorama_to_region(text: &str, path: &Path) -> Result<House, DatasetError> {
     let mut house = House::default();
+    // Region indices already listed: a lookup per line in `house.regions` would be quadratic.
+    let mut listed = BTreeSet::new();
     for (i, line) in text.lines().enumerate() {
         let tokens: Vec<&str> = line.split_whitespace().collect();
         if tokens.is_empty() {
@@ -307,7 +314,7 @@ pub fn read_panorama_to_region(path: &Path) -> Result<House, DatasetError> {
             .parse()
             .map_err(|_| bad(format!("region {:?} is not an integer", tokens[2])))?;
         let code = parse_code(tokens[3]).map_err(bad)?;
-        if region >= 0 && house.region(region).is_none() {
+        if region >= 0 && listed.insert(region) {
             house.regions.push(Region {
                 index: region,
                 level: None,

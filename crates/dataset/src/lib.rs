@@ -4,6 +4,7 @@
 //! optionally, per-scan folders `DIR/<scan>/` (or the downloader's `DIR/v1/scans/<scan>/`)
 //! with `house_segmentations/<scan>.house` and panoramas. Graphs alone are a valid dataset;
 //! regions and images are optional, and commands that need them say which are missing.
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub mod bounded;
@@ -142,10 +143,21 @@ impl Scan {
             .collect();
         let (mut levels, mut regions, mut region_source) = (Vec::new(), Vec::new(), None);
         if let Some((house, path)) = house {
+            // Maps, not a search per panorama: a large region file must not cost
+            // panoramas x views.
+            // (The first of equal ids wins, as a search from the front would find it.)
+            let mut view_of_id = HashMap::new();
+            for (i, v) in views.iter().enumerate() {
+                view_of_id.entry(v.id.clone()).or_insert(i);
+            }
+            let mut position_of_region = HashMap::new();
+            for (i, r) in house.regions.iter().enumerate() {
+                position_of_region.entry(r.index).or_insert(i);
+            }
             for p in &house.panoramas {
                 let Some(region) = p.region else { continue };
-                if let Some(v) = views.iter_mut().find(|v| v.id == p.view) {
-                    v.region = house.regions.iter().position(|r| r.index == region);
+                if let Some(&v) = view_of_id.get(&p.view) {
+                    views[v].region = position_of_region.get(&region).copied();
                 }
             }
             levels = house.levels;
