@@ -242,9 +242,58 @@ fn read_request(
         }
         read_some(stream, pending, limits.max_head - pending.len(), deadline)?;
     };
+    let head = parse_head(&pending[..head_len])?;
+    if head.length > limits.max_body {
+        // A body of reasonable size is read and dropped first, so that the client finishes
+        // sending and reads the answer; beyond that the connection is simply closed.
+        if head.length <= DRAIN_LIMIT {
+            fill(stream, pending, head_len + head.length, deadline)?;
+        }
+        return Err(ReadError::Refuse(
+            413,
+            format!("request body over {} bytes", limits.max_body),
+        ));
+    }
+    let Head {
+        method,
+        path,
+        headers,
+        length,
+        keep_alive,
+    } = head;
+    fill(stream, pending, head_len + length, deadline)?;
+    let body = pending[head_len..head_len + length].to_vec();
+    pending.drain(..head_len + length);
+    Ok((
+        Request {
+            method,
+            path,
+            headers,
+            body,
+        },
+        keep_alive,
+    ))
+}
+
+/// A parsed request head: what [`read_request`] needs to read the body and answer.
+#[derive(Debug)]
+struct Head {
+    method: String,
+    /// The path, without the query string.
+    path: String,
+    /// Header names lower-cased, values trimmed, in order.
+    headers: Vec<(String, String)>,
+    /// The body's length (Content-Length; 0 without one).
+    length: usize,
+    /// Whether the connection stays open after the response.
+    keep_alive: bool,
+}
+
+/// Parses a request head (request line and headers, through the blank line), without I/O.
+fn parse_head(bytes: &[u8]) -> Result<Head, ReadError> {
     let mut headers = [httparse::EMPTY_HEADER; 64];
     let mut parsed = httparse::Request::new(&mut headers);
-    match parsed.parse(&pending[..head_len]) {
+    match parsed.parse(bytes) {
         Ok(httparse::Status::Complete(_)) => {}
         Ok(httparse::Status::Partial) | Err(_) => {
             return Err(ReadError::Refuse(400, "malformed request head".into()));
@@ -282,35 +331,19 @@ fn read_request(
             .parse::<usize>()
             .map_err(|_| ReadError::Refuse(400, format!("Content-Length {v:?} is not a number")))?,
     };
-    if length > limits.max_body {
-        // A body of reasonable size is read and dropped first, so that the client finishes
-        // sending and reads the answer; beyond that the connection is simply closed.
-        if length <= DRAIN_LIMIT {
-            fill(stream, pending, head_len + length, deadline)?;
-        }
-        return Err(ReadError::Refuse(
-            413,
-            format!("request body over {} bytes", limits.max_body),
-        ));
-    }
     let connection = header("connection").map(str::to_ascii_lowercase);
     let keep_alive = match connection.as_deref() {
         Some(c) if c.contains("close") => false,
         Some(c) if c.contains("keep-alive") => true,
         _ => !http10,
     };
-    fill(stream, pending, head_len + length, deadline)?;
-    let body = pending[head_len..head_len + length].to_vec();
-    pending.drain(..head_len + length);
-    Ok((
-        Request {
-            method,
-            path,
-            headers,
-            body,
-        },
+    Ok(Head {
+        method,
+        path,
+        headers,
+        length,
         keep_alive,
-    ))
+    })
 }
 
 /// The length of the head (through the blank line) if `buf` holds all of it.

@@ -119,8 +119,8 @@ impl State {
 /// A served error: HTTP status and message.
 struct Failure(u16, String);
 
-fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
-    let started = Instant::now();
+/// Reads a `POST /locate` body: the request and its rerank mode, or the refusal.
+fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, RerankMode), Failure> {
     let body: LocateBody =
         serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
     if body.text.chars().count() > MAX_TEXT {
@@ -132,6 +132,12 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
             .parse()
             .map_err(|e| Failure(400, format!("rerank: {e}")))?,
     };
+    Ok((body, rerank))
+}
+
+fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
+    let started = Instant::now();
+    let (body, rerank) = parse_locate_body(body)?;
     let locator = state.locator().with_approx(body.approx.unwrap_or(false));
     if let Some(scan) = &body.scan
         && !locator.snapshot.scans.contains_key(scan)

@@ -166,6 +166,29 @@ impl Header {
         })
     }
 
+    /// The header of the vector file whose whole content is `file`, checked against the
+    /// file's length (not the body checksum); `path` only names the file in errors.
+    pub fn parse(file: &[u8], path: &Path) -> Result<Header, StoreError> {
+        let header = Header::decode(file, path)?;
+        let body = header
+            .body_len()
+            .ok_or_else(|| StoreError::corrupt(path, "row count times dim overflows"))?;
+        if file.len() != HEADER_LEN + body {
+            return Err(StoreError::corrupt(
+                path,
+                format!(
+                    "{} bytes, but the header promises {} rows of {} {} values ({} bytes): truncated or padded",
+                    file.len(),
+                    header.rows,
+                    header.dim,
+                    header.dtype.name(),
+                    HEADER_LEN + body
+                ),
+            ));
+        }
+        Ok(header)
+    }
+
     fn body_len(&self) -> Option<usize> {
         self.rows
             .checked_mul(self.dim)?
@@ -299,23 +322,7 @@ impl VectorFile {
         // truncating the file while it is mapped could still raise SIGBUS; that is outside
         // what an index directory supports.
         let map = unsafe { Mmap::map(&file) }.map_err(|e| StoreError::io(path, e))?;
-        let header = Header::decode(&map, path)?;
-        let body = header
-            .body_len()
-            .ok_or_else(|| StoreError::corrupt(path, "row count times dim overflows"))?;
-        if map.len() != HEADER_LEN + body {
-            return Err(StoreError::corrupt(
-                path,
-                format!(
-                    "{} bytes, but the header promises {} rows of {} {} values ({} bytes): truncated or padded",
-                    map.len(),
-                    header.rows,
-                    header.dim,
-                    header.dtype.name(),
-                    HEADER_LEN + body
-                ),
-            ));
-        }
+        let header = Header::parse(&map, path)?;
         Ok(VectorFile {
             map,
             header,

@@ -119,18 +119,7 @@ impl HnswIndex {
             path: mpath.clone(),
             reason,
         };
-        manifest
-            .params
-            .validate()
-            .map_err(|e| corrupt(e.to_string()))?;
-        let (owners, max_rows_per_view) = owners_of(&manifest.scans);
-        if owners.len() != manifest.rows {
-            return Err(corrupt(format!(
-                "{} rows listed per view, {} in total",
-                owners.len(),
-                manifest.rows
-            )));
-        }
+        let (owners, max_rows_per_view) = check_rows(&manifest, &mpath)?;
         let hnsw = if manifest.rows == 0 {
             new_graph(&manifest.params, 0)
         } else {
@@ -260,11 +249,45 @@ pub(super) fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), Hnsw
     write().map_err(|e| io_err(&path, e))
 }
 
+/// The checks [`HnswIndex::load`] makes on a manifest before it reads the dump files, on
+/// the manifest's text alone; `path` only names the file in errors.
+pub fn check_manifest(text: &str, path: &Path) -> Result<(), HnswError> {
+    check_rows(&parse_manifest(text, path)?, path).map(|_| ())
+}
+
+/// The parameters are in range and the rows listed per view add up to the manifest's
+/// `rows`; returns the owner of every row and the most rows of one view.
+fn check_rows(manifest: &Manifest, path: &Path) -> Result<(Vec<(u32, u32)>, usize), HnswError> {
+    let corrupt = |reason: String| HnswError::Corrupt {
+        path: path.to_path_buf(),
+        reason,
+    };
+    manifest
+        .params
+        .validate()
+        .map_err(|e| corrupt(e.to_string()))?;
+    let (owners, max_rows_per_view) = owners_of(&manifest.scans);
+    if owners.len() != manifest.rows {
+        return Err(corrupt(format!(
+            "{} rows listed per view, {} in total",
+            owners.len(),
+            manifest.rows
+        )));
+    }
+    Ok((owners, max_rows_per_view))
+}
+
 /// Reads `dir`'s manifest; one of another format is [`HnswError::Corrupt`].
 pub(super) fn read_manifest(dir: &Path) -> Result<Manifest, HnswError> {
     let path = dir.join(MANIFEST_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| HnswError::Corrupt {
+    parse_manifest(&text, &path)
+}
+
+/// Parses a manifest's text; `path` only names the file in errors.
+fn parse_manifest(text: &str, path: &Path) -> Result<Manifest, HnswError> {
+    let path = path.to_path_buf();
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| HnswError::Corrupt {
         path: path.clone(),
         reason: format!("not JSON: {e}"),
     })?;

@@ -78,7 +78,9 @@ mod files;
 mod tests;
 
 pub use build::{BuildReport, build_for_live};
-pub use files::{FORMAT_VERSION, HNSW_DIR, MANIFEST_FILE, generation_dir, open_for};
+pub use files::{
+    FORMAT_VERSION, HNSW_DIR, MANIFEST_FILE, check_manifest, generation_dir, open_for,
+};
 
 use files::Manifest;
 
