@@ -456,3 +456,89 @@ mod tests {
         assert_eq!(find_head_end(b"GET / HTTP/1.1\r\nHost: x\r\n"), None);
     }
 }
+
+/// The fuzz target of request heads (the driver is `vlloc-fuzz`'s, see docs/fuzzing.md).
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use vlloc_fuzz::{Outcome, Settings, Target};
+
+    const HTTP_HEAD: Target = Target {
+        name: "http_head",
+        run: http_head,
+        tokens: &[
+            b"GET ",
+            b"POST ",
+            b" HTTP/1.1\r\n",
+            b" HTTP/1.0\r\n",
+            b"\r\n",
+            b"\r\n\r\n",
+            b"\n",
+            b": ",
+            b"Host: 127.0.0.1:7878\r\n",
+            b"Host: [::1]:7878\r\n",
+            b"Content-Length: ",
+            b"Transfer-Encoding: chunked\r\n",
+            b"Connection: close\r\n",
+            b"Connection: keep-alive\r\n",
+            b"Origin: http://localhost:7878\r\n",
+            b"Content-Type: application/json\r\n",
+            b"?",
+            b"%00",
+            b"\xff",
+        ],
+        max_len: 16 << 10,
+    };
+
+    /// The head as `read_request` cuts it (through the first blank line), then the checks
+    /// `handle` makes on its headers.
+    fn http_head(data: &[u8]) -> Outcome {
+        let Some(end) = find_head_end(data) else {
+            return Err("no blank line: read_request waits for more".into());
+        };
+        let addr: SocketAddr = "127.0.0.1:7878".parse().unwrap();
+        let head = match parse_head(&data[..end]) {
+            Ok(head) => head,
+            Err(ReadError::Refuse(status, message)) => {
+                assert!(matches!(status, 400 | 411), "status {status}: {message}");
+                return Err(message);
+            }
+            Err(ReadError::Closed) => panic!("parsing a head never closes the connection"),
+        };
+        assert!(!head.path.contains('?'), "the query string is cut off");
+        for (name, value) in &head.headers {
+            assert_eq!(*name, name.to_ascii_lowercase());
+            assert_eq!(value, value.trim());
+        }
+        let header = |name: &str| {
+            head.headers
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, v)| v.as_str())
+        };
+        assert!(header("transfer-encoding").is_none());
+        if let Some(host) = header("host")
+            && host_is_local(Some(host), addr)
+        {
+            let local = ["localhost", "127.0.0.1", "[::1]"];
+            assert!(
+                local.iter().any(|l| host.starts_with(l)),
+                "{host:?} taken as local"
+            );
+        }
+        if let Some(origin) = header("origin")
+            && origin_is_local(Some(origin), addr)
+        {
+            assert!(origin.starts_with("http://"), "{origin:?} taken as local");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fuzz_http_head() {
+        match vlloc_fuzz::fuzz(&HTTP_HEAD, &Settings::from_env()) {
+            Ok(report) => eprintln!("{report}"),
+            Err(crash) => panic!("{crash}"),
+        }
+    }
+}

@@ -277,3 +277,69 @@ pub fn serve(
     });
     Ok(())
 }
+
+/// The fuzz target of `POST /locate` bodies (the driver is `vlloc-fuzz`'s, docs/fuzzing.md).
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use vlloc_fuzz::{Outcome, Settings, Target};
+
+    const LOCATE_BODY: Target = Target {
+        name: "locate_body",
+        run: locate_body,
+        tokens: &[
+            b"{",
+            b"}",
+            b"[",
+            b"]",
+            b",",
+            b":",
+            b"\"",
+            b"null",
+            b"true",
+            b"false",
+            b"\"text\"",
+            b"\"scan\"",
+            b"\"top\"",
+            b"\"rerank\"",
+            b"\"temperature\"",
+            b"\"approx\"",
+            b"\"none\"",
+            b"\"expected-distance\"",
+            b"\"within:3\"",
+            b"\"smooth:2\"",
+            b"within:",
+            b"smooth:",
+            b"1e39",
+            b"-0",
+            b"18446744073709551616",
+            b"\\u0000",
+            b"\\ud800",
+        ],
+        max_len: MAX_BODY,
+    };
+
+    fn locate_body(data: &[u8]) -> Outcome {
+        match parse_locate_body(data) {
+            Ok((body, rerank)) => {
+                assert!(body.text.chars().count() <= MAX_TEXT);
+                // A mode parsed from the request reads back the same from its own name.
+                let again: RerankMode = rerank.to_string().parse().expect("its own name parses");
+                assert_eq!(again.to_string(), rerank.to_string());
+                Ok(())
+            }
+            Err(Failure(status, message)) => {
+                assert!(matches!(status, 400 | 413), "status {status}: {message}");
+                Err(message)
+            }
+        }
+    }
+
+    #[test]
+    fn fuzz_locate_body() {
+        match vlloc_fuzz::fuzz(&LOCATE_BODY, &Settings::from_env()) {
+            Ok(report) => eprintln!("{report}"),
+            Err(crash) => panic!("{crash}"),
+        }
+    }
+}

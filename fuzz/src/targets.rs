@@ -1,0 +1,289 @@
+//! The fuzz targets of the engine's and the dataset crate's parsers: one function per format,
+//! from bytes to the real parser, checking the invariants the parser documents. The HTTP
+//! request head and the `POST /locate` body are parsed in the binary, so their targets are
+//! in `src/serve/` (tests there use this crate's driver).
+use std::collections::HashSet;
+use std::path::Path;
+
+use vlloc::graph::DistMatrix;
+use vlloc::search::hnsw::check_manifest;
+use vlloc::store::vectors::{FORMAT_VERSION, HEADER_LEN, Header, MAGIC};
+use vlloc_dataset::connectivity::{navigable_edges, parse_connectivity};
+use vlloc_dataset::house::{House, parse_house, parse_panorama_to_region};
+use vlloc_dataset::queries::parse_queries;
+use vlloc_dataset::{Scan, region_name};
+
+use crate::driver::{Outcome, Target};
+
+/// Every library target, in the order `cargo test` runs them.
+pub const ALL: &[Target] = &[
+    CONNECTIVITY,
+    HOUSE,
+    PANORAMA_TO_REGION,
+    QUERIES,
+    VECTOR_HEADER,
+    HNSW_MANIFEST,
+];
+
+/// Punctuation, literals and numbers every JSON target gets.
+macro_rules! json_tokens {
+    ($($extra:literal),* $(,)?) => {
+        &[
+            b"{", b"}", b"[", b"]", b",", b":", b"\"", b"\"\"", b"null", b"true", b"false",
+            b"0", b"-1", b"1e999", b"NaN", b"Infinity", b"\\u0000", b"\\ud800", b"\\\"", b" ",
+            b"\n", $($extra),*
+        ]
+    };
+}
+
+/// `connectivity/<scan>_connectivity.json`, through to the scan and its distances.
+pub const CONNECTIVITY: Target = Target {
+    name: "connectivity",
+    run: connectivity,
+    tokens: json_tokens!(
+        b"\"image_id\"",
+        b"\"pose\"",
+        b"\"included\"",
+        b"\"visible\"",
+        b"\"unobstructed\"",
+        b"\"height\"",
+        b"[1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1]",
+    ),
+    max_len: 64 << 10,
+};
+
+/// `house_segmentations/<scan>.house`.
+pub const HOUSE: Target = Target {
+    name: "house",
+    run: house,
+    tokens: &[
+        b"ASCII 1.1\n",
+        b"\nH ",
+        b"\nL ",
+        b"\nR ",
+        b"\nP ",
+        b" - ",
+        b" -1 ",
+        b" 0 ",
+        b" k ",
+        b" a ",
+        b" nan ",
+        b" 1e999 ",
+        b"#",
+        b"\n",
+        b"\t",
+    ],
+    max_len: 64 << 10,
+};
+
+/// `house_segmentations/panorama_to_region.txt`.
+pub const PANORAMA_TO_REGION: Target = Target {
+    name: "panorama_to_region",
+    run: panorama_to_region,
+    tokens: &[
+        b" -1 ", b" 0 ", b" k ", b" - ", b" q ", b"\n", b"\r\n", b"\t",
+    ],
+    max_len: 64 << 10,
+};
+
+/// `vlloc eval` query files (JSON Lines).
+pub const QUERIES: Target = Target {
+    name: "queries",
+    run: queries,
+    tokens: json_tokens!(b"\"scan\"", b"\"view\"", b"\"text\"", b"\"id\"", b"\r\n"),
+    max_len: 64 << 10,
+};
+
+/// The 128-byte header of a vector segment file, checked against the file's length.
+pub const VECTOR_HEADER: Target = Target {
+    name: "vector_header",
+    run: vector_header,
+    tokens: &[b"VLLOCVEC", b"\x01\0\0\0", b"\0\0\0\0", b"\xff\xff\xff\xff"],
+    max_len: 4 << 10,
+};
+
+/// `hnsw/g<N>/manifest.json`, as far as [`vlloc::search::hnsw`] checks it before reading
+/// the graph's dump files.
+pub const HNSW_MANIFEST: Target = Target {
+    name: "hnsw_manifest",
+    run: hnsw_manifest,
+    tokens: json_tokens!(
+        b"\"format\"",
+        b"\"generation\"",
+        b"\"model\"",
+        b"\"dim\"",
+        b"\"rows\"",
+        b"\"params\"",
+        b"\"max_nb_connection\"",
+        b"\"ef_construction\"",
+        b"\"ef_search\"",
+        b"\"build_seconds\"",
+        b"\"files\"",
+        b"\"scans\"",
+        b"\"scan\"",
+        b"\"segment\"",
+        b"\"checksum\"",
+        b"\"views\"",
+        b"4294967295",
+    ),
+    max_len: 64 << 10,
+};
+
+/// Parsers take text; the readers refuse bytes that are not UTF-8 before parsing, so the
+/// fuzzer replaces them instead and the parser still sees every input.
+fn text(data: &[u8]) -> std::borrow::Cow<'_, str> {
+    String::from_utf8_lossy(data)
+}
+
+/// A refusal must name the file (every reader's error does).
+fn named(path: &Path, message: String) -> Outcome {
+    assert!(
+        message.contains(&path.display().to_string()),
+        "the error does not name the file: {message}"
+    );
+    Err(message)
+}
+
+fn connectivity(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/scan_connectivity.json");
+    let records = match parse_connectivity(&text(data), path) {
+        Ok(records) => records,
+        Err(e) => return named(path, e.to_string()),
+    };
+    let n = records.len();
+    let mut ids = HashSet::new();
+    for (i, r) in records.iter().enumerate() {
+        assert!(ids.insert(r.image_id.as_str()), "duplicate id accepted");
+        assert!(
+            !r.image_id.is_empty()
+                && r.image_id
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-'),
+            "view id {:?} accepted",
+            r.image_id
+        );
+        assert!(r.pose.iter().all(|x| x.is_finite()), "non-finite pose");
+        assert!(r.height.is_none_or(f64::is_finite), "non-finite height");
+        assert_eq!(r.unobstructed.len(), n, "unobstructed of record {i}");
+        assert!(
+            r.visible.is_empty() || r.visible.len() == n,
+            "visible of {i}"
+        );
+        for (j, other) in records.iter().enumerate() {
+            assert_eq!(
+                r.unobstructed[j], other.unobstructed[i],
+                "asymmetric {i} {j}"
+            );
+        }
+    }
+    for (i, j, length) in navigable_edges(&records) {
+        assert!(i < j && j < n && records[i].included && records[j].included);
+        assert!(records[i].unobstructed[j]);
+        // Far apart finite poses may overflow to an infinite length, never to NaN.
+        assert!(length >= 0.0, "edge {i}-{j} has length {length}");
+    }
+    // What `vlloc index` does next with the records: the scan and its graph distances.
+    let scan = Scan::from_records("fuzz", &records, None);
+    assert_eq!(
+        scan.views.len(),
+        records.iter().filter(|r| r.included).count()
+    );
+    let distances = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+    for a in 0..scan.views.len() {
+        assert_eq!(distances.get(a, a), Some(0.0));
+    }
+    Ok(())
+}
+
+/// What every [`House`] promises: unique regions, and references that resolve.
+fn check_house(house: &House, levels_known: bool) {
+    let mut regions = HashSet::new();
+    for r in &house.regions {
+        assert!(regions.insert(r.index), "region {} twice", r.index);
+        assert!(
+            r.code == '-' || region_name(r.code).is_some(),
+            "code {:?}",
+            r.code
+        );
+        assert!(r.position.iter().chain(&r.bbox).all(|x| x.is_finite()));
+        if levels_known && let Some(level) = r.level {
+            assert!(
+                house.levels.iter().any(|l| l.index == level),
+                "level {level}"
+            );
+        }
+    }
+    for p in &house.panoramas {
+        assert!(p.position.iter().all(|x| x.is_finite()));
+        if let Some(region) = p.region {
+            assert!(region >= 0 && regions.contains(&region), "region {region}");
+        }
+    }
+}
+
+fn house(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/scan.house");
+    match parse_house(&text(data), path) {
+        Ok(house) => {
+            check_house(&house, true);
+            Ok(())
+        }
+        Err(e) => named(path, e.to_string()),
+    }
+}
+
+fn panorama_to_region(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/panorama_to_region.txt");
+    match parse_panorama_to_region(&text(data), path) {
+        Ok(house) => {
+            check_house(&house, false);
+            assert!(house.levels.is_empty());
+            Ok(())
+        }
+        Err(e) => named(path, e.to_string()),
+    }
+}
+
+fn queries(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/queries.jsonl");
+    match parse_queries(&text(data), path) {
+        Ok(queries) => {
+            let mut ids = HashSet::new();
+            for q in &queries {
+                assert!(ids.insert(q.id.as_str()), "duplicate query id {:?}", q.id);
+            }
+            Ok(())
+        }
+        Err(e) => named(path, e.to_string()),
+    }
+}
+
+fn vector_header(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/vectors/s.g1.vec");
+    let header = match Header::parse(data, path) {
+        Ok(header) => header,
+        Err(e) => return named(path, e.to_string()),
+    };
+    // An accepted header is what the documented layout says, and the file is exactly the
+    // header and the rows it promises.
+    let u32_at = |o: usize| u32::from_le_bytes(data[o..o + 4].try_into().unwrap());
+    let u64_at = |o: usize| u64::from_le_bytes(data[o..o + 8].try_into().unwrap());
+    assert_eq!(data[0..8], MAGIC);
+    assert_eq!(u32_at(8), FORMAT_VERSION);
+    assert_eq!(u32_at(12), u32::from(header.dtype.size() == 2));
+    assert_eq!(u32_at(16) as usize, header.dim);
+    assert_eq!(u64_at(24), header.rows as u64);
+    assert_eq!(data[32..64], header.fingerprint);
+    assert_eq!(u32_at(64), header.checksum);
+    let body = header.rows as u128 * header.dim as u128 * header.dtype.size() as u128;
+    assert_eq!(data.len() as u128, HEADER_LEN as u128 + body);
+    Ok(())
+}
+
+fn hnsw_manifest(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/hnsw/g1/manifest.json");
+    match check_manifest(&text(data), path) {
+        Ok(()) => Ok(()),
+        Err(e) => named(path, e.to_string()),
+    }
+}
