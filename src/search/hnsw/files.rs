@@ -119,7 +119,7 @@ impl HnswIndex {
             path: mpath.clone(),
             reason,
         };
-        let (owners, max_rows_per_view) = check_rows(&manifest, &mpath)?;
+        check_rows(&manifest, &mpath)?;
         let hnsw = if manifest.rows == 0 {
             new_graph(&manifest.params, 0)
         } else {
@@ -167,6 +167,9 @@ impl HnswIndex {
                 manifest.rows
             )));
         }
+        // Only now, with `rows` the number of points really loaded: the owner table has one
+        // entry per row, and a manifest alone must not decide how large it is.
+        let (owners, max_rows_per_view) = owners_of(&manifest.scans);
         let scan_names = manifest.scans.iter().map(|s| s.scan.clone()).collect();
         Ok(HnswIndex {
             hnsw,
@@ -252,12 +255,12 @@ pub(super) fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), Hnsw
 /// The checks [`HnswIndex::load`] makes on a manifest before it reads the dump files, on
 /// the manifest's text alone; `path` only names the file in errors.
 pub fn check_manifest(text: &str, path: &Path) -> Result<(), HnswError> {
-    check_rows(&parse_manifest(text, path)?, path).map(|_| ())
+    check_rows(&parse_manifest(text, path)?, path)
 }
 
 /// The parameters are in range and the rows listed per view add up to the manifest's
-/// `rows`; returns the owner of every row and the most rows of one view.
-fn check_rows(manifest: &Manifest, path: &Path) -> Result<(Vec<(u32, u32)>, usize), HnswError> {
+/// `rows`. Counted, not expanded: a view may claim up to `u32::MAX` rows.
+fn check_rows(manifest: &Manifest, path: &Path) -> Result<(), HnswError> {
     let corrupt = |reason: String| HnswError::Corrupt {
         path: path.to_path_buf(),
         reason,
@@ -266,15 +269,19 @@ fn check_rows(manifest: &Manifest, path: &Path) -> Result<(Vec<(u32, u32)>, usiz
         .params
         .validate()
         .map_err(|e| corrupt(e.to_string()))?;
-    let (owners, max_rows_per_view) = owners_of(&manifest.scans);
-    if owners.len() != manifest.rows {
+    let listed: u128 = manifest
+        .scans
+        .iter()
+        .flat_map(|s| &s.views)
+        .map(|&n| u128::from(n))
+        .sum();
+    if listed != manifest.rows as u128 {
         return Err(corrupt(format!(
-            "{} rows listed per view, {} in total",
-            owners.len(),
+            "{listed} rows listed per view, {} in total",
             manifest.rows
         )));
     }
-    Ok((owners, max_rows_per_view))
+    Ok(())
 }
 
 /// Reads `dir`'s manifest; one of another format is [`HnswError::Corrupt`].
