@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::build::{new_graph, owners_of, scan_layout};
 use super::{CosineDistance, HnswError, HnswIndex, HnswParams, io_err};
+use crate::dataset::bounded::{BoundedReadError, read_bounded};
 use crate::store::fs::sync_dir;
 use crate::store::index_dir::Snapshot;
 
@@ -26,6 +27,8 @@ pub const HNSW_DIR: &str = "hnsw";
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// Version of the manifest and directory layout this module writes and reads.
 pub const FORMAT_VERSION: u32 = 1;
+/// The largest manifest read: it lists a number per view, a few bytes each.
+const MAX_MANIFEST_BYTES: u64 = 64 << 20;
 /// Base name of the `hnsw_rs` dump files (`graph.hnsw.graph`, `graph.hnsw.data`).
 const BASENAME: &str = "graph";
 
@@ -287,7 +290,19 @@ fn check_rows(manifest: &Manifest, path: &Path) -> Result<(), HnswError> {
 /// Reads `dir`'s manifest; one of another format is [`HnswError::Corrupt`].
 pub(super) fn read_manifest(dir: &Path) -> Result<Manifest, HnswError> {
     let path = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    let corrupt = |reason: String| HnswError::Corrupt {
+        path: path.clone(),
+        reason,
+    };
+    let bytes = read_bounded(&path, MAX_MANIFEST_BYTES).map_err(|e| match e {
+        BoundedReadError::Io(e) => io_err(&path, e),
+        BoundedReadError::NotRegular => corrupt("not a regular file".into()),
+        BoundedReadError::TooLarge { bytes } => corrupt(format!(
+            "{bytes} bytes, over the {} MiB a manifest may have",
+            MAX_MANIFEST_BYTES >> 20
+        )),
+    })?;
+    let text = String::from_utf8(bytes).map_err(|e| corrupt(format!("not UTF-8: {e}")))?;
     parse_manifest(&text, &path)
 }
 
