@@ -152,7 +152,8 @@ pub fn corpus_dir(name: &str) -> PathBuf {
 /// Where a target's crashing inputs go: `target/fuzz-crashes/<name>/` (under
 /// `CARGO_TARGET_DIR` when set).
 pub fn crash_dir(name: &str) -> PathBuf {
-    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let fuzz = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let workspace = fuzz.parent().unwrap_or(fuzz);
     let target = match std::env::var_os("CARGO_TARGET_DIR") {
         Some(dir) => workspace.join(dir),
         None => workspace.join("target"),

@@ -170,10 +170,13 @@ impl Header {
     /// file's length (not the body checksum); `path` only names the file in errors.
     pub fn parse(file: &[u8], path: &Path) -> Result<Header, StoreError> {
         let header = Header::decode(file, path)?;
-        let body = header
+        // Checked to the end: rows and dim come from the file, and 2^63 - 1 rows of one f16
+        // value overflow only when the header is added.
+        let len = header
             .body_len()
+            .and_then(|body| body.checked_add(HEADER_LEN))
             .ok_or_else(|| StoreError::corrupt(path, "row count times dim overflows"))?;
-        if file.len() != HEADER_LEN + body {
+        if file.len() != len {
             return Err(StoreError::corrupt(
                 path,
                 format!(
@@ -182,7 +185,7 @@ impl Header {
                     header.rows,
                     header.dim,
                     header.dtype.name(),
-                    HEADER_LEN + body
+                    len
                 ),
             ));
         }
@@ -524,6 +527,22 @@ mod tests {
                 .to_string()
                 .contains("bad magic")
         );
+    }
+
+    #[test]
+    fn a_length_that_overflows_with_the_header_is_refused() {
+        // Found by the vector_header fuzz target: the body fits in usize, body + 128 not.
+        let header = Header {
+            dtype: Dtype::F16,
+            dim: 1,
+            rows: (1 << 63) - 1,
+            fingerprint: [0; 32],
+            checksum: 0,
+        };
+        let e = Header::parse(&header.encode(), Path::new("v.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("v.bin") && e.contains("overflows"), "{e}");
     }
 
     #[test]
