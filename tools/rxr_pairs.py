@@ -41,6 +41,7 @@ import gzip
 import json
 import re
 import sys
+import zlib
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -60,17 +61,63 @@ def open_text(path: Path):
 
 
 def read_jsonl(path: Path) -> Iterator[tuple[int, dict]]:
-    with open_text(path) as f:
-        for n, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise SystemExit(f"rxr_pairs: {path}: line {n}: invalid JSON: {e}")
-            if not isinstance(rec, dict):
-                raise SystemExit(f"rxr_pairs: {path}: line {n}: expected a JSON object")
-            yield n, rec
+    """(line number, object) per non-blank line. A file that cannot be read (not UTF-8, a
+    damaged gzip stream), a line that is not JSON or not an object stops with the file's name."""
+    n = 0
+    try:
+        with open_text(path) as f:
+            for n, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    rec = json.loads(line)
+                except (ValueError, RecursionError) as e:  # JSONDecodeError, a 5000-digit int, deep nesting
+                    raise SystemExit(f"rxr_pairs: {path}: line {n}: invalid JSON: {e}")
+                if not isinstance(rec, dict):
+                    raise SystemExit(f"rxr_pairs: {path}: line {n}: expected a JSON object")
+                yield n, rec
+    except (OSError, EOFError, zlib.error, UnicodeDecodeError) as e:
+        raise SystemExit(f"rxr_pairs: {path}: line {n + 1}: cannot read: {e}")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_str_list(x) -> bool:
+    return isinstance(x, list) and all(isinstance(v, str) for v in x)
+
+
+def _is_unicode(*texts: str) -> bool:
+    """No lone surrogate (JSON may escape one, `\\ud800`; UTF-8 cannot hold it)."""
+    try:
+        for t in texts:
+            t.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def check_common(rec: dict) -> str | None:
+    """What is wrong with the fields guide and landmarks records share, or None."""
+    if not isinstance(rec.get("scan"), str) or not _is_unicode(rec["scan"]):
+        return "scan must be a string"
+    for key in ("language", "split"):
+        if rec.get(key) is not None and not isinstance(rec[key], str):
+            return f"{key} must be a string"
+    return None
+
+
+def check_guide(rec: dict) -> str | None:
+    """What is wrong with a guide annotation's fields (all present), or None."""
+    if not _is_int(rec["instruction_id"]) or rec["instruction_id"] < 0:
+        return "instruction_id must be a non-negative integer"
+    if rec["path"] is not None and not _is_str_list(rec["path"]):
+        return "path must be a list of view ids"
+    words = rec["timed_instruction"]
+    if words is not None and not (isinstance(words, list) and all(isinstance(w, dict) for w in words)):
+        return "timed_instruction must be a list of objects"
+    return check_common(rec)
 
 
 def language_ok(language: str | None, wanted: str) -> bool:
@@ -257,6 +304,9 @@ def run_guide(args, stats: Counter) -> Iterator[dict]:
             missing = [k for k in ("instruction_id", "scan", "path", "timed_instruction") if k not in rec]
             if missing:
                 raise SystemExit(f"rxr_pairs: {guide}: line {n}: missing {', '.join(missing)}")
+            problem = check_guide(rec)
+            if problem:
+                raise SystemExit(f"rxr_pairs: {guide}: line {n}: {problem}")
             if args.split and rec.get("split") not in (None, args.split):
                 stats["annotations_other_split"] += 1
                 continue
@@ -284,15 +334,21 @@ def run_guide(args, stats: Counter) -> Iterator[dict]:
                 if len(text.split()) < args.min_words:
                     stats["pairs_too_short"] += 1
                     continue
+                if not _is_unicode(text):
+                    raise SystemExit(f"rxr_pairs: {guide}: line {n}: a word is not valid Unicode")
                 yield {"id": f"rxr{rec['instruction_id']}_{k}", "scan": rec["scan"], "view": view, "text": text}
 
 
 def landmark_records(rec: dict) -> Iterable[tuple[str, str]]:
     """(view, phrase) of one landmarks record, in either accepted shape."""
     if "phrase" in rec or "view" in rec:
+        if not isinstance(rec["view"], str):
+            raise ValueError("view must be a string")
         yield rec["view"], str(rec["phrase"])
         return
     spans = rec.get("text_spans") or []
+    if not isinstance(spans, list):
+        raise ValueError("text_spans must be a list")
     panos = rec.get("landmark_source_panos")
     if panos is None:
         indices = rec.get("landmark_source_pano_indices")
@@ -300,7 +356,13 @@ def landmark_records(rec: dict) -> Iterable[tuple[str, str]]:
         if indices is None or path is None:
             raise ValueError("has text_spans but neither landmark_source_panos nor "
                              "landmark_source_pano_indices with path")
+        if not _is_str_list(path):
+            raise ValueError("path must be a list of view ids")
+        if not isinstance(indices, list) or not all(_is_int(i) and 0 <= i < len(path) for i in indices):
+            raise ValueError(f"landmark_source_pano_indices must be indices into path (0..{len(path) - 1})")
         panos = [path[i] for i in indices]
+    if not _is_str_list(panos):
+        raise ValueError("landmark_source_panos must be a list of view ids")
     if len(panos) != len(spans):
         raise ValueError(f"{len(spans)} text_spans but {len(panos)} source panos")
     yield from zip(panos, (str(s) for s in spans))
@@ -312,6 +374,9 @@ def run_landmarks(args, stats: Counter) -> Iterator[dict]:
             stats["records"] += 1
             if "scan" not in rec:
                 raise SystemExit(f"rxr_pairs: {src}: line {n}: missing scan")
+            problem = check_common(rec)
+            if problem:
+                raise SystemExit(f"rxr_pairs: {src}: line {n}: {problem}")
             if args.split and rec.get("split") not in (None, args.split):
                 stats["records_other_split"] += 1
                 continue
@@ -332,7 +397,10 @@ def run_landmarks(args, stats: Counter) -> Iterator[dict]:
                 if args.data and not has_panorama(args.data, rec["scan"], view):
                     stats["phrases_skipped_no_image"] += 1
                     continue
-                yield {"id": f"lm{rid}_{k}", "scan": rec["scan"], "view": view, "text": phrase}
+                row = {"id": f"lm{rid}_{k}", "scan": rec["scan"], "view": view, "text": phrase}
+                if not _is_unicode(*row.values()):
+                    raise SystemExit(f"rxr_pairs: {src}: line {n}: a view, phrase or id is not valid Unicode")
+                yield row
 
 
 def main(argv: list[str] | None = None) -> int:
