@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion
+.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -39,8 +39,20 @@ test: test-rust venv
 	$(VENV)/bin/python -m pytest -q tools/tests
 
 # The Rust part alone: no Python venv (ONNX Runtime is still installed, from its wheel).
+# It includes the fuzz targets (fuzz/, and serve's in the binary), each run for
+# VLLOC_FUZZ_SECONDS (default 10) after replaying its corpus: docs/fuzzing.md.
 test-rust: lint ort
 	$(CARGO) test --locked --workspace --all-targets
+
+# The fuzz targets for longer: FUZZ_SECONDS per Rust target (two at a time on two cores),
+# each printing its runs, rate and outcomes, and FUZZ_EXAMPLES Hypothesis examples per RxR
+# property test. Crashing inputs are saved under target/fuzz-crashes/<target>/.
+FUZZ_SECONDS ?= 300
+FUZZ_EXAMPLES ?= 5000
+fuzz: venv
+	VLLOC_FUZZ_SECONDS=$(FUZZ_SECONDS) $(CARGO) test --locked --workspace --test fuzz -- --nocapture
+	VLLOC_FUZZ_SECONDS=$(FUZZ_SECONDS) $(CARGO) test --locked --workspace --bin vlloc fuzz_ -- --nocapture
+	VLLOC_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(VENV)/bin/python -m pytest -q tools/tests/test_rxr_pairs_fuzz.py
 
 lint:
 	$(CARGO) fmt --all -- --check

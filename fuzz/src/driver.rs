@@ -308,62 +308,73 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "a panic without a message".into())
 }
 
-/// An outcome with what varies from input to input blanked out: text in quotes or
-/// backticks (values quoted back from the input), and words with digits or longer than 12
-/// characters (numbers, positions, view ids).
+/// An outcome with what varies from input to input blanked out, as `#`: quoted text other
+/// than a field name, and every word that is not plain (letters and `-_'():,.`, at most 20
+/// characters), so numbers, positions and values read back from the input do not count.
 fn signature(outcome: &Outcome) -> String {
     let Err(message) = outcome else {
         return "accepted".into();
     };
-    let mut out = String::new();
-    let mut chars = message.chars().take(400).peekable();
+    let name = |s: &str| s.len() <= 20 && s.chars().all(|c| c.is_ascii_alphabetic() || c == '_');
+    // Quoted spans first: they may hold spaces.
+    let mut unquoted = String::new();
+    let mut chars = message.chars().take(400);
     while let Some(c) = chars.next() {
-        if c == '"' || c == '`' {
-            // Up to the closing quote; Debug-quoted text escapes its quotes with '\'.
-            while let Some(q) = chars.next() {
-                match q {
-                    '\\' => {
-                        chars.next();
-                    }
-                    q if q == c => break,
-                    _ => {}
-                }
+        if c != '"' && c != '`' {
+            unquoted.push(c);
+            continue;
+        }
+        let mut inside = String::new();
+        while let Some(q) = chars.next() {
+            match q {
+                // Debug-quoted text escapes its quotes.
+                '\\' => inside.extend(chars.next()),
+                q if q == c => break,
+                q => inside.push(q),
             }
-            out.push(c);
-        } else if c.is_alphanumeric() || c == '_' {
-            let mut word = String::from(c);
-            while let Some(&w) = chars.peek().filter(|w| w.is_alphanumeric() || **w == '_') {
-                word.push(w);
-                chars.next();
-            }
-            let varies = word.len() > 12 || word.chars().any(|w| w.is_ascii_digit());
-            out.push_str(if varies { "#" } else { &word });
+        }
+        if name(&inside) {
+            unquoted.extend([c].into_iter().chain(inside.chars()).chain([c]));
         } else {
-            out.push(c);
+            unquoted.push_str(" # ");
         }
     }
-    out
+    let plain = |w: &str| {
+        w.len() <= 20
+            && w.chars()
+                .all(|c| c.is_ascii_alphabetic() || "-_'():,.`".contains(c))
+    };
+    let mut out: Vec<&str> = Vec::new();
+    for word in unquoted.split_whitespace() {
+        let word = if plain(word) { word } else { "#" };
+        if !(word == "#" && out.last() == Some(&"#")) {
+            out.push(word);
+        }
+    }
+    out.join(" ")
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn sig(message: &str) -> String {
+        signature(&Err(message.into()))
+    }
+
     #[test]
-    fn signatures_blank_out_numbers_and_quoted_values() {
-        let a = signature(&Err(
-            "x.json: record 3: image_id \"a b\" has characters".into()
-        ));
-        let b = signature(&Err(
-            "x.json: record 12: image_id \"zz\" has characters".into()
-        ));
-        assert_eq!(a, b);
-        assert_ne!(a, signature(&Err("x.json: record 3: duplicate".into())));
-        let c = signature(&Err(r#"code "a\"b" (view 0a1b2c)"#.into()));
+    fn signatures_blank_out_what_comes_from_the_input() {
+        let a = sig("x.json: record 3: image_id \"a/b\" has characters");
         assert_eq!(
-            c,
-            signature(&Err(r#"code "" (view ffeeddccbbaa99)"#.into()))
+            a,
+            sig("x.json: record 12: image_id \"z z\\\" \" has characters")
         );
+        assert_ne!(a, sig("x.json: record 3: duplicate"));
+        let c = sig("missing field `pose` (view 0a1b2c,[1,2]\u{7f})");
+        assert_eq!(c, sig("missing field `pose` (view 99)"));
+        assert_ne!(c, sig("missing field `included` (view 99)"));
+        let d = sig("non-finite number `NaN x` at line 1");
+        assert_eq!(d, sig("non-finite number `1e999` at line 7"));
         assert_eq!(signature(&Ok(())), "accepted");
     }
 }
