@@ -308,14 +308,14 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "a panic without a message".into())
 }
 
-/// An outcome with what varies from input to input blanked out, as `#`: quoted text other
-/// than a field name, and every word that is not plain (letters and `-_'():,.`, at most 20
-/// characters), so numbers, positions and values read back from the input do not count.
+/// An outcome with what varies from input to input blanked out, as `#`: quoted text, and
+/// every word that is not plain (letters and `-_'():,.`, at most 20 characters), so numbers,
+/// positions and values read back from the input do not count; and only the first words,
+/// which say what the problem is (what follows tends to quote the input, unquoted).
 fn signature(outcome: &Outcome) -> String {
     let Err(message) = outcome else {
         return "accepted".into();
     };
-    let name = |s: &str| s.len() <= 20 && s.chars().all(|c| c.is_ascii_alphabetic() || c == '_');
     // Quoted spans first: they may hold spaces.
     let mut unquoted = String::new();
     let mut chars = message.chars().take(400);
@@ -324,25 +324,22 @@ fn signature(outcome: &Outcome) -> String {
             unquoted.push(c);
             continue;
         }
-        let mut inside = String::new();
         while let Some(q) = chars.next() {
             match q {
                 // Debug-quoted text escapes its quotes.
-                '\\' => inside.extend(chars.next()),
+                '\\' => {
+                    chars.next();
+                }
                 q if q == c => break,
-                q => inside.push(q),
+                _ => {}
             }
         }
-        if name(&inside) {
-            unquoted.extend([c].into_iter().chain(inside.chars()).chain([c]));
-        } else {
-            unquoted.push_str(" # ");
-        }
+        unquoted.push_str(" # ");
     }
     let plain = |w: &str| {
         w.len() <= 20
             && w.chars()
-                .all(|c| c.is_ascii_alphabetic() || "-_'():,.`".contains(c))
+                .all(|c| c.is_ascii_alphabetic() || "-_'():,.".contains(c))
     };
     let mut out: Vec<&str> = Vec::new();
     for word in unquoted.split_whitespace() {
@@ -351,6 +348,7 @@ fn signature(outcome: &Outcome) -> String {
             out.push(word);
         }
     }
+    out.truncate(8);
     out.join(" ")
 }
 
@@ -370,9 +368,12 @@ mod tests {
             sig("x.json: record 12: image_id \"z z\\\" \" has characters")
         );
         assert_ne!(a, sig("x.json: record 3: duplicate"));
-        let c = sig("missing field `pose` (view 0a1b2c,[1,2]\u{7f})");
-        assert_eq!(c, sig("missing field `pose` (view 99)"));
-        assert_ne!(c, sig("missing field `included` (view 99)"));
+        let c = sig("x.json: record 2: missing field `pose` (view 0a1b2c,[1,2]\u{7f})");
+        assert_eq!(
+            c,
+            sig("x.json: record 3: missing field `included` (view 9)")
+        );
+        assert_ne!(c, sig("x.json: record 3: pose has 15 numbers"));
         let d = sig("non-finite number `NaN x` at line 1");
         assert_eq!(d, sig("non-finite number `1e999` at line 7"));
         assert_eq!(signature(&Ok(())), "accepted");
