@@ -256,9 +256,58 @@ fn read_request(
         }
         read_some(stream, pending, limits.max_head - pending.len(), deadline)?;
     };
+    let head = parse_head(&pending[..head_len])?;
+    if head.length > limits.max_body {
+        // A body of reasonable size is read and dropped first, so that the client finishes
+        // sending and reads the answer; beyond that the connection is simply closed.
+        if head.length <= DRAIN_LIMIT {
+            fill(stream, pending, head_len + head.length, deadline)?;
+        }
+        return Err(ReadError::Refuse(
+            413,
+            format!("request body over {} bytes", limits.max_body),
+        ));
+    }
+    let Head {
+        method,
+        path,
+        headers,
+        length,
+        keep_alive,
+    } = head;
+    fill(stream, pending, head_len + length, deadline)?;
+    let body = pending[head_len..head_len + length].to_vec();
+    pending.drain(..head_len + length);
+    Ok((
+        Request {
+            method,
+            path,
+            headers,
+            body,
+        },
+        keep_alive,
+    ))
+}
+
+/// A parsed request head: what [`read_request`] needs to read the body and answer.
+#[derive(Debug)]
+struct Head {
+    method: String,
+    /// The path, without the query string.
+    path: String,
+    /// Header names lower-cased, values trimmed, in order.
+    headers: Vec<(String, String)>,
+    /// The body's length (Content-Length; 0 without one).
+    length: usize,
+    /// Whether the connection stays open after the response.
+    keep_alive: bool,
+}
+
+/// Parses a request head (request line and headers, through the blank line), without I/O.
+fn parse_head(bytes: &[u8]) -> Result<Head, ReadError> {
     let mut headers = [httparse::EMPTY_HEADER; 64];
     let mut parsed = httparse::Request::new(&mut headers);
-    match parsed.parse(&pending[..head_len]) {
+    match parsed.parse(bytes) {
         Ok(httparse::Status::Complete(_)) => {}
         Ok(httparse::Status::Partial) | Err(_) => {
             return Err(ReadError::Refuse(400, "malformed request head".into()));
@@ -296,35 +345,19 @@ fn read_request(
             .parse::<usize>()
             .map_err(|_| ReadError::Refuse(400, format!("Content-Length {v:?} is not a number")))?,
     };
-    if length > limits.max_body {
-        // A body of reasonable size is read and dropped first, so that the client finishes
-        // sending and reads the answer; beyond that the connection is simply closed.
-        if length <= DRAIN_LIMIT {
-            fill(stream, pending, head_len + length, deadline)?;
-        }
-        return Err(ReadError::Refuse(
-            413,
-            format!("request body over {} bytes", limits.max_body),
-        ));
-    }
     let connection = header("connection").map(str::to_ascii_lowercase);
     let keep_alive = match connection.as_deref() {
         Some(c) if c.contains("close") => false,
         Some(c) if c.contains("keep-alive") => true,
         _ => !http10,
     };
-    fill(stream, pending, head_len + length, deadline)?;
-    let body = pending[head_len..head_len + length].to_vec();
-    pending.drain(..head_len + length);
-    Ok((
-        Request {
-            method,
-            path,
-            headers,
-            body,
-        },
+    Ok(Head {
+        method,
+        path,
+        headers,
+        length,
         keep_alive,
-    ))
+    })
 }
 
 /// The length of the head (through the blank line) if `buf` holds all of it.
@@ -435,5 +468,91 @@ mod tests {
             Some(27)
         );
         assert_eq!(find_head_end(b"GET / HTTP/1.1\r\nHost: x\r\n"), None);
+    }
+}
+
+/// The fuzz target of request heads (the driver is `vlloc-fuzz`'s, see docs/fuzzing.md).
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use vlloc_fuzz::{Outcome, Settings, Target};
+
+    const HTTP_HEAD: Target = Target {
+        name: "http_head",
+        run: http_head,
+        tokens: &[
+            b"GET ",
+            b"POST ",
+            b" HTTP/1.1\r\n",
+            b" HTTP/1.0\r\n",
+            b"\r\n",
+            b"\r\n\r\n",
+            b"\n",
+            b": ",
+            b"Host: 127.0.0.1:7878\r\n",
+            b"Host: [::1]:7878\r\n",
+            b"Content-Length: ",
+            b"Transfer-Encoding: chunked\r\n",
+            b"Connection: close\r\n",
+            b"Connection: keep-alive\r\n",
+            b"Origin: http://localhost:7878\r\n",
+            b"Content-Type: application/json\r\n",
+            b"?",
+            b"%00",
+            b"\xff",
+        ],
+        max_len: 16 << 10,
+    };
+
+    /// The head as `read_request` cuts it (through the first blank line), then the checks
+    /// `handle` makes on its headers.
+    fn http_head(data: &[u8]) -> Outcome {
+        let Some(end) = find_head_end(data) else {
+            return Err("no blank line: read_request waits for more".into());
+        };
+        let addr: SocketAddr = "127.0.0.1:7878".parse().unwrap();
+        let head = match parse_head(&data[..end]) {
+            Ok(head) => head,
+            Err(ReadError::Refuse(status, message)) => {
+                assert!(matches!(status, 400 | 411), "status {status}: {message}");
+                return Err(message);
+            }
+            Err(ReadError::Closed) => panic!("parsing a head never closes the connection"),
+        };
+        assert!(!head.path.contains('?'), "the query string is cut off");
+        for (name, value) in &head.headers {
+            assert_eq!(*name, name.to_ascii_lowercase());
+            assert_eq!(value, value.trim());
+        }
+        let header = |name: &str| {
+            head.headers
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, v)| v.as_str())
+        };
+        assert!(header("transfer-encoding").is_none());
+        if let Some(host) = header("host")
+            && host_is_local(Some(host), addr)
+        {
+            let local = ["localhost", "127.0.0.1", "[::1]"];
+            assert!(
+                local.iter().any(|l| host.starts_with(l)),
+                "{host:?} taken as local"
+            );
+        }
+        if let Some(origin) = header("origin")
+            && origin_is_local(Some(origin), addr)
+        {
+            assert!(origin.starts_with("http://"), "{origin:?} taken as local");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fuzz_http_head() {
+        match vlloc_fuzz::fuzz(&HTTP_HEAD, &Settings::from_env()) {
+            Ok(report) => eprintln!("{report}"),
+            Err(crash) => panic!("{crash}"),
+        }
     }
 }

@@ -166,6 +166,32 @@ impl Header {
         })
     }
 
+    /// The header of the vector file whose whole content is `file`, checked against the
+    /// file's length (not the body checksum); `path` only names the file in errors.
+    pub fn parse(file: &[u8], path: &Path) -> Result<Header, StoreError> {
+        let header = Header::decode(file, path)?;
+        // Checked to the end: rows and dim come from the file, and 2^63 - 1 rows of one f16
+        // value overflow only when the header is added.
+        let len = header
+            .body_len()
+            .and_then(|body| body.checked_add(HEADER_LEN))
+            .ok_or_else(|| StoreError::corrupt(path, "row count times dim overflows"))?;
+        if file.len() != len {
+            return Err(StoreError::corrupt(
+                path,
+                format!(
+                    "{} bytes, but the header promises {} rows of {} {} values ({} bytes): truncated or padded",
+                    file.len(),
+                    header.rows,
+                    header.dim,
+                    header.dtype.name(),
+                    len
+                ),
+            ));
+        }
+        Ok(header)
+    }
+
     fn body_len(&self) -> Option<usize> {
         self.rows
             .checked_mul(self.dim)?
@@ -299,23 +325,7 @@ impl VectorFile {
         // truncating the file while it is mapped could still raise SIGBUS; that is outside
         // what an index directory supports.
         let map = unsafe { Mmap::map(&file) }.map_err(|e| StoreError::io(path, e))?;
-        let header = Header::decode(&map, path)?;
-        let body = header
-            .body_len()
-            .ok_or_else(|| StoreError::corrupt(path, "row count times dim overflows"))?;
-        if map.len() != HEADER_LEN + body {
-            return Err(StoreError::corrupt(
-                path,
-                format!(
-                    "{} bytes, but the header promises {} rows of {} {} values ({} bytes): truncated or padded",
-                    map.len(),
-                    header.rows,
-                    header.dim,
-                    header.dtype.name(),
-                    HEADER_LEN + body
-                ),
-            ));
-        }
+        let header = Header::parse(&map, path)?;
         Ok(VectorFile {
             map,
             header,
@@ -517,6 +527,22 @@ mod tests {
                 .to_string()
                 .contains("bad magic")
         );
+    }
+
+    #[test]
+    fn a_length_that_overflows_with_the_header_is_refused() {
+        // Found by the vector_header fuzz target: the body fits in usize, body + 128 not.
+        let header = Header {
+            dtype: Dtype::F16,
+            dim: 1,
+            rows: (1 << 63) - 1,
+            fingerprint: [0; 32],
+            checksum: 0,
+        };
+        let e = Header::parse(&header.encode(), Path::new("v.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("v.bin") && e.contains("overflows"), "{e}");
     }
 
     #[test]

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::build::{new_graph, owners_of, scan_layout};
 use super::{CosineDistance, HnswError, HnswIndex, HnswParams, io_err};
+use crate::dataset::bounded::{BoundedReadError, read_bounded};
 use crate::store::fs::sync_dir;
 use crate::store::index_dir::Snapshot;
 
@@ -26,6 +27,8 @@ pub const HNSW_DIR: &str = "hnsw";
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// Version of the manifest and directory layout this module writes and reads.
 pub const FORMAT_VERSION: u32 = 1;
+/// The largest manifest read: it lists a number per view, a few bytes each.
+const MAX_MANIFEST_BYTES: u64 = 64 << 20;
 /// Base name of the `hnsw_rs` dump files (`graph.hnsw.graph`, `graph.hnsw.data`).
 const BASENAME: &str = "graph";
 
@@ -119,18 +122,7 @@ impl HnswIndex {
             path: mpath.clone(),
             reason,
         };
-        manifest
-            .params
-            .validate()
-            .map_err(|e| corrupt(e.to_string()))?;
-        let (owners, max_rows_per_view) = owners_of(&manifest.scans);
-        if owners.len() != manifest.rows {
-            return Err(corrupt(format!(
-                "{} rows listed per view, {} in total",
-                owners.len(),
-                manifest.rows
-            )));
-        }
+        check_rows(&manifest, &mpath)?;
         let hnsw = if manifest.rows == 0 {
             new_graph(&manifest.params, 0)
         } else {
@@ -178,6 +170,9 @@ impl HnswIndex {
                 manifest.rows
             )));
         }
+        // Only now, with `rows` the number of points really loaded: the owner table has one
+        // entry per row, and a manifest alone must not decide how large it is.
+        let (owners, max_rows_per_view) = owners_of(&manifest.scans);
         let scan_names = manifest.scans.iter().map(|s| s.scan.clone()).collect();
         Ok(HnswIndex {
             hnsw,
@@ -260,11 +255,61 @@ pub(super) fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), Hnsw
     write().map_err(|e| io_err(&path, e))
 }
 
+/// The checks [`HnswIndex::load`] makes on a manifest before it reads the dump files, on
+/// the manifest's text alone; `path` only names the file in errors.
+pub fn check_manifest(text: &str, path: &Path) -> Result<(), HnswError> {
+    check_rows(&parse_manifest(text, path)?, path)
+}
+
+/// The parameters are in range and the rows listed per view add up to the manifest's
+/// `rows`. Counted, not expanded: a view may claim up to `u32::MAX` rows.
+fn check_rows(manifest: &Manifest, path: &Path) -> Result<(), HnswError> {
+    let corrupt = |reason: String| HnswError::Corrupt {
+        path: path.to_path_buf(),
+        reason,
+    };
+    manifest
+        .params
+        .validate()
+        .map_err(|e| corrupt(e.to_string()))?;
+    let listed: u128 = manifest
+        .scans
+        .iter()
+        .flat_map(|s| &s.views)
+        .map(|&n| u128::from(n))
+        .sum();
+    if listed != manifest.rows as u128 {
+        return Err(corrupt(format!(
+            "{listed} rows listed per view, {} in total",
+            manifest.rows
+        )));
+    }
+    Ok(())
+}
+
 /// Reads `dir`'s manifest; one of another format is [`HnswError::Corrupt`].
 pub(super) fn read_manifest(dir: &Path) -> Result<Manifest, HnswError> {
     let path = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| HnswError::Corrupt {
+    let corrupt = |reason: String| HnswError::Corrupt {
+        path: path.clone(),
+        reason,
+    };
+    let bytes = read_bounded(&path, MAX_MANIFEST_BYTES).map_err(|e| match e {
+        BoundedReadError::Io(e) => io_err(&path, e),
+        BoundedReadError::NotRegular => corrupt("not a regular file".into()),
+        BoundedReadError::TooLarge { bytes } => corrupt(format!(
+            "{bytes} bytes, over the {} MiB a manifest may have",
+            MAX_MANIFEST_BYTES >> 20
+        )),
+    })?;
+    let text = String::from_utf8(bytes).map_err(|e| corrupt(format!("not UTF-8: {e}")))?;
+    parse_manifest(&text, &path)
+}
+
+/// Parses a manifest's text; `path` only names the file in errors.
+fn parse_manifest(text: &str, path: &Path) -> Result<Manifest, HnswError> {
+    let path = path.to_path_buf();
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| HnswError::Corrupt {
         path: path.clone(),
         reason: format!("not JSON: {e}"),
     })?;
