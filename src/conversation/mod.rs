@@ -20,8 +20,12 @@
 //!   does not read negation, so a negated clause embedded as written would count for what it
 //!   denies. An utterance without negation goes through unchanged.
 //!
+//! - [`fusion`]: the turns' scores fused into one posterior over a scan's views (the
+//!   product of per-turn likelihoods, in log space), and that posterior summed per room.
+//!
 //! How they compose for one turn: [`negation::read`] first (its clauses need the whole
 //! utterance), then [`split::split_to_fit`] on the positive text and on each negated phrase
 //! that is too long; each part is encoded and fused as a turn of its own.
+pub mod fusion;
 pub mod negation;
 pub mod split;
