@@ -1,15 +1,28 @@
-//! The query engine: a description -> ranked views with probabilities, for one scan or all.
+//! The query engine: what a person says (one description or several turns) -> ranked views
+//! with probabilities and the rooms they add up to, for one scan or all.
 //!
 //! Used by `vlloc locate` (one shot), `vlloc serve` (warm) and `vlloc eval`. A [`Locator`]
-//! holds the text encoder and a [`Snapshot`] of the index; [`Locator::locate`] encodes the
-//! text, scores the scan's views exactly, applies the softmax and the rerank mode, and returns
-//! plain data with the time spent in each stage. It never prints.
+//! holds the text encoder and a [`Snapshot`] of the index; [`Locator::locate`] splits each
+//! turn that is longer than the model's context into parts
+//! ([`crate::conversation::split`]), encodes every part, scores the scan's views exactly,
+//! fuses the parts' scores into one posterior ([`crate::conversation::fusion`]: one part is
+//! the paper's softmax, bit for bit), applies the rerank mode to it, sums it per room, and
+//! returns plain data with the time spent in each stage. It never prints.
+//!
+//! Without a scan, a query of several parts is fused per scan over its views and normalised
+//! over every view of the index (the same uniform prior over all views as one description's
+//! softmax), then ranked across scans by fused log-probability; it is always exact (the HNSW
+//! graph answers one query vector). Rooms across scans are summed over the views returned
+//! (every view with `top` 0), so with a smaller `top` a room's mass is a lower bound.
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::conversation::fusion;
+use crate::conversation::split::{PartKind, split_to_fit};
+use crate::dataset::Scan;
 use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
 use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
@@ -77,11 +90,19 @@ pub const MIN_TEMPERATURE: f32 = 1e-3;
 /// the whole cosine range move a probability by 0.02 %, a uniform distribution.
 pub const MAX_TEMPERATURE: f32 = 1e6;
 
+/// The most turns (utterances) one query may have: far past a conversation about one place,
+/// and each turn costs at least one text encode.
+pub const MAX_TURNS: usize = 32;
+/// The most parts a query's turns may be split into, each one text encode: a description of
+/// the longest accepted length (4096 characters) is some 15 parts.
+pub const MAX_PARTS: usize = 128;
+
 /// One query.
 #[derive(Debug, Clone)]
 pub struct LocateRequest {
-    /// The description.
-    pub text: String,
+    /// The utterances, in the order they were said: one for a single description, at most
+    /// [`MAX_TURNS`]. Each is evidence about the same place; their scores are fused.
+    pub turns: Vec<String>,
     /// The scan to search; `None` searches every scan.
     pub scan: Option<String>,
     /// How many results to return (0 = all views).
@@ -92,6 +113,26 @@ pub struct LocateRequest {
     pub temperature: f32,
     /// Pooling over a view's crops.
     pub pooling: Pooling,
+}
+
+impl LocateRequest {
+    /// A query of one description over every scan, with `vlloc locate`'s defaults (top 5,
+    /// no reranking, temperature 1, max pooling).
+    pub fn new(text: impl Into<String>) -> LocateRequest {
+        LocateRequest {
+            turns: vec![text.into()],
+            scan: None,
+            top: 5,
+            rerank: RerankMode::None,
+            temperature: 1.0,
+            pooling: Pooling::Max,
+        }
+    }
+
+    /// The whole query as one text: the turns, one per line.
+    pub fn description(&self) -> String {
+        self.turns.join("\n")
+    }
 }
 
 /// One ranked view.
@@ -108,9 +149,10 @@ pub struct Hit {
     pub index: usize,
     /// Room type, when the scan has region data and the view a room.
     pub region: Option<String>,
-    /// Cosine similarity (pooled over crops).
+    /// Cosine similarity (pooled over crops); for a query of several parts, the mean of
+    /// the parts' cosines.
     pub score: f32,
-    /// Softmax probability.
+    /// Probability under the (fused) posterior, before reranking.
     pub probability: f32,
     /// View position, metres.
     pub position: [f64; 3],
@@ -127,6 +169,52 @@ pub struct Timings {
     pub rerank_ms: f64,
 }
 
+/// A view named by its scan and id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ViewRef {
+    /// Scan id.
+    pub scan: String,
+    /// View id.
+    pub view: String,
+}
+
+/// One part of the query as it was encoded and fused: a whole turn, or a piece of a turn
+/// longer than the model's context.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TurnReport {
+    /// The text encoded.
+    pub text: String,
+    /// Index of the turn (utterance) it is part of, in [`LocateRequest::turns`].
+    pub part_of: usize,
+    /// How it came out of its turn ([`PartKind::Whole`]: the turn fits the context).
+    pub split: PartKind,
+    /// Its token count, bos and eos included, before any truncation.
+    pub tokens: usize,
+    /// Longer than the context even after splitting (one clause or word too long), so the
+    /// encoder cut it: the one case worth a warning.
+    pub truncated: bool,
+    /// The view this part alone scores best (None: no view has a vector).
+    pub top_view: Option<ViewRef>,
+}
+
+/// One room's share of the answer: a region of a scan, or a view without one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Room {
+    /// Scan id.
+    pub scan: String,
+    /// The region's `region_index` in the `.house` file; None: a view without a region,
+    /// its own room.
+    pub region: Option<i64>,
+    /// Room type ("bathroom"); None for a view without a region.
+    pub room_type: Option<String>,
+    /// The region's level, when known.
+    pub level: Option<i64>,
+    /// The sum of its views' probabilities.
+    pub probability: f64,
+    /// Its best-ranked view (under the rerank mode).
+    pub best_view: String,
+}
+
 /// A query's answer.
 #[derive(Debug, Clone)]
 pub struct LocateResult {
@@ -136,8 +224,16 @@ pub struct LocateResult {
     pub probabilities: Vec<Option<f32>>,
     /// Per-scan query: every view in ranked order.
     pub order: Vec<usize>,
-    /// Whether the description was cut to the model's context length.
+    /// Whether some part was still cut to the model's context length (see
+    /// [`TurnReport::truncated`]).
     pub truncated: bool,
+    /// The parts encoded and fused, in order.
+    pub turns: Vec<TurnReport>,
+    /// Rooms best first by probability mass (per-scan: every room with a view that has a
+    /// vector; across scans: the rooms of the views returned).
+    pub rooms: Vec<Room>,
+    /// The runner-up room holds at least half the top room's mass.
+    pub ambiguous: bool,
     /// Views of the scan that have no vector.
     pub views_without_vectors: usize,
     /// Where the time went.
@@ -227,27 +323,69 @@ impl Locator {
         &self.encoder
     }
 
-    /// Answers one query.
+    /// Answers one query: every turn split to fit the context, encoded, and fused.
     pub fn locate(&self, request: &LocateRequest) -> Result<LocateResult, LocateError> {
-        if request.text.trim().is_empty() {
-            return Err(LocateError::Invalid(
-                "the description is empty: say what you see".into(),
-            ));
-        }
+        check_turns(&request.turns)?;
         let t0 = Instant::now();
-        let (tokens, query) = self.encoder.encode(&request.text)?;
+        let tokenizer = self.encoder.tokenizer();
+        let context = tokenizer.context_length();
+        let mut parts = Vec::new();
+        for (turn, utterance) in request.turns.iter().enumerate() {
+            // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
+            tokenizer.encode(utterance)?;
+            let count = |t: &str| {
+                tokenizer
+                    .encode(t)
+                    .map_or(usize::MAX, |t| t.untruncated_len)
+            };
+            parts.extend(
+                split_to_fit(utterance, context, count)
+                    .into_iter()
+                    .map(|p| (turn, p)),
+            );
+            if parts.len() > MAX_PARTS {
+                return Err(LocateError::Invalid(format!(
+                    "the query splits into more than {MAX_PARTS} parts of {context} tokens: \
+                     say it in fewer words"
+                )));
+            }
+        }
+        let texts: Vec<&str> = parts.iter().map(|(_, p)| p.text.as_str()).collect();
+        let (tokens, embeddings) = self.encoder.encode_texts(&texts)?;
         let encode_ms = ms(t0);
-        let mut result = self.locate_vector(request, &query)?;
-        result.truncated = tokens.truncated;
+        let queries: Vec<&[f32]> = embeddings.rows().collect();
+        let mut result = self.answer(request, &queries)?;
+        for (report, ((turn, part), tokens)) in
+            result.turns.iter_mut().zip(parts.into_iter().zip(tokens))
+        {
+            report.text = part.text;
+            report.part_of = turn;
+            report.split = part.kind;
+            report.tokens = tokens.untruncated_len;
+            report.truncated = tokens.truncated;
+        }
+        result.truncated = result.turns.iter().any(|t| t.truncated);
         result.timings.encode_ms = encode_ms;
         Ok(result)
     }
 
-    /// Answers a query whose text is already encoded (`query` L2-normalised).
+    /// Answers a query whose text is already encoded (`query` L2-normalised), as one part.
     pub fn locate_vector(
         &self,
         request: &LocateRequest,
         query: &[f32],
+    ) -> Result<LocateResult, LocateError> {
+        let mut result = self.answer(request, &[query])?;
+        result.turns[0].text = request.description();
+        Ok(result)
+    }
+
+    /// The answer for one encoded vector per part (`queries`, L2-normalised), fused; the
+    /// turn reports carry only their top views.
+    fn answer(
+        &self,
+        request: &LocateRequest,
+        queries: &[&[f32]],
     ) -> Result<LocateResult, LocateError> {
         if !(MIN_TEMPERATURE..=MAX_TEMPERATURE).contains(&request.temperature) {
             return Err(LocateError::Invalid(format!(
@@ -257,19 +395,32 @@ impl Locator {
             )));
         }
         let scale = self.snapshot.config.model.logit_scale / request.temperature;
-        match &request.scan {
-            Some(scan) => self.locate_in_scan(scan, request, query, scale),
-            None => self.locate_everywhere(request, query, scale),
-        }
+        let (mut result, top_views) = match &request.scan {
+            Some(scan) => self.locate_in_scan(scan, request, queries, scale)?,
+            None => self.locate_everywhere(request, queries, scale)?,
+        };
+        result.turns = top_views
+            .into_iter()
+            .map(|top_view| TurnReport {
+                text: String::new(),
+                part_of: 0,
+                split: PartKind::Whole,
+                tokens: 0,
+                truncated: false,
+                top_view,
+            })
+            .collect();
+        result.ambiguous = fusion::ambiguous(result.rooms.iter().map(|r| r.probability));
+        Ok(result)
     }
 
     fn locate_in_scan(
         &self,
         scan: &str,
         request: &LocateRequest,
-        query: &[f32],
+        queries: &[&[f32]],
         scale: f32,
-    ) -> Result<LocateResult, LocateError> {
+    ) -> Result<(LocateResult, Vec<Option<ViewRef>>), LocateError> {
         let slice = self.snapshot.scans.get(scan).ok_or_else(|| {
             LocateError::Invalid(format!(
                 "scan {scan} is not in the index (it has {})",
@@ -277,16 +428,32 @@ impl Locator {
             ))
         })?;
         let t1 = Instant::now();
-        let scores = score_views(slice, query, request.pooling);
-        let probs = probabilities(&scores, scale);
+        let per_part: Vec<Vec<Option<f32>>> = queries
+            .iter()
+            .map(|q| score_views(slice, q, request.pooling))
+            .collect();
+        let (scores, probs, by_probability) = match per_part.as_slice() {
+            // One part: the f32 softmax of a single description, bit for bit. Its ranking is
+            // the scores' (the probabilities' order, and still right where a low temperature
+            // underflows many probabilities to the same 0).
+            [only] => {
+                let keys: Vec<f32> = only.iter().map(|s| s.unwrap_or(f32::NAN)).collect();
+                (only.clone(), probabilities(only, scale), ranked(&keys))
+            }
+            _ => {
+                let log_p = fusion::log_posterior(&per_part, f64::from(scale));
+                (
+                    mean_scores(&per_part),
+                    fusion::probabilities(&log_p),
+                    fusion::ranked_by_log_probability(&log_p),
+                )
+            }
+        };
         let search_ms = ms(t1);
         let t2 = Instant::now();
         let reranked = rerank(&probs, &slice.distances, &request.rerank)?;
-        // Without reranking the ranking is the scores' (the probabilities' order, and still
-        // right where a low temperature underflows many probabilities to the same 0).
         let ranking = if request.rerank == RerankMode::None {
-            let keys: Vec<f32> = scores.iter().map(|s| s.unwrap_or(f32::NAN)).collect();
-            ranked(&keys)
+            by_probability
         } else {
             reranked.order
         };
@@ -304,22 +471,24 @@ impl Locator {
         let results = order[..top]
             .iter()
             .enumerate()
-            .map(|(r, &v)| {
-                let view = &scan_data.views[v];
-                Hit {
-                    rank: r + 1,
+            .map(|(r, &v)| hit(r, scan, scan_data, v, scores[v], probs[v]))
+            .collect();
+        let top_views = per_part
+            .iter()
+            .map(|part| {
+                best_view(part).map(|v| ViewRef {
                     scan: scan.to_string(),
-                    view: view.id.clone(),
-                    index: v,
-                    region: view.region.map(|g| scan_data.regions[g].name().to_string()),
-                    score: scores[v].unwrap_or(f32::NAN),
-                    probability: probs[v],
-                    position: view.position,
-                }
+                    view: scan_data.views[v].id.clone(),
+                })
             })
             .collect();
+        let ranked_views: Vec<(&str, &Scan, usize, f64)> = order
+            .iter()
+            .map(|&v| (scan, scan_data, v, f64::from(probs[v])))
+            .collect();
+        let rooms = rooms_of(&ranked_views);
         let rerank_ms = ms(t2);
-        Ok(LocateResult {
+        let result = LocateResult {
             results,
             probabilities: scores
                 .iter()
@@ -328,6 +497,9 @@ impl Locator {
                 .collect(),
             order,
             truncated: false,
+            turns: Vec::new(),
+            rooms,
+            ambiguous: false,
             views_without_vectors: scores.iter().filter(|s| s.is_none()).count(),
             timings: Timings {
                 encode_ms: 0.0,
@@ -336,15 +508,16 @@ impl Locator {
             },
             generation: self.snapshot.generation,
             warnings: Vec::new(),
-        })
+        };
+        Ok((result, top_views))
     }
 
     fn locate_everywhere(
         &self,
         request: &LocateRequest,
-        query: &[f32],
+        queries: &[&[f32]],
         scale: f32,
-    ) -> Result<LocateResult, LocateError> {
+    ) -> Result<(LocateResult, Vec<Option<ViewRef>>), LocateError> {
         if request.rerank != RerankMode::None {
             return Err(LocateError::Invalid(
                 "graph-distance reranking needs --scan (distances exist only within a building)"
@@ -359,53 +532,49 @@ impl Locator {
             request.top.min(total)
         };
         let mut warnings = Vec::new();
-        // Every view asked for: nothing to approximate.
-        let graph = if self.approx && k < total {
-            match self.hnsw() {
-                Ok(graph) => Some(graph),
-                Err(why) => {
-                    warnings.push(format!("--approx: {why}; searched exactly instead"));
-                    None
-                }
-            }
-        } else {
-            None
-        };
         let t1 = Instant::now();
-        let approx = graph
-            .map(|g| search_all_scans_approx(&self.snapshot, g, query, k, request.pooling, scale));
-        let (hits, log_norm) = match approx {
-            Some(Ok(found)) => found,
-            Some(Err(e)) => {
-                warnings.push(format!("--approx: {e}; searched exactly instead"));
-                search_all_scans(&self.snapshot, query, k, request.pooling, scale)
+        let (hits, top_views) = match queries {
+            [query] => (
+                self.search_one(request, query, k, scale, &mut warnings),
+                Vec::new(),
+            ),
+            _ => {
+                if self.approx && k < total {
+                    warnings.push(
+                        "--approx: a query of several parts is fused over every view; searched \
+                         exactly"
+                            .into(),
+                    );
+                }
+                self.search_fused(request, queries, k, scale)
             }
-            None => search_all_scans(&self.snapshot, query, k, request.pooling, scale),
         };
         let search_ms = ms(t1);
-        let results = hits
-            .into_iter()
-            .enumerate()
-            .map(|(r, h)| {
+        // One part: its top view is the best hit (no reranking across scans).
+        let top_views = if queries.len() == 1 {
+            vec![hits.first().map(|(h, _)| ViewRef {
+                scan: h.scan.clone(),
+                view: h.view.clone(),
+            })]
+        } else {
+            top_views
+        };
+        let ranked_views: Vec<(&str, &Scan, usize, f64)> = hits
+            .iter()
+            .map(|(h, p)| {
                 let scan = &self.snapshot.scans[&h.scan].scan;
-                let view = &scan.views[h.view];
-                Hit {
-                    rank: r + 1,
-                    scan: h.scan.clone(),
-                    view: view.id.clone(),
-                    index: h.view,
-                    region: view.region.map(|g| scan.regions[g].name().to_string()),
-                    score: h.score,
-                    probability: (h.score * scale - log_norm).exp(),
-                    position: view.position,
-                }
+                (h.scan.as_str(), scan, h.index, *p)
             })
             .collect();
-        Ok(LocateResult {
-            results,
+        let rooms = rooms_of(&ranked_views);
+        let result = LocateResult {
+            results: hits.into_iter().map(|(h, _)| h).collect(),
             probabilities: Vec::new(),
             order: Vec::new(),
             truncated: false,
+            turns: Vec::new(),
+            rooms,
+            ambiguous: false,
             views_without_vectors: self
                 .snapshot
                 .scans
@@ -419,8 +588,216 @@ impl Locator {
             },
             generation: self.snapshot.generation,
             warnings,
-        })
+        };
+        Ok((result, top_views))
     }
+
+    /// The `k` best views of every scan for one query vector, exactly or through the HNSW
+    /// graph, each with its probability in f64 (for room sums).
+    fn search_one(
+        &self,
+        request: &LocateRequest,
+        query: &[f32],
+        k: usize,
+        scale: f32,
+        warnings: &mut Vec<String>,
+    ) -> Vec<(Hit, f64)> {
+        let total = self.snapshot.views();
+        // Every view asked for: nothing to approximate.
+        let graph = if self.approx && k < total {
+            match self.hnsw() {
+                Ok(graph) => Some(graph),
+                Err(why) => {
+                    warnings.push(format!("--approx: {why}; searched exactly instead"));
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let approx = graph
+            .map(|g| search_all_scans_approx(&self.snapshot, g, query, k, request.pooling, scale));
+        let (hits, log_norm) = match approx {
+            Some(Ok(found)) => found,
+            Some(Err(e)) => {
+                warnings.push(format!("--approx: {e}; searched exactly instead"));
+                search_all_scans(&self.snapshot, query, k, request.pooling, scale)
+            }
+            None => search_all_scans(&self.snapshot, query, k, request.pooling, scale),
+        };
+        hits.into_iter()
+            .enumerate()
+            .map(|(r, h)| {
+                let scan = &self.snapshot.scans[&h.scan].scan;
+                let probability = (h.score * scale - log_norm).exp();
+                (
+                    hit(r, &h.scan, scan, h.view, Some(h.score), probability),
+                    f64::from(probability),
+                )
+            })
+            .collect()
+    }
+
+    /// The `k` best views of every scan for several parts: fused per scan over its views,
+    /// normalised over every view of the index, ranked by fused log-probability (ties: scan
+    /// order, then view order); with each part's own top view.
+    fn search_fused(
+        &self,
+        request: &LocateRequest,
+        queries: &[&[f32]],
+        k: usize,
+        scale: f32,
+    ) -> (Vec<(Hit, f64)>, Vec<Option<ViewRef>>) {
+        let scale = f64::from(scale);
+        // (unnormalised fused log-score, scan, view, mean cosine) of every view with a vector.
+        let mut fused: Vec<(f64, usize, usize, f32)> = Vec::new();
+        let mut part_best: Vec<Option<(f32, usize, usize)>> = vec![None; queries.len()];
+        let scans: Vec<(&String, _)> = self.snapshot.scans.iter().collect();
+        for (si, (_, slice)) in scans.iter().enumerate() {
+            let per_part: Vec<Vec<Option<f32>>> = queries
+                .iter()
+                .map(|q| score_views(slice, q, request.pooling))
+                .collect();
+            for (best, part) in part_best.iter_mut().zip(&per_part) {
+                if let Some(v) = best_view(part) {
+                    let s = part[v].unwrap_or(f32::NAN);
+                    if best.is_none_or(|(b, _, _)| s > b) {
+                        *best = Some((s, si, v));
+                    }
+                }
+            }
+            let means = mean_scores(&per_part);
+            for (v, mean) in means.iter().enumerate() {
+                let log_score: Option<f64> = per_part
+                    .iter()
+                    .map(|p| p[v].map(|s| scale * f64::from(s)))
+                    .sum();
+                if let (Some(l), Some(m)) = (log_score, mean) {
+                    fused.push((l, si, v, *m));
+                }
+            }
+        }
+        let log_z = fusion::log_sum_exp(fused.iter().map(|f| f.0));
+        fused.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+        fused.truncate(k);
+        let hits = fused
+            .into_iter()
+            .enumerate()
+            .map(|(r, (l, si, v, mean))| {
+                let (name, slice) = scans[si];
+                let p = (l - log_z).exp();
+                (hit(r, name, &slice.scan, v, Some(mean), p as f32), p)
+            })
+            .collect();
+        let top_views = part_best
+            .into_iter()
+            .map(|b| {
+                b.map(|(_, si, v)| ViewRef {
+                    scan: scans[si].0.clone(),
+                    view: scans[si].1.scan.views[v].id.clone(),
+                })
+            })
+            .collect();
+        (hits, top_views)
+    }
+}
+
+/// Refuses a query without turns, with too many, or with an empty one.
+fn check_turns(turns: &[String]) -> Result<(), LocateError> {
+    if turns.is_empty() {
+        return Err(LocateError::Invalid(
+            "the query has no turns: say what you see".into(),
+        ));
+    }
+    if turns.len() > MAX_TURNS {
+        return Err(LocateError::Invalid(format!(
+            "a query of {} turns is over the limit of {MAX_TURNS}",
+            turns.len()
+        )));
+    }
+    match turns.iter().position(|t| t.trim().is_empty()) {
+        Some(_) if turns.len() == 1 => Err(LocateError::Invalid(
+            "the description is empty: say what you see".into(),
+        )),
+        Some(i) => Err(LocateError::Invalid(format!(
+            "turn {} of {} is empty: say what you see",
+            i + 1,
+            turns.len()
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// The `rank`-th (0-based) hit: view `v` of `scan`.
+fn hit(rank: usize, scan_id: &str, scan: &Scan, v: usize, score: Option<f32>, p: f32) -> Hit {
+    let view = &scan.views[v];
+    Hit {
+        rank: rank + 1,
+        scan: scan_id.to_string(),
+        view: view.id.clone(),
+        index: v,
+        region: view.region.map(|g| scan.regions[g].name().to_string()),
+        score: score.unwrap_or(f32::NAN),
+        probability: p,
+        position: view.position,
+    }
+}
+
+/// The view with the highest score (the first of equals), None when no view has one.
+fn best_view(scores: &[Option<f32>]) -> Option<usize> {
+    let mut best: Option<(usize, f32)> = None;
+    for (v, s) in scores.iter().enumerate() {
+        if let Some(s) = *s
+            && best.is_none_or(|(_, b)| s > b)
+        {
+            best = Some((v, s));
+        }
+    }
+    best.map(|(v, _)| v)
+}
+
+/// The mean of the parts' scores per view (None where a part has none).
+fn mean_scores(per_part: &[Vec<Option<f32>>]) -> Vec<Option<f32>> {
+    let views = per_part.first().map_or(0, Vec::len);
+    (0..views)
+        .map(|v| {
+            let sum: Option<f64> = per_part.iter().map(|p| p[v].map(f64::from)).sum();
+            sum.map(|s| (s / per_part.len() as f64) as f32)
+        })
+        .collect()
+}
+
+/// A room of an answer: a region of a scan, or a view that has none (its own room).
+#[derive(Clone, PartialEq, Eq, Hash)]
+enum RoomKey<'a> {
+    Region(&'a str, usize),
+    Alone(&'a str, usize),
+}
+
+/// The rooms of `ranked` (scan id, scan, view, probability) in the answer's order, best first.
+fn rooms_of(ranked: &[(&str, &Scan, usize, f64)]) -> Vec<Room> {
+    let keyed = ranked.iter().map(|&(id, scan, v, p)| {
+        let key = match scan.views[v].region {
+            Some(r) => RoomKey::Region(id, r),
+            None => RoomKey::Alone(id, v),
+        };
+        (key, p)
+    });
+    fusion::room_masses(keyed)
+        .into_iter()
+        .map(|mass| {
+            let (id, scan, v, _) = ranked[mass.best];
+            let region = scan.views[v].region.map(|r| &scan.regions[r]);
+            Room {
+                scan: id.to_string(),
+                region: region.map(|r| r.index),
+                room_type: region.map(|r| r.name().to_string()),
+                level: region.and_then(|r| r.level),
+                probability: mass.probability,
+                best_view: scan.views[v].id.clone(),
+            }
+        })
+        .collect()
 }
 
 fn ms(since: Instant) -> f64 {

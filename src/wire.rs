@@ -6,14 +6,18 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::locate::{Hit, LocateRequest, LocateResult, Timings};
+use crate::locate::{Hit, LocateRequest, LocateResult, Room, Timings, TurnReport};
 
-/// A `POST /locate` body.
+/// A `POST /locate` body: exactly one of `text` and `turns`.
 #[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LocateBody {
-    /// The description.
-    pub text: String,
+    /// The description (one turn).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub text: Option<String>,
+    /// The utterances of a conversation, in order (at most [`crate::locate::MAX_TURNS`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turns: Option<Vec<String>>,
     /// Scan to search (all when absent).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scan: Option<String>,
@@ -37,12 +41,60 @@ pub struct LocateBody {
 pub struct LocateJson {
     /// The scan searched (null: all).
     pub scan: Option<String>,
-    /// The description.
+    /// The description: the turns, one per line.
     pub text: String,
     /// The rerank mode.
     pub rerank: String,
-    /// Ranked results.
+    /// Ranked results, under the posterior fused over every turn.
     pub results: Vec<HitJson>,
+    /// The parts encoded and fused: each turn, or the pieces of a turn too long for the
+    /// model's context.
+    pub turns: Vec<TurnJson>,
+    /// The top rooms by probability mass, best first (as many as results).
+    pub rooms: Vec<RoomJson>,
+    /// The runner-up room holds at least half the top room's mass.
+    pub ambiguous: bool,
+}
+
+/// One part of a [`LocateJson`]'s query.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TurnJson {
+    /// The text encoded.
+    pub text: String,
+    /// Its tokens, bos and eos included, before any truncation.
+    pub tokens: usize,
+    /// The view this part alone scores best (null: none has a vector).
+    pub top_view: Option<String>,
+    /// The scan of `top_view`; only in cross-scan answers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top_scan: Option<String>,
+    /// Index of the turn it is part of (0-based).
+    pub part_of: usize,
+    /// How it was cut from its turn: `whole` (it fits), `sentences`, `clauses` or `words`.
+    pub split: String,
+    /// Still longer than the context, so cut by the encoder.
+    pub truncated: bool,
+}
+
+/// One room of a [`LocateJson`].
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoomJson {
+    /// The room's scan; only in cross-scan answers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scan: Option<String>,
+    /// The `.house` region index (null: a view without a region, a room of its own).
+    pub region: Option<i64>,
+    /// Room type, e.g. "bathroom" (null without a region).
+    #[serde(rename = "type")]
+    pub room_type: Option<String>,
+    /// The region's level, when known.
+    pub level: Option<i64>,
+    /// The sum of its views' probabilities.
+    pub probability: f64,
+    /// Its best-ranked view.
+    pub best_view: String,
 }
 
 /// One result of a [`LocateJson`].
@@ -70,9 +122,14 @@ impl LocateJson {
     /// The document of `result`, the answer to `request`.
     pub fn new(request: &LocateRequest, result: &LocateResult) -> LocateJson {
         let cross_scan = request.scan.is_none();
+        let shown = if request.top == 0 {
+            result.rooms.len()
+        } else {
+            request.top
+        };
         LocateJson {
             scan: request.scan.clone(),
-            text: request.text.clone(),
+            text: request.description(),
             rerank: request.rerank.to_string(),
             results: result
                 .results
@@ -87,6 +144,37 @@ impl LocateJson {
                     position: h.position,
                 })
                 .collect(),
+            turns: result
+                .turns
+                .iter()
+                .map(|t: &TurnReport| TurnJson {
+                    text: t.text.clone(),
+                    tokens: t.tokens,
+                    top_view: t.top_view.as_ref().map(|v| v.view.clone()),
+                    top_scan: t
+                        .top_view
+                        .as_ref()
+                        .filter(|_| cross_scan)
+                        .map(|v| v.scan.clone()),
+                    part_of: t.part_of,
+                    split: t.split.as_str().to_string(),
+                    truncated: t.truncated,
+                })
+                .collect(),
+            rooms: result
+                .rooms
+                .iter()
+                .take(shown)
+                .map(|r: &Room| RoomJson {
+                    scan: cross_scan.then(|| r.scan.clone()),
+                    region: r.region,
+                    room_type: r.room_type.clone(),
+                    level: r.level,
+                    probability: r.probability,
+                    best_view: r.best_view.clone(),
+                })
+                .collect(),
+            ambiguous: result.ambiguous,
         }
     }
 }

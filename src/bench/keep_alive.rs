@@ -39,7 +39,7 @@ pub fn serve_bench(
     let mut rows = Vec::new();
     for (size, top) in [("top 5", 5), ("top 50", 50), ("all views", 0)] {
         let body = |i: usize| LocateBody {
-            text: DESCRIPTIONS[i % DESCRIPTIONS.len()].into(),
+            text: Some(DESCRIPTIONS[i % DESCRIPTIONS.len()].into()),
             scan: Some(scan.into()),
             top: Some(top),
             ..LocateBody::default()
@@ -125,7 +125,7 @@ fn concurrent(addr: SocketAddr, scan: &str, clients: usize, n: usize) -> anyhow:
                 s.spawn(move || {
                     let mut client = UreqClient::new(addr);
                     timed(&mut client, n, &|i| LocateBody {
-                        text: DESCRIPTIONS[(i + c) % DESCRIPTIONS.len()].into(),
+                        text: Some(DESCRIPTIONS[(i + c) % DESCRIPTIONS.len()].into()),
                         scan: Some(scan.into()),
                         top: Some(5),
                         ..LocateBody::default()

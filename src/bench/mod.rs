@@ -1008,12 +1008,9 @@ fn bench_locator(
 /// The bench's `i`-th locate request: DESCRIPTIONS in turn, top 5.
 fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateRequest {
     LocateRequest {
-        text: DESCRIPTIONS[i % DESCRIPTIONS.len()].into(),
         scan,
-        top: 5,
         rerank,
-        temperature: 1.0,
-        pooling: Pooling::Max,
+        ..LocateRequest::new(DESCRIPTIONS[i % DESCRIPTIONS.len()])
     }
 }
 

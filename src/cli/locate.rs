@@ -1,22 +1,29 @@
 //! `vlloc locate`: where is the person who said this?
-use std::io::Write;
-use std::path::PathBuf;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
 use super::args::{IndexDir, IndexModel, Output, Threads};
-use vlloc::locate::{LocateRequest, Locator};
+use vlloc::locate::{LocateRequest, LocateResult, Locator, MAX_TURNS};
+use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
-use vlloc::wire::{HitJson, LocateBody, LocateJson, post_locate};
+use vlloc::wire::{LocateBody, LocateJson, RoomJson, post_locate};
 
 /// Arguments of `vlloc locate`.
 #[derive(Debug, clap::Args)]
 pub struct LocateArgs {
-    /// What the person says about where they are.
-    #[arg(value_name = "DESCRIPTION")]
-    pub text: String,
+    /// What the person says about where they are; further arguments are further turns of
+    /// the conversation ("I'm in a bedroom" "there's a window on my left"), fused into one
+    /// answer.
+    #[arg(value_name = "TURN", required_unless_present = "turns_file")]
+    pub turns: Vec<String>,
+    /// Read the turns from FILE, one per line (empty lines are skipped; a line of only
+    /// spaces is an error).
+    #[arg(long = "turns", value_name = "FILE", conflicts_with = "turns")]
+    pub turns_file: Option<PathBuf>,
     #[command(flatten)]
     pub index: IndexDir,
     /// The building to search; without it, every scan of the index.
@@ -83,8 +90,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
         ),
         _ => None,
     };
+    let turns = turns_of(&args)?;
     let request = LocateRequest {
-        text: args.text.clone(),
+        turns,
         scan: args.scan.clone(),
         top: args.top,
         rerank: args.rerank,
@@ -95,11 +103,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
     for warning in &result.warnings {
         eprintln!("vlloc: warning: {warning}");
     }
-    if result.truncated {
-        eprintln!(
-            "vlloc: warning: the description is longer than the model's 77 tokens and was cut"
-        );
-    }
+    warn_truncated(&result);
     if result.views_without_vectors > 0 {
         eprintln!(
             "vlloc: note: {} view(s) have no vector and cannot be answers (`vlloc info --index` lists them)",
@@ -115,7 +119,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         serde_json::to_writer(&mut out, &doc)?;
         writeln!(out)?;
     } else {
-        print_table(&mut out, &doc.results, args.scan.is_none())?;
+        print_table(&mut out, &doc, args.scan.is_none())?;
     }
     let mut note = None;
     if let (Some(scan), Some(t)) = (&args.scan, target) {
@@ -147,8 +151,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
             ranked: &result.order,
             numbered: args.top.clamp(1, 10),
             target,
-            title: &args.text,
+            title: &request.description(),
             note,
+            region_mass: &region_mass(&slice.scan, &result),
         };
         let mut file = std::io::BufWriter::new(
             std::fs::File::create(path)
@@ -162,8 +167,15 @@ pub fn run(args: LocateArgs) -> Result<()> {
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
+    let mut turns = turns_of(args)?;
+    let (text, turns) = if turns.len() == 1 {
+        (turns.pop(), None)
+    } else {
+        (None, Some(turns))
+    };
     let body = LocateBody {
-        text: args.text.clone(),
+        text,
+        turns,
         scan: args.scan.clone(),
         top: Some(args.top),
         rerank: Some(args.rerank.to_string()),
@@ -176,12 +188,151 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         serde_json::to_writer(&mut out, &answer.locate)?;
         writeln!(out)?;
     } else {
-        print_table(&mut out, &answer.locate.results, args.scan.is_none())?;
+        print_table(&mut out, &answer.locate, args.scan.is_none())?;
     }
     Ok(())
 }
 
-fn print_table(out: &mut impl Write, hits: &[HitJson], with_scan: bool) -> std::io::Result<()> {
+/// The most bytes `--turns FILE` may have: [`MAX_TURNS`] turns of the longest accepted
+/// length, four UTF-8 bytes a character, and their line breaks.
+const MAX_TURNS_FILE_BYTES: u64 = (MAX_TURNS * (MAX_TEXT_CHARS * 4 + 2)) as u64;
+
+/// The turns: the positional arguments, or `--turns FILE`.
+fn turns_of(args: &LocateArgs) -> Result<Vec<String>> {
+    match &args.turns_file {
+        Some(path) => read_turns(path),
+        None => Ok(args.turns.clone()),
+    }
+}
+
+/// Reads a turns file: one turn a line (a trailing `\r` dropped), empty lines skipped. A
+/// line that is not UTF-8 or has only whitespace is an error naming the file and line.
+fn read_turns(path: &Path) -> Result<Vec<String>> {
+    let file = std::fs::File::open(path)
+        .with_context(|| format!("--turns {}: cannot open", path.display()))?;
+    let mut bytes = Vec::new();
+    file.take(MAX_TURNS_FILE_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .with_context(|| format!("--turns {}: cannot read", path.display()))?;
+    if bytes.len() as u64 > MAX_TURNS_FILE_BYTES {
+        bail!(
+            "--turns {}: over {MAX_TURNS_FILE_BYTES} bytes ({MAX_TURNS} turns of at most \
+             {MAX_TEXT_CHARS} characters)",
+            path.display()
+        );
+    }
+    let mut turns = Vec::new();
+    for (n, line) in bytes.split(|&b| b == b'\n').enumerate() {
+        let line = line.strip_suffix(b"\r").unwrap_or(line);
+        if line.is_empty() {
+            continue;
+        }
+        let text = std::str::from_utf8(line).map_err(|e| {
+            anyhow::anyhow!(
+                "--turns {}: line {}: not valid UTF-8 (at byte {} of the line)",
+                path.display(),
+                n + 1,
+                e.valid_up_to()
+            )
+        })?;
+        if text.trim().is_empty() {
+            bail!(
+                "--turns {}: line {}: the turn is only whitespace (remove the line or say \
+                 something)",
+                path.display(),
+                n + 1
+            );
+        }
+        if turns.len() == MAX_TURNS {
+            bail!("--turns {}: more than {MAX_TURNS} turns", path.display());
+        }
+        turns.push(text.to_string());
+    }
+    if turns.is_empty() {
+        bail!("--turns {}: the file has no turns", path.display());
+    }
+    Ok(turns)
+}
+
+/// Warns for each part the encoder still had to cut: a clause (or word) longer than the
+/// context on its own. A long turn that splits into parts that fit is not cut at all.
+fn warn_truncated(result: &LocateResult) {
+    for t in result.turns.iter().filter(|t| t.truncated) {
+        eprintln!(
+            "vlloc: warning: a part of turn {} is {} tokens even on its own, over the model's \
+             context, and was cut: {:?}",
+            t.part_of + 1,
+            t.tokens,
+            t.text
+        );
+    }
+}
+
+/// The probability mass of each region of `scan` (indexed like `scan.regions`), for the map.
+fn region_mass(scan: &vlloc::dataset::Scan, result: &LocateResult) -> Vec<f64> {
+    let mut mass = vec![0.0; scan.regions.len()];
+    for room in &result.rooms {
+        if let Some(i) = scan
+            .regions
+            .iter()
+            .position(|r| Some(r.index) == room.region)
+        {
+            mass[i] += room.probability;
+        }
+    }
+    mass
+}
+
+/// A room in words: "level 0 bathroom 0.41", or the view for a view without a region.
+fn room_words(room: &RoomJson, with_scan: bool) -> String {
+    let scan = match (&room.scan, with_scan) {
+        (Some(s), true) => format!("scan {s} "),
+        _ => String::new(),
+    };
+    let level = room.level.map_or(String::new(), |l| format!("level {l} "));
+    let name = match &room.room_type {
+        Some(t) => t.clone(),
+        None => format!("view {} (no room)", room.best_view),
+    };
+    format!("{scan}{level}{name} {:.2}", room.probability)
+}
+
+/// The rooms line under the table: the top room, or every room within half of its mass
+/// when the answer is ambiguous ("2 bathrooms match: level 0 bathroom 0.41, ...").
+fn rooms_line(doc: &LocateJson, with_scan: bool) -> Option<String> {
+    let top = doc.rooms.first()?;
+    if !doc.ambiguous {
+        return Some(format!(
+            "room: {} (best view {})",
+            room_words(top, with_scan),
+            top.best_view
+        ));
+    }
+    let close: Vec<&RoomJson> = doc
+        .rooms
+        .iter()
+        .take_while(|r| r.probability >= 0.5 * top.probability)
+        .collect();
+    let kind = match &top.room_type {
+        Some(t) if close.iter().all(|r| r.room_type.as_ref() == Some(t)) => {
+            if t.ends_with('s') {
+                t.clone()
+            } else {
+                format!("{t}s")
+            }
+        }
+        _ => "rooms".to_string(),
+    };
+    let named: Vec<String> = close.iter().map(|r| room_words(r, with_scan)).collect();
+    Some(format!(
+        "{} {kind} match: {}",
+        close.len(),
+        named.join(", ")
+    ))
+}
+
+fn print_table(out: &mut impl Write, doc: &LocateJson, with_scan: bool) -> std::io::Result<()> {
+    let hits = &doc.results;
     let scan_col = if with_scan {
         format!("{:<13}", "scan")
     } else {
@@ -209,6 +360,9 @@ fn print_table(out: &mut impl Write, hits: &[HitJson], with_scan: bool) -> std::
             h.score,
             h.probability
         )?;
+    }
+    if let Some(line) = rooms_line(doc, with_scan) {
+        writeln!(out, "{line}")?;
     }
     Ok(())
 }

@@ -108,10 +108,11 @@ pub fn room_masses<K: Eq + Hash + Clone>(
     rooms
 }
 
-/// Whether the runner-up room holds at least half the top room's mass (`rooms` best first).
-pub fn ambiguous<K>(rooms: &[RoomMass<K>]) -> bool {
-    match rooms {
-        [top, second, ..] => second.probability >= 0.5 * top.probability && top.probability > 0.0,
+/// Whether the runner-up room holds at least half the top room's mass (`masses` are the
+/// rooms' probabilities, best first).
+pub fn ambiguous(mut masses: impl Iterator<Item = f64>) -> bool {
+    match (masses.next(), masses.next()) {
+        (Some(top), Some(second)) => top > 0.0 && second >= 0.5 * top,
         _ => false,
     }
 }
@@ -183,13 +184,16 @@ mod tests {
         assert_eq!(got[0].2, 0);
         assert_eq!((got[1].0, got[1].2), ("hall", 3));
         assert_eq!((got[2].0, got[2].2), ("bath1", 1));
-        assert!(ambiguous(&rooms), "0.34 >= 0.41 / 2");
+        let masses = |rooms: &[RoomMass<&str>]| -> Vec<f64> {
+            rooms.iter().map(|r| r.probability).collect()
+        };
+        assert!(ambiguous(masses(&rooms).into_iter()), "0.34 >= 0.41 / 2");
         let clear = room_masses([("a", 0.8), ("b", 0.2)]);
-        assert!(!ambiguous(&clear));
-        assert!(!ambiguous(&room_masses([("a", 1.0)])));
+        assert!(!ambiguous(masses(&clear).into_iter()));
+        assert!(!ambiguous([1.0].into_iter()));
         // Exactly half is ambiguous; equal masses keep ranked order.
         let half = room_masses([("b", 0.25), ("a", 0.5), ("c", 0.25)]);
-        assert!(ambiguous(&half));
+        assert!(ambiguous(masses(&half).into_iter()));
         assert_eq!(
             half.iter().map(|r| r.room).collect::<Vec<_>>(),
             ["a", "b", "c"]

@@ -1,5 +1,6 @@
-//! A top-down SVG map of one scan: navigable edges, one circle per view sized and coloured
-//! by its probability, the top guesses numbered, the target starred. Levels side by side.
+//! A top-down SVG map of one scan: rooms (their regions' bounding boxes) shaded by their
+//! probability mass, navigable edges, one circle per view sized and coloured by its
+//! probability, the top guesses numbered, the target starred. Levels side by side.
 //!
 //! The bar is the paper's Fig. 3: a reader should see at a glance where the mass is, which
 //! views were guessed, and how far the best guess is from the truth.
@@ -24,6 +25,8 @@ pub struct MapSpec<'a> {
     pub title: &'a str,
     /// Extra text for the subtitle (e.g. the best guess's graph distance to the target).
     pub note: Option<String>,
+    /// Probability mass per region (indexed like `scan.regions`; empty: no shading).
+    pub region_mass: &'a [f64],
 }
 
 const PANEL: f64 = 560.0;
@@ -122,6 +125,12 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
         .copied()
         .fold(0.0f32, f32::max)
         .max(f32::MIN_POSITIVE) as f64;
+    let mass_max = spec
+        .region_mass
+        .iter()
+        .copied()
+        .fold(0.0f64, f64::max)
+        .max(f64::MIN_POSITIVE);
     let rank_of: std::collections::HashMap<usize, usize> = spec
         .ranked
         .iter()
@@ -188,10 +197,41 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
         let cx = ox + 30.0 + (inner - (x1 - x0) * scale) / 2.0;
         let cy = HEADER + 30.0 + (inner - (y1 - y0) * scale) / 2.0;
         // World y grows up; SVG y grows down.
+        let to_svg = |x: f64, y: f64| (cx + (x - x0) * scale, cy + (y1 - y) * scale);
         let at = |v: usize| {
             let [x, y, _] = scan.views[v].position;
-            (cx + (x - x0) * scale, cy + (y1 - y) * scale)
+            to_svg(x, y)
         };
+        // Rooms first, under everything: a region's box is larger than its views' extent,
+        // so it is clipped to the panel.
+        let mut on_level: Vec<usize> = members
+            .iter()
+            .filter_map(|&v| scan.views[v].region)
+            .collect();
+        on_level.sort_unstable();
+        on_level.dedup();
+        let _ = writeln!(
+            s,
+            r##"<clipPath id="panel{level}"><rect x="{ox:.1}" y="{HEADER:.1}" width="{PANEL:.1}" height="{PANEL:.1}"/></clipPath><g clip-path="url(#panel{level})">"##
+        );
+        for r in on_level {
+            let mass = spec.region_mass.get(r).copied().unwrap_or(0.0);
+            if mass <= 0.0 {
+                continue;
+            }
+            let t = (mass / mass_max).clamp(0.0, 1.0);
+            let [bx0, by0, _, bx1, by1, _] = scan.regions[r].bbox;
+            let (left, top) = to_svg(bx0.min(bx1), by0.max(by1));
+            let (w, h) = ((bx1 - bx0).abs() * scale, (by1 - by0).abs() * scale);
+            let _ = writeln!(
+                s,
+                r##"<rect x="{left:.1}" y="{top:.1}" width="{w:.1}" height="{h:.1}" fill="{}" fill-opacity="{:.3}" stroke="none"><title>{}: room probability {mass:.4}</title></rect>"##,
+                colour(t),
+                0.08 + 0.42 * t,
+                escape(scan.regions[r].name())
+            );
+        }
+        let _ = writeln!(s, "</g>");
         for e in &scan.edges {
             if levels[e.a] == level && levels[e.b] == level {
                 let ((ax, ay), (bx, by)) = (at(e.a), at(e.b));
@@ -308,7 +348,7 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
     );
     let _ = writeln!(
         s,
-        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">red numbers: the top {} guesses · star: the target · grey lines: navigable edges · dashed: no vector</text>"##,
+        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">red numbers: the top {} guesses · star: the target · grey lines: navigable edges · dashed: no vector · shaded boxes: rooms, by probability mass</text>"##,
         ly + 24.0,
         spec.numbered
     );
@@ -353,6 +393,7 @@ mod tests {
             target: Some(1),
             title: "a <bed>",
             note: None,
+            region_mass: &[],
         };
         write_map(&spec, &mut out).unwrap();
         let svg = String::from_utf8(out).unwrap();

@@ -25,7 +25,7 @@ mod http;
 
 use http::{Limits, Request, Response, host_is_local, origin_is_local};
 
-use vlloc::locate::{LocateError, LocateRequest, Locator};
+use vlloc::locate::{LocateError, LocateRequest, Locator, MAX_TURNS};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
 use vlloc::store::index_dir::IndexReader;
@@ -124,7 +124,23 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
     let body: LocateBody =
         serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
-    if body.text.chars().count() > MAX_TEXT {
+    let turns = match (body.text, body.turns) {
+        (Some(text), None) => vec![text],
+        (None, Some(turns)) => turns,
+        _ => {
+            return Err(Failure(
+                400,
+                "give exactly one of \"text\" and \"turns\"".into(),
+            ));
+        }
+    };
+    if turns.len() > MAX_TURNS {
+        return Err(Failure(
+            400,
+            format!("{} turns are over the limit of {MAX_TURNS}", turns.len()),
+        ));
+    }
+    if turns.iter().any(|t| t.chars().count() > MAX_TEXT) {
         return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
     }
     let rerank: RerankMode = match &body.rerank {
@@ -140,7 +156,7 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
         return Err(Failure(404, format!("scan {scan} is not in the index")));
     }
     let req = LocateRequest {
-        text: body.text,
+        turns,
         scan: body.scan,
         top: body.top.unwrap_or(5),
         rerank,

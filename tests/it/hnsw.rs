@@ -495,6 +495,9 @@ fn serve_and_locate_server_accept_approx() {
         "text": answer["text"],
         "rerank": answer["rerank"],
         "results": answer["results"],
+        "turns": answer["turns"],
+        "rooms": answer["rooms"],
+        "ambiguous": answer["ambiguous"],
     }))
     .unwrap();
     assert_same(&exact, &served);

@@ -139,6 +139,62 @@ fn serve_answers_like_locate_rejects_bad_requests_and_reloads() {
         assert_eq!(status, want, "{body}: {message}");
         assert!(message.contains(words), "{body}: {message}");
     }
+    // A conversation: "turns" gets the CLI's fused answer, and `locate --server` sends them.
+    let turns = [
+        "I'm in a living room",
+        "there is a grey sofa",
+        "and a plant by the window",
+    ];
+    for args in [
+        vec![
+            "--scan",
+            "gZ6f7yhEvPG",
+            "--top",
+            "0",
+            "--rerank",
+            "within:3",
+        ],
+        vec!["--top", "3"],
+    ] {
+        let mut body = serde_json::json!({ "turns": turns });
+        for pair in args.chunks(2) {
+            let key = pair[0].trim_start_matches("--");
+            body[key] = match pair[1].parse::<usize>() {
+                Ok(n) => n.into(),
+                Err(_) => pair[1].into(),
+            };
+        }
+        let (status, answer) = post(&server.url, &body.to_string());
+        assert_eq!(status, 200, "{answer}");
+        let mut local = vec!["locate", "--index", i, "--json"];
+        local.extend(&args);
+        local.extend(turns);
+        let cli: serde_json::Value = serde_json::from_str(&run_ok(&local)).unwrap();
+        for field in ["scan", "text", "results", "turns", "rooms", "ambiguous"] {
+            assert_eq!(answer[field], cli[field], "{args:?}: {field}");
+        }
+        assert_eq!(answer["turns"].as_array().unwrap().len(), 3);
+        let mut remote = vec!["locate", "--server", &server.url, "--json"];
+        remote.extend(&args);
+        remote.extend(turns);
+        assert_eq!(run_ok(&remote), run_ok(&local), "{args:?}");
+    }
+    let many = serde_json::json!({ "turns": vec!["a bed"; 33] }).to_string();
+    let turn_cases = [
+        (r#"{"text": "x", "turns": ["y"]}"#, "exactly one"),
+        (r#"{"scan": "gZ6f7yhEvPG"}"#, "exactly one"),
+        (r#"{"turns": []}"#, "no turns"),
+        (many.as_str(), "over the limit of 32"),
+        (r#"{"turns": ["a bed", " "]}"#, "turn 2 of 2 is empty"),
+    ];
+    for (body, words) in turn_cases {
+        let (status, answer) = post(&server.url, body);
+        let message = answer["error"].as_str().unwrap_or_default();
+        assert_eq!(status, 400, "{body}: {message}");
+        assert!(message.contains(words), "{body}: {message}");
+    }
+    let long_turn = format!(r#"{{"turns": ["a bed", "{}"]}}"#, "word ".repeat(1000));
+    assert_eq!(post(&server.url, &long_turn).0, 413);
     let huge = format!(r#"{{"text": "{}"}}"#, "a".repeat(100_000));
     assert_eq!(post(&server.url, &huge).0, 413);
     let long = format!(r#"{{"text": "{}"}}"#, "word ".repeat(1000));
