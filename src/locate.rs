@@ -21,8 +21,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::conversation::fusion;
-use crate::conversation::split::{PartKind, split_to_fit};
+use crate::conversation::split::{Part, PartKind, split_to_fit};
 use crate::dataset::Scan;
+use crate::model::tokenize::Tokens;
 use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
 use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
@@ -329,20 +330,30 @@ impl Locator {
         let t0 = Instant::now();
         let tokenizer = self.encoder.tokenizer();
         let context = tokenizer.context_length();
+        // (turn, part, its tokens): a turn that fits is one part, tokenized once.
         let mut parts = Vec::new();
         for (turn, utterance) in request.turns.iter().enumerate() {
             // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
-            tokenizer.encode(utterance)?;
+            let whole = tokenizer.encode(utterance)?;
+            if !whole.truncated {
+                let part = Part {
+                    text: utterance.clone(),
+                    kind: PartKind::Whole,
+                    tokens: whole.untruncated_len,
+                    clause_exceeds_context: false,
+                };
+                parts.push((turn, part, whole));
+                continue;
+            }
             let count = |t: &str| {
                 tokenizer
                     .encode(t)
                     .map_or(usize::MAX, |t| t.untruncated_len)
             };
-            parts.extend(
-                split_to_fit(utterance, context, count)
-                    .into_iter()
-                    .map(|p| (turn, p)),
-            );
+            for part in split_to_fit(utterance, context, count) {
+                let tokens = tokenizer.encode(&part.text)?;
+                parts.push((turn, part, tokens));
+            }
             if parts.len() > MAX_PARTS {
                 return Err(LocateError::Invalid(format!(
                     "the query splits into more than {MAX_PARTS} parts of {context} tokens: \
@@ -350,14 +361,12 @@ impl Locator {
                 )));
             }
         }
-        let texts: Vec<&str> = parts.iter().map(|(_, p)| p.text.as_str()).collect();
-        let (tokens, embeddings) = self.encoder.encode_texts(&texts)?;
+        let tokens: Vec<Tokens> = parts.iter().map(|(_, _, t)| t.clone()).collect();
+        let embeddings = self.encoder.encode_tokens(&tokens)?;
         let encode_ms = ms(t0);
         let queries: Vec<&[f32]> = embeddings.rows().collect();
         let mut result = self.answer(request, &queries)?;
-        for (report, ((turn, part), tokens)) in
-            result.turns.iter_mut().zip(parts.into_iter().zip(tokens))
-        {
+        for (report, (turn, part, tokens)) in result.turns.iter_mut().zip(parts) {
             report.text = part.text;
             report.part_of = turn;
             report.split = part.kind;
