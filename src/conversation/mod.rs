@@ -2,12 +2,12 @@
 //! one description, read into what the text encoder can use.
 //!
 //! A query is a list of **turns** (utterances: "I'm in a bedroom", "there's a window on my
-//! left", "no, not the kitchen"). Each turn is evidence about the same place, so the
-//! engine's later fusion treats turns as independent observations of one view v (naive
-//! Bayes over a uniform prior): log p(v | t₁..t_k) = Σ_k λ s_k(v) − log Z, where s_k is the
-//! CLIP score of turn k and λ the model's logit scale over a fitted temperature
-//! (../shared/docs/conversation.md). The building blocks here are pure text functions that
-//! come before that fusion; nothing here encodes, scores or prints:
+//! left", "no, not the kitchen"). Each turn is evidence about the same place, so [`fusion`]
+//! treats turns as independent observations of one view v (naive Bayes over a uniform
+//! prior): log p(v | t₁..t_k) = Σ_k λ s_k(v) − log Z, where s_k is the CLIP score of turn k
+//! and λ the model's logit scale over a temperature (../shared/docs/conversation.md). The
+//! building blocks here are pure functions (text, then arithmetic on scores); nothing here
+//! encodes, reads the index or prints:
 //!
 //! - [`split`]: a turn longer than the encoder's context (77 CLIP tokens) is split into
 //!   parts that each fit, by sentences, then clauses, then word windows, and every part is
@@ -20,8 +20,12 @@
 //!   does not read negation, so a negated clause embedded as written would count for what it
 //!   denies. An utterance without negation goes through unchanged.
 //!
+//! - [`fusion`]: the turns' scores fused into one posterior over a scan's views (the
+//!   product of per-turn likelihoods, in log space), and that posterior summed per room.
+//!
 //! How they compose for one turn: [`negation::read`] first (its clauses need the whole
 //! utterance), then [`split::split_to_fit`] on the positive text and on each negated phrase
 //! that is too long; each part is encoded and fused as a turn of its own.
+pub mod fusion;
 pub mod negation;
 pub mod split;
