@@ -120,11 +120,12 @@ impl State {
 /// A served error: HTTP status and message.
 struct Failure(u16, String);
 
-/// Reads a `POST /locate` body: the request and its rerank mode, or the refusal.
-fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, RerankMode), Failure> {
-    let body: LocateBody =
+/// Reads a `POST /locate` body: the request (its text or turns taken out), the turns and the
+/// rerank mode, or the refusal.
+fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, Vec<String>, RerankMode), Failure> {
+    let mut body: LocateBody =
         serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
-    let turns = match (body.text, body.turns) {
+    let turns = match (body.text.take(), body.turns.take()) {
         (Some(text), None) => vec![text],
         (None, Some(turns)) => turns,
         _ => {
@@ -134,6 +135,9 @@ fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, RerankMode), Failure> {
             ));
         }
     };
+    if turns.is_empty() {
+        return Err(Failure(400, "\"turns\" is empty: give at least one".into()));
+    }
     if turns.len() > MAX_TURNS {
         return Err(Failure(
             400,
@@ -149,12 +153,12 @@ fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, RerankMode), Failure> {
             .parse()
             .map_err(|e| Failure(400, format!("rerank: {e}")))?,
     };
-    Ok((body, rerank))
+    Ok((body, turns, rerank))
 }
 
 fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
-    let (body, rerank) = parse_locate_body(body)?;
+    let (body, turns, rerank) = parse_locate_body(body)?;
     let locator = state.locator().with_approx(body.approx.unwrap_or(false));
     if let Some(scan) = &body.scan
         && !locator.snapshot.scans.contains_key(scan)
@@ -338,8 +342,9 @@ mod fuzz {
 
     fn locate_body(data: &[u8]) -> Outcome {
         match parse_locate_body(data) {
-            Ok((body, rerank)) => {
-                assert!(body.text.chars().count() <= MAX_TEXT);
+            Ok((_, turns, rerank)) => {
+                assert!((1..=MAX_TURNS).contains(&turns.len()));
+                assert!(turns.iter().all(|t| t.chars().count() <= MAX_TEXT));
                 // A mode parsed from the request reads back the same from its own name.
                 let again: RerankMode = rerank.to_string().parse().expect("its own name parses");
                 assert_eq!(again.to_string(), rerank.to_string());
