@@ -184,9 +184,15 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         intra_threads: config.threads.max(1),
         max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
     })?;
+    // Each query as one text. A dialogue is its turns joined with a space for now: fused
+    // evaluation (a product of per-turn posteriors) comes with the turn-fusion work.
+    let texts: BTreeMap<&str, std::borrow::Cow<str>> = kept
+        .iter()
+        .map(|(q, _)| (q.id.as_str(), q.text()))
+        .collect();
     // Encode each distinct text once, in batches of similar token length (a batch is
     // padded to its longest member, so sorting by length wastes almost nothing).
-    let mut distinct: Vec<&str> = kept.iter().map(|(q, _)| q.text.as_str()).collect();
+    let mut distinct: Vec<&str> = texts.values().map(|t| t.as_ref()).collect();
     distinct.sort_unstable();
     distinct.dedup();
     let mut tokenized: Vec<(&str, crate::model::Tokens)> = distinct
@@ -235,7 +241,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                 id: q.id.clone(),
                 source,
             };
-            let cosines = score_views(slice, &vectors[q.text.as_str()], Pooling::Max);
+            let cosines = score_views(slice, &vectors[texts[q.id.as_str()].as_ref()], Pooling::Max);
             let candidates = config
                 .protocol
                 .candidates(config.seed, &q.id, target, &available)

@@ -144,7 +144,7 @@ fn output_reads_back_through_the_dataset_readers() {
     assert!(
         queries
             .iter()
-            .all(|q| !q.text.is_empty() && ids.contains(&q.scan))
+            .all(|q| !q.text().is_empty() && ids.contains(&q.scan))
     );
     // The same data through `vlloc info`.
     let info = run_ok(&["info", "--data", out.to_str().unwrap()]);

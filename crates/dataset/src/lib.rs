@@ -4,13 +4,15 @@
 //! optionally, per-scan folders `DIR/<scan>/` (or the downloader's `DIR/v1/scans/<scan>/`)
 //! with `house_segmentations/<scan>.house` and panoramas. Graphs alone are a valid dataset;
 //! regions and images are optional, and commands that need them say which are missing.
-//! Query files are read apart from a dataset: vlloc's `queries.jsonl` ([`queries`]) and the
+//! Query files are read apart from a dataset: vlloc's `queries.jsonl` ([`queries`]), the synthetic
+//! ground truth `facts.jsonl` ([`facts`]) and the
 //! WAY/LED benchmark's dialogues ([`way`]).
 use std::path::{Path, PathBuf};
 
 pub mod bounded;
 pub mod connectivity;
 mod error;
+pub mod facts;
 pub mod house;
 pub mod panorama;
 pub mod queries;
