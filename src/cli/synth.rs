@@ -1,5 +1,6 @@
 //! `vlloc synth`: write a synthetic dataset in the Matterport3D layout (connectivity JSON,
-//! `.house`, panoramas) plus `queries.jsonl`, for tests, the demo, benchmarks and finetuning.
+//! `.house`, panoramas) plus `queries.jsonl` and `facts.jsonl`, for tests, the demo, benchmarks
+//! and finetuning.
 //! The work is in [`vlloc_synth`]; this file maps flags to [`SynthOptions`] and prints a
 //! short summary.
 use std::path::PathBuf;
@@ -59,6 +60,14 @@ pub struct SynthArgs {
     /// Descriptions per included view in queries.jsonl.
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub queries_per_view: usize,
+    /// Dialogue queries per included view (2-4 turns adding details), appended to
+    /// queries.jsonl after the single descriptions, which stay as they are without them.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub dialogues_per_view: usize,
+    /// Negation queries per included view (a description plus "there is no X"), appended
+    /// after the dialogues.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub negations_per_view: usize,
     /// JPEG quality (1-100).
     #[arg(long, value_name = "Q", default_value_t = 90)]
     pub quality: u8,
@@ -84,6 +93,8 @@ impl SynthArgs {
             rooms: self.rooms,
             levels: self.levels,
             queries_per_view: self.queries_per_view,
+            dialogues_per_view: self.dialogues_per_view,
+            negations_per_view: self.negations_per_view,
             jpeg_quality: self.quality,
             force: self.force,
         }
@@ -109,11 +120,11 @@ pub fn run(args: SynthArgs) -> Result<()> {
             if s.levels == 1 { "" } else { "s" },
             s.objects,
             s.images,
-            s.queries
+            s.queries + s.dialogues + s.negations
         );
         totals.0 += s.views;
         totals.1 += s.images;
-        totals.2 += s.queries;
+        totals.2 += s.queries + s.dialogues + s.negations;
     }
     println!(
         "wrote {} scan{} ({} views, {} images, {} queries) to {} in {secs:.2} s",

@@ -133,6 +133,26 @@ pub fn facts(world: &World, v: usize, vis: &Visibility) -> Option<Facts> {
     })
 }
 
+/// The objects drawn noticeably in view `v`'s panorama, in id order, by the thresholds the
+/// descriptions use: objects of the view's room covering [`OBJECT_MIN`] of the sphere,
+/// objects seen through a doorway [`FAR_OBJECT_MIN`]. Occluded parts cover nothing (the
+/// coverage is the renderer's first hit per ray), so an object hidden behind another is out.
+pub fn drawn(world: &World, v: usize, vis: &Visibility) -> Vec<usize> {
+    let Some(r) = world.views[v].room else {
+        return Vec::new();
+    };
+    (0..world.objects.len())
+        .filter(|&o| {
+            let min = if world.objects[o].room == r {
+                OBJECT_MIN
+            } else {
+                FAR_OBJECT_MIN
+            };
+            vis.objects[o] >= min
+        })
+        .collect()
+}
+
 /// Is a visible mirror hung right above a visible sink?
 fn mirror_over_sink(world: &World, seen: &[usize]) -> bool {
     seen.iter().any(|&m| {
@@ -195,7 +215,31 @@ fn number(n: usize) -> &'static str {
 
 /// Noun phrase for the walls.
 fn walls_np(rng: &mut ChaCha8Rng, w: &WallStyle) -> String {
-    let templates: &[&str] = match w.pattern {
+    wall_colours(pick(rng, wall_templates(w.pattern)), w)
+}
+
+/// The walls in the words descriptions use, without the variation: `facts.jsonl`'s "wall".
+pub fn wall_words(w: &WallStyle) -> String {
+    wall_colours(wall_templates(w.pattern)[0], w)
+}
+
+/// The floor in the words descriptions use (the plain template): `facts.jsonl`'s "floor".
+pub fn floor_words(f: &FloorStyle) -> String {
+    let c = f.colour.name();
+    match f.kind {
+        FloorKind::Wood => match f.colour {
+            Colour::Tan => "light wood floor".to_string(),
+            Colour::DarkBrown => "dark wood floor".to_string(),
+            _ => "wooden floor".to_string(),
+        },
+        FloorKind::Tiles => format!("{c} floor tiles"),
+        FloorKind::Carpet => format!("{c} carpet"),
+        FloorKind::Checker => format!("{c} and white checkered floor"),
+    }
+}
+
+fn wall_templates(p: WallPattern) -> &'static [&'static str] {
+    match p {
         WallPattern::Plain => &["{c} walls", "plain {c} walls", "{c} painted walls"],
         WallPattern::Stripes => &[
             "{c} walls with {c2} stripes",
@@ -221,8 +265,7 @@ fn walls_np(rng: &mut ChaCha8Rng, w: &WallStyle) -> String {
             "two-tone walls, {c} above {c2} panelling",
         ],
         WallPattern::Brick => &["{c} brick walls", "exposed {c} brick walls"],
-    };
-    wall_colours(pick(rng, templates), w)
+    }
 }
 
 /// Sentence about the walls.
@@ -651,6 +694,162 @@ pub fn describe(rng: &mut ChaCha8Rng, f: &Facts) -> String {
         sentences.insert(0, room_sentence(rng, f.room));
     }
     sentences.join(" ")
+}
+
+/// A thing one dialogue turn names, so a test can check that each turn adds a new one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mention {
+    Room(RoomType),
+    Object(ObjectKind),
+    Walls,
+    Floor,
+    /// The `n`-th visible neighbouring room, of this type.
+    Doorway(RoomType, usize),
+}
+
+/// A dialogue about one view, as a person adds details: 2 to 4 turns, the first short and
+/// general (the room, or the most visible object), each later one naming things no earlier
+/// turn named (an object, possibly with its colour, companion or distance; the walls; the
+/// floor; a room through a doorway). Every turn comes with what it names.
+pub fn dialogue(rng: &mut ChaCha8Rng, f: &Facts) -> Vec<(String, Vec<Mention>)> {
+    #[derive(Clone, Copy)]
+    enum Atom {
+        Object(usize),
+        Walls,
+        Floor,
+        Doorway(usize),
+    }
+    let mut turns: Vec<(String, Vec<Mention>)> = Vec::new();
+    let mut used: Vec<ObjectKind> = Vec::new();
+    let opener = if !f.objects.is_empty() && rng.random_bool(0.3) {
+        let g = Group {
+            with: None,
+            ..f.objects[0].clone()
+        };
+        let np = object_np(rng, &g, false);
+        let t = pick(rng, &["I see {o}.", "There's {o}.", "I'm next to {o}."]);
+        let t = if g.dist >= 1.3 && t.starts_with("I'm next") {
+            "I see {o}."
+        } else {
+            t
+        };
+        used.push(g.kind);
+        (
+            t.replace("{o}", &np),
+            vec![Mention::Object(g.kind)],
+            Some(0),
+        )
+    } else {
+        (
+            room_sentence(rng, f.room),
+            vec![Mention::Room(f.room)],
+            None,
+        )
+    };
+    let mut atoms: Vec<Atom> = (0..f.objects.len())
+        .filter(|&i| Some(i) != opener.2)
+        .map(Atom::Object)
+        .chain([Atom::Walls, Atom::Floor])
+        .chain((0..f.neighbours.len().min(2)).map(Atom::Doorway))
+        .collect();
+    turns.push((opener.0, opener.1));
+    atoms.shuffle(rng);
+    let want = 1 + rng.random_range(1..=3usize);
+    for atom in atoms {
+        if turns.len() >= want {
+            break;
+        }
+        let turn = match atom {
+            Atom::Object(i) => {
+                let g = &f.objects[i];
+                if used.contains(&g.kind) {
+                    continue;
+                }
+                // A companion already named (or named later on its own) is not repeated.
+                let with = g
+                    .with
+                    .filter(|w| !used.contains(&w.1) && rng.random_bool(0.6));
+                let g = Group { with, ..g.clone() };
+                let np = object_np(rng, &g, true);
+                let lone = g.count == 1;
+                let t = if lone && g.dist < 1.3 {
+                    pick(
+                        rng,
+                        &["Right next to me there's {o}.", "There's {o} right by me."],
+                    )
+                } else if lone && g.dist > 3.5 {
+                    pick(
+                        rng,
+                        &[
+                            "Across the room there's {o}.",
+                            "There's {o} on the far side of the room.",
+                        ],
+                    )
+                } else {
+                    pick(
+                        rng,
+                        &[
+                            "There's also {o}.",
+                            "I can also see {o}.",
+                            "And there's {o}.",
+                            "Oh, and {o}.",
+                        ],
+                    )
+                };
+                let mut m = vec![Mention::Object(g.kind)];
+                used.push(g.kind);
+                if let Some((_, k)) = with {
+                    m.push(Mention::Object(k));
+                    used.push(k);
+                }
+                (t.replace("{o}", &np), m)
+            }
+            Atom::Walls => (walls_sentence(rng, &f.wall), vec![Mention::Walls]),
+            Atom::Floor => (floor_sentence(rng, &f.floor), vec![Mention::Floor]),
+            Atom::Doorway(i) => {
+                let n = f.neighbours[i];
+                let detail = n.1.is_some_and(|o| !used.contains(&o)) && rng.random_bool(0.4);
+                let np = neighbour_np(rng, &n, f.room, detail);
+                let t = pick(
+                    rng,
+                    &[
+                        "Through a doorway I can see {n}.",
+                        "There's a doorway to {n}.",
+                        "The door leads to {n}.",
+                    ],
+                );
+                let mut m = vec![Mention::Doorway(n.0, i)];
+                if let Some(o) = n.1.filter(|_| detail && n.0 != RoomType::Stairs) {
+                    m.push(Mention::Object(o));
+                    used.push(o);
+                }
+                (t.replace("{n}", &np), m)
+            }
+        };
+        turns.push(turn);
+    }
+    turns
+}
+
+/// A description plus a sentence saying that one of `absent` (kinds not drawn in the view
+/// but present elsewhere in the building) is not there, with varied phrasing. Returns the
+/// text and the negated kind; `None` when nothing is absent.
+pub fn negation(
+    rng: &mut ChaCha8Rng,
+    f: &Facts,
+    absent: &[ObjectKind],
+) -> Option<(String, ObjectKind)> {
+    let k = *absent.choose(rng)?;
+    let base = describe(rng, f);
+    let name = k.name();
+    let neg = match rng.random_range(0..3) {
+        0 => format!("There is no {name}."),
+        1 => format!("I can't see {}.", with_article(name)),
+        _ => format!("No {name} here."),
+    };
+    // Keyword lists have no full stop; the negation is a sentence of its own.
+    let sep = if base.ends_with('.') { " " } else { ". " };
+    Some((format!("{base}{sep}{neg}"), k))
 }
 
 #[cfg(test)]

@@ -79,6 +79,10 @@ pub struct SynthOptions {
     pub levels: Option<usize>,
     /// Descriptions per included view.
     pub queries_per_view: usize,
+    /// Dialogue queries per included view, written after all single descriptions.
+    pub dialogues_per_view: usize,
+    /// Negation queries per included view, written after the dialogues.
+    pub negations_per_view: usize,
     /// JPEG quality, 1..=100.
     pub jpeg_quality: u8,
     /// Write into a non-empty output directory.
@@ -97,6 +101,8 @@ impl Default for SynthOptions {
             rooms: None,
             levels: None,
             queries_per_view: 2,
+            dialogues_per_view: 0,
+            negations_per_view: 0,
             jpeg_quality: 90,
             force: false,
         }
@@ -122,8 +128,14 @@ pub struct ScanSummary {
     pub objects: usize,
     /// Image files written.
     pub images: usize,
-    /// Descriptions written.
+    /// Single descriptions written.
     pub queries: usize,
+    /// Dialogue queries written.
+    pub dialogues: usize,
+    /// Negation queries written.
+    pub negations: usize,
+    /// Lines written to `facts.jsonl`.
+    pub facts: usize,
 }
 
 /// Summary of a `generate` run.
@@ -209,11 +221,14 @@ fn check_options(o: &SynthOptions) -> Result<(), SynthError> {
     {
         return bad(format!("--levels must be 1 or 2, got {l}"));
     }
-    if o.queries_per_view > 20 {
-        return bad(format!(
-            "--queries-per-view must be 0..=20, got {}",
-            o.queries_per_view
-        ));
+    for (flag, n) in [
+        ("--queries-per-view", o.queries_per_view),
+        ("--dialogues-per-view", o.dialogues_per_view),
+        ("--negations-per-view", o.negations_per_view),
+    ] {
+        if n > 20 {
+            return bad(format!("{flag} must be 0..=20, got {n}"));
+        }
     }
     if !(1..=100).contains(&o.jpeg_quality) {
         return bad(format!("--quality must be 1..=100, got {}", o.jpeg_quality));
@@ -255,27 +270,32 @@ fn prepare_out(out: &Path, force: bool) -> Result<(), SynthError> {
 pub fn generate(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthError> {
     check_options(opts)?;
     // Read inputs before touching the output, so a bad input leaves nothing behind.
-    let mut worlds: Vec<(World, ChaCha8Rng)> = Vec::new();
+    // Each building with its RNG and its stream number (the conversation queries draw from
+    // a second RNG on the same stream, so adding them leaves the single descriptions as
+    // they were).
+    let mut worlds: Vec<(World, ChaCha8Rng, u64)> = Vec::new();
     if opts.graph_from.is_empty() {
         for i in 0..opts.scans {
-            let mut rng = scan_rng(opts.seed, i as u64 + 1);
+            let stream = i as u64 + 1;
+            let mut rng = scan_rng(opts.seed, stream);
             let mut w = native_world(&mut rng, opts);
-            while worlds.iter().any(|(o, _)| o.scan_id == w.scan_id) {
+            while worlds.iter().any(|(o, _, _)| o.scan_id == w.scan_id) {
                 w.scan_id = scan_id(&mut rng);
             }
-            worlds.push((w, rng));
+            worlds.push((w, rng, stream));
         }
     } else {
         for (i, path) in opts.graph_from.iter().enumerate() {
-            let mut rng = scan_rng(opts.seed, 1_000_000 + i as u64);
+            let stream = 1_000_000 + i as u64;
+            let mut rng = scan_rng(opts.seed, stream);
             let w = graph_world(&mut rng, path)?;
-            if worlds.iter().any(|(o, _)| o.scan_id == w.scan_id) {
+            if worlds.iter().any(|(o, _, _)| o.scan_id == w.scan_id) {
                 return Err(SynthError::Options(format!(
                     "--graph-from: scan {} given twice",
                     w.scan_id
                 )));
             }
-            worlds.push((w, rng));
+            worlds.push((w, rng, stream));
         }
     }
     prepare_out(out, opts.force)?;
@@ -287,7 +307,10 @@ pub fn generate(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthEr
     };
     let mut summaries = Vec::new();
     let mut queries = String::new();
-    for (world, rng) in &mut worlds {
+    let (mut dialogues, mut negations, mut facts_jsonl) =
+        (String::new(), String::new(), String::new());
+    for (world, rng, stream) in &mut worlds {
+        let mut conv_rng = scan_rng(opts.seed ^ CONVERSATION_SEED, *stream);
         if world.visible.is_empty() {
             let visible = links::visible_matrix(world, &Tracer::new(world));
             world.visible = visible;
@@ -308,11 +331,51 @@ pub fn generate(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthEr
             })
             .collect();
         let mut n_queries = 0;
+        let (mut n_dialogues, mut n_negations, mut n_facts) = (0, 0, 0);
+        // Kinds anywhere in the building, for "there is no X" that is true here only.
+        let mut building_kinds: Vec<catalog::ObjectKind> =
+            world.objects.iter().map(|o| o.kind).collect();
+        building_kinds.sort();
+        building_kinds.dedup();
         for (i, v) in vis.iter().enumerate() {
             let Some(v) = v else { continue };
             let Some(facts) = describe::facts(world, i, v) else {
                 continue;
             };
+            let line = facts_line(world, i, v);
+            write::json_line(&mut facts_jsonl, &line);
+            n_facts += 1;
+            for k in 0..opts.dialogues_per_view {
+                let turns = describe::dialogue(&mut conv_rng, &facts);
+                let line = write::DialogueLine {
+                    id: format!("{}_{i:03}_d{k}", world.scan_id),
+                    scan: &world.scan_id,
+                    view: &world.views[i].id,
+                    kind: "dialogue",
+                    turns: turns.into_iter().map(|t| t.0).collect(),
+                };
+                write::json_line(&mut dialogues, &line);
+                n_dialogues += 1;
+            }
+            if opts.negations_per_view > 0 {
+                let absent = absent_kinds(world, i, v, &line.visible, &building_kinds);
+                for k in 0..opts.negations_per_view {
+                    let Some((text, negated)) = describe::negation(&mut conv_rng, &facts, &absent)
+                    else {
+                        break;
+                    };
+                    let line = write::NegationLine {
+                        id: format!("{}_{i:03}_n{k}", world.scan_id),
+                        scan: &world.scan_id,
+                        view: &world.views[i].id,
+                        kind: "negation",
+                        text,
+                        negated: negated.name(),
+                    };
+                    write::json_line(&mut negations, &line);
+                    n_negations += 1;
+                }
+            }
             let mut seen: Vec<String> = Vec::new();
             for k in 0..opts.queries_per_view {
                 let mut text = describe::describe(rng, &facts);
@@ -356,6 +419,9 @@ pub fn generate(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthEr
             objects: world.objects.len(),
             images: n_images,
             queries: n_queries,
+            dialogues: n_dialogues,
+            negations: n_negations,
+            facts: n_facts,
         });
     }
     let mut scans_txt = String::new();
@@ -367,8 +433,73 @@ pub fn generate(opts: &SynthOptions, out: &Path) -> Result<SynthSummary, SynthEr
         &out.join("connectivity").join("scans.txt"),
         scans_txt.as_bytes(),
     )?;
+    // Single descriptions first, exactly as before conversation queries existed, so
+    // evaluations over them keep their ids, texts and order.
+    queries.push_str(&dialogues);
+    queries.push_str(&negations);
     write::write_file(&out.join("queries.jsonl"), queries.as_bytes())?;
+    write::write_file(&out.join("facts.jsonl"), facts_jsonl.as_bytes())?;
     Ok(SynthSummary { scans: summaries })
+}
+
+/// Mixed into the seed of the conversation queries' RNG.
+const CONVERSATION_SEED: u64 = 0x6469_616c_6f67_7565;
+
+/// The `facts.jsonl` line of view `i` (which has a room), from the describer's visibility.
+fn facts_line<'w>(world: &'w World, i: usize, vis: &render::Visibility) -> write::FactsLine<'w> {
+    let drawn = describe::drawn(world, i, vis);
+    let mut visible: Vec<&'static str> = drawn
+        .iter()
+        .map(|&o| world.objects[o].kind.mpcat40().1)
+        .collect();
+    visible.sort_unstable();
+    visible.dedup();
+    let mut objects: Vec<&'static str> = drawn
+        .iter()
+        .map(|&o| world.objects[o].kind.name())
+        .collect();
+    objects.sort_unstable();
+    objects.dedup();
+    let r = world.views[i].room.unwrap_or(0);
+    let room = &world.rooms[r];
+    write::FactsLine {
+        scan: &world.scan_id,
+        view: &world.views[i].id,
+        room_type: vlloc_dataset::region_name(room.kind.code()).unwrap_or("other room"),
+        region_index: r,
+        level: room.level,
+        visible,
+        objects,
+        wall: describe::wall_words(&room.wall),
+        floor: describe::floor_words(&room.floor),
+    }
+}
+
+/// Kinds that may be negated at view `i`: in another room of the building, none in the
+/// view's own room (an occluded one would make "there is no X" false), not drawn at all in
+/// this view (not even a sliver through a doorway), and not of a category that is visible
+/// (so "no X" holds for X's mpcat40 category too). Stairs are left out ("no staircase"
+/// next to a stairwell reads oddly).
+fn absent_kinds(
+    world: &World,
+    i: usize,
+    vis: &render::Visibility,
+    visible: &[&str],
+    building: &[catalog::ObjectKind],
+) -> Vec<catalog::ObjectKind> {
+    building
+        .iter()
+        .copied()
+        .filter(|&k| {
+            k != catalog::ObjectKind::Stairs
+                && !visible.contains(&k.mpcat40().1)
+                && world
+                    .objects
+                    .iter()
+                    .zip(&vis.objects)
+                    .all(|(o, &c)| o.kind != k || (c == 0.0 && Some(o.room) != world.views[i].room))
+        })
+        .collect()
 }
 
 /// A fully synthetic building.
@@ -572,6 +703,416 @@ mod tests {
             }
         }
         assert!(checked > 300);
+    }
+
+    /// Two rooms without a door: a bedroom (camera, a bed in the open, a piano shut inside
+    /// a wardrobe, a window decal) and a kitchen next door with a fridge.
+    fn hand_built_world() -> World {
+        use catalog::{Colour, FloorKind, WallPattern};
+        use geom::{Rect, v3};
+        use scene::{Decal, DecalLook, FloorStyle, Level, Mat, Object, Prim, Room, WallStyle};
+        let room = |x0: f64, x1: f64, kind: RoomType, objects: Vec<usize>| Room {
+            rect: Rect::new(x0, 0.0, x1, 4.0),
+            z0: 0.0,
+            z1: 2.6,
+            level: 0,
+            kind,
+            wall: WallStyle {
+                colour: Colour::Blue,
+                pattern: WallPattern::Plain,
+                colour2: Colour::White,
+                scale: 0.3,
+            },
+            floor: FloorStyle {
+                kind: FloorKind::Carpet,
+                colour: Colour::Grey,
+                colour2: Colour::Grey,
+            },
+            ceiling: Colour::White,
+            trim: Colour::White,
+            exterior: [true; 4],
+            stairs: None,
+            objects,
+        };
+        let solid = |lo: V3, hi: V3| Prim::Box {
+            lo,
+            hi,
+            mat: Mat::Solid([0.5, 0.4, 0.3]),
+        };
+        let prims = vec![
+            solid(v3(3.5, 1.0, 0.0), v3(4.8, 3.0, 0.6)),   // bed
+            solid(v3(0.3, 0.3, 0.0), v3(0.7, 0.7, 0.5)),   // piano, inside the wardrobe
+            solid(v3(0.05, 0.05, 0.0), v3(1.2, 1.2, 2.2)), // wardrobe
+            solid(v3(6.0, 1.0, 0.0), v3(6.7, 1.7, 1.8)),   // fridge, next door
+        ];
+        let object = |kind: ObjectKind, room: usize, p: usize| {
+            let (lo, hi) = prims[p].bounds();
+            Object {
+                kind,
+                room,
+                colour: None,
+                lo,
+                hi,
+                prims: p..p + 1,
+                decal: None,
+            }
+        };
+        let window = Object {
+            kind: ObjectKind::Window,
+            room: 0,
+            colour: None,
+            lo: v3(2.0, 3.99, 1.0),
+            hi: v3(3.0, 4.0, 2.0),
+            prims: 0..0,
+            decal: Some(Decal {
+                wall: 3,
+                s0: 2.0,
+                s1: 3.0,
+                z0: 1.0,
+                z1: 2.0,
+                look: DecalLook::Window,
+            }),
+        };
+        let objects = vec![
+            object(ObjectKind::Bed, 0, 0),
+            object(ObjectKind::Piano, 0, 1),
+            object(ObjectKind::Wardrobe, 0, 2),
+            object(ObjectKind::Fridge, 1, 3),
+            window,
+        ];
+        World {
+            scan_id: "HandBuilt01".into(),
+            levels: vec![Level {
+                z: 0.0,
+                rect: Rect::new(0.0, 0.0, 9.0, 4.0),
+            }],
+            rooms: vec![
+                room(0.0, 5.0, RoomType::Bedroom, vec![0, 1, 2, 4]),
+                room(5.0, 9.0, RoomType::Kitchen, vec![3]),
+            ],
+            doors: Vec::new(),
+            objects,
+            prims,
+            views: vec![
+                scene::View {
+                    id: "0".repeat(32),
+                    pose: scene::standard_pose(2.5, 2.0, 1.5),
+                    height: Some(1.5),
+                    room: Some(0),
+                    included: true,
+                },
+                scene::View {
+                    id: "1".repeat(32),
+                    pose: scene::standard_pose(7.5, 3.0, 1.5),
+                    height: Some(1.5),
+                    room: Some(1),
+                    included: true,
+                },
+            ],
+            unobstructed: vec![vec![false; 2]; 2],
+            visible: vec![vec![false; 2]; 2],
+        }
+    }
+
+    #[test]
+    fn facts_list_exactly_what_the_renderer_drew() {
+        let world = hand_built_world();
+        let tracer = Tracer::new(&world);
+        let (cam, room) = write::camera(&world, 0).unwrap();
+        let vis = render::visibility(&tracer, cam, room);
+        // The renderer's own word: the piano (shut in the wardrobe) and the fridge (behind
+        // a wall without a door) cover nothing; the rest covers a noticeable part.
+        assert_eq!(vis.objects[1], 0.0, "piano occluded");
+        assert_eq!(vis.objects[3], 0.0, "fridge out of view");
+        let line = facts_line(&world, 0, &vis);
+        assert_eq!(line.visible, ["bed", "cabinet", "window"]);
+        assert_eq!(line.objects, ["bed", "wardrobe", "window"]);
+        assert_eq!(
+            (line.room_type, line.region_index, line.level),
+            ("bedroom", 0, 0)
+        );
+        assert_eq!(
+            (line.wall.as_str(), line.floor.as_str()),
+            ("blue walls", "grey carpet")
+        );
+        // The same at an output resolution: the objects first hit by a 512x256 panorama's
+        // rays are exactly the ones listed.
+        let mut hit: Vec<&str> = (0..256)
+            .flat_map(|v| (0..512).map(move |u| (u, v)))
+            .filter_map(|(u, v)| {
+                tracer
+                    .trace(cam, equirect_dir(u, v, 512, 256), room, 0.0)
+                    .object
+            })
+            .map(|o| world.objects[o as usize].kind.name())
+            .collect();
+        hit.sort_unstable();
+        hit.dedup();
+        assert_eq!(hit, line.objects);
+        // Absent here and present elsewhere: the fridge only (the piano is in this room).
+        let building = [
+            ObjectKind::Bed,
+            ObjectKind::Piano,
+            ObjectKind::Wardrobe,
+            ObjectKind::Fridge,
+            ObjectKind::Window,
+        ];
+        assert_eq!(
+            absent_kinds(&world, 0, &vis, &line.visible, &building),
+            [ObjectKind::Fridge]
+        );
+        // From the kitchen: the fridge alone; bed, piano, wardrobe and window are absent.
+        let (cam, room) = write::camera(&world, 1).unwrap();
+        let vis = render::visibility(&tracer, cam, room);
+        let line = facts_line(&world, 1, &vis);
+        assert_eq!(line.visible, ["appliances"]);
+        assert_eq!(line.room_type, "kitchen");
+        let mut absent = absent_kinds(&world, 1, &vis, &line.visible, &building);
+        absent.sort();
+        assert_eq!(absent.len(), 4);
+    }
+
+    /// Does `text` name kind `k` (any of its names or its plural)?
+    fn names_kind(text: &[String], k: ObjectKind) -> bool {
+        k.names().iter().chain([&k.plural()]).any(|n| says(text, n))
+    }
+
+    /// Worlds of a few seeds with each described view's facts, drawn kinds and facts line.
+    fn described_views(
+        seeds: std::ops::Range<u64>,
+        mut each: impl FnMut(&World, usize, &describe::Facts, &render::Visibility),
+    ) {
+        for seed in seeds {
+            let mut rng = scan_rng(seed, 1);
+            let mut world = native_world(&mut rng, &SynthOptions::default());
+            world.visible = links::visible_matrix(&world, &Tracer::new(&world));
+            let tracer = Tracer::new(&world);
+            for i in 0..world.views.len() {
+                let Some((cam, room)) = write::camera(&world, i) else {
+                    continue;
+                };
+                let vis = render::visibility(&tracer, cam, room);
+                if let Some(f) = describe::facts(&world, i, &vis) {
+                    each(&world, i, &f, &vis);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn dialogue_turns_name_visible_things_each_adding_a_new_one() {
+        use describe::Mention;
+        let mut rng = scan_rng(99, 1);
+        let (mut checked, mut lengths) = (0, [0usize; 5]);
+        described_views(0..2, |world, i, f, vis| {
+            let drawn: Vec<ObjectKind> = describe::drawn(world, i, vis)
+                .iter()
+                .map(|&o| world.objects[o].kind)
+                .collect();
+            for _ in 0..4 {
+                let turns = describe::dialogue(&mut rng, f);
+                assert!((2..=4).contains(&turns.len()), "{turns:?}");
+                lengths[turns.len()] += 1;
+                // A short, general opener: the room or one object.
+                assert_eq!(turns[0].1.len(), 1, "{turns:?}");
+                assert!(
+                    matches!(turns[0].1[0], Mention::Room(_) | Mention::Object(_)),
+                    "{turns:?}"
+                );
+                let mut before: Vec<Mention> = Vec::new();
+                for (text, named) in &turns {
+                    let w = words(&text.replace("TV room", "media room"));
+                    assert!(!named.is_empty(), "{text}");
+                    for m in named {
+                        assert!(!before.contains(m), "{m:?} again in {text:?}: {turns:?}");
+                        // What a turn says it names is in its words, and was drawn.
+                        let ok = match *m {
+                            Mention::Room(r) => {
+                                r == f.room
+                                    && (r.names().iter().any(|n| says(&w, n))
+                                        || r == RoomType::Stairs && says(&w, "stairs"))
+                            }
+                            Mention::Object(k) => drawn.contains(&k) && names_kind(&w, k),
+                            Mention::Walls => says(&w, "walls") || says(&w, "wallpaper"),
+                            Mention::Floor => says(&w, "floor") || says(&w, "floorboards"),
+                            Mention::Doorway(r, n) => {
+                                f.neighbours[n].0 == r && says(&w, "door") || says(&w, "doorway")
+                            }
+                        };
+                        assert!(ok, "{m:?} in {text:?}");
+                    }
+                    // No object is named that the view does not draw: with the names of
+                    // drawn objects and seen rooms taken out ("a coffee table" is no
+                    // table, "a toilet" may be the room), no object name is left.
+                    let mut rest = format!(" {} ", w.join(" "));
+                    let mut seen_names: Vec<String> = drawn
+                        .iter()
+                        .flat_map(|k| k.names().iter().copied().chain([k.plural()]))
+                        .chain(f.room.names().iter().copied())
+                        .chain(
+                            f.neighbours
+                                .iter()
+                                .flat_map(|n| n.0.names().iter().copied()),
+                        )
+                        .map(|n| format!(" {} ", words(n).join(" ")))
+                        .collect();
+                    seen_names.sort_by_key(|n| std::cmp::Reverse(n.len()));
+                    for n in &seen_names {
+                        rest = rest.replace(n.as_str(), " ");
+                    }
+                    let rest = words(&rest);
+                    for k in world.objects.iter().map(|o| o.kind) {
+                        assert!(
+                            k == ObjectKind::Stairs || !names_kind(&rest, k),
+                            "{k:?} in {text:?}"
+                        );
+                    }
+                    before.extend(named);
+                }
+                checked += 1;
+            }
+        });
+        assert!(checked > 100, "{checked}");
+        assert!(
+            lengths[2] > 0 && lengths[3] > 0 && lengths[4] > 0,
+            "{lengths:?}"
+        );
+    }
+
+    #[test]
+    fn negations_name_a_kind_absent_here_and_present_elsewhere() {
+        let mut rng = scan_rng(98, 1);
+        let mut phrasings = [0usize; 3];
+        let mut checked = 0;
+        described_views(0..2, |world, i, f, vis| {
+            let line = facts_line(world, i, vis);
+            let mut building: Vec<ObjectKind> = world.objects.iter().map(|o| o.kind).collect();
+            building.sort();
+            building.dedup();
+            let absent = absent_kinds(world, i, vis, &line.visible, &building);
+            for _ in 0..3 {
+                let Some((text, k)) = describe::negation(&mut rng, f, &absent) else {
+                    assert!(absent.is_empty());
+                    return;
+                };
+                let here = world.views[i].room;
+                assert!(
+                    world
+                        .objects
+                        .iter()
+                        .any(|o| o.kind == k && Some(o.room) != here)
+                );
+                assert!(
+                    !world
+                        .objects
+                        .iter()
+                        .any(|o| o.kind == k && Some(o.room) == here)
+                );
+                assert!(!line.objects.contains(&k.name()), "{k:?} drawn: {text}");
+                assert!(!line.visible.contains(&k.mpcat40().1), "{k:?}: {text}");
+                let name = k.name();
+                let forms = [
+                    format!("There is no {name}."),
+                    format!("I can't see {} {name}.", describe::article(name)),
+                    format!("No {name} here."),
+                ];
+                let form = forms.iter().position(|p| text.ends_with(p.as_str()));
+                let Some(form) = form else { panic!("{text}") };
+                phrasings[form] += 1;
+                // The description before it does not name the negated kind.
+                let head = &text[..text.len() - forms[form].len()];
+                assert!(!names_kind(&words(head), k), "{text}");
+                checked += 1;
+            }
+        });
+        assert!(checked > 100, "{checked}");
+        assert!(phrasings.iter().all(|&n| n > 0), "{phrasings:?}");
+    }
+
+    /// Every file under `dir`, by relative path, with its bytes.
+    fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+        let mut out = Vec::new();
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    out.push((
+                        p.strip_prefix(dir).unwrap().to_path_buf(),
+                        std::fs::read(&p).unwrap(),
+                    ));
+                }
+            }
+        }
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn conversation_queries_and_facts_are_deterministic_and_leave_single_queries_alone() {
+        let tmp = tempfile::tempdir().unwrap();
+        let opts = SynthOptions {
+            scans: 2,
+            seed: 3,
+            width: 32,
+            rooms: Some(4),
+            levels: Some(1),
+            dialogues_per_view: 2,
+            negations_per_view: 1,
+            ..SynthOptions::default()
+        };
+        let (a, b, plain) = (
+            tmp.path().join("a"),
+            tmp.path().join("b"),
+            tmp.path().join("p"),
+        );
+        let sa = generate(&opts, &a).unwrap();
+        generate(&opts, &b).unwrap();
+        assert_eq!(tree(&a), tree(&b), "same seed, same bytes");
+        let sp = generate(
+            &SynthOptions {
+                dialogues_per_view: 0,
+                negations_per_view: 0,
+                ..opts.clone()
+            },
+            &plain,
+        )
+        .unwrap();
+        // Without the new kinds the file is what it was; with them, it only grows at the end.
+        let q = std::fs::read_to_string(a.join("queries.jsonl")).unwrap();
+        let qp = std::fs::read_to_string(plain.join("queries.jsonl")).unwrap();
+        assert!(q.starts_with(&qp) && q.len() > qp.len());
+        assert!(
+            !qp.contains("\"kind\""),
+            "single lines are written as before"
+        );
+        assert_eq!(
+            std::fs::read(a.join("facts.jsonl")).unwrap(),
+            std::fs::read(plain.join("facts.jsonl")).unwrap()
+        );
+        // Read back by the dataset readers: every kind, one facts line per described view.
+        use vlloc_dataset::queries::{QueryKind, read_queries};
+        let queries = read_queries(&a.join("queries.jsonl")).unwrap();
+        let facts = vlloc_dataset::facts::read_facts(&a.join("facts.jsonl")).unwrap();
+        let count = |k: QueryKind| queries.iter().filter(|q| q.kind == k).count();
+        let described: usize = sp.scans.iter().map(|s| s.facts).sum();
+        assert_eq!(facts.len(), described);
+        assert_eq!(count(QueryKind::Single), 2 * described);
+        assert_eq!(count(QueryKind::Dialogue), 2 * described);
+        let negations: usize = sa.scans.iter().map(|s| s.negations).sum();
+        assert!(negations > described / 2, "{negations} of {described}");
+        assert_eq!(count(QueryKind::Negation), negations);
+        for q in &queries {
+            let f = facts
+                .iter()
+                .find(|f| f.scan == q.scan && f.view == q.view)
+                .unwrap();
+            if let Some(n) = &q.negated {
+                assert!(!f.objects.contains(n), "{q:?}");
+            }
+        }
     }
 
     #[test]

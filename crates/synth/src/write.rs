@@ -353,6 +353,50 @@ pub struct QueryLine<'a> {
     pub text: String,
 }
 
+/// A dialogue line of `queries.jsonl`, after every single description.
+#[derive(Serialize)]
+pub struct DialogueLine<'a> {
+    pub id: String,
+    pub scan: &'a str,
+    pub view: &'a str,
+    pub kind: &'static str,
+    pub turns: Vec<String>,
+}
+
+/// A negation line of `queries.jsonl`, after the dialogues.
+#[derive(Serialize)]
+pub struct NegationLine<'a> {
+    pub id: String,
+    pub scan: &'a str,
+    pub view: &'a str,
+    pub kind: &'static str,
+    pub text: String,
+    /// The object name said to be absent.
+    pub negated: &'static str,
+}
+
+/// One line of `facts.jsonl`: what a view shows, for calibration and tests.
+#[derive(Serialize)]
+pub struct FactsLine<'a> {
+    pub scan: &'a str,
+    pub view: &'a str,
+    pub room_type: &'static str,
+    pub region_index: usize,
+    pub level: usize,
+    /// mpcat40 names of the drawn objects, sorted, no repeats.
+    pub visible: Vec<&'static str>,
+    /// Object names of the drawn objects, sorted, no repeats.
+    pub objects: Vec<&'static str>,
+    pub wall: String,
+    pub floor: String,
+}
+
+/// A JSON line (the structs above cannot fail to serialise).
+pub fn json_line(out: &mut String, line: &impl Serialize) {
+    out.push_str(&serde_json::to_string(line).unwrap_or_default());
+    out.push('\n');
+}
+
 #[cfg(test)]
 mod tests {
     use super::js_number;
