@@ -146,6 +146,19 @@ fn output_reads_back_through_the_dataset_readers() {
             .iter()
             .all(|q| !q.text().is_empty() && ids.contains(&q.scan))
     );
+    // One facts line per described view, naming views of the dataset.
+    let facts = vlloc::dataset::facts::read_facts(&out.join("facts.jsonl")).unwrap();
+    let mut described: Vec<(&str, &str)> = queries
+        .iter()
+        .map(|q| (q.scan.as_str(), q.view.as_str()))
+        .collect();
+    described.dedup();
+    assert_eq!(facts.len(), described.len());
+    assert!(
+        facts
+            .iter()
+            .all(|f| described.contains(&(&f.scan, &f.view)))
+    );
     // The same data through `vlloc info`.
     let info = run_ok(&["info", "--data", out.to_str().unwrap()]);
     assert!(info.contains(&ids[0]), "{info}");
@@ -159,11 +172,26 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
         dir.path().join("b"),
         dir.path().join("c"),
     );
-    let args = ["--seed", "11", "--width", "64", "--rooms", "6"];
+    // Conversation queries and facts.jsonl are part of what must repeat.
+    let args = [
+        "--seed",
+        "11",
+        "--width",
+        "64",
+        "--rooms",
+        "6",
+        "--dialogues-per-view",
+        "1",
+        "--negations-per-view",
+        "1",
+    ];
     synth(&a, &args);
     synth(&b, &args);
     let (ta, tb) = (tree(&a), tree(&b));
     assert!(ta.len() > 10);
+    assert!(ta.contains_key(Path::new("facts.jsonl")));
+    let q = String::from_utf8(ta[Path::new("queries.jsonl")].clone()).unwrap();
+    assert!(q.contains("\"kind\":\"dialogue\"") && q.contains("\"kind\":\"negation\""));
     assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
     for (k, v) in &ta {
         assert!(

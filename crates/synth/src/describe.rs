@@ -5,7 +5,8 @@
 //! counts, colours, "right next to me" / "across the room" from their distance), and the
 //! rooms seen through doorways. Phrasing varies with a seeded RNG: three registers (first
 //! person sentences, one descriptive sentence, a terse keyword list), synonyms, order, and
-//! partial descriptions that leave out some facts, as real people do.
+//! partial descriptions that leave out some facts, as real people do. The same facts feed
+//! dialogues (turns that each add a detail) and negations ("there is no piano").
 
 use rand::Rng;
 use rand::seq::{IndexedRandom, SliceRandom};

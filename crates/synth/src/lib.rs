@@ -9,7 +9,9 @@
 //! navigation graph (`links`), rendered by ray casting (`render`:
 //! equirectangular or skybox, doorways show the next room, mirrors reflect), described from
 //! what each camera actually sees (`describe`) and written as connectivity JSON, `.house`,
-//! JPEG panoramas and `queries.jsonl` (`write`), which the `dataset` readers read back
+//! JPEG panoramas, `queries.jsonl` (single descriptions, then optional dialogue and
+//! negation queries) and `facts.jsonl` (what each view's panorama draws: the ground truth
+//! for calibrating "is X visible here") (`write`), which the `dataset` readers read back
 //! like real data.
 //!
 //! Everything is drawn from one ChaCha8 stream per scan (scan `i` of seed `s` is the same
