@@ -938,7 +938,7 @@ mod tests {
                             Mention::Walls => says(&w, "walls") || says(&w, "wallpaper"),
                             Mention::Floor => says(&w, "floor") || says(&w, "floorboards"),
                             Mention::Doorway(r, n) => {
-                                f.neighbours[n].0 == r && says(&w, "door") || says(&w, "doorway")
+                                f.neighbours[n].0 == r && (says(&w, "door") || says(&w, "doorway"))
                             }
                         };
                         assert!(ok, "{m:?} in {text:?}");
