@@ -19,6 +19,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 pub mod prepare;
+pub mod verify;
 pub mod view_mode;
 
 pub use view_mode::ViewMode;

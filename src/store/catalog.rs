@@ -21,6 +21,8 @@ use crate::graph::{DistMatrix, components};
 
 const SCHEMA: &str = include_str!("../../schema.sql");
 
+pub(crate) mod inspect;
+
 /// The model an index is built with.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ModelInfo {

@@ -7,6 +7,7 @@ pub mod index_dir;
 pub mod kernels;
 pub mod synthetic;
 pub mod vectors;
+pub mod verify;
 
 pub use catalog::{Catalog, CatalogError};
 pub use error::StoreError;

@@ -76,6 +76,7 @@ mod build;
 mod files;
 #[cfg(test)]
 mod tests;
+pub mod verify;
 
 pub use build::{BuildReport, build_for_live};
 pub use files::{FORMAT_VERSION, HNSW_DIR, MANIFEST_FILE, generation_dir, open_for};
