@@ -17,6 +17,7 @@ pub mod info;
 pub mod locate;
 pub mod serve;
 pub mod synth;
+pub mod verify;
 
 /// Find where a person is in a mapped building from what they say about it.
 #[derive(Debug, Parser)]
@@ -46,6 +47,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Write a synthetic dataset (Matterport layout, panoramas, queries.jsonl).
     Synth(synth::SynthArgs),
+    /// Check an index: the catalog, every segment's checksum, the HNSW graphs (read-only).
+    Verify(verify::VerifyArgs),
 }
 
 static PARTIAL: AtomicBool = AtomicBool::new(false);
@@ -68,6 +71,7 @@ pub fn main() -> ExitCode {
         Command::Eval(args) => eval::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Synth(args) => synth::run(args),
+        Command::Verify(args) => verify::run(args),
     };
     match result {
         Ok(()) if PARTIAL.load(Ordering::Relaxed) => ExitCode::from(1),

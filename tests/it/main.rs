@@ -14,3 +14,4 @@ mod mp3d;
 mod quantized;
 mod serve;
 mod synth;
+mod verify;
