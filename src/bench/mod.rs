@@ -1053,15 +1053,80 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         anyhow::ensure!(status.success(), "vlloc locate failed");
         times.push(ms(t));
     }
-    let l = Latency::of(times);
+    let cold = Latency::of(times);
     out.push(Row {
         section: "locate",
         name: "cold one-shot `vlloc locate --scan` (p50)".into(),
-        value: l.p50_ms,
+        value: cold.p50_ms,
         unit: "ms",
-        detail: format!("process start to answer, {} runs", l.runs),
+        detail: format!(
+            "process start to answer, {} runs, p90 {:.0} ms",
+            cold.runs, cold.p90_ms
+        ),
     });
+    out.push(first_map_verification(&locator, &largest, &cold, opts)?);
     Ok(out)
+}
+
+/// What the one-shot locate above pays for verifying its segment the first time the process
+/// maps it (`store::index_dir`'s `verify_once`: the CRC-32 of the body): timed on a fresh
+/// mapping each run, so that its page faults count too, although the search that follows
+/// would take them anyway. Also for every segment, which is what a one-shot locate without
+/// `--scan` verifies.
+fn first_map_verification(
+    locator: &Locator,
+    scan: &str,
+    cold: &Latency,
+    opts: &BenchOptions,
+) -> anyhow::Result<Row> {
+    let runs = if opts.quick { 5 } else { 21 };
+    let time = |paths: &[&Path]| -> anyhow::Result<(Latency, u64)> {
+        let mut times = Vec::new();
+        let mut bytes = 0;
+        for _ in 0..runs {
+            let files = paths
+                .iter()
+                .map(|p| VectorFile::open(p))
+                .collect::<Result<Vec<_>, _>>()?;
+            bytes = paths
+                .iter()
+                .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+                .sum();
+            let t = Instant::now();
+            for f in &files {
+                f.verify()?;
+            }
+            times.push(ms(t));
+        }
+        Ok((Latency::of(times), bytes))
+    };
+    let slices = &locator.snapshot.scans;
+    let one = slices
+        .get(scan)
+        .map(|s| s.vectors.path())
+        .ok_or_else(|| anyhow::anyhow!("scan {scan} is not in the bench index"))?;
+    let all: Vec<&Path> = slices.values().map(|s| s.vectors.path()).collect();
+    let (scan_time, scan_bytes) = time(&[one])?;
+    let (all_time, all_bytes) = time(&all)?;
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    let share = |l: &Latency| 100.0 * l.p50_ms / cold.p50_ms;
+    Ok(Row {
+        section: "locate",
+        name: "first-map segment verification for `locate --scan` (p50)".into(),
+        value: scan_time.p50_ms,
+        unit: "ms",
+        detail: format!(
+            "CRC-32 of the scan's {:.2} MiB segment, {runs} runs, p90 {:.3} ms: {:.3} % of the cold one-shot locate; all {} segments ({:.1} MiB, a one-shot locate without --scan): p50 {:.2} ms, p90 {:.2} ms, {:.2} %",
+            mib(scan_bytes),
+            scan_time.p90_ms,
+            share(&scan_time),
+            all.len(),
+            mib(all_bytes),
+            all_time.p50_ms,
+            all_time.p90_ms,
+            share(&all_time),
+        ),
+    })
 }
 
 #[cfg(test)]
