@@ -136,7 +136,7 @@ fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, Vec<String>, RerankMode
         }
     };
     if turns.is_empty() {
-        return Err(Failure(400, "\"turns\" is empty: give at least one".into()));
+        return Err(Failure(400, "no turns: \"turns\" is empty".into()));
     }
     if turns.len() > MAX_TURNS {
         return Err(Failure(
