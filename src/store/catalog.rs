@@ -138,7 +138,11 @@ impl Catalog {
     }
 
     /// Opens an existing catalog for reading only: no migration, no `journal_mode` change,
-    /// nothing written, so it works on read-only storage and leaves the file's bytes alone.
+    /// nothing written to it, so it works on read-only storage and leaves the file's bytes
+    /// alone. In a writable directory SQLite creates the WAL's companions (`-wal`, `-shm`:
+    /// its shared-memory index, through which a reader sees a writer's commits) if no
+    /// connection has; a reader that must leave even those alone is `vlloc verify`'s
+    /// [`Catalog::open_to_verify`], which cannot follow later commits.
     /// An empty file, a file of an older schema (which only a writer upgrades) and a newer
     /// one are refused with what to do.
     pub fn open_read_only(path: &Path) -> Result<Catalog, CatalogError> {
@@ -1115,7 +1119,7 @@ fn is_read_only_refusal(e: &rusqlite::Error) -> bool {
 }
 
 /// Whether the catalog's WAL companions exist, i.e. some connection may have it open.
-fn wal_files_exist(path: &Path) -> bool {
+pub(crate) fn wal_files_exist(path: &Path) -> bool {
     ["-wal", "-shm"].iter().any(|suffix| {
         let mut name = path.as_os_str().to_owned();
         name.push(suffix);
@@ -1124,7 +1128,7 @@ fn wal_files_exist(path: &Path) -> bool {
 }
 
 /// `file:/abs/path?immutable=1`, with the path percent-encoded as SQLite's URI syntax needs.
-fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
+pub(crate) fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
     use percent_encoding::{AsciiSet, NON_ALPHANUMERIC, utf8_percent_encode};
     const PATH_BYTES: &AsciiSet = &NON_ALPHANUMERIC
         .remove(b'/')

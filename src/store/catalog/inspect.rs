@@ -7,7 +7,7 @@ use std::path::Path;
 
 use rusqlite::{Connection, OpenFlags};
 
-use super::{Catalog, CatalogError, sqlite};
+use super::{Catalog, CatalogError, immutable_uri, sqlite, wal_files_exist};
 
 /// A row of `generations`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -69,12 +69,7 @@ impl Catalog {
         let flags = OpenFlags::SQLITE_OPEN_READ_ONLY
             | OpenFlags::SQLITE_OPEN_URI
             | OpenFlags::SQLITE_OPEN_NO_MUTEX;
-        let in_use = ["-wal", "-shm"].iter().any(|suffix| {
-            let mut name = path.as_os_str().to_owned();
-            name.push(suffix);
-            Path::new(&name).exists()
-        });
-        let conn = if in_use {
+        let conn = if wal_files_exist(path) {
             Connection::open_with_flags(path, flags)
         } else {
             Connection::open_with_flags(immutable_uri(path)?, flags)
@@ -200,29 +195,6 @@ impl Catalog {
         .collect::<Result<_, _>>()
         .map_err(s)
     }
-}
-
-/// `file:/abs/path?immutable=1`, percent-encoding every byte of the path that SQLite's URI
-/// syntax could read as something else.
-fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
-    let absolute = std::path::absolute(path).map_err(|source| CatalogError::Corrupt {
-        path: path.to_path_buf(),
-        reason: format!("cannot make the path absolute: {source}"),
-    })?;
-    let text = absolute.to_str().ok_or_else(|| CatalogError::Corrupt {
-        path: path.to_path_buf(),
-        reason: "the path is not UTF-8, which SQLite's read-only URI needs".into(),
-    })?;
-    let mut uri = String::from("file:");
-    for b in text.bytes() {
-        if b.is_ascii_alphanumeric() || b"/-_.~".contains(&b) {
-            uri.push(b as char);
-        } else {
-            uri.push_str(&format!("%{b:02X}"));
-        }
-    }
-    uri.push_str("?immutable=1");
-    Ok(uri)
 }
 
 #[cfg(test)]
