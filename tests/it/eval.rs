@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::util::{SMALL_SCANS, image_dataset, run_ok, tempdir, tiny_model};
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_ok, tempdir, tiny_model};
 
 /// Builds an index of the small scans (one panorama broken) and a query file with one query
 /// per view plus three that must be skipped. Returns (index, queries path, evaluable count).
@@ -244,18 +244,7 @@ fn synthetic_queries_with_the_tiny_model_random_row_including_same_room() {
         "256",
     ]);
     let idx = dir.path().join("index");
-    let m = tiny_model();
-    run_ok(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        idx.to_str().unwrap(),
-        "-q",
-    ]);
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
     let queries = data.join("queries.jsonl");
     let lines = std::fs::read_to_string(&queries)
         .unwrap()

@@ -5,7 +5,7 @@ use std::path::Path;
 use serde::Deserialize;
 use vlloc::wire::LocateJson;
 
-use crate::util::{SMALL_SCANS, image_dataset, run_err, run_ok, tempdir, tiny_model};
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_err, run_ok, tempdir, tiny_model};
 
 #[derive(Deserialize)]
 struct EmbedLine {
@@ -17,18 +17,7 @@ struct EmbedLine {
 fn build(dir: &Path) -> (String, String) {
     let data = image_dataset(&dir.join("data"), &SMALL_SCANS, 3);
     let idx = dir.join("index");
-    let m = tiny_model();
-    run_ok(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        idx.to_str().unwrap(),
-        "-q",
-    ]);
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
     (
         data.to_str().unwrap().to_string(),
         idx.to_str().unwrap().to_string(),
@@ -587,18 +576,7 @@ fn build_with_rooms(dir: &Path) -> (String, String) {
     std::fs::create_dir_all(&seg).unwrap();
     std::fs::write(seg.join(format!("{scan}.house")), house).unwrap();
     let idx = dir.join("index");
-    let m = tiny_model();
-    run_ok(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        idx.to_str().unwrap(),
-        "-q",
-    ]);
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
     (
         data.to_str().unwrap().to_string(),
         idx.to_str().unwrap().to_string(),

@@ -3,7 +3,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{SMALL_SCANS, image_dataset, run_ok, tempdir, tiny_model, vlloc};
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_ok, tempdir, tiny_model, vlloc};
 
 struct Server {
     child: Child,
@@ -278,18 +278,8 @@ fn hostile_requests_are_bounded_and_refused_and_the_server_keeps_answering() {
     let dir = tempdir();
     let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
     let idx = dir.path().join("index");
-    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
-    run_ok(&[
-        "index",
-        "--data",
-        d,
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        i,
-        "-q",
-    ]);
+    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
+    index_tiny(d, i);
     let server = start(i);
     let host = server.url.trim_start_matches("http://").to_string();
     let post = |headers: &str, body: &str| {
@@ -391,18 +381,8 @@ fn kept_alive_requests_do_not_wait_for_a_delayed_ack() {
     let dir = tempdir();
     let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
     let idx = dir.path().join("index");
-    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
-    run_ok(&[
-        "index",
-        "--data",
-        d,
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        i,
-        "-q",
-    ]);
+    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
+    index_tiny(d, i);
     let server = start(i);
     let host = server.url.trim_start_matches("http://").to_string();
     let mut stream = std::net::TcpStream::connect(&host).unwrap();

@@ -110,3 +110,19 @@ pub fn write_panorama(path: &Path, id: &str, seed: u32) {
     });
     img.save(path).unwrap();
 }
+
+/// `vlloc index --data DATA --all --model <tiny CLIP> --index INDEX -q`, asserting success.
+pub fn index_tiny(data: &str, index: &str) {
+    let model = tiny_model();
+    run_ok(&[
+        "index",
+        "--data",
+        data,
+        "--all",
+        "--model",
+        model.to_str().unwrap(),
+        "--index",
+        index,
+        "-q",
+    ]);
+}
