@@ -1,5 +1,6 @@
 //! `vlloc serve` on loopback: same answers as `locate`, clear 4xx errors, reload on commit.
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
@@ -270,17 +271,22 @@ fn raw_request(url: &str, raw: &[u8]) -> (u16, String) {
     (status, text)
 }
 
+/// `vlloc serve` over a tiny-model index of one small scan built under `dir`.
+fn serve_one_small_scan(dir: &Path) -> Server {
+    let data = image_dataset(&dir.join("data"), &SMALL_SCANS[..1], 4);
+    let idx = dir.join("index");
+    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
+    index_tiny(d, i);
+    start(i)
+}
+
 /// One request must not kill or block the server: a huge declared body, a huge `top`, slow
 /// clients, and requests that a web page elsewhere could make through a local browser (other
 /// Host, other Origin, text/plain) are answered or refused, and the server keeps answering.
 #[test]
 fn hostile_requests_are_bounded_and_refused_and_the_server_keeps_answering() {
     let dir = tempdir();
-    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
-    let idx = dir.path().join("index");
-    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
-    index_tiny(d, i);
-    let server = start(i);
+    let server = serve_one_small_scan(dir.path());
     let host = server.url.trim_start_matches("http://").to_string();
     let post = |headers: &str, body: &str| {
         let raw = format!(
@@ -379,11 +385,7 @@ fn read_kept_alive_response(stream: &mut std::net::TcpStream) -> String {
 fn kept_alive_requests_do_not_wait_for_a_delayed_ack() {
     use std::io::Write;
     let dir = tempdir();
-    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
-    let idx = dir.path().join("index");
-    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
-    index_tiny(d, i);
-    let server = start(i);
+    let server = serve_one_small_scan(dir.path());
     let host = server.url.trim_start_matches("http://").to_string();
     let mut stream = std::net::TcpStream::connect(&host).unwrap();
     stream.set_nodelay(false).unwrap();

@@ -8,7 +8,9 @@ use std::sync::OnceLock;
 
 use serde::Deserialize;
 
-use crate::util::{SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model};
+use crate::util::{
+    SMALL_SCANS, image_dataset, index_tiny, run, run_err, run_ok, tempdir, tiny_model,
+};
 
 #[derive(Deserialize, Debug)]
 #[serde(deny_unknown_fields)]
@@ -44,21 +46,10 @@ fn pristine() -> &'static Path {
         if dir.exists() {
             std::fs::remove_dir_all(&dir).unwrap();
         }
-        let model = tiny_model();
         let idx = dir.join("index");
         for seed in [1, 2] {
             let data = image_dataset(&dir.join(format!("v{seed}")), &SMALL_SCANS, seed);
-            run_ok(&[
-                "index",
-                "--data",
-                data.to_str().unwrap(),
-                "--all",
-                "--model",
-                model.to_str().unwrap(),
-                "--index",
-                idx.to_str().unwrap(),
-                "-q",
-            ]);
+            index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
         }
         dir
     })
