@@ -8,9 +8,7 @@ use std::sync::OnceLock;
 
 use serde::Deserialize;
 
-use crate::util::{
-    SMALL_SCANS, image_dataset, index_tiny, run, run_err, run_ok, tempdir, tiny_model,
-};
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run, run_err, tempdir};
 
 #[derive(Deserialize, Debug)]
 #[serde(deny_unknown_fields)]
