@@ -258,11 +258,35 @@ impl ModelDir {
     }
 }
 
+/// The most a model directory's JSON file (config, preprocessor config, tokenizer) may hold:
+/// CLIP's tokenizer.json is about 4 MB, its configs a few KB.
+pub(crate) const MAX_MODEL_JSON: u64 = 64 << 20;
+
+/// The bytes of a model directory's JSON file, read within [`MAX_MODEL_JSON`] and only if it
+/// is a regular file.
+pub(crate) fn read_model_json_bytes(path: &Path) -> Result<Vec<u8>> {
+    use crate::dataset::bounded::{BoundedReadError, read_bounded};
+    read_bounded(path, MAX_MODEL_JSON).map_err(|e| match e {
+        BoundedReadError::Io(source) => ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        },
+        BoundedReadError::NotRegular => ModelError::BadConfig {
+            path: path.to_path_buf(),
+            reason: "not a regular file".into(),
+        },
+        BoundedReadError::TooLarge { bytes } => ModelError::BadConfig {
+            path: path.to_path_buf(),
+            reason: format!(
+                "{bytes} bytes, over the {} MiB limit of a model JSON file",
+                MAX_MODEL_JSON >> 20
+            ),
+        },
+    })
+}
+
 pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = read_model_json_bytes(path)?;
     serde_json::from_slice(&bytes).map_err(|e| ModelError::BadConfig {
         path: path.to_path_buf(),
         reason: e.to_string(),

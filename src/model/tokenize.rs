@@ -51,8 +51,9 @@ impl ClipTokenizer {
             path: path.to_path_buf(),
             reason,
         };
-        let mut tokenizer =
-            Tokenizer::from_file(path).map_err(|e| bad(format!("not a tokenizers file: {e}")))?;
+        let bytes = super::read_model_json_bytes(path)?;
+        let mut tokenizer = Tokenizer::from_bytes(&bytes)
+            .map_err(|e| bad(format!("not a tokenizers file: {e}")))?;
         tokenizer.with_padding(None);
         tokenizer
             .with_truncation(None)

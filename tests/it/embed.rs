@@ -248,3 +248,27 @@ fn descriptions_and_text_files_are_bounded() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_model_json_file_is_read_within_a_bound() {
+    let dir = tempdir();
+    let copy = dir.path().join("model");
+    std::fs::create_dir(&copy).unwrap();
+    for entry in std::fs::read_dir(model()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), copy.join(entry.file_name())).unwrap();
+    }
+    // A sparse 65 MiB tokenizer.json: refused by its size, before a byte is parsed.
+    let path = copy.join("tokenizer.json");
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(65 << 20)
+        .unwrap();
+    let stderr = run_err(&["embed", "--model", copy.to_str().unwrap(), "--text", "hi"]);
+    assert!(
+        stderr.contains("tokenizer.json") && stderr.contains("over the 64 MiB limit"),
+        "{stderr}"
+    );
+}
