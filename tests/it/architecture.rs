@@ -162,6 +162,7 @@ fn the_library_never_names_the_binary_or_its_crates() {
         "anyhow",
         "indicatif",
         "httparse",
+        "socket2",
         "println!",
         "eprintln!",
         "print!(",
