@@ -1014,6 +1014,45 @@ fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateR
     }
 }
 
+/// Medians of warm locates of `turns` turns on `scan`: the total, the text encodes, and the
+/// rest (scoring, fusion, rerank).
+struct TurnsTimes {
+    total_ms: f64,
+    encode_ms: f64,
+    rest_ms: f64,
+}
+
+fn turns_times(
+    locator: &Locator,
+    scan: &str,
+    turns: usize,
+    opts: &BenchOptions,
+) -> anyhow::Result<TurnsTimes> {
+    let (mut total, mut encode, mut rest) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..if opts.quick { 12 } else { 40 } {
+        let request = LocateRequest {
+            turns: (0..turns)
+                .map(|k| DESCRIPTIONS[(i + k) % DESCRIPTIONS.len()].to_string())
+                .collect(),
+            scan: Some(scan.to_string()),
+            ..LocateRequest::new("")
+        };
+        let t = Instant::now();
+        let r = locator.locate(&request)?;
+        if i < 2 {
+            continue;
+        }
+        total.push(ms(t));
+        encode.push(r.timings.encode_ms);
+        rest.push(r.timings.search_ms + r.timings.rerank_ms);
+    }
+    Ok(TurnsTimes {
+        total_ms: median(total),
+        encode_ms: median(encode),
+        rest_ms: median(rest),
+    })
+}
+
 fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Result<Vec<Row>> {
     let (dir, locator, largest) = bench_locator(tmp, model, opts)?;
     let views = locator.snapshot.views();
@@ -1054,6 +1093,22 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
             detail: format!("p99 {:.2} ms; encode {e:.2} + search {s:.3} + rerank {r:.3} ms: search+rerank {:.2}% of the total", l.p99_ms, 100.0 * (s + r) / l.p50_ms),
         });
     }
+    // A conversation: what each further turn costs beyond its own text encode.
+    let (one, three) = (
+        turns_times(&locator, &largest, 1, opts)?,
+        turns_times(&locator, &largest, 3, opts)?,
+    );
+    let per_turn = (three.rest_ms - one.rest_ms) / 2.0;
+    out.push(Row {
+        section: "locate",
+        name: format!("warm locate --scan {largest}, 3 turns (p50)"),
+        value: three.total_ms,
+        unit: "ms",
+        detail: format!(
+            "encode {:.2} ms for 3 turns + fusion, search and rerank {:.3} ms (1 turn: {:.3} ms): {per_turn:.3} ms per further turn beyond its encode",
+            three.encode_ms, three.rest_ms, one.rest_ms
+        ),
+    });
     // Cold: the one-shot CLI, process start to answer.
     let mut times = Vec::new();
     for i in 0..if opts.quick { 3 } else { 7 } {
