@@ -324,43 +324,13 @@ impl Locator {
         &self.encoder
     }
 
-    /// Answers one query: every turn split to fit the context, encoded, and fused.
+    /// Answers one query: every turn split to fit the context ([`split_turns`]), encoded,
+    /// and fused.
     pub fn locate(&self, request: &LocateRequest) -> Result<LocateResult, LocateError> {
         check_turns(&request.turns)?;
         let t0 = Instant::now();
         let tokenizer = self.encoder.tokenizer();
-        let context = tokenizer.context_length();
-        // (turn, part, its tokens): a turn that fits is one part, tokenized once.
-        let mut parts = Vec::new();
-        for (turn, utterance) in request.turns.iter().enumerate() {
-            // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
-            let whole = tokenizer.encode(utterance)?;
-            if !whole.truncated {
-                let part = Part {
-                    text: utterance.clone(),
-                    kind: PartKind::Whole,
-                    tokens: whole.untruncated_len,
-                    clause_exceeds_context: false,
-                };
-                parts.push((turn, part, whole));
-                continue;
-            }
-            let count = |t: &str| {
-                tokenizer
-                    .encode(t)
-                    .map_or(usize::MAX, |t| t.untruncated_len)
-            };
-            for part in split_to_fit(utterance, context, count) {
-                let tokens = tokenizer.encode(&part.text)?;
-                parts.push((turn, part, tokens));
-            }
-            if parts.len() > MAX_PARTS {
-                return Err(LocateError::Invalid(format!(
-                    "the query splits into more than {MAX_PARTS} parts of {context} tokens: \
-                     say it in fewer words"
-                )));
-            }
-        }
+        let parts = split_turns(tokenizer, &request.turns)?;
         let tokens: Vec<Tokens> = parts.iter().map(|(_, _, t)| t.clone()).collect();
         let embeddings = self.encoder.encode_tokens(&tokens)?;
         let encode_ms = ms(t0);
@@ -811,4 +781,46 @@ fn rooms_of(ranked: &[(&str, &Scan, usize, f64)]) -> Vec<Room> {
 
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
+}
+
+/// Every turn as the parts that are encoded, with the turn each belongs to and its tokens: a
+/// turn that fits the context is one part (tokenized once), a longer one is split by
+/// [`split_to_fit`]. `vlloc eval` encodes a query's turns through this too, so that both
+/// read a conversation the same way. At most [`MAX_PARTS`] parts.
+pub fn split_turns(
+    tokenizer: &crate::model::tokenize::ClipTokenizer,
+    turns: &[String],
+) -> Result<Vec<(usize, Part, Tokens)>, LocateError> {
+    let context = tokenizer.context_length();
+    let mut parts = Vec::new();
+    for (turn, utterance) in turns.iter().enumerate() {
+        // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
+        let whole = tokenizer.encode(utterance)?;
+        if !whole.truncated {
+            let part = Part {
+                text: utterance.clone(),
+                kind: PartKind::Whole,
+                tokens: whole.untruncated_len,
+                clause_exceeds_context: false,
+            };
+            parts.push((turn, part, whole));
+            continue;
+        }
+        let count = |t: &str| {
+            tokenizer
+                .encode(t)
+                .map_or(usize::MAX, |t| t.untruncated_len)
+        };
+        for part in split_to_fit(utterance, context, count) {
+            let tokens = tokenizer.encode(&part.text)?;
+            parts.push((turn, part, tokens));
+        }
+        if parts.len() > MAX_PARTS {
+            return Err(LocateError::Invalid(format!(
+                "the query splits into more than {MAX_PARTS} parts of {context} tokens: \
+                 say it in fewer words"
+            )));
+        }
+    }
+    Ok(parts)
 }

@@ -306,7 +306,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     if report.truncated > 0 {
         eprintln!(
-            "vlloc: warning: {} description(s) were longer than the model's context and were cut",
+            "vlloc: warning: {} part(s) of descriptions were still longer than the model's context after splitting at sentences and clauses, and were cut",
             report.truncated
         );
     }

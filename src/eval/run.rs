@@ -100,7 +100,8 @@ pub struct EvalReport {
     pub modes: Vec<(RerankMode, Breakdown)>,
     /// Per-query records (every mode).
     pub records: Vec<QueryRecord>,
-    /// Descriptions cut to the model's context length.
+    /// Parts still cut to the model's context length after splitting (a single clause of
+    /// more words than the context holds).
     pub truncated: usize,
 }
 
@@ -184,15 +185,28 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         intra_threads: config.threads.max(1),
         max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
     })?;
-    // Each query as one text. A dialogue is its turns joined with a space for now: fused
-    // evaluation (a product of per-turn posteriors) comes with the turn-fusion work.
-    let texts: BTreeMap<&str, std::borrow::Cow<str>> = kept
-        .iter()
-        .map(|(q, _)| (q.id.as_str(), q.text()))
-        .collect();
-    // Encode each distinct text once, in batches of similar token length (a batch is
+    // Each query as the parts its turns are encoded as, read the way `locate` reads them
+    // (a turn that fits is one part; a longer one is split, not truncated). Its posterior is
+    // the fused one: the softmax of the parts' summed logits, the product of their
+    // likelihoods renormalised (see `conversation::fusion`).
+    let mut parts: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+    let mut over_context = 0;
+    for (q, _) in &kept {
+        let split = crate::locate::split_turns(encoder.tokenizer(), &q.turns).map_err(|e| {
+            EvalRunError::Locate(crate::locate::LocateError::Invalid(format!(
+                "query {}: {e}",
+                q.id
+            )))
+        })?;
+        over_context += split.iter().filter(|(_, _, t)| t.truncated).count();
+        parts.insert(
+            q.id.as_str(),
+            split.into_iter().map(|(_, p, _)| p.text).collect(),
+        );
+    }
+    // Encode each distinct part once, in batches of similar token length (a batch is
     // padded to its longest member, so sorting by length wastes almost nothing).
-    let mut distinct: Vec<&str> = texts.values().map(|t| t.as_ref()).collect();
+    let mut distinct: Vec<&str> = parts.values().flatten().map(String::as_str).collect();
     distinct.sort_unstable();
     distinct.dedup();
     let mut tokenized: Vec<(&str, crate::model::Tokens)> = distinct
@@ -200,7 +214,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         .map(|t| encoder.tokenizer().encode(t).map(|tok| (*t, tok)))
         .collect::<Result<_, _>>()?;
     tokenized.sort_by_key(|(_, tok)| tok.ids.len());
-    report.truncated = tokenized.iter().filter(|(_, t)| t.truncated).count();
+    report.truncated = over_context;
     let mut vectors: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
     let mut done = 0;
     for chunk in tokenized.chunks(config.batch.clamp(1, crate::index::MAX_BATCH)) {
@@ -241,7 +255,10 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                 id: q.id.clone(),
                 source,
             };
-            let cosines = score_views(slice, &vectors[texts[q.id.as_str()].as_ref()], Pooling::Max);
+            let part_cosines: Vec<Vec<Option<f32>>> = parts[q.id.as_str()]
+                .iter()
+                .map(|part| score_views(slice, &vectors[part.as_str()], Pooling::Max))
+                .collect();
             let candidates = config
                 .protocol
                 .candidates(config.seed, &q.id, target, &available)
@@ -249,9 +266,15 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                     id: q.id.clone(),
                     source,
                 })?;
+            // One part: exactly the single-description logits of before.
             let logits: Vec<f32> = candidates
                 .iter()
-                .map(|&c| cosines[c].unwrap_or(f32::NAN) * scale)
+                .map(|&c| {
+                    part_cosines
+                        .iter()
+                        .map(|cosines| cosines[c].unwrap_or(f32::NAN) * scale)
+                        .sum()
+                })
                 .collect();
             let outcomes = evaluate(
                 &data,

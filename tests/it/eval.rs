@@ -278,3 +278,104 @@ fn synthetic_queries_with_the_tiny_model_random_row_including_same_room() {
     assert_eq!(r["same_room_n"], same_n);
     assert!((r["same_room"].as_f64().unwrap() - same / same_n as f64).abs() < 1e-9);
 }
+
+/// Issue 15: a dialogue query is evaluated on the fused posterior of its turns, and a long
+/// description is split, not cut, the way `vlloc locate` reads them: each target's rank in
+/// eval equals its rank in `locate --top 0 --json` with the same turns.
+#[test]
+fn dialogues_and_long_descriptions_are_ranked_as_locate_ranks_them() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 6);
+    let idx = dir.path().join("index");
+    let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
+    index_tiny(d, i);
+    let scan = SMALL_SCANS[0];
+    let dataset = vlloc::dataset::Dataset::open(&data).unwrap();
+    let views = dataset.load_scan(scan).unwrap().views;
+    let long = "A long hallway with a grey carpet and white walls. ".repeat(12);
+    let cases: Vec<(String, Vec<String>)> = vec![
+        (
+            views[1].id.clone(),
+            vec!["a kitchen".into(), "there is a table".into()],
+        ),
+        (
+            views[3].id.clone(),
+            vec![
+                "a bedroom".into(),
+                "a lamp on the left".into(),
+                "a window".into(),
+            ],
+        ),
+        (views[5].id.clone(), vec![long.trim().to_string()]),
+    ];
+    let queries = dir.path().join("queries.jsonl");
+    let mut text = String::new();
+    for (n, (view, turns)) in cases.iter().enumerate() {
+        let line = if turns.len() == 1 {
+            serde_json::json!({"id": format!("q{n}"), "scan": scan, "view": view, "text": turns[0]})
+        } else {
+            serde_json::json!({"id": format!("q{n}"), "scan": scan, "view": view, "turns": turns, "kind": "dialogue"})
+        };
+        text.push_str(&format!("{line}\n"));
+    }
+    std::fs::write(&queries, text).unwrap();
+    let per_query = dir.path().join("per-query.jsonl");
+    let out = crate::util::run(&[
+        "eval",
+        "--index",
+        i,
+        "--queries",
+        queries.to_str().unwrap(),
+        "--json",
+        "-q",
+        "--rerank",
+        "none",
+        "--per-query",
+        per_query.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        !String::from_utf8_lossy(&out.stderr).contains("were cut"),
+        "the long description was split, not cut"
+    );
+    let records: Vec<Value> = std::fs::read_to_string(&per_query)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(records.len(), cases.len());
+    for (n, (view, turns)) in cases.iter().enumerate() {
+        let mut args = vec![
+            "locate", "--index", i, "--scan", scan, "--top", "0", "--json",
+        ];
+        args.extend(turns.iter().map(String::as_str));
+        let answer: Value = serde_json::from_str(&run_ok(&args)).unwrap();
+        let rank = answer["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .position(|h| h["view"] == view.as_str())
+            .unwrap()
+            + 1;
+        let record = records.iter().find(|r| r["id"] == format!("q{n}")).unwrap();
+        assert_eq!(record["rank"].as_u64(), Some(rank as u64), "query q{n}");
+    }
+    let answer: Value = serde_json::from_str(&run_ok(&[
+        "locate",
+        "--index",
+        i,
+        "--scan",
+        scan,
+        "--json",
+        long.trim(),
+    ]))
+    .unwrap();
+    assert!(
+        answer["turns"].as_array().unwrap().len() > 1,
+        "the long text has parts"
+    );
+}
