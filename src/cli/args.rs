@@ -1,4 +1,5 @@
 //! Argument groups that several commands share, each with one help text and one default.
+use std::io::Read;
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -100,4 +101,13 @@ pub fn batch_size(s: &str) -> Result<usize, String> {
             vlloc::index::MAX_BATCH
         ))
     }
+}
+
+/// Reads `reader` to its end, but never more than `max` bytes: `None` when it holds more (a
+/// file given on the command line, or a stream without end such as `/dev/zero`). The caller
+/// names the file in its own messages.
+pub fn read_at_most(reader: impl Read, max: u64) -> std::io::Result<Option<Vec<u8>>> {
+    let mut bytes = Vec::new();
+    reader.take(max + 1).read_to_end(&mut bytes)?;
+    Ok((bytes.len() as u64 <= max).then_some(bytes))
 }

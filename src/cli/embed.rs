@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use super::args::{ModelChoice, Output, Threads, batch_size};
+use super::args::{ModelChoice, Output, Threads, batch_size, read_at_most};
 use vlloc::model::{EncoderOptions, ModelDir, clip::check_same_space};
 
 /// Arguments of `vlloc embed`.
@@ -72,18 +72,15 @@ fn read_lines(path: &PathBuf) -> Result<Vec<String>> {
             .with_context(|| format!("cannot open --text-file {}", path.display()))?;
         Box::new(f)
     };
-    let mut bounded = reader.take(MAX_TEXT_FILE + 1);
-    let mut bytes = Vec::new();
-    bounded
-        .read_to_end(&mut bytes)
-        .with_context(|| format!("cannot read --text-file {}", path.display()))?;
-    if bytes.len() as u64 > MAX_TEXT_FILE {
+    let Some(bytes) = read_at_most(reader, MAX_TEXT_FILE)
+        .with_context(|| format!("cannot read --text-file {}", path.display()))?
+    else {
         bail!(
             "--text-file {}: over {} MiB; split it into smaller files",
             path.display(),
             MAX_TEXT_FILE >> 20
         );
-    }
+    };
     let text = String::from_utf8(bytes).map_err(|e| {
         anyhow::anyhow!(
             "--text-file {}: not UTF-8 (at byte {})",

@@ -1,10 +1,10 @@
 //! `vlloc locate`: where is the person who said this?
-use std::io::{Read, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use super::args::{IndexDir, IndexModel, Output, Threads};
+use super::args::{IndexDir, IndexModel, Output, Threads, read_at_most};
 use vlloc::locate::{LocateRequest, LocateResult, Locator, MAX_TURNS};
 use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
@@ -210,17 +210,15 @@ fn turns_of(args: &LocateArgs) -> Result<Vec<String>> {
 fn read_turns(path: &Path) -> Result<Vec<String>> {
     let file = std::fs::File::open(path)
         .with_context(|| format!("--turns {}: cannot open", path.display()))?;
-    let mut bytes = Vec::new();
-    file.take(MAX_TURNS_FILE_BYTES + 1)
-        .read_to_end(&mut bytes)
-        .with_context(|| format!("--turns {}: cannot read", path.display()))?;
-    if bytes.len() as u64 > MAX_TURNS_FILE_BYTES {
+    let Some(bytes) = read_at_most(file, MAX_TURNS_FILE_BYTES)
+        .with_context(|| format!("--turns {}: cannot read", path.display()))?
+    else {
         bail!(
             "--turns {}: over {MAX_TURNS_FILE_BYTES} bytes ({MAX_TURNS} turns of at most \
              {MAX_TEXT_CHARS} characters)",
             path.display()
         );
-    }
+    };
     let mut turns = Vec::new();
     for (n, line) in bytes.split(|&b| b == b'\n').enumerate() {
         let line = line.strip_suffix(b"\r").unwrap_or(line);
