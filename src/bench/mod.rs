@@ -1014,6 +1014,25 @@ fn locate_request(i: usize, scan: Option<String>, rerank: RerankMode) -> LocateR
     }
 }
 
+/// Warm locates of the requests `request(0..runs)`, the first two untimed: each timed one's
+/// total and its stage timings.
+fn warm_locates(
+    locator: &Locator,
+    runs: usize,
+    request: impl Fn(usize) -> LocateRequest,
+) -> anyhow::Result<Vec<(f64, vlloc::locate::Timings)>> {
+    let mut out = Vec::with_capacity(runs);
+    for i in 0..runs {
+        let req = request(i);
+        let t = Instant::now();
+        let r = locator.locate(&req)?;
+        if i >= 2 {
+            out.push((ms(t), r.timings));
+        }
+    }
+    Ok(out)
+}
+
 /// Medians of warm locates of `turns` turns on `scan`: the total, the text encodes, and the
 /// rest (scoring, fusion, rerank).
 struct TurnsTimes {
@@ -1028,28 +1047,19 @@ fn turns_times(
     turns: usize,
     opts: &BenchOptions,
 ) -> anyhow::Result<TurnsTimes> {
-    let (mut total, mut encode, mut rest) = (Vec::new(), Vec::new(), Vec::new());
-    for i in 0..if opts.quick { 12 } else { 40 } {
-        let request = LocateRequest {
+    let runs = warm_locates(locator, if opts.quick { 12 } else { 40 }, |i| {
+        LocateRequest {
             turns: (0..turns)
                 .map(|k| DESCRIPTIONS[(i + k) % DESCRIPTIONS.len()].to_string())
                 .collect(),
             scan: Some(scan.to_string()),
             ..LocateRequest::new("")
-        };
-        let t = Instant::now();
-        let r = locator.locate(&request)?;
-        if i < 2 {
-            continue;
         }
-        total.push(ms(t));
-        encode.push(r.timings.encode_ms);
-        rest.push(r.timings.search_ms + r.timings.rerank_ms);
-    }
+    })?;
     Ok(TurnsTimes {
-        total_ms: median(total),
-        encode_ms: median(encode),
-        rest_ms: median(rest),
+        total_ms: median(runs.iter().map(|r| r.0).collect()),
+        encode_ms: median(runs.iter().map(|r| r.1.encode_ms).collect()),
+        rest_ms: median(runs.iter().map(|r| r.1.search_ms + r.1.rerank_ms).collect()),
     })
 }
 
@@ -1069,22 +1079,17 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
             RerankMode::None,
         ),
     ] {
-        let mut totals = Vec::new();
-        let (mut enc, mut search, mut rr) = (Vec::new(), Vec::new(), Vec::new());
-        for i in 0..if opts.quick { 12 } else { 40 } {
-            let req = locate_request(i, scan.clone(), rerank);
-            let t = Instant::now();
-            let r = locator.locate(&req)?;
-            if i < 2 {
-                continue;
-            }
-            totals.push(ms(t));
-            enc.push(r.timings.encode_ms);
-            search.push(r.timings.search_ms);
-            rr.push(r.timings.rerank_ms);
-        }
-        let l = Latency::of(totals);
-        let (e, s, r) = (median(enc), median(search), median(rr));
+        let runs = warm_locates(&locator, if opts.quick { 12 } else { 40 }, |i| {
+            locate_request(i, scan.clone(), rerank)
+        })?;
+        let l = Latency::of(runs.iter().map(|r| r.0).collect());
+        let stage =
+            |f: fn(&vlloc::locate::Timings) -> f64| median(runs.iter().map(|r| f(&r.1)).collect());
+        let (e, s, r) = (
+            stage(|t| t.encode_ms),
+            stage(|t| t.search_ms),
+            stage(|t| t.rerank_ms),
+        );
         out.push(Row {
             section: "locate",
             name: format!("warm {label} (p50)"),
