@@ -681,8 +681,8 @@ impl Locator {
     }
 }
 
-/// Refuses a query without turns, with too many, or with an empty one.
-fn check_turns(turns: &[String]) -> Result<(), LocateError> {
+/// Refuses a query without turns, with more than [`MAX_TURNS`], or with a blank one.
+pub fn check_turns(turns: &[String]) -> Result<(), LocateError> {
     if turns.is_empty() {
         return Err(LocateError::Invalid(
             "the query has no turns: say what you see".into(),

@@ -25,7 +25,7 @@ mod http;
 
 use http::{Limits, Request, Response, host_is_local, origin_is_local};
 
-use vlloc::locate::{LocateError, LocateRequest, Locator, MAX_TURNS};
+use vlloc::locate::{LocateError, LocateRequest, Locator, check_turns};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
 use vlloc::store::index_dir::IndexReader;
@@ -135,15 +135,8 @@ fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, Vec<String>, RerankMode
             ));
         }
     };
-    if turns.is_empty() {
-        return Err(Failure(400, "no turns: \"turns\" is empty".into()));
-    }
-    if turns.len() > MAX_TURNS {
-        return Err(Failure(
-            400,
-            format!("{} turns are over the limit of {MAX_TURNS}", turns.len()),
-        ));
-    }
+    // The engine's own rules (some turns, not too many, none blank), before any work.
+    check_turns(&turns).map_err(|e| Failure(400, e.to_string()))?;
     if turns.iter().any(|t| t.chars().count() > MAX_TEXT) {
         return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
     }
@@ -343,7 +336,7 @@ mod fuzz {
     fn locate_body(data: &[u8]) -> Outcome {
         match parse_locate_body(data) {
             Ok((_, turns, rerank)) => {
-                assert!((1..=MAX_TURNS).contains(&turns.len()));
+                assert!((1..=vlloc::locate::MAX_TURNS).contains(&turns.len()));
                 assert!(turns.iter().all(|t| t.chars().count() <= MAX_TEXT));
                 // A mode parsed from the request reads back the same from its own name.
                 let again: RerankMode = rerank.to_string().parse().expect("its own name parses");
