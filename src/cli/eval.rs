@@ -1,5 +1,7 @@
-//! `vlloc eval`: the paper's metrics for a query file, random baseline first, every rerank
-//! mode side by side, overall and per scan.
+//! `vlloc eval`: the paper's metrics for a query file, with room accuracy@1 and the WAY/LED
+//! metrics, random baseline first, every rerank mode side by side, overall, per query kind
+//! and per scan.
+use std::collections::BTreeMap;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 
@@ -8,8 +10,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use super::args::{IndexDir, IndexModel, Output, Threads, batch_size};
-use vlloc::eval::run::{EvalReport, EvalRun, run as run_eval};
-use vlloc::eval::{EvalOptions, Metrics, Protocol};
+use vlloc::eval::run::{EvalReport, EvalRun, QueryFormat, run as run_eval};
+use vlloc::eval::{Accumulator, Breakdown, EvalOptions, Metrics, Protocol, WITHIN_M};
 use vlloc::rerank::RerankMode;
 
 /// Arguments of `vlloc eval`.
@@ -17,9 +19,14 @@ use vlloc::rerank::RerankMode;
 pub struct EvalArgs {
     #[command(flatten)]
     pub index: IndexDir,
-    /// Queries: JSON Lines of {"scan", "view", "text", optional "id"}.
-    #[arg(long, value_name = "FILE.jsonl")]
+    /// Queries: JSON Lines of {"scan", "view", "text" or "turns", optional "id", "kind"}
+    /// (`--format jsonl`), or a WAY/LED `{split}_data.json` (`--format way`).
+    #[arg(long, value_name = "FILE")]
     pub queries: PathBuf,
+    /// The query file's format: `jsonl` (vlloc's query files) or `way` (the WAY/LED data
+    /// files: each episode is a dialogue of the Observer's messages).
+    #[arg(long, value_name = "FORMAT", default_value = "jsonl")]
+    pub format: QueryFormat,
     /// Candidates: `all` views of the scan (Table 2) or `choices:N` (the target and N-1
     /// random views of its scan; choices:20 is the human-baseline protocol, Table 3).
     #[arg(long, value_name = "PROTOCOL", default_value = "all")]
@@ -64,71 +71,95 @@ struct MetricsJson {
     hits_at_1: f64,
     close: f64,
     same_room: Option<f64>,
+    room_accuracy: Option<f64>,
     error_m: Option<f64>,
+    median_error_m: Option<f64>,
+    within_0m: f64,
+    within_3m: f64,
+    within_5m: f64,
+    within_10m: f64,
     mrr: f64,
     same_room_n: usize,
+    room_n: usize,
     unreachable: f64,
 }
 
 impl From<&Metrics> for MetricsJson {
     fn from(m: &Metrics) -> Self {
+        let [within_0m, within_3m, within_5m, within_10m] = m.within;
         MetricsJson {
             n: m.n,
             success: m.success,
             hits_at_1: m.hits_at_1,
             close: m.close,
             same_room: m.same_room,
+            room_accuracy: m.room_accuracy,
             error_m: m.error_m,
+            median_error_m: m.median_error_m,
+            within_0m,
+            within_3m,
+            within_5m,
+            within_10m,
             mrr: m.mrr,
             same_room_n: m.same_room_n,
+            room_n: m.room_n,
             unreachable: m.unreachable,
         }
     }
 }
 
-const RULES: &str = "close = graph distance < threshold; a guess that cannot reach its target \
-(another connected component) counts as not close and is left out of error_m (counted in \
-`unreachable`); same_room is over queries whose target has a region (same_room_n); random = \
-exact expectation of a uniform guess among the same candidates";
+const RULES: &str = "close = graph distance < threshold; within_Km = graph distance <= K m \
+(the LED benchmark's definition); a guess that cannot reach its target (another connected \
+component) counts as not close and not within any radius, and is left out of error_m and \
+median_error_m (counted in `unreachable`); same_room and room_accuracy are over queries whose \
+target has a region (same_room_n, room_n); room_accuracy: the room holding the most \
+probability is the target's, the same for every rerank mode; random = exact expectation of \
+a uniform guess among the same candidates";
 
-fn metrics_json(b: &vlloc::eval::Breakdown) -> Option<MetricsJson> {
-    b.overall.metrics().as_ref().map(MetricsJson::from)
+fn metrics_value(acc: Option<&Accumulator>) -> serde_json::Value {
+    let m = acc.and_then(Accumulator::metrics);
+    serde_json::to_value(m.as_ref().map(MetricsJson::from)).unwrap_or_default()
+}
+
+/// One object per group (scan or kind): the random row and every mode.
+fn group_json<K: Ord>(
+    report: &EvalReport,
+    groups: impl Fn(&Breakdown) -> &BTreeMap<K, Accumulator>,
+    name: impl Fn(&K) -> String,
+) -> serde_json::Map<String, serde_json::Value> {
+    let mut out = serde_json::Map::new();
+    for (key, acc) in groups(&report.random) {
+        let mut row = serde_json::Map::new();
+        row.insert("random".into(), metrics_value(Some(acc)));
+        for (mode, b) in &report.modes {
+            row.insert(mode.to_string(), metrics_value(groups(b).get(key)));
+        }
+        out.insert(name(key), row.into());
+    }
+    out
 }
 
 fn to_json(report: &EvalReport, args: &EvalArgs) -> serde_json::Value {
     let mut modes = serde_json::Map::new();
     for (mode, b) in &report.modes {
-        modes.insert(
-            mode.to_string(),
-            serde_json::to_value(metrics_json(b)).unwrap_or_default(),
-        );
+        modes.insert(mode.to_string(), metrics_value(Some(&b.overall)));
     }
-    let mut per_scan = serde_json::Map::new();
-    for (scan, acc) in &report.random.per_scan {
-        let mut row = serde_json::Map::new();
-        row.insert(
-            "random".into(),
-            serde_json::to_value(acc.metrics().as_ref().map(MetricsJson::from)).unwrap_or_default(),
-        );
-        for (mode, b) in &report.modes {
-            let m = b.per_scan.get(scan).and_then(|a| a.metrics());
-            row.insert(
-                mode.to_string(),
-                serde_json::to_value(m.as_ref().map(MetricsJson::from)).unwrap_or_default(),
-            );
-        }
-        per_scan.insert(scan.clone(), row.into());
-    }
+    let per_scan = group_json(report, |b| &b.per_scan, |scan| scan.clone());
+    let per_kind = group_json(report, |b| &b.per_kind, |kind| kind.as_str().to_string());
     let s = &report.skipped;
     serde_json::json!({
         "protocol": report.protocol.to_string(),
+        "format": report.format.to_string(),
         "queries": report.queries,
         "skipped": s.total(),
         "skipped_by_reason": s,
-        "random": metrics_json(&report.random),
+        "empty_turns_dropped": report.empty_turns_dropped,
+        "random": metrics_value(Some(&report.random.overall)),
         "modes": modes,
         "per_scan": per_scan,
+        "per_kind": per_kind,
         "close_threshold_m": args.close,
+        "within_m": WITHIN_M,
         "seed": args.seed,
         "rules": RULES,
     })
@@ -138,62 +169,121 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-fn row_cells(name: &str, m: Option<&Metrics>) -> [String; 8] {
-    match m {
-        None => [
-            name.to_string(),
-            "0".into(),
-            "-".into(),
-            "-".into(),
-            "-".into(),
-            "-".into(),
-            "-".into(),
-            "-".into(),
-        ],
-        Some(m) => [
-            name.to_string(),
-            m.n.to_string(),
-            pct(m.success),
-            pct(m.hits_at_1),
-            pct(m.close),
-            m.same_room.map_or("-".into(), pct),
-            m.error_m.map_or("-".into(), |e| format!("{e:.2}")),
-            format!("{:.3}", m.mrr),
-        ],
-    }
+fn metres(x: Option<f64>) -> String {
+    x.map_or("-".into(), |e| format!("{e:.2}"))
 }
 
-const HEAD: [&str; 8] = [
+/// The paper's columns, with room accuracy@1 beside same room.
+const PAPER_HEAD: [&str; 9] = [
     "",
     "n",
     "success %",
     "hits@1 %",
     "close %",
     "same room %",
+    "room@1 %",
     "error (m)",
     "MRR",
 ];
 
-fn print_rows(out: &mut impl Write, rows: &[[String; 8]], markdown: bool) -> std::io::Result<()> {
+fn paper_cells(name: &str, m: Option<&Metrics>) -> Vec<String> {
+    match m {
+        None => {
+            let mut row = vec![name.to_string(), "0".into()];
+            row.resize(PAPER_HEAD.len(), "-".into());
+            row
+        }
+        Some(m) => vec![
+            name.to_string(),
+            m.n.to_string(),
+            pct(m.success),
+            pct(m.hits_at_1),
+            pct(m.close),
+            m.same_room.map_or("-".into(), pct),
+            m.room_accuracy.map_or("-".into(), pct),
+            metres(m.error_m),
+            format!("{:.3}", m.mrr),
+        ],
+    }
+}
+
+/// The WAY/LED columns: localisation error (mean, median) and accuracy within 0, 3, 5, 10 m.
+const WAY_HEAD: [&str; 6] = [
+    "LE mean (m)",
+    "LE median (m)",
+    "acc@0m %",
+    "acc@3m %",
+    "acc@5m %",
+    "acc@10m %",
+];
+
+fn way_cells(m: Option<&Metrics>) -> Vec<String> {
+    match m {
+        None => vec!["-".to_string(); WAY_HEAD.len()],
+        Some(m) => {
+            let mut row = vec![metres(m.error_m), metres(m.median_error_m)];
+            row.extend(m.within.iter().map(|&w| pct(w)));
+            row
+        }
+    }
+}
+
+/// One table row: a name and its metrics (`None`: no query).
+type Row<'a> = (String, Option<Metrics>);
+
+fn print_rows(out: &mut impl Write, rows: &[Row<'_>], markdown: bool) -> std::io::Result<()> {
     if markdown {
-        writeln!(out, "| {} |", HEAD.join(" | "))?;
-        writeln!(out, "|{}", "---|".repeat(HEAD.len()))?;
-        for r in rows {
-            writeln!(out, "| {} |", r.join(" | "))?;
+        // One wide table: the paper's columns, then the WAY/LED ones (the mean error is
+        // already there).
+        let head: Vec<&str> = PAPER_HEAD.iter().chain(&WAY_HEAD[1..]).copied().collect();
+        writeln!(out, "| {} |", head.join(" | "))?;
+        writeln!(out, "|{}", "---|".repeat(head.len()))?;
+        for (name, m) in rows {
+            let mut cells = paper_cells(name, m.as_ref());
+            cells.extend(way_cells(m.as_ref()).into_iter().skip(1));
+            writeln!(out, "| {} |", cells.join(" | "))?;
         }
         return Ok(());
     }
-    let fmt = |c: &[String; 8]| {
+    let paper = |c: &[String]| {
         format!(
-            "{:<20} {:>5} {:>10} {:>9} {:>8} {:>12} {:>10} {:>6}",
-            c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+            "{:<20} {:>5} {:>10} {:>9} {:>8} {:>12} {:>9} {:>10} {:>6}",
+            c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]
         )
     };
-    writeln!(out, "{}", fmt(&HEAD.map(String::from)))?;
-    for r in rows {
-        writeln!(out, "{}", fmt(r))?;
+    let head: Vec<String> = PAPER_HEAD.iter().map(|h| h.to_string()).collect();
+    writeln!(out, "{}", paper(&head))?;
+    for (name, m) in rows {
+        writeln!(out, "{}", paper(&paper_cells(name, m.as_ref())))?;
+    }
+    // The WAY/LED metrics as a second block under the same row names.
+    let way = |name: &str, c: &[String]| {
+        format!(
+            "{:<20} {:>12} {:>14} {:>9} {:>9} {:>9} {:>10}",
+            name, c[0], c[1], c[2], c[3], c[4], c[5]
+        )
+    };
+    let head: Vec<String> = WAY_HEAD.iter().map(|h| h.to_string()).collect();
+    writeln!(out, "{}", way("WAY/LED", &head))?;
+    for (name, m) in rows {
+        writeln!(out, "{}", way(name, &way_cells(m.as_ref())))?;
     }
     Ok(())
+}
+
+/// The rows of one group (overall, a scan, a kind): random first, then each mode.
+fn group_rows<'a>(
+    report: &'a EvalReport,
+    pick: impl Fn(&'a Breakdown) -> Option<&'a Accumulator>,
+) -> Vec<Row<'a>> {
+    let mut rows = vec![(
+        "random".to_string(),
+        pick(&report.random).and_then(Accumulator::metrics),
+    )];
+    for (mode, b) in &report.modes {
+        rows.push((mode.to_string(), pick(b).and_then(Accumulator::metrics)));
+    }
+    rows
 }
 
 fn print_report(out: &mut impl Write, report: &EvalReport, args: &EvalArgs) -> std::io::Result<()> {
@@ -216,25 +306,17 @@ fn print_report(out: &mut impl Write, report: &EvalReport, args: &EvalArgs) -> s
             s.total()
         ),
     )?;
-    let mut rows = vec![row_cells(
-        "random",
-        report.random.overall.metrics().as_ref(),
-    )];
-    for (mode, b) in &report.modes {
-        rows.push(row_cells(&mode.to_string(), b.overall.metrics().as_ref()));
+    print_rows(out, &group_rows(report, |b| Some(&b.overall)), md)?;
+    if report.random.per_kind.len() > 1 {
+        for kind in report.random.per_kind.keys() {
+            heading(out, &format!("{} queries", kind.as_str()))?;
+            print_rows(out, &group_rows(report, |b| b.per_kind.get(kind)), md)?;
+        }
     }
-    print_rows(out, &rows, md)?;
     if report.random.per_scan.len() > 1 {
-        for (scan, acc) in &report.random.per_scan {
+        for scan in report.random.per_scan.keys() {
             heading(out, &format!("scan {scan}"))?;
-            let mut rows = vec![row_cells("random", acc.metrics().as_ref())];
-            for (mode, b) in &report.modes {
-                rows.push(row_cells(
-                    &mode.to_string(),
-                    b.per_scan.get(scan).and_then(|a| a.metrics()).as_ref(),
-                ));
-            }
-            print_rows(out, &rows, md)?;
+            print_rows(out, &group_rows(report, |b| b.per_scan.get(scan)), md)?;
         }
     }
     writeln!(out)?;
@@ -243,6 +325,13 @@ fn print_report(out: &mut impl Write, report: &EvalReport, args: &EvalArgs) -> s
             out,
             "skipped: {} unknown scan, {} unknown view, {} view without vector",
             s.unknown_scan, s.unknown_view, s.view_without_vector
+        )?;
+    }
+    if report.empty_turns_dropped > 0 {
+        writeln!(
+            out,
+            "{} empty Observer message(s) left out of their dialogues",
+            report.empty_turns_dropped
         )?;
     }
     let unreachable = report
@@ -256,7 +345,11 @@ fn print_report(out: &mut impl Write, report: &EvalReport, args: &EvalArgs) -> s
             "{mode}: {u} guess(es) cannot reach their target (not close, not in error)"
         )?;
     }
-    writeln!(out, "close < {} m (graph distance). {RULES}.", args.close)?;
+    writeln!(
+        out,
+        "close < {} m, acc@K = within <= K m (graph distance). {RULES}.",
+        args.close
+    )?;
     Ok(())
 }
 
@@ -274,6 +367,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let config = EvalRun {
         index: args.index.dir.clone(),
         queries: args.queries.clone(),
+        format: args.format,
         protocol: args.protocol,
         seed: args.seed,
         modes,

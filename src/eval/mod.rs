@@ -73,7 +73,8 @@ pub mod protocol;
 pub mod run;
 
 pub use metrics::{
-    Accumulator, Breakdown, Metrics, QueryExpectation, QueryOutcome, harmonic, random_expectation,
+    Accumulator, Breakdown, Metrics, QueryExpectation, QueryOutcome, WITHIN_M, harmonic,
+    random_expectation, weighted_median,
 };
 pub use protocol::{ParseProtocolError, Protocol, ProtocolError};
 
@@ -370,6 +371,7 @@ pub fn evaluate(
         sub = sub_matrix(scan.distances, &candidates);
         &sub
     };
+    let room_hit = metrics::room_hit(scan.regions, &candidates, &probs, target);
     let mut outcomes = Vec::with_capacity(modes.len());
     for mode in modes {
         let prepared = scan.prepared.iter().find(|r| r.mode() == *mode);
@@ -382,6 +384,7 @@ pub fn evaluate(
             &candidates,
             &reranked,
             target,
+            room_hit,
             options,
         )?);
     }

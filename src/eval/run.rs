@@ -1,8 +1,16 @@
 //! Running an evaluation over an index: read queries, encode them in batches, score each
 //! against its scan, apply the protocol and every rerank mode, aggregate. Returns an
 //! [`EvalReport`]; `vlloc eval` prints it.
+//!
+//! The queries come from a query file ([`QueryFormat::Jsonl`], `queries.jsonl`) or from a
+//! WAY/LED data file ([`QueryFormat::Way`], `{split}_data.json`, read by
+//! [`crate::dataset::way::read_way`]): each episode becomes a query of kind dialogue whose
+//! turns are the Observer's messages, fused like any dialogue. The episode's
+//! `finalLocation.floor` is not used for scoring (the target view fixes its level).
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
 
 use serde::Serialize;
 
@@ -11,7 +19,8 @@ use super::{
     random_expectation,
 };
 use crate::dataset::DatasetError;
-use crate::dataset::queries::{Query, read_queries};
+use crate::dataset::queries::{MAX_TEXT_CHARS, Query, QueryKind, read_queries};
+use crate::dataset::way::read_way;
 use crate::locate::{LocateError, open_index_model};
 use crate::model::{EncoderOptions, ModelError};
 use crate::rerank::RerankMode;
@@ -19,13 +28,99 @@ use crate::search::{Pooling, score_views};
 use crate::store::StoreError;
 use crate::store::index_dir::IndexReader;
 
+/// The format of the query file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum QueryFormat {
+    /// vlloc's query files, JSON Lines ([`crate::dataset::queries`]).
+    #[default]
+    Jsonl,
+    /// A WAY/LED data file, `{split}_data.json` ([`crate::dataset::way`]).
+    Way,
+}
+
+impl fmt::Display for QueryFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            QueryFormat::Jsonl => "jsonl",
+            QueryFormat::Way => "way",
+        })
+    }
+}
+
+/// A query format name that is neither `jsonl` nor `way`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "unknown query format {0:?}: expected `jsonl` (vlloc query files) or `way` (WAY/LED {{split}}_data.json)"
+)]
+pub struct ParseQueryFormatError(pub String);
+
+impl FromStr for QueryFormat {
+    type Err = ParseQueryFormatError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "jsonl" => Ok(QueryFormat::Jsonl),
+            "way" => Ok(QueryFormat::Way),
+            other => Err(ParseQueryFormatError(other.to_string())),
+        }
+    }
+}
+
+/// The episodes of a WAY/LED data file as dialogue queries (turns: the Observer's messages),
+/// with the number of empty Observer messages left out. An episode of more turns, or a turn
+/// of more characters, than a query may have is an error naming the file and the episode.
+pub fn read_way_queries(path: &Path) -> Result<(Vec<Query>, usize), DatasetError> {
+    let episodes = read_way(path)?;
+    let malformed = |problem: String| DatasetError::Malformed {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let mut dropped = 0;
+    let mut queries = Vec::with_capacity(episodes.len());
+    for (i, e) in episodes.into_iter().enumerate() {
+        if e.turns.len() > crate::locate::MAX_TURNS {
+            return Err(malformed(format!(
+                "episode {i} (episodeId {:?}): {} Observer messages, over the limit of {} turns of a query",
+                e.id,
+                e.turns.len(),
+                crate::locate::MAX_TURNS
+            )));
+        }
+        if let Some((t, chars)) = e
+            .turns
+            .iter()
+            .map(|t| t.chars().count())
+            .enumerate()
+            .find(|&(_, chars)| chars > MAX_TEXT_CHARS)
+        {
+            return Err(malformed(format!(
+                "episode {i} (episodeId {:?}): Observer message {} has {chars} characters, over the limit of {MAX_TEXT_CHARS}",
+                e.id,
+                t + 1
+            )));
+        }
+        dropped += e.empty_turns_dropped;
+        queries.push(Query {
+            id: e.id,
+            scan: e.scan,
+            view: e.view,
+            kind: QueryKind::Dialogue,
+            turns: e.turns,
+            negated: None,
+        });
+    }
+    Ok((queries, dropped))
+}
+
 /// Settings of one evaluation.
 #[derive(Debug, Clone)]
 pub struct EvalRun {
     /// Index directory.
     pub index: PathBuf,
-    /// Query file (JSON Lines).
+    /// Query file (JSON Lines, or a WAY/LED data file: see `format`).
     pub queries: PathBuf,
+    /// The query file's format.
+    pub format: QueryFormat,
     /// Candidate protocol.
     pub protocol: Protocol,
     /// Seed of the `choices:N` draws.
@@ -71,6 +166,8 @@ pub struct QueryRecord {
     pub scan: String,
     /// Target view id.
     pub target: String,
+    /// The query's kind: "single", "dialogue" or "negation".
+    pub kind: QueryKind,
     /// Rerank mode.
     pub mode: String,
     /// Guessed view id.
@@ -81,6 +178,9 @@ pub struct QueryRecord {
     pub distance: Option<f32>,
     /// Same room (null: the target has no region).
     pub same_room: Option<bool>,
+    /// Room accuracy@1: the room with the most probability is the target's (null: the target
+    /// has no region). The same under every mode.
+    pub room_hit: Option<bool>,
     /// First views of the ranking.
     pub top: Vec<String>,
 }
@@ -103,6 +203,10 @@ pub struct EvalReport {
     /// Parts still cut to the model's context length after splitting (a single clause of
     /// more words than the context holds).
     pub truncated: usize,
+    /// The query file's format.
+    pub format: QueryFormat,
+    /// WAY/LED files: empty Observer messages left out of their episodes' turns.
+    pub empty_turns_dropped: usize,
 }
 
 /// Why an evaluation failed.
@@ -143,7 +247,10 @@ pub type OnProgress<'a> = &'a (dyn Fn(usize, usize) + Sync);
 
 /// Runs an evaluation.
 pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRunError> {
-    let queries = read_queries(&config.queries)?;
+    let (queries, empty_turns_dropped) = match config.format {
+        QueryFormat::Jsonl => (read_queries(&config.queries)?, 0),
+        QueryFormat::Way => read_way_queries(&config.queries)?,
+    };
     let reader = IndexReader::open(&config.index)?;
     let snapshot = reader.snapshot(None)?;
     let mut skipped = Skipped::default();
@@ -176,6 +283,8 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
             .collect(),
         records: Vec::new(),
         truncated: 0,
+        format: config.format,
+        empty_turns_dropped,
     };
     if kept.is_empty() {
         return Ok(report);
@@ -287,9 +396,9 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
             .map_err(fail)?;
             let expectation =
                 random_expectation(&data, &candidates, target, &config.options).map_err(fail)?;
-            report.random.add_expectation(scan_id, &expectation);
+            report.random.add_expectation(scan_id, q.kind, &expectation);
             for ((mode, breakdown), outcome) in report.modes.iter_mut().zip(&outcomes) {
-                breakdown.add(scan_id, outcome);
+                breakdown.add(scan_id, q.kind, outcome);
                 report.records.push(record(q, &slice.scan, *mode, outcome));
             }
         }
@@ -308,11 +417,13 @@ fn record(
         id: q.id.clone(),
         scan: q.scan.clone(),
         target: q.view.clone(),
+        kind: q.kind,
         mode: mode.to_string(),
         guess: id(o.guess),
         rank: o.rank,
         distance: o.distance,
         same_room: o.same_room,
+        room_hit: o.room_hit,
         top: o.top.iter().map(|&v| id(v)).collect(),
     }
 }

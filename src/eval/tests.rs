@@ -1,5 +1,6 @@
 use super::*;
 use crate::dataset::Edge;
+use crate::dataset::queries::QueryKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -323,7 +324,7 @@ fn accumulator_by_hand() {
     let mut breakdown = Breakdown::new();
     for (i, o) in outcomes.iter().enumerate() {
         acc.add(o);
-        breakdown.add(if i < 2 { "a" } else { "b" }, o);
+        breakdown.add(if i < 2 { "a" } else { "b" }, QueryKind::Single, o);
     }
     let m = acc.metrics().unwrap();
     assert_eq!(m.n, 5);
@@ -352,6 +353,166 @@ fn accumulator_by_hand() {
     let mm = merged.metrics().unwrap();
     assert!(close_to(mm.mrr, m.mrr, 1e-12) && mm.n == m.n && mm.same_room_n == 4);
     assert_eq!(Accumulator::new().metrics(), None);
+    // The WAY/LED metrics: distances 0, 2, 6, 5 and one unreachable guess.
+    assert_eq!(m.within, [0.2, 0.4, 0.6, 0.8]);
+    assert_eq!(m.median_error_m, Some(3.5));
+    assert_eq!(mm.within, m.within);
+    assert_eq!(mm.median_error_m, m.median_error_m);
+    // Room accuracy over the four targets with a region.
+    assert_eq!(m.room_n, 4);
+    let room_hits = outcomes.iter().filter(|o| o.room_hit == Some(true)).count();
+    assert!(close_to(
+        m.room_accuracy.unwrap(),
+        room_hits as f64 / 4.0,
+        1e-12
+    ));
+    // One kind only: the per-kind row is the overall one.
+    assert_eq!(breakdown.per_kind.len(), 1);
+    assert_eq!(breakdown.per_kind[&QueryKind::Single].metrics().unwrap(), m);
+}
+
+#[test]
+fn within_radii_are_inclusive_and_unreachable_is_within_none() {
+    let (d, r) = toy();
+    let scan = ScanData::new(&d, &r).unwrap();
+    let within = |guess: usize, target: usize| {
+        one(&scan, &ALL6, &logits_favouring(&[guess], 6), target).within
+    };
+    assert_eq!(within(0, 0), [true; 4]); // a hit is 0 m away
+    assert_eq!(within(1, 0), [false, true, true, true]); // 2 m
+    assert_eq!(within(3, 0), [false, false, false, true]); // 6 m
+    assert_eq!(within(4, 0), [false; 4]); // 11 m
+    assert_eq!(within(5, 0), [false; 4]); // unreachable
+    // At exactly 5 m: within 5 m (<=), as the LED benchmark counts it.
+    assert_eq!(within(4, 3), [false, false, true, true]);
+    // At exactly 3 m: within 3 m, but not close (< 3 m, the paper's rule).
+    let d3 = DistMatrix::shortest_paths(2, &[edge(0, 1, 3.0)]);
+    let regions = [None, None];
+    let two = ScanData::new(&d3, &regions).unwrap();
+    let o = one(&two, &[0, 1], &[1.0, 0.0], 1);
+    assert_eq!(o.distance, Some(3.0));
+    assert!(!o.close);
+    assert_eq!(o.within, [false, true, true, true]);
+}
+
+#[test]
+fn room_hit_is_the_room_with_the_most_probability() {
+    let (d, r) = toy();
+    let scan = ScanData::new(&d, &r).unwrap();
+    let modes = [
+        RerankMode::None,
+        RerankMode::ExpectedDistance,
+        RerankMode::Within { radius_m: 3.0 },
+        RerankMode::Smooth { sigma_m: 2.0 },
+    ];
+    let opts = EvalOptions::default();
+    let run = |probs: &[f32], target: usize| {
+        evaluate(
+            &scan,
+            &ALL6,
+            Scores::Probabilities(probs),
+            target,
+            &modes,
+            &opts,
+        )
+        .unwrap()
+    };
+    // The best view (1) is in room 1, but room 0 (views 0 and 2) holds more: the top room is
+    // room 0, the same under every mode.
+    let probs = [0.3, 0.35, 0.3, 0.0, 0.05, 0.0];
+    let outcomes = run(&probs, 0);
+    assert_eq!(outcomes[0].guess, 1);
+    assert_eq!(outcomes[0].same_room, Some(false));
+    for o in &outcomes {
+        assert_eq!(o.room_hit, Some(true), "{}", o.mode);
+    }
+    assert!(run(&probs, 3).iter().all(|o| o.room_hit == Some(false)));
+    // A target without a region: undefined.
+    assert!(run(&probs, 4).iter().all(|o| o.room_hit.is_none()));
+    // Rooms of equal mass (0.4 each): the room of the best view wins.
+    let tied = [0.2, 0.4, 0.2, 0.0, 0.1, 0.1];
+    assert!(run(&tied, 0).iter().all(|o| o.room_hit == Some(false)));
+    assert!(run(&tied, 3).iter().all(|o| o.room_hit == Some(true)));
+    // A view without a region is a room of its own: view 4 alone (0.5) ties room 0 (0.25 +
+    // 0.25) and is the best view, so it is the top room and room 0 is not.
+    let alone = [0.25, 0.0, 0.25, 0.0, 0.5, 0.0];
+    assert!(run(&alone, 0).iter().all(|o| o.room_hit == Some(false)));
+    let alone_less = [0.3, 0.0, 0.3, 0.0, 0.4, 0.0];
+    assert!(run(&alone_less, 2).iter().all(|o| o.room_hit == Some(true)));
+    // Over a subset of candidates only the candidates' mass counts: without view 2, room 1
+    // (view 1) beats room 0 (view 0).
+    let o = evaluate_one(
+        &scan,
+        &[0, 1, 3],
+        Scores::Probabilities(&[0.3, 0.35, 0.0]),
+        0,
+        &RerankMode::None,
+        &opts,
+    )
+    .unwrap();
+    assert_eq!(o.room_hit, Some(false));
+}
+
+#[test]
+fn weighted_median_by_hand() {
+    assert_eq!(weighted_median(&[]), None);
+    assert_eq!(weighted_median(&[(4.0, 1.0)]), Some(4.0));
+    let unit = |v: &[f32]| weighted_median(&v.iter().map(|&x| (x, 1.0)).collect::<Vec<_>>());
+    assert_eq!(unit(&[5.0, 1.0, 3.0]), Some(3.0));
+    assert_eq!(unit(&[6.0, 0.0, 2.0, 5.0]), Some(3.5));
+    assert_eq!(unit(&[1.0, 1.0, 1.0, 9.0]), Some(1.0));
+    // Weights: 2 holds more than half.
+    assert_eq!(
+        weighted_median(&[(1.0, 0.2), (2.0, 0.6), (3.0, 0.2)]),
+        Some(2.0)
+    );
+    // Exactly half below: the mean of the two sides, like an even count. Thirds of a
+    // sixth do not add up exactly in binary.
+    let sixth = 1.0 / 6.0;
+    let v: Vec<(f32, f64)> = [0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+        .iter()
+        .map(|&d| (d, sixth))
+        .collect();
+    assert_eq!(weighted_median(&v), Some(5.0));
+    // Zero weights are ignored.
+    assert_eq!(weighted_median(&[(1.0, 0.0), (7.0, 1.0)]), Some(7.0));
+}
+
+#[test]
+fn breakdown_reports_each_kind_apart() {
+    let (d, r) = toy();
+    let scan = ScanData::new(&d, &r).unwrap();
+    let opts = EvalOptions::default();
+    let mut b = Breakdown::new();
+    let hit = one(&scan, &ALL6, &logits_favouring(&[2], 6), 2);
+    let miss = one(&scan, &ALL6, &logits_favouring(&[3], 6), 0);
+    b.add("a", QueryKind::Single, &hit);
+    b.add("a", QueryKind::Dialogue, &miss);
+    b.add("b", QueryKind::Dialogue, &hit);
+    let e = random_expectation(&scan, &ALL6, 0, &opts).unwrap();
+    let mut random = Breakdown::new();
+    random.add_expectation("a", QueryKind::Negation, &e);
+    assert_eq!(random.per_kind.len(), 1);
+    assert_eq!(
+        b.per_kind.keys().copied().collect::<Vec<_>>(),
+        [QueryKind::Single, QueryKind::Dialogue]
+    );
+    assert_eq!(
+        b.per_kind[&QueryKind::Single].metrics().unwrap().hits_at_1,
+        1.0
+    );
+    assert_eq!(
+        b.per_kind[&QueryKind::Dialogue]
+            .metrics()
+            .unwrap()
+            .hits_at_1,
+        0.5
+    );
+    let mut merged = Breakdown::new();
+    merged.merge(&b);
+    merged.merge(&b);
+    assert_eq!(merged.per_kind[&QueryKind::Dialogue].len(), 4);
+    assert_eq!(merged.overall.len(), 6);
 }
 
 #[test]
@@ -372,9 +533,24 @@ fn random_expectation_by_hand() {
     assert!(close_to(e.reachable, 5.0 / 6.0, 1e-12));
     let h6 = 1.0 + 1.0 / 2.0 + 1.0 / 3.0 + 1.0 / 4.0 + 1.0 / 5.0 + 1.0 / 6.0;
     assert!(close_to(e.mrr, h6 / 6.0, 1e-12));
+    // Room accuracy of a random candidate's room is the same-room fraction.
+    assert_eq!(e.room_hit, e.same_room);
+    // Distances from 0: 0, 2, 4, 6, 11 and one unreachable.
+    let sixths = |k: f64| k / 6.0;
+    assert_eq!(
+        e.within,
+        [sixths(1.0), sixths(2.0), sixths(3.0), sixths(4.0)]
+    );
+    let mut acc = Accumulator::new();
+    acc.add_expectation(&e);
+    let m = acc.metrics().unwrap();
+    assert_eq!(m.median_error_m, Some(4.0));
+    assert_eq!(m.room_accuracy, m.same_room);
+    assert_eq!(m.room_n, 1);
     // Target without a room.
     let e = random_expectation(&scan, &ALL6, 4, &EvalOptions::default()).unwrap();
     assert_eq!(e.same_room, None);
+    assert_eq!(e.room_hit, None);
     assert!(close_to(e.success, 1.0 / 6.0, 1e-12)); // only itself within 3 m
     // One candidate: certain hit.
     let e = random_expectation(&scan, &[5], 5, &EvalOptions::default()).unwrap();
@@ -435,6 +611,15 @@ fn random_expectation_equals_brute_force_enumeration() {
             ("error", b.error_m.unwrap(), e.error_m.unwrap()),
             ("mrr", b.mrr, e.mrr),
             ("unreachable", b.unreachable, e.unreachable),
+            ("within 0 m", b.within[0], e.within[0]),
+            ("within 3 m", b.within[1], e.within[1]),
+            ("within 5 m", b.within[2], e.within[2]),
+            ("within 10 m", b.within[3], e.within[3]),
+            (
+                "median error",
+                b.median_error_m.unwrap(),
+                e.median_error_m.unwrap(),
+            ),
         ] {
             assert!(close_to(x, y, 1e-9), "{name}: brute {x} vs exact {y}");
         }
