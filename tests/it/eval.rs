@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_ok, tempdir, tiny_model};
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_err, run_ok, tempdir, tiny_model};
 
 /// Builds an index of the small scans (one panorama broken) and a query file with one query
 /// per view plus three that must be skipped. Returns (index, queries path, evaluable count).
@@ -377,5 +377,346 @@ fn dialogues_and_long_descriptions_are_ranked_as_locate_ranks_them() {
     assert!(
         answer["turns"].as_array().unwrap().len() > 1,
         "the long text has parts"
+    );
+}
+
+/// A WAY/LED episode: the Locator speaks first, so `observer` lands at entries 1, 3, 5, ...
+fn way_episode(id: Value, scan: &str, view: &str, observer: &[&str]) -> Value {
+    let mut dialog = Vec::new();
+    for (n, said) in observer.iter().enumerate() {
+        dialog.push(Value::from(if n == 0 {
+            "Hi! Where are you? What do you see?".to_string()
+        } else {
+            format!("ok, and what else? ({n})")
+        }));
+        dialog.push(Value::from(*said));
+    }
+    dialog.push("Got it, I think I know where you are.".into());
+    serde_json::json!({
+        "episodeId": id,
+        "socketId": "f00d",
+        "scanName": scan,
+        "dialogArray": dialog,
+        "finalLocation": {"viewPoint": view, "floor": 0, "pixel_coord": [10, 20]},
+        "navPath": [view],
+        "detailedNavPath": [[view]],
+    })
+}
+
+/// Issue 15: `vlloc eval --format way` reads a hand-made `{split}_data.json` in the LED
+/// format into dialogue queries of the Observer's messages, skips what the index lacks,
+/// and reports the LED metrics consistent with its own per-query distances; room accuracy
+/// beside same room; each kind apart when a query file mixes them.
+#[test]
+fn way_data_files_are_evaluated_as_dialogues_with_the_led_metrics() {
+    let dir = tempdir();
+    let data = dir.path().join("synth");
+    run_ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scans",
+        "1",
+        "--seed",
+        "3",
+        "--width",
+        "256",
+    ]);
+    let idx = dir.path().join("index");
+    let i = idx.to_str().unwrap();
+    index_tiny(data.to_str().unwrap(), i);
+    let dataset = vlloc::dataset::Dataset::open(&data).unwrap();
+    let scan_id = dataset.scan_ids().unwrap()[0].clone();
+    let scan = dataset.load_scan(&scan_id).unwrap();
+    let turns: [&[&str]; 5] = [
+        &["I'm in a kitchen", "there is a table on my left"],
+        &["a bedroom with a bed", "   ", "a lamp and a window"],
+        &["a hallway"],
+        &[
+            "a bathroom with a mirror",
+            "a towel",
+            "a plant in the corner",
+        ],
+        &["a living room with a sofa", "a television in front of me"],
+    ];
+    let mut episodes: Vec<Value> = turns
+        .iter()
+        .enumerate()
+        .map(|(n, said)| {
+            let view = &scan.views[(3 * n) % scan.views.len()].id;
+            let id = if n == 2 {
+                Value::from(4217)
+            } else {
+                Value::from(format!("ep-{n}"))
+            };
+            way_episode(id, &scan_id, view, said)
+        })
+        .collect();
+    // A scan the index does not have: skipped, not an error.
+    episodes.push(way_episode(
+        "ep-elsewhere".into(),
+        "zsNo4HB9uLZ",
+        "1a2b3c4d5e6f708192a3b4c5d6e7f809",
+        &["a garage"],
+    ));
+    let way_file = dir.path().join("valUnseen_data.json");
+    std::fs::write(&way_file, serde_json::to_string_pretty(&episodes).unwrap()).unwrap();
+    let per_query = dir.path().join("per-query.jsonl");
+    let doc: Value = serde_json::from_str(&run_ok(&[
+        "eval",
+        "--index",
+        i,
+        "--queries",
+        way_file.to_str().unwrap(),
+        "--format",
+        "way",
+        "--json",
+        "-q",
+        "--rerank",
+        "none",
+        "--rerank",
+        "expected-distance",
+        "--per-query",
+        per_query.to_str().unwrap(),
+    ]))
+    .unwrap();
+    assert_eq!(doc["format"], "way");
+    assert_eq!(doc["queries"], 6);
+    assert_eq!(doc["skipped"], 1);
+    assert_eq!(doc["skipped_by_reason"]["unknown_scan"], 1);
+    assert_eq!(doc["empty_turns_dropped"], 1, "the blank Observer message");
+    assert_eq!(doc["within_m"], serde_json::json!([0.0, 3.0, 5.0, 10.0]));
+    let kinds = doc["per_kind"].as_object().unwrap();
+    assert_eq!(kinds.keys().collect::<Vec<_>>(), ["dialogue"]);
+    assert_eq!(kinds["dialogue"]["none"]["n"], 5);
+    assert_eq!(kinds["dialogue"]["none"], doc["modes"]["none"]);
+    let records: Vec<Value> = std::fs::read_to_string(&per_query)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(records.len(), 2 * 5);
+    for mode in ["none", "expected-distance"] {
+        let m = &doc["modes"][mode];
+        assert_eq!(m["n"], 5, "{mode}");
+        let mine: Vec<&Value> = records.iter().filter(|r| r["mode"] == mode).collect();
+        assert_eq!(mine.len(), 5);
+        let distances: Vec<Option<f64>> = mine.iter().map(|r| r["distance"].as_f64()).collect();
+        for (key, k) in [
+            ("within_0m", 0.0),
+            ("within_3m", 3.0),
+            ("within_5m", 5.0),
+            ("within_10m", 10.0),
+        ] {
+            let within = distances
+                .iter()
+                .filter(|d| d.is_some_and(|d| d <= k))
+                .count() as f64
+                / 5.0;
+            let got = m[key].as_f64().unwrap();
+            assert!(
+                (got - within).abs() < 1e-9,
+                "{mode} {key}: {got} vs {within}"
+            );
+        }
+        let hits = mine.iter().filter(|r| r["guess"] == r["target"]).count() as f64 / 5.0;
+        assert!((m["within_0m"].as_f64().unwrap() - hits).abs() < 1e-9);
+        let mut finite: Vec<f64> = distances.iter().flatten().copied().collect();
+        finite.sort_by(f64::total_cmp);
+        let mean = finite.iter().sum::<f64>() / finite.len() as f64;
+        let median = if finite.len() % 2 == 1 {
+            finite[finite.len() / 2]
+        } else {
+            (finite[finite.len() / 2 - 1] + finite[finite.len() / 2]) / 2.0
+        };
+        assert!(
+            (m["error_m"].as_f64().unwrap() - mean).abs() < 1e-4,
+            "{mode}"
+        );
+        assert!(
+            (m["median_error_m"].as_f64().unwrap() - median).abs() < 1e-4,
+            "{mode}"
+        );
+        // Room accuracy from the records' room hits, over targets with a region.
+        let rooms: Vec<bool> = mine
+            .iter()
+            .filter_map(|r| r["room_hit"].as_bool())
+            .collect();
+        assert_eq!(m["room_n"], rooms.len());
+        assert_eq!(m["room_n"], m["same_room_n"]);
+        if !rooms.is_empty() {
+            let acc = rooms.iter().filter(|&&h| h).count() as f64 / rooms.len() as f64;
+            assert!((m["room_accuracy"].as_f64().unwrap() - acc).abs() < 1e-9);
+        }
+        assert!(mine.iter().all(|r| r["kind"] == "dialogue"));
+    }
+    // Room accuracy comes from the probabilities: the same under every rerank mode.
+    assert_eq!(
+        doc["modes"]["none"]["room_accuracy"],
+        doc["modes"]["expected-distance"]["room_accuracy"]
+    );
+    assert!(
+        doc["random"]["room_n"].as_u64().unwrap() > 0,
+        "synthetic rooms"
+    );
+    assert_eq!(doc["random"]["room_accuracy"], doc["random"]["same_room"]);
+    // The turns are the Observer's messages (the blank one left out): the episode's rank is
+    // the rank `locate` gives those turns.
+    let record = records
+        .iter()
+        .find(|r| r["id"] == "ep-1" && r["mode"] == "none")
+        .unwrap();
+    let answer: Value = serde_json::from_str(&run_ok(&[
+        "locate",
+        "--index",
+        i,
+        "--scan",
+        &scan_id,
+        "--top",
+        "0",
+        "--json",
+        "a bedroom with a bed",
+        "a lamp and a window",
+    ]))
+    .unwrap();
+    let rank = answer["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .position(|h| h["view"] == record["target"])
+        .unwrap()
+        + 1;
+    assert_eq!(record["rank"].as_u64(), Some(rank as u64));
+    // The numeric episodeId is its decimal text.
+    assert!(records.iter().any(|r| r["id"] == "4217"));
+
+    // The tables: the WAY/LED block in text, its columns in Markdown.
+    let table = run_ok(&[
+        "eval",
+        "--index",
+        i,
+        "--queries",
+        way_file.to_str().unwrap(),
+        "--format",
+        "way",
+        "-q",
+    ]);
+    assert!(
+        table.contains("WAY/LED") && table.contains("acc@3m %"),
+        "{table}"
+    );
+    assert!(table.contains("room@1 %"), "{table}");
+    assert!(table.contains("1 empty Observer message"), "{table}");
+    assert!(
+        !table.contains("dialogue queries"),
+        "one kind: no per-kind tables"
+    );
+    // A query file mixing kinds: each kind apart, in the table and the JSON.
+    let mixed = dir.path().join("mixed.jsonl");
+    let v = |n: usize| scan.views[n % scan.views.len()].id.clone();
+    std::fs::write(
+        &mixed,
+        [
+            serde_json::json!({"id": "s1", "scan": scan_id, "view": v(0), "text": "a kitchen"}),
+            serde_json::json!({"id": "s2", "scan": scan_id, "view": v(1), "text": "a bedroom"}),
+            serde_json::json!({"id": "d1", "scan": scan_id, "view": v(2), "turns": ["a hallway", "a door"]}),
+            serde_json::json!({"id": "n1", "scan": scan_id, "view": v(3), "kind": "negation", "text": "a bathroom, there is no bed"}),
+        ]
+        .iter()
+        .map(|l| format!("{l}\n"))
+        .collect::<String>(),
+    )
+    .unwrap();
+    let doc = eval(i, mixed.to_str().unwrap(), &["--rerank", "none"]);
+    assert_eq!(doc["format"], "jsonl");
+    let kinds = doc["per_kind"].as_object().unwrap();
+    assert_eq!(kinds["single"]["none"]["n"], 2);
+    assert_eq!(kinds["dialogue"]["none"]["n"], 1);
+    assert_eq!(kinds["negation"]["none"]["n"], 1);
+    assert_eq!(kinds["negation"]["random"]["n"], 1);
+    let table = run_ok(&[
+        "eval",
+        "--index",
+        i,
+        "--queries",
+        mixed.to_str().unwrap(),
+        "--markdown",
+        "-q",
+    ]);
+    for heading in [
+        "### single queries",
+        "### dialogue queries",
+        "### negation queries",
+    ] {
+        assert!(table.contains(heading), "{heading}:\n{table}");
+    }
+    assert!(table.contains("| acc@10m % |"), "{table}");
+}
+
+/// A damaged WAY/LED file is an error (exit 2) naming the file and the problem, before any
+/// index or model is opened; so is a query file given the wrong `--format`.
+#[test]
+fn way_damaged_files_are_errors_naming_the_file() {
+    let dir = tempdir();
+    let idx = dir.path().join("no-index");
+    let i = idx.to_str().unwrap();
+    let good = way_episode("e1".into(), "gZ6f7yhEvPG", "abc", &["a kitchen"]);
+    let cases: Vec<(&str, String, &str)> = vec![
+        ("cut_data.json", "[{\"episodeId\": \"e1\", \"scanN".into(), "JSON"),
+        (
+            "test_data.json",
+            serde_json::json!([{"episodeId": "t", "scanName": "gZ6f7yhEvPG", "dialogArray": ["hi", "a room"]}]).to_string(),
+            "finalLocation",
+        ),
+        (
+            "dup_data.json",
+            serde_json::to_string(&[good.clone(), good.clone()]).unwrap(),
+            "duplicate episodeId",
+        ),
+        (
+            "queries.jsonl",
+            r#"{"id": "q", "scan": "gZ6f7yhEvPG", "view": "abc", "text": "a room"}"#.into(),
+            "",
+        ),
+        (
+            "long_data.json",
+            serde_json::to_string(&[way_episode(
+                "e2".into(),
+                "gZ6f7yhEvPG",
+                "abc",
+                &(0..33).map(|_| "a room").collect::<Vec<_>>(),
+            )])
+            .unwrap(),
+            "over the limit",
+        ),
+    ];
+    for (name, text, problem) in cases {
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        let stderr = run_err(&[
+            "eval",
+            "--index",
+            i,
+            "--queries",
+            path.to_str().unwrap(),
+            "--format",
+            "way",
+            "-q",
+        ]);
+        assert!(stderr.contains(path.to_str().unwrap()), "{name}: {stderr}");
+        assert!(stderr.contains(problem), "{name}: {stderr}");
+    }
+    let stderr = run_err(&[
+        "eval",
+        "--index",
+        i,
+        "--queries",
+        "x.json",
+        "--format",
+        "csv",
+    ]);
+    assert!(
+        stderr.contains("jsonl") && stderr.contains("way"),
+        "{stderr}"
     );
 }
