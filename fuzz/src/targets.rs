@@ -11,6 +11,7 @@ use vlloc::store::vectors::{FORMAT_VERSION, HEADER_LEN, Header, MAGIC};
 use vlloc_dataset::connectivity::{navigable_edges, parse_connectivity};
 use vlloc_dataset::house::{House, parse_house, parse_panorama_to_region};
 use vlloc_dataset::queries::parse_queries;
+use vlloc_dataset::way::parse_way;
 use vlloc_dataset::{Scan, region_name};
 
 use crate::driver::{Outcome, Target};
@@ -23,6 +24,7 @@ pub const ALL: &[Target] = &[
     QUERIES,
     VECTOR_HEADER,
     HNSW_MANIFEST,
+    WAY,
 ];
 
 /// Punctuation, literals and numbers every JSON target gets.
@@ -91,6 +93,25 @@ pub const QUERIES: Target = Target {
     name: "queries",
     run: queries,
     tokens: json_tokens!(b"\"scan\"", b"\"view\"", b"\"text\"", b"\"id\"", b"\r\n"),
+    max_len: 64 << 10,
+};
+
+/// WAY/LED data files, `{split}_data.json` (`vlloc eval --format way`).
+pub const WAY: Target = Target {
+    name: "way",
+    run: way,
+    tokens: json_tokens!(
+        b"\"episodeId\"",
+        b"\"scanName\"",
+        b"\"dialogArray\"",
+        b"\"finalLocation\"",
+        b"\"viewPoint\"",
+        b"\"floor\"",
+        b"\"navPath\"",
+        b"\"   \"",
+        b"\"a/b\"",
+        b"9223372036854775808",
+    ),
     max_len: 64 << 10,
 };
 
@@ -251,6 +272,37 @@ fn queries(data: &[u8]) -> Outcome {
             let mut ids = HashSet::new();
             for q in &queries {
                 assert!(ids.insert(q.id.as_str()), "duplicate query id {:?}", q.id);
+            }
+            Ok(())
+        }
+        Err(e) => named(path, e.to_string()),
+    }
+}
+
+fn way(data: &[u8]) -> Outcome {
+    let path = Path::new("fuzz/valUnseen_data.json");
+    match parse_way(&text(data), path) {
+        Ok(queries) => {
+            // Unique ids, plain scan and view names (they become file names), and only
+            // non-blank turns, at least one.
+            let mut ids = HashSet::new();
+            for q in &queries {
+                assert!(ids.insert(q.id.as_str()), "duplicate episode id {:?}", q.id);
+                assert!(!q.id.trim().is_empty(), "empty episode id");
+                assert!(!q.turns.is_empty(), "episode {:?} has no turns", q.id);
+                assert!(
+                    q.turns.iter().all(|t| !t.trim().is_empty()),
+                    "episode {:?} kept a blank turn",
+                    q.id
+                );
+                for name in [&q.scan, &q.view] {
+                    let plain = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == '-';
+                    assert!(
+                        !name.is_empty() && name.chars().all(plain),
+                        "episode {:?}: {name:?} is not a plain name",
+                        q.id
+                    );
+                }
             }
             Ok(())
         }

@@ -56,3 +56,8 @@ fn vector_header() {
 fn hnsw_manifest() {
     check(&targets::HNSW_MANIFEST);
 }
+
+#[test]
+fn way() {
+    check(&targets::WAY);
+}
