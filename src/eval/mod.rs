@@ -30,6 +30,23 @@
 //! - **error (m)**: `d(g, t)`; an unreachable guess has none: it is **left out of the
 //!   error mean and counted** in [`Metrics::unreachable`] (an infinity would make the
 //!   mean meaningless, and any finite stand-in would be arbitrary).
+//! - **room accuracy@1** (`room_hit`): the model's distribution over the candidates is
+//!   summed per room, a room being a region, or a view without a region on its own (the
+//!   rule of `locate`'s rooms, through [`crate::conversation::fusion::room_masses`], over
+//!   the candidates in the order of their probability, then lower view index); the room
+//!   with the most mass (ties: the room of the best view) is the guess, a hit when it is
+//!   `t`'s region. It uses the probabilities, not the reranked order, so it is **the same
+//!   for every rerank mode** (`locate` too sums its rooms from the unreranked
+//!   probabilities). Undefined when `t` has no region, and left out of its denominator
+//!   ([`Metrics::room_n`]), as same room is.
+//! - **within K m** (`within`, the WAY/LED benchmark's accuracy, K in [`WITHIN_M`] = 0, 3,
+//!   5, 10): `d(g, t) <= K`. **Inclusive**, unlike close: the LED authors' evaluation
+//!   (`evaluate` in `src/utils.py` of github.com/meera1hahn/Graph_LED) counts
+//!   `distance_scores <= k` for Acc@0m, @3m, @5m and @10m, and reusing their rule keeps
+//!   vlloc's numbers comparable with the benchmark's. So within 0 m is a guess at distance
+//!   0 (the target, or a view 0 m from it), and a guess exactly 3 m away is within 3 m but
+//!   not close. An unreachable guess is within no radius. The LED **localisation error**
+//!   is the error below (graph distance guess → target).
 //! - **rank**: the 1-based position of `t` in the reranked order, **the stable rank**:
 //!   the order sorts by the mode's criterion, then higher probability, then lower view
 //!   index, and the target's rank is its position in that one order. So rank 1 ⟺ hit,
@@ -42,9 +59,13 @@
 //!
 //! # Aggregates ([`Metrics`], [`Accumulator`], [`Breakdown`])
 //!
-//! Fractions (not percent) over the `n` queries, except same room (over `same_room_n`)
-//! and error (over queries with a reachable guess). The caller groups per scan with
-//! [`Breakdown`] (overall + `BTreeMap<scan, Accumulator>`).
+//! Fractions (not percent) over the `n` queries, except same room (over `same_room_n`),
+//! room accuracy (over `room_n`, the same queries) and error (over queries with a
+//! reachable guess). Within K m is over all `n` queries. The **median error** is the
+//! median of the reachable guesses' distances (the mean of the two middle ones for an even
+//! count; [`weighted_median`]). The caller groups with [`Breakdown`]: overall, per scan
+//! (`BTreeMap<scan, Accumulator>`) and per query kind (single, dialogue, negation:
+//! `BTreeMap<QueryKind, Accumulator>`, only the kinds that occur).
 //!
 //! # Random baseline ([`random_expectation`])
 //!
@@ -54,8 +75,13 @@
 //! (undefined as above); success = the fraction of `C` that is `t`, close, or in `t`'s
 //! region; error = the mean of the finite `d(c, t)` over `C`, with the fraction of `C`
 //! that is unreachable; MRR = `H_n / n` (the target is at each rank with probability
-//! `1/n`). Aggregated like the model rows, each count replaced by its expectation (see
-//! [`Accumulator::add_expectation`]).
+//! `1/n`). Room accuracy@1: a room guessed as the room of a uniformly random candidate,
+//! so the fraction of `C` in `t`'s region, **equal to same room's random value**
+//! (undefined as above). Within K m: `|{c ∈ C : d(c,t) <= K}|/n`. Aggregated like the model
+//! rows, each count replaced by its expectation (see [`Accumulator::add_expectation`]); the
+//! median error is the median of the pooled distribution in which each query's reachable
+//! candidates carry weight `1/n` each (the distribution of the error of a random guess at
+//! a random query, given that it is reachable), through [`weighted_median`].
 //!
 //! # Inputs
 //!
