@@ -20,6 +20,7 @@
 #![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
 
 pub use vlloc_dataset as dataset;
+pub mod calibrate;
 pub mod contained;
 pub mod conversation;
 pub mod eval;

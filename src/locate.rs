@@ -20,8 +20,10 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::conversation::calibration::Calibration;
+use crate::conversation::evidence::{self, Evidence, NegationMode, Polarity, Term};
 use crate::conversation::fusion;
-use crate::conversation::split::{Part, PartKind, split_to_fit};
+use crate::conversation::split::PartKind;
 use crate::dataset::Scan;
 use crate::model::tokenize::Tokens;
 use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
@@ -114,6 +116,8 @@ pub struct LocateRequest {
     pub temperature: f32,
     /// Pooling over a view's crops.
     pub pooling: Pooling,
+    /// What is done with negation: read (the default), or an evaluation's controls.
+    pub negation: NegationMode,
 }
 
 impl LocateRequest {
@@ -127,6 +131,7 @@ impl LocateRequest {
             rerank: RerankMode::None,
             temperature: 1.0,
             pooling: Pooling::Max,
+            negation: NegationMode::Read,
         }
     }
 
@@ -187,14 +192,18 @@ pub struct TurnReport {
     pub text: String,
     /// Index of the turn (utterance) it is part of, in [`LocateRequest::turns`].
     pub part_of: usize,
-    /// How it came out of its turn ([`PartKind::Whole`]: the turn fits the context).
+    /// How it came out of its turn ([`PartKind::Whole`]: the turn fits the context, or a
+    /// negated phrase).
     pub split: PartKind,
+    /// Evidence for (a description) or against (a phrase said to be absent).
+    pub polarity: Polarity,
     /// Its token count, bos and eos included, before any truncation.
     pub tokens: usize,
     /// Longer than the context even after splitting (one clause or word too long), so the
     /// encoder cut it: the one case worth a warning.
     pub truncated: bool,
-    /// The view this part alone scores best (None: no view has a vector).
+    /// The view this part alone favours most: the best score for a description, the view
+    /// least likely to show a phrase said to be absent (None: no view has a vector).
     pub top_view: Option<ViewRef>,
 }
 
@@ -255,6 +264,10 @@ pub struct Locator {
     /// The snapshot's HNSW graph, loaded on the first approximate query (Err: why not).
     hnsw: Arc<OnceLock<Result<Arc<HnswIndex>, String>>>,
     approx: bool,
+    /// The model's conversation calibration, when it has one fitted for it.
+    calibration: Option<Arc<Calibration>>,
+    /// Why a calibration beside the model is not used, told with every answer.
+    calibration_unused: Option<String>,
 }
 
 impl Locator {
@@ -271,13 +284,22 @@ impl Locator {
             intra_threads: threads.max(1),
             ..EncoderOptions::default()
         })?;
+        let (calibration, calibration_unused) =
+            calibration_for(&model, &snapshot.config.model.fingerprint)?;
         Ok(Locator {
             snapshot: Arc::new(snapshot),
             encoder: Arc::new(encoder),
             index: index.to_path_buf(),
             hnsw: Arc::default(),
             approx: false,
+            calibration: calibration.map(Arc::new),
+            calibration_unused,
         })
+    }
+
+    /// The model's conversation calibration, if it has one fitted for it.
+    pub fn calibration(&self) -> Option<&Calibration> {
+        self.calibration.as_deref()
     }
 
     /// The same encoder over another snapshot (the server's reload on commit).
@@ -288,6 +310,8 @@ impl Locator {
             index: self.index.clone(),
             hnsw: Arc::default(),
             approx: self.approx,
+            calibration: self.calibration.clone(),
+            calibration_unused: self.calibration_unused.clone(),
         }
     }
 
@@ -324,37 +348,85 @@ impl Locator {
         &self.encoder
     }
 
-    /// Answers one query: every turn split to fit the context ([`split_turns`]), encoded,
-    /// and fused.
+    /// Answers one query: every turn read for negation and split to fit the context
+    /// ([`read_turns`]), each piece encoded, and all of them fused.
     pub fn locate(&self, request: &LocateRequest) -> Result<LocateResult, LocateError> {
         check_turns(&request.turns)?;
         let t0 = Instant::now();
         let tokenizer = self.encoder.tokenizer();
-        let parts = split_turns(tokenizer, &request.turns)?;
-        let tokens: Vec<Tokens> = parts.iter().map(|(_, _, t)| t.clone()).collect();
+        let mut read = read_turns(tokenizer, &request.turns, request.negation)?;
+        let mut warnings = Vec::new();
+        if self.calibration.is_none()
+            && read.parts.iter().any(|p| p.0.polarity == Polarity::Against)
+        {
+            let phrases: Vec<&str> = read
+                .parts
+                .iter()
+                .filter(|p| p.0.polarity == Polarity::Against)
+                .map(|p| p.0.part.text.as_str())
+                .collect();
+            warnings.push(format!(
+                "{}; what the query says is absent ({}) was not used",
+                self.calibration_unused
+                    .as_deref()
+                    .unwrap_or("the model has no calibration.json (fit one with vlloc calibrate)"),
+                phrases.join(", ")
+            ));
+            read.parts.retain(|p| p.0.polarity == Polarity::For);
+        }
+        for &turn in &read.unasked_answers {
+            warnings.push(format!(
+                "turn {} ({:?}) answers a question that was not asked; it adds no evidence",
+                turn + 1,
+                request.turns[turn]
+            ));
+        }
+        if read.parts.is_empty() {
+            return Err(LocateError::Invalid(
+                "the query names nothing to look for: say what you see (what is not there \
+                 counts too: \"there is no window\")"
+                    .into(),
+            ));
+        }
+        let tokens: Vec<Tokens> = read.parts.iter().map(|(_, t)| t.clone()).collect();
         let embeddings = self.encoder.encode_tokens(&tokens)?;
         let encode_ms = ms(t0);
         let queries: Vec<&[f32]> = embeddings.rows().collect();
-        let mut result = self.answer(request, &queries)?;
-        for (report, (turn, part, tokens)) in result.turns.iter_mut().zip(parts) {
-            report.text = part.text;
-            report.part_of = turn;
-            report.split = part.kind;
+        let evidence: Vec<&Evidence> = read.parts.iter().map(|(e, _)| e).collect();
+        let mut result = self.answer(request, &queries, &evidence)?;
+        for (report, (evidence, tokens)) in result.turns.iter_mut().zip(read.parts) {
+            report.text = evidence.part.text;
+            report.part_of = evidence.turn;
+            report.split = evidence.part.kind;
+            report.polarity = evidence.polarity;
             report.tokens = tokens.untruncated_len;
             report.truncated = tokens.truncated;
         }
         result.truncated = result.turns.iter().any(|t| t.truncated);
         result.timings.encode_ms = encode_ms;
+        warnings.append(&mut result.warnings);
+        result.warnings = warnings;
         Ok(result)
     }
 
-    /// Answers a query whose text is already encoded (`query` L2-normalised), as one part.
+    /// Answers a query whose text is already encoded (`query` L2-normalised), as one
+    /// description.
     pub fn locate_vector(
         &self,
         request: &LocateRequest,
         query: &[f32],
     ) -> Result<LocateResult, LocateError> {
-        let mut result = self.answer(request, &[query])?;
+        let whole = Evidence {
+            turn: 0,
+            part: crate::conversation::split::Part {
+                text: request.description(),
+                kind: PartKind::Whole,
+                tokens: 0,
+                clause_exceeds_context: false,
+            },
+            polarity: Polarity::For,
+        };
+        let mut result = self.answer(request, &[query], &[&whole])?;
         result.turns[0].text = request.description();
         Ok(result)
     }
@@ -365,6 +437,7 @@ impl Locator {
         &self,
         request: &LocateRequest,
         queries: &[&[f32]],
+        evidence: &[&Evidence],
     ) -> Result<LocateResult, LocateError> {
         if !(MIN_TEMPERATURE..=MAX_TEMPERATURE).contains(&request.temperature) {
             return Err(LocateError::Invalid(format!(
@@ -374,9 +447,10 @@ impl Locator {
             )));
         }
         let scale = self.snapshot.config.model.logit_scale / request.temperature;
+        let scoring = self.scoring(evidence, scale)?;
         let (mut result, top_views) = match &request.scan {
-            Some(scan) => self.locate_in_scan(scan, request, queries, scale)?,
-            None => self.locate_everywhere(request, queries, scale)?,
+            Some(scan) => self.locate_in_scan(scan, request, queries, &scoring)?,
+            None => self.locate_everywhere(request, queries, &scoring)?,
         };
         result.turns = top_views
             .into_iter()
@@ -384,6 +458,7 @@ impl Locator {
                 text: String::new(),
                 part_of: 0,
                 split: PartKind::Whole,
+                polarity: Polarity::For,
                 tokens: 0,
                 truncated: false,
                 top_view,
@@ -393,12 +468,30 @@ impl Locator {
         Ok(result)
     }
 
+    /// How the pieces of evidence are scored: one description alone is the paper's softmax;
+    /// anything else is fused, several descriptions at the calibrated turn temperature.
+    fn scoring(&self, evidence: &[&Evidence], scale: f32) -> Result<Scoring, LocateError> {
+        if let [only] = evidence
+            && only.polarity == Polarity::For
+        {
+            return Ok(Scoring::Single { scale });
+        }
+        let pieces = evidence.iter().map(|e| (e.polarity, e.part.text.as_str()));
+        let terms = evidence::terms(pieces, f64::from(scale), self.calibration.as_deref())
+            .ok_or_else(|| {
+                LocateError::Invalid(
+                    "a phrase said to be absent needs the model's calibration.json".into(),
+                )
+            })?;
+        Ok(Scoring::Fused(terms))
+    }
+
     fn locate_in_scan(
         &self,
         scan: &str,
         request: &LocateRequest,
         queries: &[&[f32]],
-        scale: f32,
+        scoring: &Scoring,
     ) -> Result<(LocateResult, Vec<Option<ViewRef>>), LocateError> {
         let slice = self.snapshot.scans.get(scan).ok_or_else(|| {
             LocateError::Invalid(format!(
@@ -411,20 +504,28 @@ impl Locator {
             .iter()
             .map(|q| score_views(slice, q, request.pooling))
             .collect();
-        let (scores, probs, by_probability) = match per_part.as_slice() {
-            // One part: the f32 softmax of a single description, bit for bit. Its ranking is
-            // the scores' (the probabilities' order, and still right where a low temperature
-            // underflows many probabilities to the same 0).
-            [only] => {
+        let (scores, probs, by_probability, top_views) = match scoring {
+            // One description: the f32 softmax, bit for bit. Its ranking is the scores' (the
+            // probabilities' order, and still right where a low temperature underflows many
+            // probabilities to the same 0).
+            Scoring::Single { scale } => {
+                let only = &per_part[0];
                 let keys: Vec<f32> = only.iter().map(|s| s.unwrap_or(f32::NAN)).collect();
-                (only.clone(), probabilities(only, scale), ranked(&keys))
-            }
-            _ => {
-                let log_p = fusion::log_posterior(&per_part, f64::from(scale));
                 (
-                    mean_scores(&per_part),
+                    only.clone(),
+                    probabilities(only, *scale),
+                    ranked(&keys),
+                    vec![best_view(only)],
+                )
+            }
+            Scoring::Fused(terms) => {
+                let log_likelihoods = log_likelihoods(&per_part, terms);
+                let log_p = fusion::log_posterior_of(&log_likelihoods);
+                (
+                    mean_scores(&per_part, terms),
                     fusion::probabilities(&log_p),
                     fusion::ranked_by_log_probability(&log_p),
+                    log_likelihoods.iter().map(|l| best_view(l)).collect(),
                 )
             }
         };
@@ -452,10 +553,10 @@ impl Locator {
             .enumerate()
             .map(|(r, &v)| hit(r, scan, scan_data, v, scores[v], probs[v]))
             .collect();
-        let top_views = per_part
-            .iter()
-            .map(|part| {
-                best_view(part).map(|v| ViewRef {
+        let top_views = top_views
+            .into_iter()
+            .map(|best| {
+                best.map(|v| ViewRef {
                     scan: scan.to_string(),
                     view: scan_data.views[v].id.clone(),
                 })
@@ -495,7 +596,7 @@ impl Locator {
         &self,
         request: &LocateRequest,
         queries: &[&[f32]],
-        scale: f32,
+        scoring: &Scoring,
     ) -> Result<(LocateResult, Vec<Option<ViewRef>>), LocateError> {
         if request.rerank != RerankMode::None {
             return Err(LocateError::Invalid(
@@ -512,12 +613,12 @@ impl Locator {
         };
         let mut warnings = Vec::new();
         let t1 = Instant::now();
-        let (hits, top_views) = match queries {
-            [query] => (
-                self.search_one(request, query, k, scale, &mut warnings),
+        let (hits, top_views) = match scoring {
+            Scoring::Single { scale } => (
+                self.search_one(request, queries[0], k, *scale, &mut warnings),
                 Vec::new(),
             ),
-            _ => {
+            Scoring::Fused(terms) => {
                 if self.approx && k < total {
                     warnings.push(
                         "--approx: a query of several parts is fused over every view; searched \
@@ -525,12 +626,12 @@ impl Locator {
                             .into(),
                     );
                 }
-                self.search_fused(request, queries, k, scale)
+                self.search_fused(request, queries, k, terms)
             }
         };
         let search_ms = ms(t1);
-        // One part: its top view is the best hit (no reranking across scans).
-        let top_views = if queries.len() == 1 {
+        // One description: its top view is the best hit (no reranking across scans).
+        let top_views = if matches!(scoring, Scoring::Single { .. }) {
             vec![hits.first().map(|(h, _)| ViewRef {
                 scan: h.scan.clone(),
                 view: h.view.clone(),
@@ -625,32 +726,29 @@ impl Locator {
         request: &LocateRequest,
         queries: &[&[f32]],
         k: usize,
-        scale: f32,
+        terms: &[Term],
     ) -> (Vec<(Hit, f64)>, Vec<Option<ViewRef>>) {
-        let scale = f64::from(scale);
         // (unnormalised fused log-score, scan, view, mean cosine) of every view with a vector.
         let mut fused: Vec<(f64, usize, usize, f32)> = Vec::new();
-        let mut part_best: Vec<Option<(f32, usize, usize)>> = vec![None; queries.len()];
+        let mut part_best: Vec<Option<(f64, usize, usize)>> = vec![None; queries.len()];
         let scans: Vec<(&String, _)> = self.snapshot.scans.iter().collect();
         for (si, (_, slice)) in scans.iter().enumerate() {
             let per_part: Vec<Vec<Option<f32>>> = queries
                 .iter()
                 .map(|q| score_views(slice, q, request.pooling))
                 .collect();
-            for (best, part) in part_best.iter_mut().zip(&per_part) {
+            let log_likelihoods = log_likelihoods(&per_part, terms);
+            for (best, part) in part_best.iter_mut().zip(&log_likelihoods) {
                 if let Some(v) = best_view(part) {
-                    let s = part[v].unwrap_or(f32::NAN);
-                    if best.is_none_or(|(b, _, _)| s > b) {
-                        *best = Some((s, si, v));
+                    let l = part[v].unwrap_or(f64::NAN);
+                    if best.is_none_or(|(b, _, _)| l > b) {
+                        *best = Some((l, si, v));
                     }
                 }
             }
-            let means = mean_scores(&per_part);
+            let means = mean_scores(&per_part, terms);
             for (v, mean) in means.iter().enumerate() {
-                let log_score: Option<f64> = per_part
-                    .iter()
-                    .map(|p| p[v].map(|s| scale * f64::from(s)))
-                    .sum();
+                let log_score: Option<f64> = log_likelihoods.iter().map(|l| l[v]).sum();
                 if let (Some(l), Some(m)) = (log_score, mean) {
                     fused.push((l, si, v, *m));
                 }
@@ -679,6 +777,31 @@ impl Locator {
             .collect();
         (hits, top_views)
     }
+}
+
+/// How a query's pieces of evidence are scored.
+enum Scoring {
+    /// One description: the paper's f32 softmax at this scale, bit for bit.
+    Single {
+        /// λ = logit_scale / T.
+        scale: f32,
+    },
+    /// Anything else: the pieces' log-likelihoods summed (one term per part, in order).
+    Fused(Vec<Term>),
+}
+
+/// Each part's log-likelihood of each view from its scores (None where a view has none).
+fn log_likelihoods(per_part: &[Vec<Option<f32>>], terms: &[Term]) -> Vec<Vec<Option<f64>>> {
+    per_part
+        .iter()
+        .zip(terms)
+        .map(|(scores, term)| {
+            scores
+                .iter()
+                .map(|s| s.map(|s| term.log_likelihood(s)))
+                .collect()
+        })
+        .collect()
 }
 
 /// Refuses a query without turns, with more than [`MAX_TURNS`], or with a blank one.
@@ -722,10 +845,10 @@ fn hit(rank: usize, scan_id: &str, scan: &Scan, v: usize, score: Option<f32>, p:
     }
 }
 
-/// The view with the highest score (the first of equals), None when no view has one.
-fn best_view(scores: &[Option<f32>]) -> Option<usize> {
-    let mut best: Option<(usize, f32)> = None;
-    for (v, s) in scores.iter().enumerate() {
+/// The view with the highest value (the first of equals), None when no view has one.
+fn best_view<T: Copy + PartialOrd>(values: &[Option<T>]) -> Option<usize> {
+    let mut best: Option<(usize, T)> = None;
+    for (v, s) in values.iter().enumerate() {
         if let Some(s) = *s
             && best.is_none_or(|(_, b)| s > b)
         {
@@ -735,13 +858,29 @@ fn best_view(scores: &[Option<f32>]) -> Option<usize> {
     best.map(|(v, _)| v)
 }
 
-/// The mean of the parts' scores per view (None where a part has none).
-fn mean_scores(per_part: &[Vec<Option<f32>>]) -> Vec<Option<f32>> {
+/// The mean cosine per view of the parts that describe the place (of every part when none
+/// does: a query of only what is absent); None where a part has none.
+fn mean_scores(per_part: &[Vec<Option<f32>>], terms: &[Term]) -> Vec<Option<f32>> {
+    let describing: Vec<&Vec<Option<f32>>> = per_part
+        .iter()
+        .zip(terms)
+        .filter(|(_, t)| matches!(t, Term::For { .. }))
+        .map(|(p, _)| p)
+        .collect();
+    let parts: Vec<&Vec<Option<f32>>> = if describing.is_empty() {
+        per_part.iter().collect()
+    } else {
+        describing
+    };
     let views = per_part.first().map_or(0, Vec::len);
     (0..views)
         .map(|v| {
-            let sum: Option<f64> = per_part.iter().map(|p| p[v].map(f64::from)).sum();
-            sum.map(|s| (s / per_part.len() as f64) as f32)
+            // Every part scores the same views: a view without a vector has no score at all.
+            if per_part.iter().any(|p| p[v].is_none()) {
+                return None;
+            }
+            let sum: f64 = parts.iter().filter_map(|p| p[v].map(f64::from)).sum();
+            Some((sum / parts.len() as f64) as f32)
         })
         .collect()
 }
@@ -783,44 +922,70 @@ fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
-/// Every turn as the parts that are encoded, with the turn each belongs to and its tokens: a
-/// turn that fits the context is one part (tokenized once), a longer one is split by
-/// [`split_to_fit`]. `vlloc eval` encodes a query's turns through this too, so that both
-/// read a conversation the same way. At most [`MAX_PARTS`] parts.
-pub fn split_turns(
+/// A query's turns as the pieces of evidence that are encoded, each with its tokens
+/// ([`evidence::read_turns`]: negation read, long text split to fit the context).
+#[derive(Debug, Clone)]
+pub struct ReadQuery {
+    /// Every piece with its tokens, in order.
+    pub parts: Vec<(Evidence, Tokens)>,
+    /// Turns that are a bare "no" to a question not asked here: no evidence.
+    pub unasked_answers: Vec<usize>,
+}
+
+/// Reads a query's turns into evidence, at most [`MAX_PARTS`] pieces. `vlloc eval` reads
+/// queries through this too, so that both read a conversation the same way.
+pub fn read_turns(
     tokenizer: &crate::model::tokenize::ClipTokenizer,
     turns: &[String],
-) -> Result<Vec<(usize, Part, Tokens)>, LocateError> {
+    negation: NegationMode,
+) -> Result<ReadQuery, LocateError> {
     let context = tokenizer.context_length();
-    let mut parts = Vec::new();
-    for (turn, utterance) in turns.iter().enumerate() {
-        // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
-        let whole = tokenizer.encode(utterance)?;
-        if !whole.truncated {
-            let part = Part {
-                text: utterance.clone(),
-                kind: PartKind::Whole,
-                tokens: whole.untruncated_len,
-                clause_exceeds_context: false,
-            };
-            parts.push((turn, part, whole));
-            continue;
-        }
-        let count = |t: &str| {
-            tokenizer
-                .encode(t)
-                .map_or(usize::MAX, |t| t.untruncated_len)
-        };
-        for part in split_to_fit(utterance, context, count) {
-            let tokens = tokenizer.encode(&part.text)?;
-            parts.push((turn, part, tokens));
-        }
-        if parts.len() > MAX_PARTS {
-            return Err(LocateError::Invalid(format!(
-                "the query splits into more than {MAX_PARTS} parts of {context} tokens: \
-                 say it in fewer words"
-            )));
-        }
+    // A turn the tokenizer refuses (too long, untokenizable) is an error naming it.
+    for turn in turns {
+        tokenizer.encode(turn)?;
     }
-    Ok(parts)
+    let count = |t: &str| {
+        tokenizer
+            .encode(t)
+            .map_or(usize::MAX, |t| t.untruncated_len)
+    };
+    let read = evidence::read_turns(turns, negation, context, count);
+    if read.evidence.len() > MAX_PARTS {
+        return Err(LocateError::Invalid(format!(
+            "the query splits into more than {MAX_PARTS} parts of {context} tokens: say it in \
+             fewer words"
+        )));
+    }
+    let parts = read
+        .evidence
+        .into_iter()
+        .map(|e| tokenizer.encode(&e.part.text).map(|t| (e, t)))
+        .collect::<Result<_, _>>()?;
+    Ok(ReadQuery {
+        parts,
+        unasked_answers: read.unasked_answers,
+    })
+}
+
+/// The calibration beside `model` if it was fitted for the model of `fingerprint` (the
+/// index's); else why one there is not used.
+pub fn calibration_for(
+    model: &ModelDir,
+    fingerprint: &str,
+) -> Result<(Option<Calibration>, Option<String>), LocateError> {
+    match model.calibration()? {
+        Some(c) if c.model_fingerprint == fingerprint => Ok((Some(c), None)),
+        Some(c) => Ok((
+            None,
+            Some(format!(
+                "{} was fitted for another model ({}), not this one ({fingerprint}); refit it \
+                 with vlloc calibrate",
+                model
+                    .file(crate::conversation::calibration::CALIBRATION_FILE)
+                    .display(),
+                c.model_fingerprint
+            )),
+        )),
+        None => Ok((None, None)),
+    }
 }

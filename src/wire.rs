@@ -75,6 +75,9 @@ pub struct TurnJson {
     pub split: String,
     /// Still longer than the context, so cut by the encoder.
     pub truncated: bool,
+    /// `for` (a description of the place) or `against` (a phrase said to be absent, which
+    /// weighs each view by the probability that it does not show it).
+    pub evidence: String,
 }
 
 /// One room of a [`LocateJson`].
@@ -159,6 +162,7 @@ impl LocateJson {
                     part_of: t.part_of,
                     split: t.split.as_str().to_string(),
                     truncated: t.truncated,
+                    evidence: t.polarity.as_str().to_string(),
                 })
                 .collect(),
             rooms: result

@@ -7,6 +7,8 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use vlloc::conversation::evidence::NegationMode;
+
 use super::args::{IndexDir, IndexModel, Output, Threads, batch_size};
 use vlloc::eval::run::{EvalReport, EvalRun, run as run_eval};
 use vlloc::eval::{EvalOptions, Metrics, Protocol};
@@ -46,6 +48,14 @@ pub struct EvalArgs {
     /// Softmax temperature.
     #[arg(long, value_name = "T", default_value_t = 1.0)]
     pub temperature: f32,
+    /// What is done with negation: `read` (what locate does: a phrase said to be absent is
+    /// evidence against), or the controls `drop` (negated clauses left out) and `literal`
+    /// (every turn embedded as written).
+    #[arg(long, value_name = "MODE", default_value = "read")]
+    pub negation: NegationMode,
+    /// Only each query's first turn: the control for dialogue queries.
+    #[arg(long)]
+    pub first_turn_only: bool,
     /// Descriptions per text-encoder batch (1 to 1024).
     #[arg(long, value_name = "N", default_value_t = 16, hide = true, value_parser = batch_size)]
     pub batch: usize,
@@ -285,6 +295,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         batch: args.batch,
         threads: args.threads.get(),
         temperature: args.temperature,
+        negation: args.negation,
+        first_turn_only: args.first_turn_only,
     };
     let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
         ProgressBar::new(0).with_style(

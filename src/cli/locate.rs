@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 
 use super::args::{IndexDir, IndexModel, Output, Threads, read_at_most};
+use vlloc::conversation::evidence::NegationMode;
 use vlloc::locate::{LocateRequest, LocateResult, Locator, MAX_TURNS};
 use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
@@ -98,6 +99,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         rerank: args.rerank,
         temperature: args.temperature,
         pooling: args.pooling,
+        negation: NegationMode::Read,
     };
     let result = locator.locate(&request)?;
     for warning in &result.warnings {

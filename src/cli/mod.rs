@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 
 mod args;
 pub mod bench;
+pub mod calibrate;
 pub mod embed;
 pub mod eval;
 pub mod index;
@@ -49,6 +50,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Check an index: the catalog, every segment's checksum, the HNSW graphs (read-only).
     Verify(verify::VerifyArgs),
+    /// Fit a model's conversation calibration (turn temperature, negation) on validation data.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 static PARTIAL: AtomicBool = AtomicBool::new(false);
@@ -79,6 +82,7 @@ pub fn main() -> ExitCode {
         Command::Bench(args) => bench::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Verify(args) => verify::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
     };
     match result {
         Ok(()) if PARTIAL.load(Ordering::Relaxed) => ExitCode::from(1),

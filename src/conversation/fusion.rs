@@ -35,14 +35,24 @@ use std::hash::Hash;
 /// turn); `scale` is λ = logit_scale / T. A view that any turn leaves without a score is
 /// `None` in the result and takes no part in Z. Every turn must score the same views.
 pub fn log_posterior(scores: &[Vec<Option<f32>>], scale: f64) -> Vec<Option<f64>> {
-    let views = scores.first().map_or(0, Vec::len);
-    let fused: Vec<Option<f64>> = (0..views)
-        .map(|v| {
-            scores
-                .iter()
-                .map(|turn| turn.get(v).copied().flatten().map(|s| scale * f64::from(s)))
-                .sum::<Option<f64>>()
+    let terms: Vec<Vec<Option<f64>>> = scores
+        .iter()
+        .map(|turn| {
+            turn.iter()
+                .map(|s| s.map(|s| scale * f64::from(s)))
+                .collect()
         })
+        .collect();
+    log_posterior_of(&terms)
+}
+
+/// The normalised log-posterior of every view from each piece of evidence's log-likelihood
+/// of it (`terms[k][v]`, up to a constant per k): `Σ_k terms[k][v] − log Z`. A view that any
+/// piece leaves without a term is `None` and takes no part in Z.
+pub fn log_posterior_of(terms: &[Vec<Option<f64>>]) -> Vec<Option<f64>> {
+    let views = terms.first().map_or(0, Vec::len);
+    let fused: Vec<Option<f64>> = (0..views)
+        .map(|v| terms.iter().map(|t| t.get(v).copied().flatten()).sum())
         .collect();
     let log_z = log_sum_exp(fused.iter().flatten().copied());
     fused.into_iter().map(|l| l.map(|l| l - log_z)).collect()

@@ -26,6 +26,8 @@
 //! How they compose for one turn: [`negation::read`] first (its clauses need the whole
 //! utterance), then [`split::split_to_fit`] on the positive text and on each negated phrase
 //! that is too long; each part is encoded and fused as a turn of its own.
+pub mod calibration;
+pub mod evidence;
 pub mod fusion;
 pub mod negation;
 pub mod split;

@@ -10,9 +10,10 @@ use super::{
     Breakdown, EvalError, EvalOptions, Metrics, Protocol, QueryOutcome, ScanData, Scores, evaluate,
     random_expectation,
 };
+use crate::conversation::evidence::{NegationMode, Polarity};
 use crate::dataset::DatasetError;
 use crate::dataset::queries::{Query, read_queries};
-use crate::locate::{LocateError, open_index_model};
+use crate::locate::{LocateError, calibration_for, open_index_model};
 use crate::model::{EncoderOptions, ModelError};
 use crate::rerank::RerankMode;
 use crate::search::{Pooling, score_views};
@@ -42,6 +43,10 @@ pub struct EvalRun {
     pub threads: usize,
     /// Softmax temperature.
     pub temperature: f32,
+    /// What is done with negation (`read`; `drop` and `literal` are the controls).
+    pub negation: NegationMode,
+    /// Only each query's first turn (the control for dialogues).
+    pub first_turn_only: bool,
 }
 
 /// Why queries were left out.
@@ -185,28 +190,50 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         intra_threads: config.threads.max(1),
         max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
     })?;
-    // Each query as the parts its turns are encoded as, read the way `locate` reads them
-    // (a turn that fits is one part; a longer one is split, not truncated). Its posterior is
-    // the fused one: the softmax of the parts' summed logits, the product of their
-    // likelihoods renormalised (see `conversation::fusion`).
-    let mut parts: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+    let (calibration, _) = calibration_for(&model, &snapshot.config.model.fingerprint)?;
+    // Each query as the pieces of evidence its turns are encoded as, read the way `locate`
+    // reads them (negation read; a turn that fits is one part, a longer one is split, not
+    // truncated). Its posterior is the fused one: the softmax of the pieces' summed
+    // log-likelihoods (see `conversation::evidence` and `conversation::fusion`).
+    let mut parts: BTreeMap<&str, Vec<(Polarity, String)>> = BTreeMap::new();
     let mut over_context = 0;
     for (q, _) in &kept {
-        let split = crate::locate::split_turns(encoder.tokenizer(), &q.turns).map_err(|e| {
-            EvalRunError::Locate(crate::locate::LocateError::Invalid(format!(
-                "query {}: {e}",
+        let turns = if config.first_turn_only {
+            &q.turns[..1]
+        } else {
+            &q.turns[..]
+        };
+        let read = crate::locate::read_turns(encoder.tokenizer(), turns, config.negation).map_err(
+            |e| {
+                EvalRunError::Locate(crate::locate::LocateError::Invalid(format!(
+                    "query {}: {e}",
+                    q.id
+                )))
+            },
+        )?;
+        over_context += read.parts.iter().filter(|(_, t)| t.truncated).count();
+        // Without a calibration a phrase said to be absent cannot be weighed, as in locate.
+        let pieces: Vec<(Polarity, String)> = read
+            .parts
+            .into_iter()
+            .filter(|(e, _)| calibration.is_some() || e.polarity == Polarity::For)
+            .map(|(e, _)| (e.polarity, e.part.text))
+            .collect();
+        if pieces.is_empty() {
+            return Err(EvalRunError::Locate(LocateError::Invalid(format!(
+                "query {}: it names nothing to look for",
                 q.id
-            )))
-        })?;
-        over_context += split.iter().filter(|(_, _, t)| t.truncated).count();
-        parts.insert(
-            q.id.as_str(),
-            split.into_iter().map(|(_, p, _)| p.text).collect(),
-        );
+            ))));
+        }
+        parts.insert(q.id.as_str(), pieces);
     }
     // Encode each distinct part once, in batches of similar token length (a batch is
     // padded to its longest member, so sorting by length wastes almost nothing).
-    let mut distinct: Vec<&str> = parts.values().flatten().map(String::as_str).collect();
+    let mut distinct: Vec<&str> = parts
+        .values()
+        .flatten()
+        .map(|(_, text)| text.as_str())
+        .collect();
     distinct.sort_unstable();
     distinct.dedup();
     let mut tokenized: Vec<(&str, crate::model::Tokens)> = distinct
@@ -255,9 +282,10 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                 id: q.id.clone(),
                 source,
             };
-            let part_cosines: Vec<Vec<Option<f32>>> = parts[q.id.as_str()]
+            let pieces = &parts[q.id.as_str()];
+            let part_cosines: Vec<Vec<Option<f32>>> = pieces
                 .iter()
-                .map(|part| score_views(slice, &vectors[part.as_str()], Pooling::Max))
+                .map(|(_, text)| score_views(slice, &vectors[text.as_str()], Pooling::Max))
                 .collect();
             let candidates = config
                 .protocol
@@ -266,16 +294,13 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                     id: q.id.clone(),
                     source,
                 })?;
-            // One part: exactly the single-description logits of before.
-            let logits: Vec<f32> = candidates
-                .iter()
-                .map(|&c| {
-                    part_cosines
-                        .iter()
-                        .map(|cosines| cosines[c].unwrap_or(f32::NAN) * scale)
-                        .sum()
-                })
-                .collect();
+            let logits = query_logits(pieces, &part_cosines, &candidates, scale, &calibration)
+                .ok_or_else(|| {
+                    EvalRunError::Locate(LocateError::Invalid(format!(
+                        "query {}: a phrase said to be absent needs the model's calibration",
+                        q.id
+                    )))
+                })?;
             let outcomes = evaluate(
                 &data,
                 &candidates,
@@ -295,6 +320,43 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         }
     }
     Ok(report)
+}
+
+/// The logits of the candidates: one description's are exactly its scaled cosines, as
+/// before fusion existed; anything else is the pieces' summed log-likelihoods, several
+/// descriptions at the calibrated turn temperature (as `locate` scores them).
+fn query_logits(
+    pieces: &[(Polarity, String)],
+    part_cosines: &[Vec<Option<f32>>],
+    candidates: &[usize],
+    scale: f32,
+    calibration: &Option<crate::conversation::calibration::Calibration>,
+) -> Option<Vec<f32>> {
+    if let [(Polarity::For, _)] = pieces {
+        return Some(
+            candidates
+                .iter()
+                .map(|&c| part_cosines[0][c].unwrap_or(f32::NAN) * scale)
+                .collect(),
+        );
+    }
+    let terms = crate::conversation::evidence::terms(
+        pieces.iter().map(|(p, text)| (*p, text.as_str())),
+        f64::from(scale),
+        calibration.as_ref(),
+    )?;
+    let logits = candidates
+        .iter()
+        .map(|&c| {
+            let total: f64 = terms
+                .iter()
+                .zip(part_cosines)
+                .map(|(term, cosines)| cosines[c].map_or(f64::NAN, |s| term.log_likelihood(s)))
+                .sum();
+            total as f32
+        })
+        .collect();
+    Some(logits)
 }
 
 fn record(

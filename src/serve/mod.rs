@@ -25,6 +25,7 @@ mod http;
 
 use http::{Limits, Request, Response, host_is_local, origin_is_local};
 
+use vlloc::conversation::evidence::NegationMode;
 use vlloc::locate::{LocateError, LocateRequest, Locator, check_turns};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
@@ -165,6 +166,7 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
         rerank,
         temperature: body.temperature.unwrap_or(1.0),
         pooling: Pooling::Max,
+        negation: NegationMode::Read,
     };
     let result = state
         .computing(|| locator.locate(&req))

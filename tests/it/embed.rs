@@ -206,7 +206,7 @@ fn text_file_from_stdin() {
 fn a_pathological_tokenizer_pattern_is_an_error_naming_the_file_not_a_panic() {
     // Issue 20 item 7: the regex engine's backtracking limit panicked (exit 101).
     let dir = tempdir();
-    let copy = copy_of_the_model(dir.path());
+    let copy = crate::util::copy_of_tiny_model(dir.path());
     let path = copy.join("tokenizer.json");
     let mut json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
@@ -247,7 +247,7 @@ fn descriptions_and_text_files_are_bounded() {
 #[test]
 fn a_model_json_file_is_read_within_a_bound() {
     let dir = tempdir();
-    let copy = copy_of_the_model(dir.path());
+    let copy = crate::util::copy_of_tiny_model(dir.path());
     // A sparse 65 MiB tokenizer.json: refused by its size, before a byte is parsed.
     let path = copy.join("tokenizer.json");
     std::fs::OpenOptions::new()
@@ -261,15 +261,4 @@ fn a_model_json_file_is_read_within_a_bound() {
         stderr.contains("tokenizer.json") && stderr.contains("over the 64 MiB limit"),
         "{stderr}"
     );
-}
-
-/// A copy of the tiny model's files in `dir/model`, to damage.
-fn copy_of_the_model(dir: &std::path::Path) -> std::path::PathBuf {
-    let copy = dir.join("model");
-    std::fs::create_dir(&copy).unwrap();
-    for entry in std::fs::read_dir(model()).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), copy.join(entry.file_name())).unwrap();
-    }
-    copy
 }

@@ -11,6 +11,7 @@ mod locate;
 mod malformed;
 mod model;
 mod mp3d;
+mod negation;
 mod quantized;
 mod serve;
 mod synth;

@@ -69,6 +69,17 @@ pub fn tiny_model() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip")
 }
 
+/// A copy of the tiny CLIP fixture in `dir/model`, to damage or add files to.
+pub fn copy_of_tiny_model(dir: &Path) -> PathBuf {
+    let copy = dir.join("model");
+    std::fs::create_dir(&copy).unwrap();
+    for entry in std::fs::read_dir(tiny_model()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), copy.join(entry.file_name())).unwrap();
+    }
+    copy
+}
+
 /// Small real scans (8, 11 and 12 included views) used by the index tests.
 pub const SMALL_SCANS: [&str; 3] = ["gZ6f7yhEvPG", "YmJkqBEsHnH", "GdvgFV5R1Z5"];
 

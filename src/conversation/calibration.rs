@@ -1,0 +1,404 @@
+//! A model's calibration for conversations: the temperature of fused turns and the curve that
+//! turns a phrase's CLIP score into the probability that what it names is visible.
+//!
+//! Both are fitted per model on synthetic *validation* buildings (never the held-out ones the
+//! quality figures come from) by `vlloc calibrate`, and stored beside the model as
+//! `calibration.json` ([`CALIBRATION_FILE`]), with the fingerprint of the model they were
+//! fitted for: a calibration of another model is not used.
+//!
+//! **Turn temperature.** Fused turns are treated as independent evidence
+//! ([`super::fusion`]), which over-counts turns that repeat each other. One temperature T for
+//! queries of several parts, λ = logit_scale / T, is fitted by maximising the log-likelihood
+//! of the true view over dialogue queries ([`fit_turn_temperature`]: a golden-section search
+//! on ln T, the log-likelihood being smooth and, in practice, unimodal in it). A query of one
+//! part keeps the paper's softmax (T = 1).
+//!
+//! **Visibility.** q(c | v), the probability that c ("a piano") is visible from view v, is a
+//! logistic curve over the phrase's score, q = σ(a·s + b) ([`Logistic`]), fitted by maximum
+//! likelihood ([`fit_logistic`]: Newton's method with a small ridge, so that separable data
+//! still has an answer) on pairs (score of "a c" against v, whether the synthetic renderer
+//! drew c in v) from `facts.jsonl`. A category with enough pairs of both kinds
+//! ([`MIN_PAIRS_PER_CLASS`]) gets a curve of its own; every other phrase uses the shared
+//! curve fitted on all pairs. A negated phrase then weighs a view by 1 − q
+//! ([`Visibility::log_absent`]).
+//!
+//! Without a calibration (a model nobody calibrated) fused turns use T = 1 and negated phrases
+//! are not used at all: a made-up curve could count a denial for what it denies.
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+/// The calibration's file name in a model directory.
+pub const CALIBRATION_FILE: &str = "calibration.json";
+
+/// The format version written and understood.
+pub const CALIBRATION_FORMAT: u32 = 1;
+
+/// The fewest visible and the fewest not-visible pairs a category needs for a curve of its
+/// own; with fewer, its curve would follow a handful of views.
+pub const MIN_PAIRS_PER_CLASS: usize = 30;
+
+/// The turn temperatures searched: far outside them the posterior is a point or uniform.
+pub const TURN_TEMPERATURE_RANGE: (f64, f64) = (0.05, 50.0);
+
+/// A model's calibration (`calibration.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// [`CALIBRATION_FORMAT`].
+    pub format: u32,
+    /// The content fingerprint of the model it was fitted for.
+    pub model_fingerprint: String,
+    /// T for queries of several parts (turns, or the parts of a long description).
+    pub turn_temperature: f64,
+    /// q(phrase | view).
+    pub visibility: Visibility,
+    /// What it was fitted on, for people.
+    pub fitted_on: FittedOn,
+}
+
+impl Calibration {
+    /// Why its values cannot be used (another format, a temperature outside
+    /// [`TURN_TEMPERATURE_RANGE`], a curve that is not finite), if so.
+    pub fn check(&self) -> Result<(), String> {
+        if self.format != CALIBRATION_FORMAT {
+            return Err(format!(
+                "calibration format {} is not the {CALIBRATION_FORMAT} this vlloc reads; refit \
+                 it with vlloc calibrate",
+                self.format
+            ));
+        }
+        let (lo, hi) = TURN_TEMPERATURE_RANGE;
+        if !(lo..=hi).contains(&self.turn_temperature) {
+            return Err(format!(
+                "turn_temperature {} is outside {lo}..={hi}",
+                self.turn_temperature
+            ));
+        }
+        let curves = std::iter::once(("shared", &self.visibility.shared)).chain(
+            self.visibility
+                .categories
+                .iter()
+                .map(|(c, l)| (c.as_str(), l)),
+        );
+        for (name, curve) in curves {
+            if !(curve.a.is_finite() && curve.b.is_finite()) {
+                return Err(format!("the visibility curve of {name:?} is not finite"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The data a calibration was fitted on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FittedOn {
+    /// The index and the facts file, as given.
+    pub data: String,
+    /// Views with facts and a vector.
+    pub views: usize,
+    /// Dialogue queries the temperature was fitted on.
+    pub dialogues: usize,
+    /// Mean log-likelihood of the true view over them at T = 1 and at the fitted T.
+    pub dialogue_log_likelihood: [f64; 2],
+    /// (score, visible) pairs the curves were fitted on.
+    pub pairs: usize,
+    /// Mean log-loss of the shared curve over them.
+    pub visibility_log_loss: f64,
+}
+
+/// q(c | v) = σ(a·s + b) over the score s of c's phrase against v.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Logistic {
+    /// Slope per unit of cosine.
+    pub a: f64,
+    /// Intercept.
+    pub b: f64,
+}
+
+impl Logistic {
+    /// q at score `s`.
+    pub fn probability(&self, s: f64) -> f64 {
+        sigmoid(self.a * s + self.b)
+    }
+
+    /// ln(1 − q) at score `s`, exact where q is within rounding of 1.
+    pub fn log_absent(&self, s: f64) -> f64 {
+        -softplus(self.a * s + self.b)
+    }
+}
+
+/// The visibility curves: one per category with enough data, and a shared one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Visibility {
+    /// Fitted on every pair.
+    pub shared: Logistic,
+    /// Per category name ("piano", "window", "kitchen"), where it had enough pairs.
+    pub categories: BTreeMap<String, Logistic>,
+}
+
+/// A phrase without a leading article or quantifier, in lower case; `None` when that leaves
+/// nothing.
+fn category_of(phrase: &str) -> Option<String> {
+    let lower = phrase.trim().to_lowercase();
+    let bare = ["a ", "an ", "the ", "any ", "some "]
+        .iter()
+        .find_map(|a| lower.strip_prefix(a))
+        .unwrap_or(&lower)
+        .trim();
+    (!bare.is_empty()).then(|| bare.to_string())
+}
+
+impl Visibility {
+    /// The category names (as facts.jsonl spells them) a phrase may stand for, most literal
+    /// first: without its article, then singulars of a plural ("boxes" → "boxe", "box").
+    pub fn candidates(phrase: &str) -> Vec<String> {
+        let Some(bare) = category_of(phrase) else {
+            return Vec::new();
+        };
+        let mut out = vec![bare.clone()];
+        for (suffix, replace) in [("ies", "y"), ("es", ""), ("s", "")] {
+            if let Some(stem) = bare.strip_suffix(suffix) {
+                out.push(format!("{stem}{replace}"));
+            }
+        }
+        out
+    }
+
+    /// The curve for a phrase: its category's when the phrase names one ("a piano",
+    /// "pianos", "the kitchen"; tried as [`Visibility::candidates`] gives them), else the
+    /// shared one.
+    pub fn curve(&self, phrase: &str) -> &Logistic {
+        Self::candidates(phrase)
+            .iter()
+            .find_map(|c| self.categories.get(c))
+            .unwrap_or(&self.shared)
+    }
+
+    /// ln(1 − q(phrase | v)) for the phrase's score `s` against v.
+    pub fn log_absent(&self, phrase: &str, s: f64) -> f64 {
+        self.curve(phrase).log_absent(s)
+    }
+}
+
+/// σ(z), without overflow for large |z|.
+pub fn sigmoid(z: f64) -> f64 {
+    if z >= 0.0 {
+        1.0 / (1.0 + (-z).exp())
+    } else {
+        let e = z.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// ln(1 + e^z), without overflow for large z and exact for very negative z.
+pub fn softplus(z: f64) -> f64 {
+    if z > 30.0 {
+        z + (-z).exp()
+    } else {
+        z.exp().ln_1p()
+    }
+}
+
+/// The maximum-likelihood logistic curve over `(score, visible)` pairs, with a ridge of
+/// `1e-6 · n` on the slope (so that separable pairs give a steep curve, not an infinite one).
+/// `None` without pairs of both kinds.
+pub fn fit_logistic(pairs: &[(f64, bool)]) -> Option<Logistic> {
+    let positives = pairs.iter().filter(|p| p.1).count();
+    if positives == 0 || positives == pairs.len() {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let ridge = 1e-6 * n;
+    // Start at the base rate, slope 0: the log-likelihood is concave, Newton converges.
+    let rate = positives as f64 / n;
+    let (mut a, mut b) = (0.0f64, (rate / (1.0 - rate)).ln());
+    for _ in 0..100 {
+        let (mut ga, mut gb, mut haa, mut hab, mut hbb) = (-ridge * a, 0.0, ridge, 0.0, 0.0);
+        for &(s, y) in pairs {
+            let p = sigmoid(a * s + b);
+            let r = f64::from(u8::from(y)) - p;
+            let w = p * (1.0 - p);
+            ga += r * s;
+            gb += r;
+            haa += w * s * s;
+            hab += w * s;
+            hbb += w;
+        }
+        let det = haa * hbb - hab * hab;
+        if !det.is_finite() || det <= 0.0 {
+            break;
+        }
+        let da = (hbb * ga - hab * gb) / det;
+        let db = (haa * gb - hab * ga) / det;
+        a += da;
+        b += db;
+        if da.abs() < 1e-10 && db.abs() < 1e-10 {
+            break;
+        }
+    }
+    (a.is_finite() && b.is_finite()).then_some(Logistic { a, b })
+}
+
+/// The mean log-loss of a curve over pairs (lower is better; ln 2 is a coin).
+pub fn log_loss(curve: &Logistic, pairs: &[(f64, bool)]) -> f64 {
+    let total: f64 = pairs
+        .iter()
+        .map(|&(s, y)| {
+            let z = curve.a * s + curve.b;
+            // −ln σ(z) = softplus(−z); −ln(1 − σ(z)) = softplus(z).
+            if y { softplus(-z) } else { softplus(z) }
+        })
+        .sum();
+    total / pairs.len().max(1) as f64
+}
+
+/// One dialogue for the temperature fit: each part's scores of the candidate views, and the
+/// index of the true view among them.
+#[derive(Debug, Clone)]
+pub struct FusedExample {
+    /// `scores[k][v]`: part k's cosine with candidate v.
+    pub scores: Vec<Vec<f32>>,
+    /// The true view's index in the candidates.
+    pub target: usize,
+}
+
+/// The mean log-probability of the true view over `examples` at temperature `t`.
+pub fn mean_log_likelihood(examples: &[FusedExample], logit_scale: f64, t: f64) -> f64 {
+    let scale = logit_scale / t;
+    let total: f64 = examples
+        .iter()
+        .map(|e| {
+            let views = e.scores.first().map_or(0, Vec::len);
+            let fused: Vec<f64> = (0..views)
+                .map(|v| e.scores.iter().map(|p| scale * f64::from(p[v])).sum())
+                .collect();
+            fused[e.target] - super::fusion::log_sum_exp(fused.iter().copied())
+        })
+        .sum();
+    total / examples.len().max(1) as f64
+}
+
+/// The temperature in [`TURN_TEMPERATURE_RANGE`] that maximises [`mean_log_likelihood`]:
+/// a golden-section search on ln T to a relative precision of 1e-4. 1 without examples.
+pub fn fit_turn_temperature(examples: &[FusedExample], logit_scale: f64) -> f64 {
+    if examples.is_empty() {
+        return 1.0;
+    }
+    let f = |ln_t: f64| -mean_log_likelihood(examples, logit_scale, ln_t.exp());
+    let (mut lo, mut hi) = (TURN_TEMPERATURE_RANGE.0.ln(), TURN_TEMPERATURE_RANGE.1.ln());
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut x1, mut x2) = (hi - g * (hi - lo), lo + g * (hi - lo));
+    let (mut f1, mut f2) = (f(x1), f(x2));
+    while hi - lo > 1e-4 {
+        if f1 <= f2 {
+            hi = x2;
+            x2 = x1;
+            f2 = f1;
+            x1 = hi - g * (hi - lo);
+            f1 = f(x1);
+        } else {
+            lo = x1;
+            x1 = x2;
+            f1 = f2;
+            x2 = lo + g * (hi - lo);
+            f2 = f(x2);
+        }
+    }
+    ((lo + hi) / 2.0).exp()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fitted_curve_recovers_the_curve_that_drew_the_labels() {
+        // Labels drawn deterministically at the curve's own rates: a fraction q(s) of the
+        // pairs at each score are visible.
+        let truth = Logistic { a: 20.0, b: -4.0 };
+        let mut pairs = Vec::new();
+        for i in 0..=40 {
+            let s = f64::from(i) / 100.0;
+            let visible = (truth.probability(s) * 200.0).round() as usize;
+            for k in 0..200 {
+                pairs.push((s, k < visible));
+            }
+        }
+        let fit = fit_logistic(&pairs).expect("both kinds");
+        assert!((fit.a - truth.a).abs() < 0.5, "{fit:?}");
+        assert!((fit.b - truth.b).abs() < 0.15, "{fit:?}");
+        assert!(log_loss(&fit, &pairs) <= log_loss(&truth, &pairs) + 1e-6);
+        assert!(log_loss(&fit, &pairs) < 2f64.ln());
+    }
+
+    #[test]
+    fn one_kind_of_label_has_no_curve_and_separable_labels_a_finite_one() {
+        assert_eq!(fit_logistic(&[(0.1, true), (0.2, true)]), None);
+        assert_eq!(fit_logistic(&[]), None);
+        let separable = [(0.1, false), (0.2, false), (0.3, true), (0.4, true)];
+        let fit = fit_logistic(&separable).expect("both kinds");
+        assert!(fit.a.is_finite() && fit.a > 10.0, "{fit:?}");
+        assert!(fit.probability(0.4) > 0.9 && fit.probability(0.1) < 0.1);
+    }
+
+    #[test]
+    fn log_absent_is_exact_at_the_extremes() {
+        let c = Logistic { a: 1.0, b: 0.0 };
+        assert!((c.log_absent(0.0) - 0.5f64.ln()).abs() < 1e-15);
+        assert!((c.log_absent(-50.0) - (-(-50f64).exp())).abs() < 1e-30);
+        assert!((c.log_absent(800.0) + 800.0).abs() < 1e-9, "no overflow");
+        assert!((sigmoid(-800.0)).abs() < 1e-300 && sigmoid(800.0) == 1.0);
+    }
+
+    #[test]
+    fn a_phrase_finds_its_category_curve_through_articles_and_plurals() {
+        let piano = Logistic { a: 1.0, b: 1.0 };
+        let window = Logistic { a: 2.0, b: 2.0 };
+        let shelf = Logistic { a: 3.0, b: 3.0 };
+        let v = Visibility {
+            shared: Logistic { a: 9.0, b: 9.0 },
+            categories: [
+                ("piano".to_string(), piano),
+                ("window".to_string(), window),
+                ("box".to_string(), shelf),
+            ]
+            .into(),
+        };
+        assert_eq!(v.curve("a piano"), &piano);
+        assert_eq!(v.curve("The Piano"), &piano);
+        assert_eq!(v.curve("windows"), &window);
+        assert_eq!(v.curve("any boxes"), &shelf);
+        assert_eq!(v.curve("a sofa"), &v.shared);
+        assert_eq!(v.curve(""), &v.shared);
+        assert_eq!(Visibility::candidates("  "), Vec::<String>::new());
+    }
+
+    #[test]
+    fn the_fitted_temperature_maximises_the_true_views_likelihood() {
+        // Two parts that each point at the target, one weakly: over-confident at T = 1
+        // for the example whose second part points elsewhere.
+        let examples = vec![
+            FusedExample {
+                scores: vec![vec![0.30, 0.25, 0.10], vec![0.28, 0.30, 0.12]],
+                target: 0,
+            },
+            FusedExample {
+                scores: vec![vec![0.20, 0.31, 0.10], vec![0.32, 0.30, 0.12]],
+                target: 1,
+            },
+        ];
+        let t = fit_turn_temperature(&examples, 100.0);
+        let best = mean_log_likelihood(&examples, 100.0, t);
+        for other in [t * 0.8, t * 1.25, 1.0, 0.1, 10.0] {
+            assert!(
+                mean_log_likelihood(&examples, 100.0, other) <= best + 1e-9,
+                "T {other} beats the fitted {t}"
+            );
+        }
+        assert_eq!(fit_turn_temperature(&[], 100.0), 1.0);
+    }
+}

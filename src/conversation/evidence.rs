@@ -1,0 +1,321 @@
+//! A query's turns read into the evidence that is encoded and fused, and what each piece of
+//! evidence says about a view.
+//!
+//! Each turn is read for negation first ([`super::negation::read`]: its clauses need the whole
+//! utterance), then its positive text is split to fit the context ([`super::split`]). Every
+//! piece is one text to encode, with a [`Polarity`]:
+//!
+//! - **for**: the text describes the place; its log-likelihood at view v is λ·s(v), the
+//!   paper's softmax logit (λ = logit_scale / T);
+//! - **against**: a phrase said to be absent ("a window"); its log-likelihood is
+//!   ln(1 − q(phrase | v)), with q the model's calibrated visibility curve
+//!   ([`super::calibration`]).
+//!
+//! A bare "no" answers a question, and without one asked it is no evidence: the caller is
+//! told which turns were such answers ([`ReadTurns::unasked_answers`]).
+//!
+//! [`NegationMode`] exists for the controls of an evaluation: the same queries with the
+//! negated clauses dropped, or embedded as written (which is what a reader that ignores
+//! negation does, and counts a denial for what it denies).
+use super::calibration::{Calibration, Visibility};
+use super::negation;
+use super::split::{Part, PartKind, split_to_fit};
+
+/// How a piece of evidence bears on a view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Polarity {
+    /// The text describes the place.
+    For,
+    /// The text names something said to be absent.
+    Against,
+}
+
+impl Polarity {
+    /// `for` or `against`, for JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Polarity::For => "for",
+            Polarity::Against => "against",
+        }
+    }
+}
+
+/// What is done with negation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum NegationMode {
+    /// Read: negated phrases are evidence against (the engine's behaviour).
+    #[default]
+    Read,
+    /// Negated clauses are left out; what the turn says is there still counts.
+    Drop,
+    /// Every turn is embedded as written, negation and all.
+    Literal,
+}
+
+impl NegationMode {
+    /// `read`, `drop` or `literal`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            NegationMode::Read => "read",
+            NegationMode::Drop => "drop",
+            NegationMode::Literal => "literal",
+        }
+    }
+}
+
+impl std::str::FromStr for NegationMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "read" => Ok(NegationMode::Read),
+            "drop" => Ok(NegationMode::Drop),
+            "literal" => Ok(NegationMode::Literal),
+            _ => Err(format!(
+                "unknown negation mode {s:?}: read, drop or literal"
+            )),
+        }
+    }
+}
+
+/// One piece of evidence: a text to encode.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Evidence {
+    /// The turn it comes from (0-based).
+    pub turn: usize,
+    /// The text, how it came out of the turn, and its token count.
+    pub part: Part,
+    /// For or against.
+    pub polarity: Polarity,
+}
+
+/// A query's turns as evidence.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct ReadTurns {
+    /// The pieces, in turn order; within a turn, what is there before what is not.
+    pub evidence: Vec<Evidence>,
+    /// Turns that are a bare "no" (or "no, there isn't"): an answer to a question that was
+    /// not asked here, so no evidence.
+    pub unasked_answers: Vec<usize>,
+}
+
+/// Reads every turn into evidence (see the module docs); `count_tokens` counts a text's
+/// tokens as the encoder will (bos and eos included) and `context` is the encoder's limit.
+pub fn read_turns(
+    turns: &[String],
+    mode: NegationMode,
+    context: usize,
+    count_tokens: impl Fn(&str) -> usize,
+) -> ReadTurns {
+    let mut out = ReadTurns::default();
+    for (turn, utterance) in turns.iter().enumerate() {
+        let reading = (mode != NegationMode::Literal).then(|| negation::read(utterance));
+        let positive = reading.as_ref().map_or(utterance.as_str(), |r| &r.positive);
+        if !positive.trim().is_empty() {
+            for part in split_to_fit(positive, context, &count_tokens) {
+                out.evidence.push(Evidence {
+                    turn,
+                    part,
+                    polarity: Polarity::For,
+                });
+            }
+        }
+        let Some(reading) = reading else { continue };
+        if reading.negated_answer {
+            out.unasked_answers.push(turn);
+        }
+        if mode == NegationMode::Drop {
+            continue;
+        }
+        for phrase in reading.negated {
+            let tokens = count_tokens(&phrase);
+            out.evidence.push(Evidence {
+                turn,
+                part: Part {
+                    text: phrase,
+                    kind: PartKind::Whole,
+                    tokens,
+                    // A phrase is a few words; one over the context is cut by the encoder.
+                    clause_exceeds_context: tokens > context,
+                },
+                polarity: Polarity::Against,
+            });
+        }
+    }
+    out
+}
+
+/// The terms of a query's pieces (polarity and text, in order) at λ = `scale` (the
+/// logit scale over the caller's temperature): several descriptions are fused at the
+/// calibration's turn temperature, one alone at the paper's. None when a piece is against
+/// and there is no calibration to weigh it.
+pub fn terms<'a>(
+    pieces: impl Iterator<Item = (Polarity, &'a str)> + Clone,
+    scale: f64,
+    calibration: Option<&Calibration>,
+) -> Option<Vec<Term>> {
+    let descriptions = pieces.clone().filter(|p| p.0 == Polarity::For).count();
+    let turn_temperature = match calibration {
+        Some(c) if descriptions > 1 => c.turn_temperature,
+        _ => 1.0,
+    };
+    let visibility = calibration.map(|c| &c.visibility);
+    pieces
+        .map(|(polarity, text)| Term::new(polarity, text, scale / turn_temperature, visibility))
+        .collect()
+}
+
+/// What one piece of evidence says about a view, given its score there.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Term {
+    /// λ·s: a description's softmax logit.
+    For {
+        /// λ = logit_scale / T.
+        scale: f64,
+    },
+    /// ln(1 − q(s)): a phrase said to be absent.
+    Against {
+        /// The phrase's visibility curve.
+        curve: super::calibration::Logistic,
+    },
+}
+
+impl Term {
+    /// The term of a piece of evidence: `scale` for what is there, the phrase's curve for
+    /// what is not (None for that without the curves of a calibration).
+    pub fn new(
+        polarity: Polarity,
+        text: &str,
+        scale: f64,
+        visibility: Option<&Visibility>,
+    ) -> Option<Term> {
+        match polarity {
+            Polarity::For => Some(Term::For { scale }),
+            Polarity::Against => visibility.map(|v| Term::Against {
+                curve: *v.curve(text),
+            }),
+        }
+    }
+
+    /// The log-likelihood (up to a constant) of a view with score `s`.
+    pub fn log_likelihood(&self, s: f32) -> f64 {
+        match self {
+            Term::For { scale } => scale * f64::from(s),
+            Term::Against { curve } => curve.log_absent(f64::from(s)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conversation::calibration::Logistic;
+
+    fn words(t: &str) -> usize {
+        t.split_whitespace().count() + 2
+    }
+
+    fn texts(r: &ReadTurns) -> Vec<(usize, &str, Polarity)> {
+        r.evidence
+            .iter()
+            .map(|e| (e.turn, e.part.text.as_str(), e.polarity))
+            .collect()
+    }
+
+    #[test]
+    fn a_turn_without_negation_is_one_piece_for_unchanged() {
+        let turns = vec!["I'm in a bedroom with a lamp.".to_string()];
+        for mode in [
+            NegationMode::Read,
+            NegationMode::Drop,
+            NegationMode::Literal,
+        ] {
+            let r = read_turns(&turns, mode, 77, words);
+            assert_eq!(texts(&r), [(0, turns[0].as_str(), Polarity::For)]);
+            assert_eq!(r.evidence[0].part.kind, PartKind::Whole);
+            assert!(r.unasked_answers.is_empty());
+        }
+    }
+
+    #[test]
+    fn negated_phrases_are_against_dropped_or_kept_as_written_by_mode() {
+        let turns = vec![
+            "A bathroom with a sink.".to_string(),
+            "There is no window.".to_string(),
+        ];
+        let read = read_turns(&turns, NegationMode::Read, 77, words);
+        assert_eq!(
+            texts(&read),
+            [
+                (0, "A bathroom with a sink.", Polarity::For),
+                (1, "a window", Polarity::Against)
+            ]
+        );
+        let dropped = read_turns(&turns, NegationMode::Drop, 77, words);
+        assert_eq!(
+            texts(&dropped),
+            [(0, "A bathroom with a sink.", Polarity::For)]
+        );
+        let literal = read_turns(&turns, NegationMode::Literal, 77, words);
+        assert_eq!(
+            texts(&literal),
+            [
+                (0, "A bathroom with a sink.", Polarity::For),
+                (1, "There is no window.", Polarity::For)
+            ]
+        );
+    }
+
+    #[test]
+    fn a_bare_no_is_an_unasked_answer_and_no_evidence() {
+        let turns = vec!["A kitchen.".to_string(), "No.".to_string()];
+        let r = read_turns(&turns, NegationMode::Read, 77, words);
+        assert_eq!(texts(&r), [(0, "A kitchen.", Polarity::For)]);
+        assert_eq!(r.unasked_answers, [1]);
+    }
+
+    #[test]
+    fn a_long_positive_text_is_split_and_its_negation_kept_apart() {
+        let long = "There is a bed here. ".repeat(20) + "I can't see a piano.";
+        let r = read_turns(&[long], NegationMode::Read, 30, words);
+        let fors = r
+            .evidence
+            .iter()
+            .filter(|e| e.polarity == Polarity::For)
+            .count();
+        assert!(fors > 1, "{:?}", texts(&r));
+        assert!(r.evidence.iter().all(|e| e.part.tokens <= 30));
+        assert_eq!(
+            r.evidence
+                .last()
+                .map(|e| (e.part.text.as_str(), e.polarity)),
+            Some(("a piano", Polarity::Against))
+        );
+    }
+
+    #[test]
+    fn terms_are_the_logit_and_the_log_of_absence() {
+        let visibility = Visibility {
+            shared: Logistic { a: 10.0, b: -2.0 },
+            categories: Default::default(),
+        };
+        let r = read_turns(
+            &["A hall. No window here.".to_string()],
+            NegationMode::Read,
+            77,
+            words,
+        );
+        let terms: Vec<Term> = r
+            .evidence
+            .iter()
+            .map(|e| Term::new(e.polarity, &e.part.text, 50.0, Some(&visibility)).expect("curves"))
+            .collect();
+        assert_eq!(Term::new(Polarity::Against, "a window", 50.0, None), None);
+        assert_eq!(terms[0].log_likelihood(0.2), 50.0 * f64::from(0.2f32));
+        let q = visibility.shared.probability(f64::from(0.3f32));
+        assert!((terms[1].log_likelihood(0.3) - (1.0 - q).ln()).abs() < 1e-12);
+        // Evidence against falls as the phrase's score rises.
+        assert!(terms[1].log_likelihood(0.1) > terms[1].log_likelihood(0.5));
+        assert_eq!("drop".parse(), Ok(NegationMode::Drop));
+        assert!("ignore".parse::<NegationMode>().is_err());
+    }
+}

@@ -1,0 +1,323 @@
+//! Negation end to end: `vlloc calibrate` fits a calibration beside a model, and `locate` and
+//! `eval` weigh a phrase said to be absent by 1 − q(phrase | view) with it, and not at all
+//! without one.
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+use crate::util::{copy_of_tiny_model, run_err, run_ok, tempdir};
+
+/// A one-flat synthetic dataset with dialogues and negations, indexed with a copy of the tiny
+/// model: (data, index, model copy).
+fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let data = dir.join("data");
+    let index = dir.join("index");
+    let model = copy_of_tiny_model(dir);
+    run_ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--seed",
+        "3",
+        "--rooms",
+        "4",
+        "--width",
+        "128",
+        "--queries-per-view",
+        "1",
+        "--dialogues-per-view",
+        "1",
+        "--negations-per-view",
+        "1",
+    ]);
+    run_ok(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        model.to_str().unwrap(),
+        "--index",
+        index.to_str().unwrap(),
+        "-q",
+    ]);
+    (data, index, model)
+}
+
+fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
+    let facts = data.join("facts.jsonl");
+    let queries = data.join("queries.jsonl");
+    let mut args = vec![
+        "calibrate",
+        "--index",
+        index.to_str().unwrap(),
+        "--facts",
+        facts.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args)
+}
+
+fn locate_json(index: &Path, scan: &str, turns: &[&str]) -> (Value, String) {
+    let mut args = vec![
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        scan,
+        "--top",
+        "0",
+        "--json",
+    ];
+    args.extend_from_slice(turns);
+    let out = crate::util::run(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (
+        serde_json::from_slice(&out.stdout).unwrap(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// view id -> (score, probability) of a `locate --top 0 --json` answer.
+fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
+    answer["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| {
+            (
+                h["view"].as_str().unwrap().to_string(),
+                (
+                    h["score"].as_f64().unwrap(),
+                    h["probability"].as_f64().unwrap(),
+                ),
+            )
+        })
+        .collect()
+}
+
+fn scan_of(data: &Path) -> String {
+    std::fs::read_to_string(data.join("connectivity/scans.txt"))
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .to_string()
+}
+
+#[test]
+fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
+    let dir = tempdir();
+    let (data, index, model) = calibrated_setup(dir.path());
+    let scan = scan_of(&data);
+
+    // No calibration yet: the negated phrase is not used, and the user is told.
+    let (plain, _) = locate_json(&index, &scan, &["A bathroom."]);
+    let (unweighed, stderr) = locate_json(&index, &scan, &["A bathroom.", "There is no window."]);
+    assert!(
+        stderr.contains("calibration.json") && stderr.contains("a window"),
+        "{stderr}"
+    );
+    assert_eq!(by_view(&unweighed), by_view(&plain));
+
+    let printed = calibrate(&data, &index, &[]);
+    let path = model.join("calibration.json");
+    assert!(printed.contains(path.to_str().unwrap()), "{printed}");
+    let calibration: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert!(calibration["fitted_on"]["dialogues"].as_u64().unwrap() > 0);
+    assert!(calibration["fitted_on"]["pairs"].as_u64().unwrap() > 0);
+    let t = calibration["turn_temperature"].as_f64().unwrap();
+    let shared = &calibration["visibility"]["shared"];
+    let curve = calibration["visibility"]["categories"]
+        .get("window")
+        .unwrap_or(shared);
+    let (a, b) = (curve["a"].as_f64().unwrap(), curve["b"].as_f64().unwrap());
+
+    // The fused answer is the description's softmax times 1 − q of the phrase, renormalised.
+    let (window, _) = locate_json(&index, &scan, &["a window"]);
+    let (negated, stderr) = locate_json(&index, &scan, &["A bathroom.", "There is no window."]);
+    assert!(!stderr.contains("warning"), "{stderr}");
+    let turns = negated["turns"].as_array().unwrap();
+    assert_eq!(turns.len(), 2, "{turns:?}");
+    assert_eq!(turns[1]["text"], "a window");
+    assert_eq!(turns[1]["evidence"], "against");
+    assert_eq!(turns[0]["evidence"], "for");
+    let (p, w, n) = (by_view(&plain), by_view(&window), by_view(&negated));
+    let unnormalised: Vec<(String, f64)> = p
+        .iter()
+        .map(|(v, (_, prob))| {
+            let q = 1.0 / (1.0 + (-(a * w[v].0 + b)).exp());
+            (v.clone(), prob * (1.0 - q))
+        })
+        .collect();
+    let z: f64 = unnormalised.iter().map(|u| u.1).sum();
+    for (v, u) in &unnormalised {
+        let got = n[v].1;
+        assert!(
+            (got - u / z).abs() < 1e-5,
+            "view {v}: {got} against {}",
+            u / z
+        );
+    }
+    // A dialogue of two descriptions is fused at the fitted temperature.
+    let (one, _) = locate_json(&index, &scan, &["A bathroom."]);
+    let (other, _) = locate_json(&index, &scan, &["There's a sink."]);
+    let (both, _) = locate_json(&index, &scan, &["A bathroom.", "There's a sink."]);
+    let (one, other, both) = (by_view(&one), by_view(&other), by_view(&both));
+    let logits: Vec<(String, f64)> = one
+        .keys()
+        .map(|v| (v.clone(), (one[v].1.ln() + other[v].1.ln()) / t))
+        .collect();
+    let max = logits.iter().map(|l| l.1).fold(f64::MIN, f64::max);
+    let z: f64 = logits.iter().map(|l| (l.1 - max).exp()).sum();
+    for (v, l) in &logits {
+        let want = (l - max).exp() / z;
+        assert!(
+            (both[v].1 - want).abs() < 1e-4,
+            "view {v}: {} vs {want}",
+            both[v].1
+        );
+    }
+}
+
+#[test]
+fn a_stale_or_damaged_calibration_is_named_and_a_bare_no_is_no_evidence() {
+    let dir = tempdir();
+    let (data, index, model) = calibrated_setup(dir.path());
+    let scan = scan_of(&data);
+    let path = model.join("calibration.json");
+    calibrate(&data, &index, &[]);
+    let good = std::fs::read_to_string(&path).unwrap();
+
+    // Fitted for another model: not used, and said so.
+    let mut stale: Value = serde_json::from_str(&good).unwrap();
+    stale["model_fingerprint"] = "0".repeat(64).into();
+    std::fs::write(&path, stale.to_string()).unwrap();
+    let (_, stderr) = locate_json(&index, &scan, &["A hall.", "No window here."]);
+    assert!(
+        stderr.contains("fitted for another model") && stderr.contains("a window"),
+        "{stderr}"
+    );
+
+    // Damaged: an error naming the file.
+    std::fs::write(&path, &good[..good.len() / 2]).unwrap();
+    let err = run_err(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "A hall.",
+    ]);
+    assert!(err.contains("calibration.json"), "{err}");
+    let mut hot: Value = serde_json::from_str(&good).unwrap();
+    hot["turn_temperature"] = 1e9.into();
+    std::fs::write(&path, hot.to_string()).unwrap();
+    let err = run_err(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "A hall.",
+    ]);
+    assert!(
+        err.contains("calibration.json") && err.contains("turn_temperature"),
+        "{err}"
+    );
+    std::fs::write(&path, &good).unwrap();
+
+    // A bare "no" answers a question nobody asked: no evidence, and a warning.
+    let (alone, _) = locate_json(&index, &scan, &["A hall."]);
+    let (with_no, stderr) = locate_json(&index, &scan, &["A hall.", "No."]);
+    assert!(stderr.contains("not asked"), "{stderr}");
+    assert_eq!(by_view(&alone), by_view(&with_no));
+    let err = run_err(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "No.",
+    ]);
+    assert!(err.contains("names nothing to look for"), "{err}");
+}
+
+#[test]
+fn eval_ranks_negation_queries_as_locate_does_and_runs_the_controls() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let queries = data.join("queries.jsonl");
+    let negations: Vec<Value> = std::fs::read_to_string(&queries)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|q| q["kind"] == "negation")
+        .take(3)
+        .collect();
+    assert!(!negations.is_empty(), "synth wrote negation queries");
+    let subset = dir.path().join("negations.jsonl");
+    let lines: Vec<String> = negations.iter().map(Value::to_string).collect();
+    std::fs::write(&subset, lines.join("\n") + "\n").unwrap();
+    let eval = |extra: &[&str]| -> Vec<Value> {
+        let per_query = dir.path().join("per-query.jsonl");
+        let mut args = vec![
+            "eval",
+            "--index",
+            index.to_str().unwrap(),
+            "--queries",
+            subset.to_str().unwrap(),
+            "--rerank",
+            "none",
+            "-q",
+            "--per-query",
+            per_query.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        run_ok(&args);
+        std::fs::read_to_string(&per_query)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let read = eval(&[]);
+    for q in &negations {
+        let text = q["text"].as_str().unwrap();
+        let scan = q["scan"].as_str().unwrap();
+        let (answer, _) = locate_json(&index, scan, &[text]);
+        let rank = answer["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .position(|h| h["view"] == q["view"])
+            .unwrap()
+            + 1;
+        let record = read.iter().find(|r| r["id"] == q["id"]).unwrap();
+        assert_eq!(record["rank"].as_u64(), Some(rank as u64), "{q}");
+    }
+    // The controls read the same queries differently.
+    let dropped = eval(&["--negation", "drop"]);
+    let literal = eval(&["--negation", "literal"]);
+    assert_eq!(dropped.len(), read.len());
+    assert_eq!(literal.len(), read.len());
+    let first = eval(&["--first-turn-only"]);
+    assert_eq!(first.len(), read.len());
+    let err = run_err(&[
+        "eval",
+        "--index",
+        index.to_str().unwrap(),
+        "--queries",
+        subset.to_str().unwrap(),
+        "--negation",
+        "ignore",
+    ]);
+    assert!(err.contains("read, drop or literal"), "{err}");
+}
