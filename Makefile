@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -19,7 +19,7 @@ build:
 # in the view mode it was trained on.
 demo: build ort
 	rm -rf $(DEMO)
-	$(VLLOC) synth --out $(DEMO)/data --scans 2 --seed 7
+	$(VLLOC) synth --out $(DEMO)/data --scans 2 --seed 7 --dialogues-per-view 1 --negations-per-view 1
 	$(VLLOC) info --data $(DEMO)/data
 	$(VLLOC) index --data $(DEMO)/data --all --index $(DEMO)/index
 	$(VLLOC) info --index $(DEMO)/index
@@ -30,6 +30,8 @@ demo: build ort
 	echo "== locate in $$scan: \"$$text\""; \
 	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --map $(DEMO)/map.svg "$$text"; \
 	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --rerank expected-distance --top 3 "$$text"; \
+	echo "== a conversation in $$scan: three turns, one of them a negation"; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --top 3 "I'm in a bedroom." "There's a lamp." "There is no desk."; \
 	echo "== map written to $(DEMO)/map.svg"
 	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
@@ -106,6 +108,28 @@ demo-model: build venv
 		--view-mode squash --epochs $(DEMO_EPOCHS) --batch-size 64 --lr 1e-3 --weight-decay 1e-3 \
 		--schedule cosine --warmup-steps 100 --loss clip --augment roll,flip --train-vocab used \
 		--checkpoint-every 300 --out $(DEMO_TRAIN)/run --export $(DEMO_MODEL_OUT) --export-name vlloc-demo
+	$(MAKE) demo-calibration
+
+# The demo model's conversation calibration (models/demo/calibration.json: the turn
+# temperature and the visibility curves negation uses), fitted on its validation buildings
+# (seed 1000, never the held-out ones) with their dialogues and facts.jsonl. About a minute.
+DEMO_CALIB := target/demo-calibration
+demo-calibration: build ort
+	rm -rf $(DEMO_CALIB)/val $(DEMO_CALIB)/val-index
+	$(VLLOC) synth --out $(DEMO_CALIB)/val --scans 8 --seed 1000 --dialogues-per-view 1 --negations-per-view 1
+	$(VLLOC) index --data $(DEMO_CALIB)/val --all --model $(DEMO_MODEL_OUT) --index $(DEMO_CALIB)/val-index -q
+	$(VLLOC) calibrate --index $(DEMO_CALIB)/val-index --facts $(DEMO_CALIB)/val/facts.jsonl \
+		--queries $(DEMO_CALIB)/val/queries.jsonl --model $(DEMO_MODEL_OUT)
+
+# The conversation figures of models/demo/README.md: 3-turn dialogues against their first
+# turn, negation read against dropped and embedded as written, room accuracy per kind, on the
+# held-out buildings (seed 2000). About a minute.
+demo-conversation: build ort
+	rm -rf $(DEMO_CALIB)/held $(DEMO_CALIB)/held-index
+	$(VLLOC) synth --out $(DEMO_CALIB)/held --scans 12 --seed 2000 --dialogues-per-view 1 --negations-per-view 1
+	$(VLLOC) index --data $(DEMO_CALIB)/held --all --model $(DEMO_MODEL_OUT) --index $(DEMO_CALIB)/held-index -q
+	$(PYTHON) tools/conversation_eval.py --vlloc $(VLLOC) --index $(DEMO_CALIB)/held-index \
+		--queries $(DEMO_CALIB)/held/queries.jsonl
 
 # A random-weight model of exactly the ViT-B/32 shape, for speed measurements.
 bench-model: $(BENCH_MODEL)/config.json

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 use crate::conversation::calibration::{
     CALIBRATION_FORMAT, Calibration, FittedOn, FusedExample, MIN_PAIRS_PER_CLASS, Visibility,
-    fit_logistic, fit_turn_temperature, log_loss, mean_log_likelihood,
+    base_rate_log_loss, fit_logistic, fit_turn_temperature, log_loss, mean_log_likelihood,
 };
 use crate::conversation::evidence::{NegationMode, Polarity};
 use crate::conversation::negation;
@@ -127,6 +127,7 @@ pub fn calibrate(run: &CalibrateRun) -> Result<Calibrated, CalibrateError> {
             ],
             pairs: all.len(),
             visibility_log_loss: log_loss(&shared, &all),
+            visibility_base_log_loss: base_rate_log_loss(&all),
         },
     };
     Ok(Calibrated {

@@ -74,12 +74,13 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
     writeln!(
         out,
         "visibility: shared curve q = sigmoid({:.2} s {:+.2}) over {} pairs of {} views, log-loss \
-         {:.3} (a coin: 0.693); {} categories with curves of their own",
+         {:.3} (the base rate alone: {:.3}); {} categories with curves of their own",
         c.visibility.shared.a,
         c.visibility.shared.b,
         f.pairs,
         f.views,
         f.visibility_log_loss,
+        f.visibility_base_log_loss,
         c.visibility.categories.len()
     )?;
     Ok(())

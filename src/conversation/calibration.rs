@@ -106,6 +106,9 @@ pub struct FittedOn {
     pub pairs: usize,
     /// Mean log-loss of the shared curve over them.
     pub visibility_log_loss: f64,
+    /// Mean log-loss of the base rate alone (the same q for every view): what the scores add
+    /// is the gap to it.
+    pub visibility_base_log_loss: f64,
 }
 
 /// q(c | v) = σ(a·s + b) over the score s of c's phrase against v.
@@ -243,6 +246,16 @@ pub fn fit_logistic(pairs: &[(f64, bool)]) -> Option<Logistic> {
     (a.is_finite() && b.is_finite()).then_some(Logistic { a, b })
 }
 
+/// The mean log-loss of the base rate over pairs: the entropy of the visible fraction.
+pub fn base_rate_log_loss(pairs: &[(f64, bool)]) -> f64 {
+    let n = pairs.len().max(1) as f64;
+    let p = pairs.iter().filter(|p| p.1).count() as f64 / n;
+    if p <= 0.0 || p >= 1.0 {
+        return 0.0;
+    }
+    -(p * p.ln() + (1.0 - p) * (1.0 - p).ln())
+}
+
 /// The mean log-loss of a curve over pairs (lower is better; ln 2 is a coin).
 pub fn log_loss(curve: &Logistic, pairs: &[(f64, bool)]) -> f64 {
     let total: f64 = pairs
@@ -333,6 +346,9 @@ mod tests {
         assert!((fit.b - truth.b).abs() < 0.15, "{fit:?}");
         assert!(log_loss(&fit, &pairs) <= log_loss(&truth, &pairs) + 1e-6);
         assert!(log_loss(&fit, &pairs) < 2f64.ln());
+        let base = base_rate_log_loss(&pairs);
+        assert!(log_loss(&fit, &pairs) < base && base <= 2f64.ln() + 1e-12);
+        assert_eq!(base_rate_log_loss(&[(0.1, true)]), 0.0);
     }
 
     #[test]

@@ -321,3 +321,49 @@ fn eval_ranks_negation_queries_as_locate_does_and_runs_the_controls() {
     ]);
     assert!(err.contains("read, drop or literal"), "{err}");
 }
+
+#[test]
+fn calibrating_on_facts_of_other_buildings_or_a_missing_file_is_an_error_writing_nothing() {
+    let dir = tempdir();
+    let (data, index, model) = calibrated_setup(dir.path());
+    let other = dir.path().join("other");
+    run_ok(&[
+        "synth",
+        "--out",
+        other.to_str().unwrap(),
+        "--seed",
+        "4",
+        "--rooms",
+        "2",
+        "--width",
+        "64",
+    ]);
+    let facts = other.join("facts.jsonl");
+    let queries = data.join("queries.jsonl");
+    let index = index.to_str().unwrap();
+    let err = run_err(&[
+        "calibrate",
+        "--index",
+        index,
+        "--facts",
+        facts.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("facts.jsonl") && err.contains("none of its views"),
+        "{err}"
+    );
+    let missing = dir.path().join("nope.jsonl");
+    let err = run_err(&[
+        "calibrate",
+        "--index",
+        index,
+        "--facts",
+        missing.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+    ]);
+    assert!(err.contains("nope.jsonl"), "{err}");
+    assert!(!model.join("calibration.json").exists(), "nothing written");
+}
