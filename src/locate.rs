@@ -3,11 +3,14 @@
 //!
 //! Used by `vlloc locate` (one shot), `vlloc serve` (warm) and `vlloc eval`. A [`Locator`]
 //! holds the text encoder and a [`Snapshot`] of the index; [`Locator::locate`] splits each
-//! turn that is longer than the model's context into parts
-//! ([`crate::conversation::split`]), encodes every part, scores the scan's views exactly,
-//! fuses the parts' scores into one posterior ([`crate::conversation::fusion`]: one part is
-//! the paper's softmax, bit for bit), applies the rerank mode to it, sums it per room, and
-//! returns plain data with the time spent in each stage. It never prints.
+//! turn for negation and splits what is longer than the model's context into parts
+//! ([`crate::conversation::evidence`]), encodes every part, scores the scan's views exactly,
+//! fuses the parts' scores into one posterior ([`crate::conversation::fusion`]: one
+//! description is the paper's softmax, bit for bit; a phrase said to be absent weighs each
+//! view by 1 − q(phrase | view) with the model's calibration), applies the rerank mode to it,
+//! sums it per room, and returns plain data with the time spent in each stage. It never
+//! prints. Without a calibration beside the model, negated phrases are left out, with a
+//! warning in the answer.
 //!
 //! Without a scan, a query of several parts is fused per scan over its views and normalised
 //! over every view of the index (the same uniform prior over all views as one description's
@@ -20,7 +23,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::conversation::calibration::Calibration;
+use crate::conversation::calibration::{CALIBRATION_FILE, Calibration};
 use crate::conversation::evidence::{self, Evidence, NegationMode, Polarity, Term};
 use crate::conversation::fusion;
 use crate::conversation::split::PartKind;
@@ -967,22 +970,34 @@ pub fn read_turns(
     })
 }
 
+/// The conversation calibration beside the model (`calibration.json`, written by `vlloc
+/// calibrate`), checked for sane values; `None` when there is none.
+fn read_calibration(model: &ModelDir) -> Result<Option<Calibration>, LocateError> {
+    let path = model.file(CALIBRATION_FILE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let calibration: Calibration = crate::model::read_json(&path)?;
+    calibration
+        .check()
+        .map_err(|reason| ModelError::BadConfig { path, reason })?;
+    Ok(Some(calibration))
+}
+
 /// The calibration beside `model` if it was fitted for the model of `fingerprint` (the
 /// index's); else why one there is not used.
 pub fn calibration_for(
     model: &ModelDir,
     fingerprint: &str,
 ) -> Result<(Option<Calibration>, Option<String>), LocateError> {
-    match model.calibration()? {
+    match read_calibration(model)? {
         Some(c) if c.model_fingerprint == fingerprint => Ok((Some(c), None)),
         Some(c) => Ok((
             None,
             Some(format!(
                 "{} was fitted for another model ({}), not this one ({fingerprint}); refit it \
                  with vlloc calibrate",
-                model
-                    .file(crate::conversation::calibration::CALIBRATION_FILE)
-                    .display(),
+                model.file(CALIBRATION_FILE).display(),
                 c.model_fingerprint
             )),
         )),

@@ -15,11 +15,12 @@
 //! turns neither overflows nor loses its order: answers are ranked by log-probability
 //! ([`ranked_by_log_probability`]), which stays distinct where probabilities underflow to 0.
 //!
-//! **The temperature.** T is the caller's (`--temperature`, default 1) for now. Fused turns
-//! over-count evidence that repeats itself, so the T for several turns is to be fitted on
-//! synthetic *validation* buildings (never the held-out ones) by maximising the
-//! log-likelihood of the true view over dialogue queries, a one-parameter line search
-//! (../shared/docs/conversation.md); it has not been fitted yet.
+//! **The temperature.** λ carries the caller's temperature and, for a query of several
+//! descriptions, the model's fitted turn temperature ([`super::calibration`]): fused turns
+//! over-count evidence that repeats itself, so T for several turns is fitted on synthetic
+//! *validation* buildings by maximising the log-likelihood of the true view over dialogue
+//! queries. Evidence against (a phrase said to be absent) enters as its own log-likelihood
+//! term ([`log_posterior_of`], [`super::evidence`]).
 //!
 //! **Rooms.** [`room_masses`] sums the posterior per room: P(r) = Σ_{v in r} p(v). A view
 //! without a room is a room of its own (the caller gives it a key of its own). The answer is

@@ -20,12 +20,16 @@
 //!   does not read negation, so a negated clause embedded as written would count for what it
 //!   denies. An utterance without negation goes through unchanged.
 //!
+//! - [`evidence`]: a query's turns read into the pieces that are encoded (negation first,
+//!   then splitting), each evidence for or against, and what each says about a view.
+//! - [`calibration`]: the model's fitted turn temperature and visibility curves q(c | v)
+//!   (`calibration.json`), and the estimators that fit them.
 //! - [`fusion`]: the turns' scores fused into one posterior over a scan's views (the
 //!   product of per-turn likelihoods, in log space), and that posterior summed per room.
 //!
-//! How they compose for one turn: [`negation::read`] first (its clauses need the whole
-//! utterance), then [`split::split_to_fit`] on the positive text and on each negated phrase
-//! that is too long; each part is encoded and fused as a turn of its own.
+//! How they compose for one turn ([`evidence::read_turns`]): [`negation::read`] first (its
+//! clauses need the whole utterance), then [`split::split_to_fit`] on the positive text; each
+//! part and each negated phrase is encoded and fused as a piece of its own.
 pub mod calibration;
 pub mod evidence;
 pub mod fusion;

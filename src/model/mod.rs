@@ -27,8 +27,6 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use serde::Deserialize;
-
-use crate::conversation::calibration::{CALIBRATION_FILE, Calibration};
 use sha2::{Digest, Sha256};
 
 pub mod bundled;
@@ -252,21 +250,6 @@ impl ModelDir {
     /// Load the text tower (and its tokenizer). Queries need only this.
     pub fn text_encoder(&self, options: &EncoderOptions) -> Result<TextEncoder> {
         TextEncoder::load(self, options)
-    }
-
-    /// The conversation calibration beside the model (`calibration.json`, written by `vlloc
-    /// calibrate`), checked for sane values; `None` when there is none. Whether it was fitted
-    /// for this model is the caller's check (against the fingerprint it trusts).
-    pub fn calibration(&self) -> Result<Option<Calibration>> {
-        let path = self.file(CALIBRATION_FILE);
-        if !path.exists() {
-            return Ok(None);
-        }
-        let calibration: Calibration = read_json(&path)?;
-        calibration
-            .check()
-            .map_err(|reason| ModelError::BadConfig { path, reason })?;
-        Ok(Some(calibration))
     }
 
     /// Load the vision tower (and its preprocessor). Indexing needs only this.
