@@ -30,8 +30,14 @@ demo: build ort
 	echo "== locate in $$scan: \"$$text\""; \
 	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --map $(DEMO)/map.svg "$$text"; \
 	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --rerank expected-distance --top 3 "$$text"; \
-	echo "== a conversation in $$scan: three turns, one of them a negation"; \
-	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --top 3 "I'm in a bedroom." "There's a lamp." "There is no desk."; \
+	view=$$($(PYTHON) -c 'import json, sys; q = next(q for q in map(json.loads, open(sys.argv[1])) if q.get("kind") == "dialogue" and q["scan"] == sys.argv[2]); open(sys.argv[3], "w").write("\n".join(q["turns"]) + "\n"); print(q["view"])' $(DEMO)/data/queries.jsonl $$scan $(DEMO)/turns.txt); \
+	echo "== a conversation in $$scan, one turn a line:"; cat $(DEMO)/turns.txt; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --top 3 --turns $(DEMO)/turns.txt; \
+	query=$$(grep -m1 "\"$$scan\".*\"negation\"" $(DEMO)/data/queries.jsonl); \
+	text=$$(echo "$$query" | sed 's/.*"text": *"\([^"]*\)".*/\1/'); \
+	view=$$(echo "$$query" | sed 's/.*"view": *"\([^"]*\)".*/\1/'); \
+	echo "== a description with a negation: \"$$text\""; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --top 3 "$$text"; \
 	echo "== map written to $(DEMO)/map.svg"
 	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
