@@ -84,6 +84,18 @@ fn locate_json(index: &Path, scan: &str, turns: &[&str]) -> (Value, String) {
     )
 }
 
+/// The error of `vlloc locate --scan SCAN TEXT`, which must fail.
+fn locate_err(index: &Path, scan: &str, text: &str) -> String {
+    run_err(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        scan,
+        text,
+    ])
+}
+
 /// view id -> (score, probability) of a `locate --top 0 --json` answer.
 fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
     answer["results"]
@@ -207,26 +219,12 @@ fn a_stale_or_damaged_calibration_is_named_and_a_bare_no_is_no_evidence() {
 
     // Damaged: an error naming the file.
     std::fs::write(&path, &good[..good.len() / 2]).unwrap();
-    let err = run_err(&[
-        "locate",
-        "--index",
-        index.to_str().unwrap(),
-        "--scan",
-        &scan,
-        "A hall.",
-    ]);
+    let err = locate_err(&index, &scan, "A hall.");
     assert!(err.contains("calibration.json"), "{err}");
     let mut hot: Value = serde_json::from_str(&good).unwrap();
     hot["turn_temperature"] = 1e9.into();
     std::fs::write(&path, hot.to_string()).unwrap();
-    let err = run_err(&[
-        "locate",
-        "--index",
-        index.to_str().unwrap(),
-        "--scan",
-        &scan,
-        "A hall.",
-    ]);
+    let err = locate_err(&index, &scan, "A hall.");
     assert!(
         err.contains("calibration.json") && err.contains("turn_temperature"),
         "{err}"
@@ -238,14 +236,7 @@ fn a_stale_or_damaged_calibration_is_named_and_a_bare_no_is_no_evidence() {
     let (with_no, stderr) = locate_json(&index, &scan, &["A hall.", "No."]);
     assert!(stderr.contains("not asked"), "{stderr}");
     assert_eq!(by_view(&alone), by_view(&with_no));
-    let err = run_err(&[
-        "locate",
-        "--index",
-        index.to_str().unwrap(),
-        "--scan",
-        &scan,
-        "No.",
-    ]);
+    let err = locate_err(&index, &scan, "No.");
     assert!(err.contains("names nothing to look for"), "{err}");
 }
 
