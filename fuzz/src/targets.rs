@@ -25,6 +25,8 @@ pub const ALL: &[Target] = &[
     VECTOR_HEADER,
     HNSW_MANIFEST,
     WAY,
+    UTTERANCE,
+    CALIBRATION,
 ];
 
 /// Punctuation, literals and numbers every JSON target gets.
@@ -111,6 +113,67 @@ pub const WAY: Target = Target {
         b"\"   \"",
         b"\"a/b\"",
         b"9223372036854775808",
+    ),
+    max_len: 64 << 10,
+};
+
+/// What a person says, read for negation and split to fit the context
+/// (`conversation::evidence::read_turns`, which every query goes through).
+pub const UTTERANCE: Target = Target {
+    name: "utterance",
+    run: utterance,
+    tokens: &[
+        b"no ",
+        b"not ",
+        b"n't ",
+        b"there is no ",
+        b"I can't see ",
+        b"without ",
+        b"neither ",
+        b" nor ",
+        b"nothing ",
+        b"nobody ",
+        b"not only ",
+        b" but ",
+        b"no doubt ",
+        b"I'm not sure ",
+        b", ",
+        b". ",
+        b"; ",
+        b"\n",
+        b"a window",
+        b"the kitchen",
+        b"any chairs",
+        b"it",
+        b"one",
+        b" and ",
+        b" or ",
+        b"Nope",
+        b"isnt ",
+        b"\xe2\x80\x99",
+        b"\xc2\xa0",
+        b"\xcc\x81",
+        b"\x0c",
+    ],
+    max_len: 16 << 10,
+};
+
+/// A model's `calibration.json` (read from the model directory by locate, eval and serve).
+pub const CALIBRATION: Target = Target {
+    name: "calibration",
+    run: calibration,
+    tokens: json_tokens!(
+        b"\"format\"",
+        b"\"model_fingerprint\"",
+        b"\"turn_temperature\"",
+        b"\"visibility\"",
+        b"\"shared\"",
+        b"\"categories\"",
+        b"\"a\"",
+        b"\"b\"",
+        b"\"fitted_on\"",
+        b"1e308",
+        b"2.5",
     ),
     max_len: 64 << 10,
 };
@@ -277,6 +340,66 @@ fn queries(data: &[u8]) -> Outcome {
         }
         Err(e) => named(path, e.to_string()),
     }
+}
+
+fn utterance(data: &[u8]) -> Outcome {
+    use vlloc::conversation::evidence::{NegationMode, Polarity, read_turns};
+    let text = text(data).into_owned();
+    // Up to three turns, split where the input has a form feed.
+    let turns: Vec<String> = text.split('\u{c}').take(3).map(str::to_string).collect();
+    let words = |t: &str| t.split_whitespace().count() + 2;
+    for mode in [
+        NegationMode::Read,
+        NegationMode::Drop,
+        NegationMode::Literal,
+    ] {
+        let read = read_turns(&turns, mode, 12, words);
+        for e in &read.evidence {
+            assert!(
+                e.turn < turns.len(),
+                "a piece of a turn that does not exist"
+            );
+            assert!(!e.part.text.trim().is_empty(), "an empty piece: {read:?}");
+            if e.polarity == Polarity::For && !e.part.clause_exceeds_context {
+                assert!(words(&e.part.text) <= 12, "a piece over the context: {e:?}");
+            }
+            if mode != NegationMode::Read {
+                assert_eq!(e.polarity, Polarity::For, "{mode:?} kept evidence against");
+            }
+        }
+        if mode == NegationMode::Literal {
+            assert!(read.unasked_answers.is_empty());
+        }
+    }
+    // A turn without a negation word is one piece for, unchanged, when it fits.
+    let plain = "a bed and a lamp by the window".to_string();
+    let read = read_turns(std::slice::from_ref(&plain), NegationMode::Read, 77, words);
+    assert_eq!(read.evidence.len(), 1);
+    assert_eq!(read.evidence[0].part.text, plain);
+    Ok(())
+}
+
+fn calibration(data: &[u8]) -> Outcome {
+    use vlloc::conversation::calibration::Calibration;
+    let Ok(c) = serde_json::from_slice::<Calibration>(data) else {
+        return Ok(());
+    };
+    if c.check().is_ok() {
+        // Every curve of an accepted calibration gives a probability and a finite ln(1 − q)
+        // at every cosine.
+        for s in [-1.0, 0.0, 0.3, 1.0] {
+            for phrase in ["a window", "windows", "", "the kitchen"] {
+                let curve = c.visibility.curve(phrase);
+                let q = curve.probability(s);
+                assert!((0.0..=1.0).contains(&q), "q {q} for {phrase:?}");
+                assert!(
+                    !curve.log_absent(s).is_nan(),
+                    "ln(1 - q) NaN for {phrase:?}"
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 fn way(data: &[u8]) -> Outcome {

@@ -61,3 +61,13 @@ fn hnsw_manifest() {
 fn way() {
     check(&targets::WAY);
 }
+
+#[test]
+fn utterance() {
+    check(&targets::UTTERANCE);
+}
+
+#[test]
+fn calibration() {
+    check(&targets::CALIBRATION);
+}
