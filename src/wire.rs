@@ -50,7 +50,8 @@ pub struct LocateJson {
     /// The parts encoded and fused: each turn, or the pieces of a turn too long for the
     /// model's context.
     pub turns: Vec<TurnJson>,
-    /// The top rooms by probability mass, best first (as many as results).
+    /// The top rooms by probability mass, best first (as many as results, and at least every
+    /// room within half of the top room's mass).
     pub rooms: Vec<RoomJson>,
     /// The runner-up room holds at least half the top room's mass.
     pub ambiguous: bool,
@@ -125,10 +126,19 @@ impl LocateJson {
     /// The document of `result`, the answer to `request`.
     pub fn new(request: &LocateRequest, result: &LocateResult) -> LocateJson {
         let cross_scan = request.scan.is_none();
+        // As many rooms as results, and at least every room that makes the answer ambiguous
+        // (within half of the top room's mass), so that "2 bathrooms match" names both.
+        let contenders = result.rooms.first().map_or(0, |top| {
+            result
+                .rooms
+                .iter()
+                .take_while(|r| r.probability >= 0.5 * top.probability)
+                .count()
+        });
         let shown = if request.top == 0 {
             result.rooms.len()
         } else {
-            request.top
+            request.top.max(contenders)
         };
         LocateJson {
             scan: request.scan.clone(),
@@ -277,4 +287,47 @@ pub fn post_locate(server: &str, body: &LocateBody) -> Result<Answer, WireError>
         message: e.to_string(),
         body: text,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::locate::{Room, Timings};
+
+    fn room(region: i64, probability: f64) -> Room {
+        Room {
+            scan: "s".into(),
+            region: Some(region),
+            room_type: Some("hallway".into()),
+            level: Some(region),
+            probability,
+            best_view: format!("v{region}"),
+        }
+    }
+
+    #[test]
+    fn every_room_that_makes_the_answer_ambiguous_is_shown_even_past_top() {
+        let result = LocateResult {
+            results: Vec::new(),
+            probabilities: Vec::new(),
+            order: Vec::new(),
+            truncated: false,
+            turns: Vec::new(),
+            rooms: vec![room(0, 0.45), room(1, 0.40), room(2, 0.10), room(3, 0.05)],
+            ambiguous: true,
+            views_without_vectors: 0,
+            timings: Timings::default(),
+            generation: 1,
+            warnings: Vec::new(),
+        };
+        let request = |top| LocateRequest {
+            scan: Some("s".into()),
+            top,
+            ..LocateRequest::new("a hall")
+        };
+        let shown = |top| LocateJson::new(&request(top), &result).rooms.len();
+        assert_eq!(shown(1), 2, "both rooms within half of the top's mass");
+        assert_eq!(shown(3), 3, "as many as results");
+        assert_eq!(shown(0), 4, "every room");
+    }
 }

@@ -331,7 +331,30 @@ fn rooms_line(doc: &LocateJson, with_scan: bool) -> Option<String> {
     ))
 }
 
+/// How the query was read, when that is not simply the turns as given: what counts for and
+/// what against ("read as: for \"a hall.\"; against \"a window\""), so that a person sees a
+/// negation was understood.
+fn reading_line(doc: &LocateJson) -> Option<String> {
+    let as_given = doc.turns.len() == doc.text.lines().count()
+        && doc
+            .turns
+            .iter()
+            .all(|t| t.evidence == "for" && t.split == "whole");
+    if as_given {
+        return None;
+    }
+    let parts: Vec<String> = doc
+        .turns
+        .iter()
+        .map(|t| format!("{} {:?}", t.evidence, t.text))
+        .collect();
+    Some(format!("read as: {}", parts.join("; ")))
+}
+
 fn print_table(out: &mut impl Write, doc: &LocateJson, with_scan: bool) -> std::io::Result<()> {
+    if let Some(line) = reading_line(doc) {
+        writeln!(out, "{line}")?;
+    }
     let hits = &doc.results;
     let scan_col = if with_scan {
         format!("{:<13}", "scan")

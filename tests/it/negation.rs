@@ -160,6 +160,28 @@ fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
     assert_eq!(turns[1]["text"], "a window");
     assert_eq!(turns[1]["evidence"], "against");
     assert_eq!(turns[0]["evidence"], "for");
+    let table = run_ok(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "A bathroom.",
+        "There is no window.",
+    ]);
+    assert!(
+        table.starts_with("read as: for \"A bathroom.\"; against \"a window\"\n"),
+        "{table}"
+    );
+    let plain_table = run_ok(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "A bathroom.",
+    ]);
+    assert!(!plain_table.contains("read as"), "{plain_table}");
     let (p, w, n) = (by_view(&plain), by_view(&window), by_view(&negated));
     let unnormalised: Vec<(String, f64)> = p
         .iter()
