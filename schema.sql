@@ -140,3 +140,17 @@ CREATE TABLE failures (
     reason TEXT NOT NULL,
     PRIMARY KEY (generation, scan, view)
 ) STRICT;
+
+-- migration 3
+-- The annotated objects of a scan's .house file (its O records, with their C record's
+-- names): the building's own record of what is in each room, which the conversation uses
+-- to tell whether a view is likely to show a named thing. A scan without them has none.
+CREATE TABLE objects (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    ord INTEGER NOT NULL,           -- position among the file's O records, 0-based
+    region_index INTEGER,           -- as in the .house file; NULL = in no region
+    name TEXT,                      -- category_mapping_name ("coffee table"); NULL = none
+    mpcat40 TEXT,                   -- mpcat40 category ("table"); NULL = none
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    PRIMARY KEY (scan, ord)
+) STRICT;

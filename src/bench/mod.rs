@@ -501,6 +501,7 @@ pub fn generated_layout(max_views: usize) -> Vec<Scan> {
                 edges,
                 levels: vec![],
                 regions: vec![],
+                objects: Vec::new(),
                 region_source: None,
             }
         })

@@ -382,6 +382,7 @@ mod tests {
             }],
             levels: vec![],
             regions: vec![],
+            objects: Vec::new(),
             region_source: None,
         };
         let mut out = Vec::new();
@@ -418,6 +419,7 @@ mod tests {
             edges: vec![],
             levels: vec![],
             regions: vec![],
+            objects: Vec::new(),
             region_source: None,
         };
         assert_eq!(view_levels(&scan), vec![0, 1, 0]);

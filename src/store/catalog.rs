@@ -17,7 +17,7 @@ use rusqlite::{Connection, OptionalExtension, params};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use crate::dataset::{Edge, REGION_LABELS, Scan, View, house};
+use crate::dataset::{Edge, REGION_LABELS, Scan, ScanObject, View, house};
 use crate::graph::{DistMatrix, components};
 
 const SCHEMA: &str = include_str!("../../schema.sql");
@@ -409,6 +409,25 @@ impl Catalog {
             .map_err(s)?;
         let mut stmt = self
             .conn
+            .prepare(
+                "SELECT region_index, name, mpcat40, x, y, z FROM objects WHERE scan = ?1 ORDER BY ord",
+            )
+            .map_err(s)?;
+        let objects = stmt
+            .query_map([id], |r| {
+                let region_index: Option<i64> = r.get(0)?;
+                Ok(ScanObject {
+                    region: region_index.and_then(|ri| regions.iter().position(|g| g.index == ri)),
+                    name: r.get(1)?,
+                    mpcat40: r.get(2)?,
+                    position: [r.get(3)?, r.get(4)?, r.get(5)?],
+                })
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?;
+        let mut stmt = self
+            .conn
             .prepare("SELECT view, record, x, y, z, height, region_index FROM views WHERE scan = ?1 ORDER BY ord")
             .map_err(s)?;
         let views = stmt
@@ -447,6 +466,7 @@ impl Catalog {
             edges,
             levels,
             regions,
+            objects,
             region_source: region_source.map(PathBuf::from),
         }))
     }
@@ -1031,6 +1051,17 @@ fn insert_scan(
         ])?;
     }
     let mut stmt = tx.prepare(
+        "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+    )?;
+    for (ord, o) in scan.objects.iter().enumerate() {
+        let [x, y, z] = o.position;
+        let region = o.region.map(|i| scan.regions[i].index);
+        stmt.execute(params![
+            scan.id, ord as i64, region, o.name, o.mpcat40, x, y, z
+        ])?;
+    }
+    let mut stmt = tx.prepare(
         "INSERT INTO views (scan, ord, view, record, x, y, z, height, region_index)
          VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
     )?;
@@ -1106,6 +1137,16 @@ pub fn content_hash(scan: &Scan) -> String {
             put(&x.to_bits().to_le_bytes());
         }
     }
+    // Only when there are any: a scan without objects keeps the hash it had before objects
+    // were stored, so that its metadata is not ingested again for nothing.
+    for o in &scan.objects {
+        put(&o.region.map_or(u64::MAX, |r| r as u64).to_le_bytes());
+        put(o.name.as_deref().unwrap_or("\0").as_bytes());
+        put(o.mpcat40.as_deref().unwrap_or("\0").as_bytes());
+        for x in o.position {
+            put(&x.to_bits().to_le_bytes());
+        }
+    }
     hex::encode(h.finalize())
 }
 
@@ -1174,6 +1215,9 @@ R  1 0  0 0  h  4.4 0.6 0.02  2 -4 0.02  6.8 5.3 2.9  2.88  0 0 0 0
 P  0a1b2c3d4e5f60718293a4b5c6d7e8f9  0 0  0  0.5 -1.2 1.5  0 0 0 0 0
 P  ffeeddccbbaa99887766554433221100  1 1  0  2.5 -1.2 1.6  0 0 0 0 0
 P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
+C  0 7 coffee#table 5 table  0 0 0 0 0
+O  0 1 0  4 0.5 0.6  1 0 0  0 1 0  0.7 0.4 0.5  0 0 0 0 0 0 0 0
+O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
 ";
 
     fn example_scan() -> Scan {
@@ -1267,7 +1311,18 @@ P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
         assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Unchanged);
         let back = c.load_scan("EXAMPLE0000").unwrap().unwrap();
         assert_eq!(back, scan);
+        assert_eq!(back.objects.len(), 2, "the objects round-trip");
+        assert_eq!(back.objects[0].region, Some(1));
+        assert_eq!(back.objects[0].name.as_deref(), Some("coffee table"));
+        assert_eq!(back.objects[1].mpcat40, None);
         assert_eq!(c.distances("EXAMPLE0000").unwrap().unwrap(), d);
+        let mut bare = scan.clone();
+        bare.objects.clear();
+        assert_ne!(
+            content_hash(&bare),
+            content_hash(&scan),
+            "objects are content"
+        );
         let mut changed = scan.clone();
         changed.views[0].position[0] += 1.0;
         assert_eq!(c.ingest_scan(&changed, &d).unwrap(), Ingested::Replaced);

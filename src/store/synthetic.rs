@@ -80,6 +80,7 @@ pub fn chain_scan(id: &str, n: usize, z: f64, view_id: impl Fn(usize) -> String)
             .collect(),
         levels: vec![],
         regions: vec![],
+        objects: Vec::new(),
         region_source: None,
     }
 }

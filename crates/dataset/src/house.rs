@@ -1,7 +1,8 @@
 //! Reader of Matterport3D `.house` files (`house_segmentations/<scan>.house`, ASCII 1.1).
 //!
-//! Produces levels, regions (room label code and name) and the panorama -> region map that
-//! gives every view its room. Also reads the simpler `panorama_to_region.txt`. Token
+//! Produces levels, regions (room label code and name), the panorama -> region map that
+//! gives every view its room, and the annotated objects (category and region: the building's
+//! own record of what is in each room). Also reads the simpler `panorama_to_region.txt`. Token
 //! positions follow formats.md §3 (the GAPS reader/writer), not the older documentation.
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -54,6 +55,19 @@ pub struct PanoramaRegion {
     pub position: [f64; 3],
 }
 
+/// An annotated object (an O record with its C record's names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Object {
+    /// The region it is in (`region_index`), `None` for -1.
+    pub region: Option<i64>,
+    /// Its category's raw name (`category_mapping_name`, "coffee table"), `None` without one.
+    pub name: Option<String>,
+    /// Its mpcat40 category ("table"), `None` without one.
+    pub mpcat40: Option<String>,
+    /// Its centre, metres.
+    pub position: [f64; 3],
+}
+
 /// What vlloc uses from a `.house` file.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct House {
@@ -63,6 +77,8 @@ pub struct House {
     pub regions: Vec<Region>,
     /// Panorama -> region assignments in file order.
     pub panoramas: Vec<PanoramaRegion>,
+    /// Annotated objects in file order.
+    pub objects: Vec<Object>,
 }
 
 impl House {
@@ -99,6 +115,9 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
     }
     let mut counts: Option<Counts> = None;
     let mut house = House::default();
+    // C records by category_index: (raw name, mpcat40 name); O records resolve them after.
+    let mut categories: BTreeMap<i64, (Option<String>, Option<String>)> = BTreeMap::new();
+    let mut objects: Vec<(usize, Option<i64>, i64, [f64; 3])> = Vec::new();
     let mut p_lines_seen = 0usize;
     for (n, line) in lines {
         let tokens: Vec<&str> = line.split_whitespace().collect();
@@ -119,7 +138,7 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                     levels: fields.count(12).map_err(|p| bad(n, p))?,
                 });
             }
-            "L" | "R" | "P" if counts.is_none() => {
+            "L" | "R" | "P" | "C" | "O" if counts.is_none() => {
                 return Err(bad(n, format!("{tag} record before the H header")));
             }
             "L" => {
@@ -160,8 +179,41 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                     position: fields.floats::<3>(5).map_err(|p| bad(n, p))?,
                 });
             }
+            "C" => {
+                fields.need(6, "C").map_err(|p| bad(n, p))?;
+                let index = fields.int(1).map_err(|p| bad(n, p))?;
+                let names = (fields.label(3), fields.label(5));
+                if categories.insert(index, names).is_some() {
+                    return Err(bad(n, format!("category index {index} appears twice")));
+                }
+            }
+            "O" => {
+                fields.need(7, "O").map_err(|p| bad(n, p))?;
+                let region = fields.int(2).map_err(|p| bad(n, p))?;
+                let category = fields.int(3).map_err(|p| bad(n, p))?;
+                let position = fields.floats::<3>(4).map_err(|p| bad(n, p))?;
+                objects.push((n, (region >= 0).then_some(region), category, position));
+            }
             _ => {}
         }
+    }
+    for (n, region, category, position) in objects {
+        let (name, mpcat40) = match categories.get(&category) {
+            Some(names) => names.clone(),
+            None if category < 0 => (None, None),
+            None => {
+                return Err(bad(
+                    n,
+                    format!("the object names category {category}, which has no C record"),
+                ));
+            }
+        };
+        house.objects.push(Object {
+            region,
+            name,
+            mpcat40,
+            position,
+        });
     }
     let Some(counts) = counts else {
         return Err(DatasetError::malformed(path, "no H header record"));
@@ -210,6 +262,15 @@ fn check_references(house: &House) -> Result<(), String> {
             return Err(format!(
                 "panorama {} names region {region}, which does not exist (the file has {range})",
                 p.view
+            ));
+        }
+    }
+    for (k, o) in house.objects.iter().enumerate() {
+        if let Some(region) = o.region
+            && !regions.contains_key(&region)
+        {
+            return Err(format!(
+                "object {k} is in region {region}, which does not exist (the file has {range})"
             ));
         }
     }
@@ -362,6 +423,58 @@ P  123456789abcdef0123456789abcdef0  2 -1  0  2.6 -1.1 1.6  0 0 0 0 0
         assert_eq!(h.regions[1].bbox, [2.0, -4.0, 0.02, 6.8, 5.3, 2.9]);
         let regions: Vec<_> = h.panoramas.iter().map(|p| p.region).collect();
         assert_eq!(regions, vec![Some(0), Some(1), None]);
+    }
+
+    /// EXAMPLE with two categories and three objects: a table in the kitchen, a piano in the
+    /// hallway, and one in no region of an unknown category.
+    fn with_objects() -> String {
+        EXAMPLE.to_string()
+            + "C  0 7 coffee#table 5 table  0 0 0 0 0
+C  1 3 piano 39 furniture  0 0 0 0 0
+O  0 0 0  0.5 -1 0.4  1 0 0  0 1 0  0.5 0.5 0.2  0 0 0 0 0 0 0 0
+O  1 1 1  4 0.5 0.6  1 0 0  0 1 0  0.7 0.4 0.5  0 0 0 0 0 0 0 0
+O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
+"
+    }
+
+    #[test]
+    fn objects_carry_their_category_names_and_region() {
+        let h = parse_house(&with_objects(), Path::new("s.house")).unwrap();
+        let got: Vec<_> = h
+            .objects
+            .iter()
+            .map(|o| (o.region, o.name.as_deref(), o.mpcat40.as_deref()))
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                (Some(0), Some("coffee table"), Some("table")),
+                (Some(1), Some("piano"), Some("furniture")),
+                (None, None, None)
+            ]
+        );
+        assert_eq!(h.objects[1].position, [4.0, 0.5, 0.6]);
+        assert!(
+            parse_house(EXAMPLE, Path::new("s.house"))
+                .unwrap()
+                .objects
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn objects_naming_a_missing_category_or_region_are_errors() {
+        let e = err(&with_objects().replace("O  1 1 1 ", "O  1 1 4 "));
+        assert!(
+            e.contains("s.house") && e.contains("category 4, which has no C record"),
+            "{e}"
+        );
+        let e = err(&with_objects().replace("O  1 1 1 ", "O  1 9 1 "));
+        assert!(e.contains("object 1 is in region 9"), "{e}");
+        let e = err(&with_objects().replace("C  1 3 piano", "C  0 3 piano"));
+        assert!(e.contains("category index 0 appears twice"), "{e}");
+        let e = err(&with_objects().replace("O  2 -1 -1  1 1 1", "O  2 -1 -1  1 x 1"));
+        assert!(e.contains("expected a number"), "{e}");
     }
 
     #[test]

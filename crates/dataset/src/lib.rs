@@ -107,8 +107,23 @@ pub struct Scan {
     pub levels: Vec<house::Level>,
     /// Regions from the `.house` file (empty without one).
     pub regions: Vec<house::Region>,
+    /// Annotated objects from the `.house` file (empty without one, or none annotated).
+    pub objects: Vec<ScanObject>,
     /// Which region file was read, if any.
     pub region_source: Option<PathBuf>,
+}
+
+/// An annotated object of a scan: the building's own record of what is in a room.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanObject {
+    /// Index into [`Scan::regions`] of the room it is in, if any.
+    pub region: Option<usize>,
+    /// Its category's raw name ("coffee table").
+    pub name: Option<String>,
+    /// Its mpcat40 category ("table").
+    pub mpcat40: Option<String>,
+    /// Its centre, metres.
+    pub position: [f64; 3],
 }
 
 impl Scan {
@@ -147,6 +162,7 @@ impl Scan {
             })
             .collect();
         let (mut levels, mut regions, mut region_source) = (Vec::new(), Vec::new(), None);
+        let mut objects = Vec::new();
         if let Some((house, path)) = house {
             // Maps, not a search per panorama: a large region file must not cost
             // panoramas x views.
@@ -165,6 +181,16 @@ impl Scan {
                     views[v].region = position_of_region.get(&region).copied();
                 }
             }
+            objects = house
+                .objects
+                .into_iter()
+                .map(|o| ScanObject {
+                    region: o.region.and_then(|r| position_of_region.get(&r).copied()),
+                    name: o.name,
+                    mpcat40: o.mpcat40,
+                    position: o.position,
+                })
+                .collect();
             levels = house.levels;
             regions = house.regions;
             region_source = Some(path);
@@ -176,6 +202,7 @@ impl Scan {
             edges,
             levels,
             regions,
+            objects,
             region_source,
         }
     }
