@@ -21,8 +21,9 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
+use crate::conversation::annotation::in_room;
 use crate::conversation::calibration::{
-    CALIBRATION_FORMAT, Calibration, FittedOn, FusedExample, MIN_PAIRS_PER_CLASS, Visibility,
+    CALIBRATION_FORMAT, Calibration, FittedOn, FusedExample, MIN_PAIRS_PER_CLASS, Pair, Visibility,
     base_rate_log_loss, fit_logistic, fit_turn_temperature, log_loss, mean_log_likelihood,
 };
 use crate::conversation::evidence::{NegationMode, Polarity};
@@ -91,9 +92,8 @@ pub fn calibrate(run: &CalibrateRun) -> Result<Calibrated, CalibrateError> {
     })?;
     let logit_scale = f64::from(snapshot.config.model.logit_scale);
 
-    let (pairs_by_category, views) = visibility_pairs(&snapshot, &encoder, &run.facts)?;
-    let all: Vec<(f64, bool)> = pairs_by_category.values().flatten().copied().collect();
-    let shared = fit_logistic(&all).ok_or_else(|| {
+    let pairs = visibility_pairs(&snapshot, &encoder, &run.facts)?;
+    let visibility = fit_visibility(&pairs.plain, false).ok_or_else(|| {
         CalibrateError::Insufficient(format!(
             "{}: no category is both visible and not visible in the views of {} (are they the \
              same buildings?)",
@@ -101,39 +101,53 @@ pub fn calibrate(run: &CalibrateRun) -> Result<Calibrated, CalibrateError> {
             run.index.display()
         ))
     })?;
-    let categories = pairs_by_category
-        .iter()
-        .filter(|(_, pairs)| {
-            let visible = pairs.iter().filter(|p| p.1).count();
-            visible >= MIN_PAIRS_PER_CLASS && pairs.len() - visible >= MIN_PAIRS_PER_CLASS
-        })
-        .filter_map(|(c, pairs)| fit_logistic(pairs).map(|curve| (c.clone(), curve)))
-        .collect();
-
+    let annotated = fit_visibility(&pairs.annotated, true);
+    let all: Vec<Pair> = pairs.plain.values().flatten().copied().collect();
+    let all_annotated: Vec<Pair> = pairs.annotated.values().flatten().copied().collect();
     let examples = dialogue_examples(&snapshot, &encoder, &run.queries)?;
     let turn_temperature = fit_turn_temperature(&examples, logit_scale);
     let calibration = Calibration {
         format: CALIBRATION_FORMAT,
         model_fingerprint: snapshot.config.model.fingerprint.clone(),
         turn_temperature,
-        visibility: Visibility { shared, categories },
         fitted_on: FittedOn {
             data: format!("{} with {}", run.index.display(), run.facts.display()),
-            views,
+            views: pairs.views,
             dialogues: examples.len(),
             dialogue_log_likelihood: [
                 mean_log_likelihood(&examples, logit_scale, 1.0),
                 mean_log_likelihood(&examples, logit_scale, turn_temperature),
             ],
             pairs: all.len(),
-            visibility_log_loss: log_loss(&shared, &all),
+            visibility_log_loss: log_loss(&visibility.shared, &all),
             visibility_base_log_loss: base_rate_log_loss(&all),
+            annotated_log_loss: annotated
+                .as_ref()
+                .map(|a| log_loss(&a.shared, &all_annotated)),
         },
+        visibility,
+        annotated,
     };
     Ok(Calibrated {
         calibration,
         model_dir: model.path().to_path_buf(),
     })
+}
+
+/// The shared curve over every category's pairs and one per category with enough of each
+/// kind; `None` when no pairs have both kinds.
+fn fit_visibility(pairs: &PairsByCategory, with_room: bool) -> Option<Visibility> {
+    let all: Vec<Pair> = pairs.values().flatten().copied().collect();
+    let shared = fit_logistic(&all, with_room)?;
+    let categories = pairs
+        .iter()
+        .filter(|(_, pairs)| {
+            let visible = pairs.iter().filter(|p| p.visible).count();
+            visible >= MIN_PAIRS_PER_CLASS && pairs.len() - visible >= MIN_PAIRS_PER_CLASS
+        })
+        .filter_map(|(c, pairs)| fit_logistic(pairs, with_room).map(|curve| (c.clone(), curve)))
+        .collect();
+    Some(Visibility { shared, categories })
 }
 
 /// The phrase a person's "there is no {name}" is read into ("a piano", "windows").
@@ -145,15 +159,25 @@ pub fn phrase_of(name: &str) -> String {
         .unwrap_or_else(|| format!("a {name}"))
 }
 
-/// (score, visible) pairs per category name.
-type PairsByCategory = BTreeMap<String, Vec<(f64, bool)>>;
+/// Fitting pairs per category name.
+type PairsByCategory = BTreeMap<String, Vec<Pair>>;
 
-/// The visibility pairs, and how many views they cover.
+/// The fitting pairs of the validation buildings.
+struct VisibilityPairs {
+    /// Every building's, without the annotation.
+    plain: PairsByCategory,
+    /// The buildings with annotated objects', with it.
+    annotated: PairsByCategory,
+    /// The views they cover.
+    views: usize,
+}
+
+/// The visibility pairs of the views `facts.jsonl` describes.
 fn visibility_pairs(
     snapshot: &Snapshot,
     encoder: &TextEncoder,
     facts_path: &Path,
-) -> Result<(PairsByCategory, usize), CalibrateError> {
+) -> Result<VisibilityPairs, CalibrateError> {
     let facts = read_facts(facts_path)?;
     // Per scan: each view index with a vector -> the names it shows.
     let mut shown: BTreeMap<&str, Vec<(usize, BTreeSet<&str>)>> = BTreeMap::new();
@@ -195,7 +219,7 @@ fn visibility_pairs(
         .copied()
         .zip(vectors.iter().map(Vec::as_slice))
         .collect();
-    let mut pairs = PairsByCategory::new();
+    let (mut plain, mut annotated) = (PairsByCategory::new(), PairsByCategory::new());
     for (scan, scan_views) in &shown {
         let slice = &snapshot.scans[*scan];
         let in_building: BTreeSet<&str> = scan_views
@@ -204,15 +228,29 @@ fn visibility_pairs(
             .collect();
         for name in in_building {
             let scores = score_views(slice, vector_of[name], Pooling::Max);
-            let out = pairs.entry(name.to_string()).or_default();
+            let rooms = in_room(&slice.scan, &phrase_of(name));
             for (v, names) in scan_views {
-                if let Some(s) = scores[*v] {
-                    out.push((f64::from(s), names.contains(name)));
+                let Some(s) = scores[*v] else { continue };
+                let pair = |in_room| Pair {
+                    score: f64::from(s),
+                    in_room,
+                    visible: names.contains(name),
+                };
+                plain.entry(name.to_string()).or_default().push(pair(false));
+                if let Some(rooms) = &rooms {
+                    annotated
+                        .entry(name.to_string())
+                        .or_default()
+                        .push(pair(rooms[*v]));
                 }
             }
         }
     }
-    Ok((pairs, views))
+    Ok(VisibilityPairs {
+        plain,
+        annotated,
+        views,
+    })
 }
 
 /// The queries with several descriptions to fuse, as fit examples over their scan's views.

@@ -522,7 +522,7 @@ impl Locator {
                 )
             }
             Scoring::Fused(terms) => {
-                let log_likelihoods = log_likelihoods(&per_part, terms);
+                let log_likelihoods = evidence::log_likelihoods(&per_part, terms, &slice.scan);
                 let log_p = fusion::log_posterior_of(&log_likelihoods);
                 (
                     mean_scores(&per_part, terms),
@@ -740,7 +740,7 @@ impl Locator {
                 .iter()
                 .map(|q| score_views(slice, q, request.pooling))
                 .collect();
-            let log_likelihoods = log_likelihoods(&per_part, terms);
+            let log_likelihoods = evidence::log_likelihoods(&per_part, terms, &slice.scan);
             for (best, part) in part_best.iter_mut().zip(&log_likelihoods) {
                 if let Some(v) = best_view(part) {
                     let l = part[v].unwrap_or(f64::NAN);
@@ -791,20 +791,6 @@ enum Scoring {
     },
     /// Anything else: the pieces' log-likelihoods summed (one term per part, in order).
     Fused(Vec<Term>),
-}
-
-/// Each part's log-likelihood of each view from its scores (None where a view has none).
-fn log_likelihoods(per_part: &[Vec<Option<f32>>], terms: &[Term]) -> Vec<Vec<Option<f64>>> {
-    per_part
-        .iter()
-        .zip(terms)
-        .map(|(scores, term)| {
-            scores
-                .iter()
-                .map(|s| s.map(|s| term.log_likelihood(s)))
-                .collect()
-        })
-        .collect()
 }
 
 /// Refuses a query without turns, with more than [`MAX_TURNS`], or with a blank one.

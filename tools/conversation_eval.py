@@ -44,6 +44,16 @@ def paired_interval(a, b, draws=2000, seed=0):
     return diffs[int(0.025 * draws)], diffs[int(0.975 * draws)]
 
 
+def sign_test(better, worse):
+    """Two-sided exact sign test of `better` against `worse` (ties left out)."""
+    import math
+    n = better + worse
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(better, worse) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
 def subset(queries, keep, path):
     lines = [q for q in queries if keep(q)]
     path.write_text("".join(json.dumps(q) + "\n" for q in lines))
@@ -103,7 +113,7 @@ def main():
             worse = sum(r > c for r, c in zip(ranks_of["read"], ranks_of[control]))
             print(f"\nread - {control}: MRR difference 95 % interval [{lo:+.4f}, {hi:+.4f}] "
                   f"(bootstrap over queries, paired); target ranked better in {better} "
-                  f"queries, worse in {worse}")
+                  f"queries, worse in {worse} (sign test p = {sign_test(better, worse):.2g})")
 
         print("\nEvery query, by kind: room accuracy@1 beside same room\n")
         print("| kind | n | hits@1 % | same room % | room@1 % |")

@@ -387,15 +387,19 @@ fn calibration(data: &[u8]) -> Outcome {
     if c.check().is_ok() {
         // Every curve of an accepted calibration gives a probability and a finite ln(1 − q)
         // at every cosine.
-        for s in [-1.0, 0.0, 0.3, 1.0] {
-            for phrase in ["a window", "windows", "", "the kitchen"] {
-                let curve = c.visibility.curve(phrase);
-                let q = curve.probability(s);
-                assert!((0.0..=1.0).contains(&q), "q {q} for {phrase:?}");
-                assert!(
-                    !curve.log_absent(s).is_nan(),
-                    "ln(1 - q) NaN for {phrase:?}"
-                );
+        for visibility in std::iter::once(&c.visibility).chain(&c.annotated) {
+            for s in [-1.0, 0.0, 0.3, 1.0] {
+                for phrase in ["a window", "windows", "", "the kitchen"] {
+                    let curve = visibility.curve(phrase);
+                    for in_room in [false, true] {
+                        let q = curve.probability(s, in_room);
+                        assert!((0.0..=1.0).contains(&q), "q {q} for {phrase:?}");
+                        assert!(
+                            !curve.log_absent(s, in_room).is_nan(),
+                            "ln(1 - q) NaN for {phrase:?}"
+                        );
+                    }
+                }
             }
         }
     }

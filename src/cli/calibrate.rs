@@ -83,5 +83,20 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         f.visibility_base_log_loss,
         c.visibility.categories.len()
     )?;
+    match (&c.annotated, f.annotated_log_loss) {
+        (Some(a), Some(loss)) => writeln!(
+            out,
+            "with the buildings' annotated objects: shared curve q = sigmoid({:.2} s {:+.2} {:+.2} \
+             [in the view's room]), log-loss {loss:.3}; {} categories with curves of their own",
+            a.shared.a,
+            a.shared.b,
+            a.shared.room,
+            a.categories.len()
+        )?,
+        _ => writeln!(
+            out,
+            "no annotated objects in these buildings' .house files: no curves that use them"
+        )?,
+    }
     Ok(())
 }

@@ -51,8 +51,12 @@ pub struct Calibration {
     pub model_fingerprint: String,
     /// T for queries of several parts (turns, or the parts of a long description).
     pub turn_temperature: f64,
-    /// q(phrase | view).
+    /// q(phrase | view) from the phrase's score alone.
     pub visibility: Visibility,
+    /// q(phrase | view) from the score and the building's annotated objects, for scans that
+    /// have them; fitted only when the validation buildings do.
+    #[serde(default)]
+    pub annotated: Option<Visibility>,
     /// What it was fitted on, for people.
     pub fitted_on: FittedOn,
 }
@@ -75,15 +79,13 @@ impl Calibration {
                 self.turn_temperature
             ));
         }
-        let curves = std::iter::once(("shared", &self.visibility.shared)).chain(
-            self.visibility
-                .categories
-                .iter()
-                .map(|(c, l)| (c.as_str(), l)),
-        );
-        for (name, curve) in curves {
-            if !(curve.a.is_finite() && curve.b.is_finite()) {
-                return Err(format!("the visibility curve of {name:?} is not finite"));
+        for visibility in std::iter::once(&self.visibility).chain(&self.annotated) {
+            let curves = std::iter::once(("shared", &visibility.shared))
+                .chain(visibility.categories.iter().map(|(c, l)| (c.as_str(), l)));
+            for (name, curve) in curves {
+                if !(curve.a.is_finite() && curve.b.is_finite() && curve.room.is_finite()) {
+                    return Err(format!("the visibility curve of {name:?} is not finite"));
+                }
             }
         }
         Ok(())
@@ -106,12 +108,17 @@ pub struct FittedOn {
     pub pairs: usize,
     /// Mean log-loss of the shared curve over them.
     pub visibility_log_loss: f64,
+    /// Mean log-loss of the annotated shared curve over them (when fitted).
+    #[serde(default)]
+    pub annotated_log_loss: Option<f64>,
     /// Mean log-loss of the base rate alone (the same q for every view): what the scores add
     /// is the gap to it.
     pub visibility_base_log_loss: f64,
 }
 
-/// q(c | v) = σ(a·s + b) over the score s of c's phrase against v.
+/// q(c | v) = σ(a·s + r·[c in v's room] + b) over the score s of c's phrase against v and,
+/// for the curves that use the building's annotation, whether its `.house` objects put c in
+/// v's room (r = 0 for the curves of the score alone).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Logistic {
@@ -119,18 +126,47 @@ pub struct Logistic {
     pub a: f64,
     /// Intercept.
     pub b: f64,
+    /// Weight of "the annotation puts it in the view's room" (0: not used).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub room: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Logistic {
-    /// q at score `s`.
-    pub fn probability(&self, s: f64) -> f64 {
-        sigmoid(self.a * s + self.b)
+    /// The curve a·s + b of the score alone.
+    pub fn of_score(a: f64, b: f64) -> Logistic {
+        Logistic { a, b, room: 0.0 }
     }
 
-    /// ln(1 − q) at score `s`, exact where q is within rounding of 1.
-    pub fn log_absent(&self, s: f64) -> f64 {
-        -softplus(self.a * s + self.b)
+    fn logit(&self, s: f64, in_room: bool) -> f64 {
+        let room = if in_room { self.room } else { 0.0 };
+        self.a * s + room + self.b
     }
+
+    /// q at score `s`, with `in_room` whether the annotation puts the thing in the room.
+    pub fn probability(&self, s: f64, in_room: bool) -> f64 {
+        sigmoid(self.logit(s, in_room))
+    }
+
+    /// ln(1 − q), exact where q is within rounding of 1.
+    pub fn log_absent(&self, s: f64, in_room: bool) -> f64 {
+        -softplus(self.logit(s, in_room))
+    }
+}
+
+/// One fitting example: a phrase's score against a view, whether the building's annotation
+/// puts the thing in the view's room, and whether the view shows it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pair {
+    /// The phrase's cosine with the view.
+    pub score: f64,
+    /// The annotation puts the thing in the view's room.
+    pub in_room: bool,
+    /// The view shows it (the label).
+    pub visible: bool,
 }
 
 /// The visibility curves: one per category with enough data, and a shared one.
@@ -180,11 +216,6 @@ impl Visibility {
             .find_map(|c| self.categories.get(c))
             .unwrap_or(&self.shared)
     }
-
-    /// ln(1 − q(phrase | v)) for the phrase's score `s` against v.
-    pub fn log_absent(&self, phrase: &str, s: f64) -> f64 {
-        self.curve(phrase).log_absent(s)
-    }
 }
 
 /// σ(z), without overflow for large |z|.
@@ -206,50 +237,95 @@ pub fn softplus(z: f64) -> f64 {
     }
 }
 
-/// The maximum-likelihood logistic curve over `(score, visible)` pairs, with a ridge of
-/// `1e-6 · n` on the slope (so that separable pairs give a steep curve, not an infinite one).
-/// `None` without pairs of both kinds.
-pub fn fit_logistic(pairs: &[(f64, bool)]) -> Option<Logistic> {
-    let positives = pairs.iter().filter(|p| p.1).count();
+/// The maximum-likelihood logistic curve over pairs, of the score alone or (`with_room`) of
+/// the score and the annotation, with a ridge of `1e-6 · n` on the weights (so that separable
+/// pairs give a steep curve, not an infinite one): Newton's method, the log-likelihood being
+/// concave. `None` without pairs of both kinds.
+pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
+    let positives = pairs.iter().filter(|p| p.visible).count();
     if positives == 0 || positives == pairs.len() {
         return None;
     }
     let n = pairs.len() as f64;
     let ridge = 1e-6 * n;
-    // Start at the base rate, slope 0: the log-likelihood is concave, Newton converges.
+    let dims = if with_room { 3 } else { 2 };
+    // Weights (a, b, r); start at the base rate with no slope.
     let rate = positives as f64 / n;
-    let (mut a, mut b) = (0.0f64, (rate / (1.0 - rate)).ln());
+    let mut w = [0.0, (rate / (1.0 - rate)).ln(), 0.0];
+    let features = |p: &Pair| [p.score, 1.0, f64::from(u8::from(p.in_room))];
     for _ in 0..100 {
-        let (mut ga, mut gb, mut haa, mut hab, mut hbb) = (-ridge * a, 0.0, ridge, 0.0, 0.0);
-        for &(s, y) in pairs {
-            let p = sigmoid(a * s + b);
-            let r = f64::from(u8::from(y)) - p;
-            let w = p * (1.0 - p);
-            ga += r * s;
-            gb += r;
-            haa += w * s * s;
-            hab += w * s;
-            hbb += w;
+        let mut grad = [0.0; 3];
+        let mut hess = [[0.0; 3]; 3];
+        for k in [0, 2] {
+            grad[k] = -ridge * w[k];
+            hess[k][k] = ridge;
         }
-        let det = haa * hbb - hab * hab;
-        if !det.is_finite() || det <= 0.0 {
+        for p in pairs {
+            let x = features(p);
+            let z: f64 = (0..dims).map(|k| w[k] * x[k]).sum();
+            let q = sigmoid(z);
+            let r = f64::from(u8::from(p.visible)) - q;
+            let h = q * (1.0 - q);
+            for i in 0..dims {
+                grad[i] += r * x[i];
+                for j in 0..dims {
+                    hess[i][j] += h * x[i] * x[j];
+                }
+            }
+        }
+        let Some(step) = solve(&hess, &grad, dims) else {
             break;
+        };
+        for k in 0..dims {
+            w[k] += step[k];
         }
-        let da = (hbb * ga - hab * gb) / det;
-        let db = (haa * gb - hab * ga) / det;
-        a += da;
-        b += db;
-        if da.abs() < 1e-10 && db.abs() < 1e-10 {
+        if step[..dims].iter().all(|d| d.abs() < 1e-10) {
             break;
         }
     }
-    (a.is_finite() && b.is_finite()).then_some(Logistic { a, b })
+    let curve = Logistic {
+        a: w[0],
+        b: w[1],
+        room: if with_room { w[2] } else { 0.0 },
+    };
+    (curve.a.is_finite() && curve.b.is_finite() && curve.room.is_finite()).then_some(curve)
+}
+
+/// The solution x of H x = g for the leading `dims` × `dims` block (Gaussian elimination with
+/// partial pivoting); `None` when it is singular.
+fn solve(h: &[[f64; 3]; 3], g: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
+    let mut m = [[0.0; 4]; 3];
+    for i in 0..dims {
+        m[i][..dims].copy_from_slice(&h[i][..dims]);
+        m[i][3] = g[i];
+    }
+    for col in 0..dims {
+        let pivot = (col..dims).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
+        if m[pivot][col].abs() <= 1e-300 || m[pivot][col].is_nan() {
+            return None;
+        }
+        m.swap(col, pivot);
+        let pivot_row = m[col];
+        for (row, line) in m.iter_mut().enumerate().take(dims) {
+            if row != col {
+                let f = line[col] / pivot_row[col];
+                for (x, p) in line.iter_mut().zip(pivot_row).skip(col) {
+                    *x -= f * p;
+                }
+            }
+        }
+    }
+    let mut x = [0.0; 3];
+    for i in 0..dims {
+        x[i] = m[i][3] / m[i][i];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// The mean log-loss of the base rate over pairs: the entropy of the visible fraction.
-pub fn base_rate_log_loss(pairs: &[(f64, bool)]) -> f64 {
+pub fn base_rate_log_loss(pairs: &[Pair]) -> f64 {
     let n = pairs.len().max(1) as f64;
-    let p = pairs.iter().filter(|p| p.1).count() as f64 / n;
+    let p = pairs.iter().filter(|p| p.visible).count() as f64 / n;
     if p <= 0.0 || p >= 1.0 {
         return 0.0;
     }
@@ -257,13 +333,13 @@ pub fn base_rate_log_loss(pairs: &[(f64, bool)]) -> f64 {
 }
 
 /// The mean log-loss of a curve over pairs (lower is better; ln 2 is a coin).
-pub fn log_loss(curve: &Logistic, pairs: &[(f64, bool)]) -> f64 {
+pub fn log_loss(curve: &Logistic, pairs: &[Pair]) -> f64 {
     let total: f64 = pairs
         .iter()
-        .map(|&(s, y)| {
-            let z = curve.a * s + curve.b;
+        .map(|p| {
+            let z = curve.logit(p.score, p.in_room);
             // −ln σ(z) = softplus(−z); −ln(1 − σ(z)) = softplus(z).
-            if y { softplus(-z) } else { softplus(z) }
+            if p.visible { softplus(-z) } else { softplus(z) }
         })
         .sum();
     total / pairs.len().max(1) as f64
@@ -332,51 +408,88 @@ mod tests {
     fn the_fitted_curve_recovers_the_curve_that_drew_the_labels() {
         // Labels drawn deterministically at the curve's own rates: a fraction q(s) of the
         // pairs at each score are visible.
-        let truth = Logistic { a: 20.0, b: -4.0 };
+        let truth = Logistic {
+            a: 20.0,
+            b: -4.0,
+            room: 3.0,
+        };
         let mut pairs = Vec::new();
         for i in 0..=40 {
-            let s = f64::from(i) / 100.0;
-            let visible = (truth.probability(s) * 200.0).round() as usize;
-            for k in 0..200 {
-                pairs.push((s, k < visible));
+            let score = f64::from(i) / 100.0;
+            for in_room in [false, true] {
+                let visible = (truth.probability(score, in_room) * 200.0).round() as usize;
+                for k in 0..200 {
+                    pairs.push(Pair {
+                        score,
+                        in_room,
+                        visible: k < visible,
+                    });
+                }
             }
         }
-        let fit = fit_logistic(&pairs).expect("both kinds");
+        let fit = fit_logistic(&pairs, true).expect("both kinds");
         assert!((fit.a - truth.a).abs() < 0.5, "{fit:?}");
         assert!((fit.b - truth.b).abs() < 0.15, "{fit:?}");
+        assert!((fit.room - truth.room).abs() < 0.15, "{fit:?}");
         assert!(log_loss(&fit, &pairs) <= log_loss(&truth, &pairs) + 1e-6);
-        assert!(log_loss(&fit, &pairs) < 2f64.ln());
+        let plain = fit_logistic(&pairs, false).expect("both kinds");
+        assert_eq!(plain.room, 0.0);
+        assert!(
+            log_loss(&fit, &pairs) < log_loss(&plain, &pairs),
+            "the room helps"
+        );
         let base = base_rate_log_loss(&pairs);
-        assert!(log_loss(&fit, &pairs) < base && base <= 2f64.ln() + 1e-12);
-        assert_eq!(base_rate_log_loss(&[(0.1, true)]), 0.0);
+        assert!(log_loss(&plain, &pairs) < base && base <= 2f64.ln() + 1e-12);
+        let one = Pair {
+            score: 0.1,
+            in_room: false,
+            visible: true,
+        };
+        assert_eq!(base_rate_log_loss(&[one]), 0.0);
     }
 
     #[test]
     fn one_kind_of_label_has_no_curve_and_separable_labels_a_finite_one() {
-        assert_eq!(fit_logistic(&[(0.1, true), (0.2, true)]), None);
-        assert_eq!(fit_logistic(&[]), None);
-        let separable = [(0.1, false), (0.2, false), (0.3, true), (0.4, true)];
-        let fit = fit_logistic(&separable).expect("both kinds");
+        let pair = |score, visible| Pair {
+            score,
+            in_room: false,
+            visible,
+        };
+        assert_eq!(
+            fit_logistic(&[pair(0.1, true), pair(0.2, true)], false),
+            None
+        );
+        assert_eq!(fit_logistic(&[], true), None);
+        let separable = [
+            pair(0.1, false),
+            pair(0.2, false),
+            pair(0.3, true),
+            pair(0.4, true),
+        ];
+        let fit = fit_logistic(&separable, false).expect("both kinds");
         assert!(fit.a.is_finite() && fit.a > 10.0, "{fit:?}");
-        assert!(fit.probability(0.4) > 0.9 && fit.probability(0.1) < 0.1);
+        assert!(fit.probability(0.4, false) > 0.9 && fit.probability(0.1, false) < 0.1);
     }
 
     #[test]
     fn log_absent_is_exact_at_the_extremes() {
-        let c = Logistic { a: 1.0, b: 0.0 };
-        assert!((c.log_absent(0.0) - 0.5f64.ln()).abs() < 1e-15);
-        assert!((c.log_absent(-50.0) - (-(-50f64).exp())).abs() < 1e-30);
-        assert!((c.log_absent(800.0) + 800.0).abs() < 1e-9, "no overflow");
+        let c = Logistic::of_score(1.0, 0.0);
+        assert!((c.log_absent(0.0, true) - 0.5f64.ln()).abs() < 1e-15);
+        assert!((c.log_absent(-50.0, false) - (-(-50f64).exp())).abs() < 1e-30);
+        assert!(
+            (c.log_absent(800.0, false) + 800.0).abs() < 1e-9,
+            "no overflow"
+        );
         assert!((sigmoid(-800.0)).abs() < 1e-300 && sigmoid(800.0) == 1.0);
     }
 
     #[test]
     fn a_phrase_finds_its_category_curve_through_articles_and_plurals() {
-        let piano = Logistic { a: 1.0, b: 1.0 };
-        let window = Logistic { a: 2.0, b: 2.0 };
-        let shelf = Logistic { a: 3.0, b: 3.0 };
+        let piano = Logistic::of_score(1.0, 1.0);
+        let window = Logistic::of_score(2.0, 2.0);
+        let shelf = Logistic::of_score(3.0, 3.0);
         let v = Visibility {
-            shared: Logistic { a: 9.0, b: 9.0 },
+            shared: Logistic::of_score(9.0, 9.0),
             categories: [
                 ("piano".to_string(), piano),
                 ("window".to_string(), window),

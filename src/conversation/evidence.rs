@@ -17,7 +17,7 @@
 //! [`NegationMode`] exists for the controls of an evaluation: the same queries with the
 //! negated clauses dropped, or embedded as written (which is what a reader that ignores
 //! negation does, and counts a denial for what it denies).
-use super::calibration::{Calibration, Visibility};
+use super::calibration::{Calibration, Logistic};
 use super::negation;
 use super::split::{Part, PartKind, split_to_fit};
 
@@ -158,49 +158,101 @@ pub fn terms<'a>(
         Some(c) if descriptions > 1 => c.turn_temperature,
         _ => 1.0,
     };
-    let visibility = calibration.map(|c| &c.visibility);
     pieces
-        .map(|(polarity, text)| Term::new(polarity, text, scale / turn_temperature, visibility))
+        .map(|(polarity, text)| Term::new(polarity, text, scale / turn_temperature, calibration))
+        .collect()
+}
+
+/// Each piece's log-likelihood of each view of `scan` from its scores there (None where a
+/// view has none): `per_part[k][v]` is piece k's cosine with view v.
+pub fn log_likelihoods(
+    per_part: &[Vec<Option<f32>>],
+    terms: &[Term],
+    scan: &crate::dataset::Scan,
+) -> Vec<Vec<Option<f64>>> {
+    per_part
+        .iter()
+        .zip(terms)
+        .map(|(scores, term)| {
+            let rooms = term.annotated(scan);
+            scores
+                .iter()
+                .enumerate()
+                .map(|(v, s)| {
+                    let in_room = rooms.as_ref().and_then(|r| r.get(v).copied());
+                    s.map(|s| term.log_likelihood(s, in_room))
+                })
+                .collect()
+        })
         .collect()
 }
 
 /// What one piece of evidence says about a view, given its score there.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Term {
     /// λ·s: a description's softmax logit.
     For {
         /// λ = logit_scale / T.
         scale: f64,
     },
-    /// ln(1 − q(s)): a phrase said to be absent.
+    /// ln(1 − q): a phrase said to be absent.
     Against {
-        /// The phrase's visibility curve.
-        curve: super::calibration::Logistic,
+        /// The phrase ("a window").
+        phrase: String,
+        /// Its curve of the score alone.
+        curve: Logistic,
+        /// Its curve of the score and the building's annotation, when the calibration has
+        /// one; used in the scans whose annotation can tell ([`Term::annotated`]).
+        annotated: Option<Logistic>,
     },
 }
 
 impl Term {
-    /// The term of a piece of evidence: `scale` for what is there, the phrase's curve for
-    /// what is not (None for that without the curves of a calibration).
+    /// The term of a piece of evidence: `scale` for what is there, the phrase's curves for
+    /// what is not (None for that without a calibration).
     pub fn new(
         polarity: Polarity,
         text: &str,
         scale: f64,
-        visibility: Option<&Visibility>,
+        calibration: Option<&Calibration>,
     ) -> Option<Term> {
         match polarity {
             Polarity::For => Some(Term::For { scale }),
-            Polarity::Against => visibility.map(|v| Term::Against {
-                curve: *v.curve(text),
+            Polarity::Against => calibration.map(|c| Term::Against {
+                phrase: text.to_string(),
+                curve: *c.visibility.curve(text),
+                annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
             }),
         }
     }
 
-    /// The log-likelihood (up to a constant) of a view with score `s`.
-    pub fn log_likelihood(&self, s: f32) -> f64 {
+    /// For a phrase said to be absent with an annotated curve, whether the scan's annotation
+    /// puts it in each view's room ([`super::annotation::in_room`]); None otherwise (or when
+    /// the scan has no annotated objects).
+    pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<bool>> {
         match self {
-            Term::For { scale } => scale * f64::from(s),
-            Term::Against { curve } => curve.log_absent(f64::from(s)),
+            Term::Against {
+                phrase,
+                annotated: Some(_),
+                ..
+            } => super::annotation::in_room(scan, phrase),
+            _ => None,
+        }
+    }
+
+    /// The log-likelihood (up to a constant) of a view with score `s`; `in_room` is the
+    /// annotation's word on it, where [`Term::annotated`] gave one.
+    pub fn log_likelihood(&self, s: f32, in_room: Option<bool>) -> f64 {
+        match (self, in_room) {
+            (Term::For { scale }, _) => scale * f64::from(s),
+            (
+                Term::Against {
+                    annotated: Some(curve),
+                    ..
+                },
+                Some(in_room),
+            ) => curve.log_absent(f64::from(s), in_room),
+            (Term::Against { curve, .. }, _) => curve.log_absent(f64::from(s), false),
         }
     }
 }
@@ -208,7 +260,7 @@ impl Term {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conversation::calibration::Logistic;
+    use crate::conversation::calibration::{FittedOn, Visibility};
 
     fn words(t: &str) -> usize {
         t.split_whitespace().count() + 2
@@ -294,9 +346,32 @@ mod tests {
 
     #[test]
     fn terms_are_the_logit_and_the_log_of_absence() {
-        let visibility = Visibility {
-            shared: Logistic { a: 10.0, b: -2.0 },
-            categories: Default::default(),
+        let calibration = Calibration {
+            format: 1,
+            model_fingerprint: String::new(),
+            turn_temperature: 2.0,
+            visibility: Visibility {
+                shared: Logistic::of_score(10.0, -2.0),
+                categories: Default::default(),
+            },
+            annotated: Some(Visibility {
+                shared: Logistic {
+                    a: 10.0,
+                    b: -2.0,
+                    room: 4.0,
+                },
+                categories: Default::default(),
+            }),
+            fitted_on: FittedOn {
+                data: String::new(),
+                views: 0,
+                dialogues: 0,
+                dialogue_log_likelihood: [0.0; 2],
+                pairs: 0,
+                visibility_log_loss: 0.0,
+                visibility_base_log_loss: 0.0,
+                annotated_log_loss: None,
+            },
         };
         let r = read_turns(
             &["A hall. No window here.".to_string()],
@@ -304,17 +379,37 @@ mod tests {
             77,
             words,
         );
-        let terms: Vec<Term> = r
+        let pieces = r
             .evidence
             .iter()
-            .map(|e| Term::new(e.polarity, &e.part.text, 50.0, Some(&visibility)).expect("curves"))
-            .collect();
-        assert_eq!(Term::new(Polarity::Against, "a window", 50.0, None), None);
-        assert_eq!(terms[0].log_likelihood(0.2), 50.0 * f64::from(0.2f32));
-        let q = visibility.shared.probability(f64::from(0.3f32));
-        assert!((terms[1].log_likelihood(0.3) - (1.0 - q).ln()).abs() < 1e-12);
-        // Evidence against falls as the phrase's score rises.
-        assert!(terms[1].log_likelihood(0.1) > terms[1].log_likelihood(0.5));
+            .map(|e| (e.polarity, e.part.text.as_str()));
+        let terms = super::terms(pieces.clone(), 50.0, Some(&calibration)).expect("calibrated");
+        // One description: no turn temperature.
+        assert_eq!(terms[0].log_likelihood(0.2, None), 50.0 * f64::from(0.2f32));
+        let q = calibration
+            .visibility
+            .shared
+            .probability(f64::from(0.3f32), false);
+        assert!((terms[1].log_likelihood(0.3, None) - (1.0 - q).ln()).abs() < 1e-12);
+        let q_room = 1.0 / (1.0 + (-(10.0 * f64::from(0.3f32) - 2.0 + 4.0)).exp());
+        assert!((terms[1].log_likelihood(0.3, Some(true)) - (1.0 - q_room).ln()).abs() < 1e-12);
+        // Evidence against falls as the phrase's score rises, and where the annotation has it.
+        assert!(terms[1].log_likelihood(0.1, None) > terms[1].log_likelihood(0.5, None));
+        assert!(
+            terms[1].log_likelihood(0.3, Some(false)) > terms[1].log_likelihood(0.3, Some(true))
+        );
+        assert_eq!(
+            super::terms(pieces, 50.0, None),
+            None,
+            "against needs a calibration"
+        );
+        let two = [(Polarity::For, "a"), (Polarity::For, "b")];
+        let fused = super::terms(two.into_iter(), 50.0, Some(&calibration)).unwrap();
+        assert_eq!(
+            fused[0],
+            Term::For { scale: 25.0 },
+            "two descriptions at T = 2"
+        );
         assert_eq!("drop".parse(), Ok(NegationMode::Drop));
         assert!("ignore".parse::<NegationMode>().is_err());
     }

@@ -22,6 +22,8 @@
 //!
 //! - [`evidence`]: a query's turns read into the pieces that are encoded (negation first,
 //!   then splitting), each evidence for or against, and what each says about a view.
+//! - [`annotation`]: what a building's `.house` objects and room types say is in each room,
+//!   for a phrase: the second source of the visibility curves.
 //! - [`calibration`]: the model's fitted turn temperature and visibility curves q(c | v)
 //!   (`calibration.json`), and the estimators that fit them.
 //! - [`fusion`]: the turns' scores fused into one posterior over a scan's views (the
@@ -30,6 +32,7 @@
 //! How they compose for one turn ([`evidence::read_turns`]): [`negation::read`] first (its
 //! clauses need the whole utterance), then [`split::split_to_fit`] on the positive text; each
 //! part and each negated phrase is encoded and fused as a piece of its own.
+pub mod annotation;
 pub mod calibration;
 pub mod evidence;
 pub mod fusion;

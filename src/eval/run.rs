@@ -403,13 +403,20 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                     id: q.id.clone(),
                     source,
                 })?;
-            let logits = query_logits(pieces, &part_cosines, &candidates, scale, &calibration)
-                .ok_or_else(|| {
-                    EvalRunError::Locate(LocateError::Invalid(format!(
-                        "query {}: a phrase said to be absent needs the model's calibration",
-                        q.id
-                    )))
-                })?;
+            let logits = query_logits(
+                pieces,
+                &part_cosines,
+                &candidates,
+                scale,
+                &calibration,
+                &slice.scan,
+            )
+            .ok_or_else(|| {
+                EvalRunError::Locate(LocateError::Invalid(format!(
+                    "query {}: a phrase said to be absent needs the model's calibration",
+                    q.id
+                )))
+            })?;
             let outcomes = evaluate(
                 &data,
                 &candidates,
@@ -440,6 +447,7 @@ fn query_logits(
     candidates: &[usize],
     scale: f32,
     calibration: &Option<crate::conversation::calibration::Calibration>,
+    scan: &crate::dataset::Scan,
 ) -> Option<Vec<f32>> {
     if let [(Polarity::For, _)] = pieces {
         return Some(
@@ -454,13 +462,14 @@ fn query_logits(
         f64::from(scale),
         calibration.as_ref(),
     )?;
+    let log_likelihoods =
+        crate::conversation::evidence::log_likelihoods(part_cosines, &terms, scan);
     let logits = candidates
         .iter()
         .map(|&c| {
-            let total: f64 = terms
+            let total: f64 = log_likelihoods
                 .iter()
-                .zip(part_cosines)
-                .map(|(term, cosines)| cosines[c].map_or(f64::NAN, |s| term.log_likelihood(s)))
+                .map(|l| l[c].unwrap_or(f64::NAN))
                 .sum();
             total as f32
         })

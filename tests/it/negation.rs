@@ -141,7 +141,16 @@ fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
     let printed = calibrate(&data, &index, &[]);
     let path = model.join("calibration.json");
     assert!(printed.contains(path.to_str().unwrap()), "{printed}");
-    let calibration: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    let mut calibration: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert!(
+        calibration["annotated"]["shared"]["room"].as_f64().unwrap() > 0.0,
+        "synthetic .house objects give curves that use them: {}",
+        calibration["annotated"]
+    );
+    // The brute force below is of the curves of the score alone (the annotated ones also
+    // need each view's room contents: their arithmetic is unit-tested in the library).
+    calibration["annotated"] = Value::Null;
+    std::fs::write(&path, calibration.to_string()).unwrap();
     assert!(calibration["fitted_on"]["dialogues"].as_u64().unwrap() > 0);
     assert!(calibration["fitted_on"]["pairs"].as_u64().unwrap() > 0);
     let t = calibration["turn_temperature"].as_f64().unwrap();
@@ -379,4 +388,45 @@ fn calibrating_on_facts_of_other_buildings_or_a_missing_file_is_an_error_writing
     ]);
     assert!(err.contains("nope.jsonl"), "{err}");
     assert!(!model.join("calibration.json").exists(), "nothing written");
+}
+
+#[test]
+fn with_the_buildings_objects_a_denied_thing_weighs_most_against_the_rooms_that_have_it() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan_id = scan_of(&data);
+    let scan = vlloc::dataset::Dataset::open(&data)
+        .unwrap()
+        .load_scan(&scan_id)
+        .unwrap();
+    let object = scan
+        .objects
+        .iter()
+        .find(|o| o.region.is_some() && o.name.is_some())
+        .expect("synth annotates its objects");
+    let name = object.name.clone().unwrap();
+    let (plain, _) = locate_json(&index, &scan_id, &["A room."]);
+    let denial = format!("There is no {name}.");
+    let (negated, _) = locate_json(&index, &scan_id, &["A room.", &denial]);
+    let (p, n) = (by_view(&plain), by_view(&negated));
+    // Which rooms have one, by the annotation's rule (its own unit test pins the rule).
+    let phrase = vlloc::calibrate::phrase_of(&name);
+    let rooms = vlloc::conversation::annotation::in_room(&scan, &phrase).unwrap();
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    for (v, view) in scan.views.iter().enumerate() {
+        let ratio = n[&view.id].1 / p[&view.id].1;
+        if rooms[v] {
+            with.push(ratio)
+        } else {
+            without.push(ratio)
+        }
+    }
+    assert!(!with.is_empty() && !without.is_empty(), "{name}");
+    let max_with = with.iter().copied().fold(f64::MIN, f64::max);
+    let min_without = without.iter().copied().fold(f64::MAX, f64::min);
+    assert!(
+        max_with < min_without,
+        "every view of a room with a {name} loses more than any other: {with:?} vs {without:?}"
+    );
 }
