@@ -169,7 +169,16 @@ fn start_server(dir: &Path, model: &Path, threads: usize) -> anyhow::Result<Sock
         .spawn(move || {
             let failed = sent.clone();
             let listen = SocketAddr::from(([127, 0, 0, 1], 0));
-            let result = crate::serve::serve(&dir, Some(&model), listen, threads, 4, |addr| {
+            let options = crate::serve::Options {
+                index: &dir,
+                model: Some(&model),
+                data: None,
+                listen,
+                allow_remote: false,
+                threads,
+                workers: 4,
+            };
+            let result = crate::serve::serve(options, |addr| {
                 let _ = sent.send(Ok(addr));
             });
             if let Err(e) = result {

@@ -147,24 +147,38 @@ pub fn run(args: LocateArgs) -> Result<()> {
     }
     if let (Some(path), Some(scan)) = (&args.map, &args.scan) {
         let slice = &locator.snapshot.scans[scan];
-        let spec = MapSpec {
-            scan: &slice.scan,
-            probabilities: &result.probabilities,
-            ranked: &result.order,
-            numbered: args.top.clamp(1, 10),
-            target,
-            title: &request.description(),
-            note,
-            region_mass: &region_mass(&slice.scan, &result),
-        };
         let mut file = std::io::BufWriter::new(
             std::fs::File::create(path)
                 .with_context(|| format!("cannot write {}", path.display()))?,
         );
-        write_map(&spec, &mut file).with_context(|| format!("cannot write {}", path.display()))?;
+        write_scan_map(&slice.scan, &request, &result, target, note, &mut file)
+            .with_context(|| format!("cannot write {}", path.display()))?;
         file.flush()?;
     }
     Ok(())
+}
+
+/// The map of `--map` (and of `vlloc serve`'s page): `scan` under the answer `result` to
+/// `request`, its top guesses numbered (`--top`, 1 to 10), `target` starred.
+pub(crate) fn write_scan_map(
+    scan: &vlloc::dataset::Scan,
+    request: &LocateRequest,
+    result: &LocateResult,
+    target: Option<usize>,
+    note: Option<String>,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
+    let spec = MapSpec {
+        scan,
+        probabilities: &result.probabilities,
+        ranked: &result.order,
+        numbered: request.top.clamp(1, 10),
+        target,
+        title: &request.description(),
+        note,
+        region_mass: &region_mass(scan, result),
+    };
+    write_map(&spec, out)
 }
 
 /// `--server`: the same output, answered by a running `vlloc serve`.

@@ -1,5 +1,6 @@
 //! `vlloc serve`: answer locate requests over loopback HTTP with the model kept warm.
 use std::net::SocketAddr;
+use std::path::PathBuf;
 
 use anyhow::Result;
 
@@ -10,9 +11,17 @@ use super::args::{IndexDir, IndexModel, Threads};
 pub struct ServeArgs {
     #[command(flatten)]
     pub index: IndexDir,
-    /// Address to listen on (loopback only; port 0 picks a free one).
+    /// Address to listen on (loopback unless --allow-remote; port 0 picks a free one).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:7878")]
     pub listen: SocketAddr,
+    /// Allow a --listen address other than loopback: anyone who can reach it can use the
+    /// server (and the page), with no authentication.
+    #[arg(long)]
+    pub allow_remote: bool,
+    /// The dataset the index was built from: the page shows its panoramas (thumbnails cached
+    /// in INDEX/thumbnails/).
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
     #[command(flatten)]
     pub model: IndexModel,
     #[command(flatten)]
@@ -24,14 +33,28 @@ pub struct ServeArgs {
 
 /// Runs `vlloc serve`.
 pub fn run(args: ServeArgs) -> Result<()> {
+    let remote = !args.listen.ip().is_loopback();
     crate::serve::serve(
-        &args.index.dir,
-        args.model.dir.as_deref(),
-        args.listen,
-        args.threads.get(),
-        args.workers,
+        crate::serve::Options {
+            index: &args.index.dir,
+            model: args.model.dir.as_deref(),
+            data: args.data.as_deref(),
+            listen: args.listen,
+            allow_remote: args.allow_remote,
+            threads: args.threads.get(),
+            workers: args.workers,
+        },
         |addr| {
-            eprintln!("vlloc serve: listening on http://{addr} (POST /locate, GET /health)");
+            if remote {
+                eprintln!(
+                    "vlloc serve: warning: listening on {addr}, not loopback (--allow-remote): \
+                     anyone who can reach this address can query the index and see its \
+                     panoramas, without authentication"
+                );
+            }
+            eprintln!(
+                "vlloc serve: listening on http://{addr} (the page at /; POST /locate, POST /map, GET /scans, GET /health)"
+            );
         },
     )
 }

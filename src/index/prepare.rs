@@ -125,6 +125,28 @@ fn decode(pano: &Panorama, read: &ReadPanorama) -> Result<Decoded, PrepareError>
     }
 }
 
+/// A panorama as one equirectangular image at most `height` pixels high (skybox faces
+/// stitched at that height, or at their own resolution if lower), for people to look at
+/// (`vlloc serve`'s thumbnails). Every failure names the file, as when indexing.
+pub fn equirect_image(pano: &Panorama, height: u32) -> Result<RgbImage, PrepareError> {
+    let read = read_panorama(pano)?;
+    let height = height.max(2);
+    let image = match decode(pano, &read)? {
+        Decoded::Equirect(e) => e,
+        Decoded::Faces(f) => equirect_from_skybox(&f, (f[1].height() * 2).clamp(2, height)),
+    };
+    if image.height() <= height {
+        return Ok(image);
+    }
+    let width = ((image.width() as u64 * height as u64) / image.height().max(1) as u64).max(1);
+    Ok(image::imageops::resize(
+        &image,
+        width as u32,
+        height,
+        image::imageops::FilterType::Triangle,
+    ))
+}
+
 /// Decodes a read panorama and writes its `vectors_per_view` model inputs (CHW, normalised)
 /// into `out`, which holds `vectors_per_view * preprocessor.output_len()` values.
 pub fn prepare(

@@ -2,6 +2,9 @@
 //! probability mass, navigable edges, one circle per view sized and coloured by its
 //! probability, the top guesses numbered, the target starred. Levels side by side.
 //!
+//! Every view's circle carries `data-view` (its id), and `data-p` and `data-rank` where it
+//! has them, so that `vlloc serve`'s page can make the same drawing clickable.
+//!
 //! The bar is the paper's Fig. 3: a reader should see at a glance where the mass is, which
 //! views were guessed, and how far the best guess is from the truth.
 use std::fmt::Write as _;
@@ -273,7 +276,7 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
                 None => {
                     let _ = writeln!(
                         s,
-                        r##"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="none" stroke="#999" stroke-dasharray="2,1"><title>{id}: no vector</title></circle>"##
+                        r##"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="none" stroke="#999" stroke-dasharray="2,1" data-view="{id}"><title>{id}: no vector</title></circle>"##
                     );
                 }
                 Some(p) => {
@@ -284,9 +287,12 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
                     } else {
                         ("#ffffff", 0.8)
                     };
+                    let rank = rank_of
+                        .get(&v)
+                        .map_or(String::new(), |r| format!(r#" data-rank="{r}""#));
                     let _ = writeln!(
                         s,
-                        r##"<circle cx="{x:.1}" cy="{y:.1}" r="{r:.1}" fill="{}" fill-opacity="0.9" stroke="{stroke}" stroke-width="{sw}"><title>{id}: p = {p:.4}</title></circle>"##,
+                        r##"<circle cx="{x:.1}" cy="{y:.1}" r="{r:.1}" fill="{}" fill-opacity="0.9" stroke="{stroke}" stroke-width="{sw}" data-view="{id}" data-p="{p:.6}"{rank}><title>{id}: p = {p:.4}</title></circle>"##,
                         colour(t)
                     );
                 }
@@ -400,6 +406,8 @@ mod tests {
         assert_eq!(svg.matches("<circle").count(), 3);
         assert_eq!(svg.matches("<polygon").count(), 1);
         assert!(svg.contains("a &lt;bed&gt;"));
+        assert_eq!(svg.matches("data-view=").count(), 3);
+        assert!(svg.contains(r#"data-view="v0" data-p="0.700000" data-rank="1""#));
     }
 
     #[test]

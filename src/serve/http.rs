@@ -83,16 +83,30 @@ pub struct Response {
     pub content_type: &'static str,
     /// The body.
     pub body: Vec<u8>,
+    /// Further headers (e.g. the page's Content-Security-Policy).
+    pub headers: Vec<(&'static str, &'static str)>,
 }
 
 impl Response {
     /// A JSON response.
     pub fn json(status: u16, body: String) -> Response {
+        Response::bytes(status, "application/json", body.into_bytes())
+    }
+
+    /// A response of any type.
+    pub fn bytes(status: u16, content_type: &'static str, body: Vec<u8>) -> Response {
         Response {
             status,
-            content_type: "application/json",
-            body: body.into_bytes(),
+            content_type,
+            body,
+            headers: Vec::new(),
         }
+    }
+
+    /// The same response with one more header.
+    pub fn with_header(mut self, name: &'static str, value: &'static str) -> Response {
+        self.headers.push((name, value));
+        self
     }
 
     /// An error answer: `{"error": message}`, the body of every error of `vlloc serve`.
@@ -386,8 +400,13 @@ fn reason(status: u16) -> &'static str {
 
 /// Writes the whole response in one call.
 fn write_response(stream: &mut TcpStream, response: &Response, close: bool) -> std::io::Result<()> {
+    let extra: String = response
+        .headers
+        .iter()
+        .map(|(name, value)| format!("{name}: {value}\r\n"))
+        .collect();
     let head = format!(
-        "HTTP/1.1 {} {}\r\nContent-Type: {}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\n{}\r\n",
+        "HTTP/1.1 {} {}\r\nContent-Type: {}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\n{extra}{}\r\n",
         response.status,
         reason(response.status),
         response.content_type,
@@ -417,6 +436,14 @@ pub fn host_is_local(host: Option<&str>, addr: SocketAddr) -> bool {
     };
     let port_ok = port.is_none_or(|p| p == addr.port().to_string());
     port_ok && matches!(name.as_str(), "localhost" | "127.0.0.1" | "[::1]")
+}
+
+/// Whether a Host header names this server by an IP address literal and its port (`--allow-remote`:
+/// a machine elsewhere reaches the server by its address; DNS rebinding needs a name, so an
+/// address literal is still not a page elsewhere).
+pub fn host_is_address(host: Option<&str>, addr: SocketAddr) -> bool {
+    host.and_then(|h| h.parse::<SocketAddr>().ok())
+        .is_some_and(|a| a.port() == addr.port())
 }
 
 /// Whether a request's Origin (if any) is this server's own: browsers send it on every

@@ -22,8 +22,11 @@ use std::sync::{Condvar, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 mod http;
+mod page;
+mod thumbs;
 
-use http::{Limits, Request, Response, host_is_local, origin_is_local};
+use http::{Limits, Request, Response, host_is_address, host_is_local, origin_is_local};
+use thumbs::{Size, Thumbnails};
 
 use vlloc::conversation::evidence::NegationMode;
 use vlloc::locate::{LocateError, LocateRequest, Locator, check_turns};
@@ -48,6 +51,10 @@ struct State {
     /// Locate computations that may run at once (`--workers`), and how many run now.
     compute: (Mutex<usize>, Condvar),
     workers: usize,
+    /// The page's panorama images.
+    thumbnails: Thumbnails,
+    /// `--allow-remote`: a Host or Origin naming the server by an IP address is its own too.
+    remote: bool,
 }
 
 impl State {
@@ -150,8 +157,14 @@ fn parse_locate_body(body: &[u8]) -> Result<(LocateBody, Vec<String>, RerankMode
     Ok((body, turns, rerank))
 }
 
-fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
-    let started = Instant::now();
+/// A located request: the request and the engine's answer, with the locator that answered.
+struct Located {
+    req: LocateRequest,
+    result: vlloc::locate::LocateResult,
+    locator: Locator,
+}
+
+fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
     let (body, turns, rerank) = parse_locate_body(body)?;
     let locator = state.locator().with_approx(body.approx.unwrap_or(false));
     if let Some(scan) = &body.scan
@@ -175,6 +188,16 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
             LocateError::Rerank(e) => Failure(400, e.to_string()),
             other => Failure(500, other.to_string()),
         })?;
+    Ok(Located {
+        req,
+        result,
+        locator,
+    })
+}
+
+fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
+    let started = Instant::now();
+    let Located { req, result, .. } = locate_body(state, body)?;
     if !result.warnings.is_empty() {
         let mut warned = state.warned.lock().unwrap_or_else(|p| p.into_inner());
         if *warned != Some(result.generation) {
@@ -195,53 +218,196 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
 }
 
-fn handle(state: &State, addr: SocketAddr, request: &Request) -> Response {
+/// `POST /map`: the same body as `/locate` (a scan is needed), answered with the map of
+/// `vlloc locate --map` and each result's graph distance to the best guess.
+fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
+    let Located {
+        req,
+        result,
+        locator,
+    } = locate_body(state, body)?;
+    let Some(scan) = &req.scan else {
+        return Err(Failure(400, "a map needs \"scan\"".into()));
+    };
+    let slice = &locator.snapshot.scans[scan];
+    let mut svg = Vec::new();
+    crate::cli::locate::write_scan_map(&slice.scan, &req, &result, None, None, &mut svg)
+        .map_err(|e| Failure(500, format!("cannot draw the map: {e}")))?;
+    let best = result.order.first().copied();
+    let distances: Vec<Option<f32>> = result
+        .results
+        .iter()
+        .map(|h| {
+            let v = slice.scan.view_index(&h.view)?;
+            slice.distances.get(best?, v)
+        })
+        .collect();
+    let order: Vec<&str> = result
+        .order
+        .iter()
+        .map(|&v| slice.scan.views[v].id.as_str())
+        .collect();
+    let answer = serde_json::json!({
+        "scan": scan,
+        "svg": String::from_utf8_lossy(&svg),
+        "distances": distances,
+        "order": order,
+    });
+    Ok(answer.to_string())
+}
+
+/// `GET /scans`: the index's scans, for the page's picker.
+fn handle_scans(state: &State) -> String {
+    let locator = state.locator();
+    let scans: Vec<serde_json::Value> = locator
+        .snapshot
+        .scans
+        .iter()
+        .map(|(id, slice)| {
+            let levels = vlloc::output::svg::view_levels(&slice.scan)
+                .into_iter()
+                .max()
+                .map_or(0, |m| m + 1);
+            serde_json::json!({
+                "scan": id,
+                "views": slice.scan.views.len(),
+                "with_vectors": slice.views_with_vectors(),
+                "regions": slice.scan.regions.len(),
+                "levels": levels,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "generation": locator.snapshot.generation,
+        "panoramas": state.thumbnails.data.is_some(),
+        "scans": scans,
+    })
+    .to_string()
+}
+
+/// `GET /thumbnail/<scan>/<view>` and `GET /panorama/<scan>/<view>`: the scan and view are
+/// looked up in the index (never used as a path).
+fn handle_image(state: &State, rest: &str, size: Size) -> Result<Vec<u8>, Failure> {
+    let decode = |part: &str| {
+        percent_encoding::percent_decode_str(part)
+            .decode_utf8()
+            .map(|s| s.into_owned())
+            .map_err(|_| Failure(400, "the scan and view must be UTF-8".into()))
+    };
+    let Some((scan, view)) = rest.split_once('/') else {
+        return Err(Failure(404, "ask for /thumbnail/<scan>/<view>".into()));
+    };
+    let (scan, view) = (decode(scan)?, decode(view)?);
+    let locator = state.locator();
+    let Some(slice) = locator.snapshot.scans.get(&scan) else {
+        return Err(Failure(404, format!("scan {scan} is not in the index")));
+    };
+    if slice.scan.view_index(&view).is_none() {
+        return Err(Failure(404, format!("scan {scan} has no view {view}")));
+    }
+    state
+        .computing(|| state.thumbnails.get(&scan, &view, size))
+        .map_err(|thumbs::NoImage(status, message)| Failure(status, message))
+}
+
+/// What a route answers: JSON text, or a response of its own.
+enum Answered {
+    Json(String),
+    Done(Response),
+}
+
+fn route(state: &State, request: &Request) -> Result<Answered, Failure> {
     let path = request.path.as_str();
-    let outcome = if !host_is_local(request.header("host"), addr) {
+    let json = |r: Result<String, Failure>| r.map(Answered::Json);
+    match (request.method.as_str(), path) {
+        ("POST", "/locate") => json(handle_locate(state, &request.body)),
+        ("POST", "/map") => json(handle_map(state, &request.body)),
+        ("GET", "/health") => {
+            let l = state.locator();
+            Ok(Answered::Json(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string()))
+        }
+        ("GET", "/scans") => Ok(Answered::Json(handle_scans(state))),
+        ("GET", _) if path.starts_with("/thumbnail/") || path.starts_with("/panorama/") => {
+            let (rest, size) = match path.strip_prefix("/thumbnail/") {
+                Some(rest) => (rest, Size::Thumbnail),
+                None => (path.trim_start_matches("/panorama/"), Size::Panorama),
+            };
+            handle_image(state, rest, size)
+                .map(|jpeg| Answered::Done(Response::bytes(200, "image/jpeg", jpeg)))
+        }
+        ("GET", _) if page::is_asset(path) => Ok(Answered::Done(page::asset(path))),
+        _ if is_route(path) => Err(Failure(
+            405,
+            format!("{} is not allowed on {path}", request.method),
+        )),
+        _ => Err(Failure(
+            404,
+            format!(
+                "no endpoint {path}: use GET / (the page), POST /locate, POST /map, GET /scans or GET /health"
+            ),
+        )),
+    }
+}
+
+/// Whether `path` is one of the server's routes (for 405 against 404).
+fn is_route(path: &str) -> bool {
+    matches!(path, "/locate" | "/map" | "/health" | "/scans")
+        || page::is_asset(path)
+        || path.starts_with("/thumbnail/")
+        || path.starts_with("/panorama/")
+}
+
+fn handle(state: &State, addr: SocketAddr, request: &Request) -> Response {
+    let host = request.header("host");
+    let outcome = if !(host_is_local(host, addr) || state.remote && host_is_address(host, addr)) {
         Err(Failure(
             421,
             format!(
                 "Host {:?} is not this server: use http://{addr}",
-                request.header("host").unwrap_or_default()
+                host.unwrap_or_default()
             ),
         ))
     } else {
-        match (request.method.as_str(), path) {
-            ("POST", "/locate") => {
-                post_checks(request, addr).and_then(|()| handle_locate(state, &request.body))
-            }
-            ("GET", "/health") => {
-                let l = state.locator();
-                Ok(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string())
-            }
-            (_, "/locate" | "/health") => Err(Failure(
-                405,
-                format!("{} is not allowed on {path}", request.method),
-            )),
-            _ => Err(Failure(
-                404,
-                format!("no endpoint {path}: use POST /locate or GET /health"),
-            )),
-        }
+        origin_check(request, addr, state.remote)
+            .and_then(|()| {
+                if request.method == "POST" {
+                    content_type_check(request)
+                } else {
+                    Ok(())
+                }
+            })
+            .and_then(|()| route(state, request))
     };
     match outcome {
-        Ok(body) => Response::json(200, body),
+        Ok(Answered::Json(body)) => Response::json(200, body),
+        Ok(Answered::Done(response)) => response,
         Err(Failure(status, message)) => Response::error(status, &message),
     }
 }
 
-/// A POST comes from this server's pages or from a program (no Origin), and says it is JSON:
-/// a form or a `text/plain` "simple request" from a page elsewhere is refused.
-fn post_checks(request: &Request, addr: SocketAddr) -> Result<(), Failure> {
-    if !origin_is_local(request.header("origin"), addr) {
+/// Every request comes from this server's pages or from a program (no Origin): a page
+/// elsewhere can neither post to the server nor read from it through the browser.
+fn origin_check(request: &Request, addr: SocketAddr, remote: bool) -> Result<(), Failure> {
+    let origin = request.header("origin");
+    let by_address = remote
+        && origin
+            .and_then(|o| o.strip_prefix("http://"))
+            .is_some_and(|h| host_is_address(Some(h), addr));
+    if !(origin_is_local(origin, addr) || by_address) {
         return Err(Failure(
             403,
             format!(
-                "Origin {:?} may not post to this server",
-                request.header("origin").unwrap_or_default()
+                "Origin {:?} may not use this server",
+                origin.unwrap_or_default()
             ),
         ));
     }
+    Ok(())
+}
+
+/// A POST says it is JSON: a form or a `text/plain` "simple request" from a page elsewhere
+/// is refused.
+fn content_type_check(request: &Request) -> Result<(), Failure> {
     let content_type = request.header("content-type").unwrap_or_default();
     let media = content_type.split(';').next().unwrap_or_default().trim();
     if !media.eq_ignore_ascii_case("application/json") {
@@ -255,20 +421,45 @@ fn post_checks(request: &Request, addr: SocketAddr) -> Result<(), Failure> {
 
 /// Serves until the process is stopped. `ready` is called with the bound address once the
 /// model and index are loaded and the socket listens.
-pub fn serve(
-    index: &Path,
-    model: Option<&Path>,
-    listen: SocketAddr,
-    threads: usize,
-    workers: usize,
-    ready: impl FnOnce(SocketAddr),
-) -> anyhow::Result<()> {
-    if !listen.ip().is_loopback() {
+/// What `vlloc serve` is asked to do.
+pub struct Options<'a> {
+    /// The index directory.
+    pub index: &'a Path,
+    /// The model (None: the index's).
+    pub model: Option<&'a Path>,
+    /// The dataset whose panoramas the page shows (None: no images).
+    pub data: Option<&'a Path>,
+    /// Where to listen.
+    pub listen: SocketAddr,
+    /// `--allow-remote`: a non-loopback address is allowed.
+    pub allow_remote: bool,
+    /// Encoder threads.
+    pub threads: usize,
+    /// Locate computations at once.
+    pub workers: usize,
+}
+
+pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result<()> {
+    let Options {
+        index,
+        model,
+        data,
+        listen,
+        allow_remote,
+        threads,
+        workers,
+    } = options;
+    if !listen.ip().is_loopback() && !allow_remote {
         anyhow::bail!(
-            "vlloc serve listens on loopback only (127.0.0.1 or ::1), not {}",
+            "vlloc serve listens on loopback only (127.0.0.1 or ::1), not {}: pass \
+             --allow-remote to serve other machines (anyone who reaches the address can use it)",
             listen.ip()
         );
     }
+    let data = data
+        .map(vlloc::dataset::Dataset::open)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--data: {e}"))?;
     let locator = Locator::open(index, None, model, threads)?;
     let reader = IndexReader::open(index)?;
     let listener =
@@ -282,6 +473,8 @@ pub fn serve(
         warned: Mutex::new(None),
         compute: (Mutex::new(0), Condvar::new()),
         workers: workers.max(1),
+        thumbnails: Thumbnails::new(index, data),
+        remote: !listen.ip().is_loopback(),
     };
     let limits = Limits {
         max_body: MAX_BODY,
