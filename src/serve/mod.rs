@@ -8,13 +8,21 @@
 //! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?}` → the document
 //!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
 //! - `GET /health` → `{"status": "ok", "generation", "scans"}`.
+//! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
+//! - `GET /scans` → the index's scans, for the page's picker.
+//! - `POST /map` (the body of `/locate`, with a scan) → `{"scan", "svg", "distances",
+//!   "order"}`: `locate --map`'s drawing, each result's graph distance to the best guess, the
+//!   whole ranking.
+//! - `GET /thumbnail/<scan>/<view>`, `GET /panorama/<scan>/<view>` → a JPEG of the view's
+//!   panorama from `--data`, cached in the index directory ([`thumbs`]).
 //!
-//! Requests cannot name files: the index and model are fixed when the server starts.
+//! Requests cannot name files: the index, model and dataset are fixed when the server starts,
+//! and an image is asked for by scan and view id, looked up in the index.
 //! Bodies over [`MAX_BODY`] bytes get 413, malformed or unknown fields 400, unknown scans
 //! 404, other paths 404, other methods 405. Every request must name this server in its Host
-//! header (421 otherwise: DNS rebinding), a POST must be `application/json` (415) from no
-//! Origin or this server's own (403): a web page elsewhere cannot use the server through the
-//! browser of the person running it. The connection-level bounds (head and body sizes,
+//! header (421 otherwise: DNS rebinding) and carry no Origin or this server's own (403), and a
+//! POST must be `application/json` (415): a web page elsewhere cannot use the server through
+//! the browser of the person running it. The connection-level bounds (head and body sizes,
 //! timeouts, connections) are in [`http`].
 use std::net::{SocketAddr, TcpListener};
 use std::path::{Path, PathBuf};

@@ -110,7 +110,7 @@ function showGuesses(answer, map) {
       : el("span", { class: "noimg", text: "no panorama" });
     const words = el("span", {},
       el("span", { class: "rank", text: `#${hit.rank}` }),
-      el("span", { class: "view", text: hit.view }),
+      el("span", { class: "view", text: hit.view, title: hit.view }),
       el("span", { class: "facts", text: `${percent(hit.probability)} · ${hit.region || "no room"} · ${away}` }));
     const button = el("button", { type: "button", "data-view": hit.view, "data-rank": String(hit.rank) }, picture, words);
     button.addEventListener("click", () => choose(hit.view));
