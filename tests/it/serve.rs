@@ -247,7 +247,119 @@ fn serve_refuses_non_loopback_addresses() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("loopback only"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("loopback only"), "{stderr}");
+    assert!(stderr.contains("--allow-remote"), "{stderr}");
+}
+
+/// Every route, the page's included, refuses another Host (421) and another Origin (403);
+/// the page and its files carry the Content-Security-Policy; POSTs must be JSON.
+#[test]
+fn every_route_refuses_foreign_hosts_and_origins_and_the_page_has_a_csp() {
+    let dir = tempdir();
+    let server = serve_one_small_scan(dir.path());
+    let host = server.url.trim_start_matches("http://").to_string();
+    let port = host.rsplit(':').next().unwrap().to_string();
+    let scan = SMALL_SCANS[0];
+    let body = format!(r#"{{"text": "a kitchen", "scan": "{scan}"}}"#);
+    let request = |method: &str, path: &str, headers: &str| {
+        let body = if method == "POST" { body.as_str() } else { "" };
+        let raw = format!(
+            "{method} {path} HTTP/1.1\r\n{headers}Content-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        );
+        raw_request(&server.url, raw.as_bytes())
+    };
+    let view = {
+        let (status, text) = request("POST", "/locate", &format!("Host: {host}\r\n"));
+        assert_eq!(status, 200, "{text}");
+        let json: serde_json::Value =
+            serde_json::from_str(text.split("\r\n\r\n").nth(1).unwrap()).unwrap();
+        json["results"][0]["view"].as_str().unwrap().to_string()
+    };
+    let routes = [
+        ("GET", "/".to_string()),
+        ("GET", "/app.js".to_string()),
+        ("GET", "/app.css".to_string()),
+        ("GET", "/favicon.svg".to_string()),
+        ("GET", "/health".to_string()),
+        ("GET", "/scans".to_string()),
+        ("POST", "/locate".to_string()),
+        ("POST", "/map".to_string()),
+        ("GET", format!("/thumbnail/{scan}/{view}")),
+        ("GET", format!("/panorama/{scan}/{view}")),
+        ("GET", "/nowhere".to_string()),
+    ];
+    for (method, path) in &routes {
+        let foreign_host = format!("Host: evil.example:{port}\r\n");
+        assert_eq!(
+            request(method, path, &foreign_host).0,
+            421,
+            "{method} {path}"
+        );
+        assert_eq!(request(method, path, "").0, 421, "{method} {path}: no Host");
+        let foreign_origin = format!("Host: {host}\r\nOrigin: http://evil.example\r\n");
+        assert_eq!(
+            request(method, path, &foreign_origin).0,
+            403,
+            "{method} {path}"
+        );
+        let null_origin = format!("Host: {host}\r\nOrigin: null\r\n");
+        assert_eq!(
+            request(method, path, &null_origin).0,
+            403,
+            "{method} {path}"
+        );
+        // This server's own Origin is fine (the images: no --data, so 404).
+        let own = format!("Host: {host}\r\nOrigin: http://{host}\r\n");
+        let (status, text) = request(method, path, &own);
+        let want = if path.starts_with("/thumbnail")
+            || path.starts_with("/panorama")
+            || path == "/nowhere"
+        {
+            404
+        } else {
+            200
+        };
+        assert_eq!(status, want, "{method} {path}: {text}");
+    }
+    for path in ["/", "/app.js", "/app.css"] {
+        let (status, text) = request("GET", path, &format!("Host: {host}\r\n"));
+        assert_eq!(status, 200);
+        let csp = text
+            .lines()
+            .find_map(|l| l.strip_prefix("Content-Security-Policy: "))
+            .unwrap_or_else(|| panic!("{path} has no Content-Security-Policy"));
+        assert!(csp.contains("default-src 'self'"), "{csp}");
+        assert!(
+            !csp.contains("unsafe-inline") && !csp.contains("*"),
+            "{csp}"
+        );
+    }
+    // POST /map is JSON only too, and needs a scan; the images refuse unknown ids.
+    let raw = format!(
+        "POST /map HTTP/1.1\r\nHost: {host}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    assert_eq!(raw_request(&server.url, raw.as_bytes()).0, 415);
+    let no_scan = r#"{"text": "a kitchen"}"#;
+    let raw = format!(
+        "POST /map HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{no_scan}",
+        no_scan.len()
+    );
+    let (status, text) = raw_request(&server.url, raw.as_bytes());
+    assert_eq!(status, 400, "{text}");
+    for path in [
+        format!("/thumbnail/{scan}/..%2F..%2Fetc%2Fpasswd"),
+        "/thumbnail/NOPE/x".to_string(),
+        format!("/thumbnail/{scan}"),
+        format!("/panorama/{scan}/%ff"),
+    ] {
+        let (status, text) = request("GET", &path, &format!("Host: {host}\r\n"));
+        assert!(matches!(status, 400 | 404), "{path}: {text}");
+    }
+    let (status, _) = request("DELETE", "/", &format!("Host: {host}\r\n"));
+    assert_eq!(status, 405);
 }
 
 /// Sends `raw` on a fresh connection and returns the status of the answer (0: none) and the
