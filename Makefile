@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort venv fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -43,13 +43,13 @@ demo: build ort
 
 # The whole test suite, as CI runs it: Rust (lint, unit, integration, benches built) and the
 # Python tools' tests (rxr_pairs, finetune: needs the venv with torch, installed here).
-test: test-rust venv
+test: browser test-rust venv
 	$(VENV)/bin/python -m pytest -q tools/tests
 
 # The Rust part alone: no Python venv (ONNX Runtime is still installed, from its wheel).
 # It includes the fuzz targets (fuzz/, and serve's in the binary), each run for
 # VLLOC_FUZZ_SECONDS (default 10) after replaying its corpus: docs/fuzzing.md.
-test-rust: lint ort
+test-rust: lint ort browser
 	$(CARGO) test --locked --workspace --all-targets
 
 # The fuzz targets for longer: FUZZ_SECONDS per Rust target (two at a time on two cores),
@@ -61,6 +61,22 @@ fuzz: venv
 	VLLOC_FUZZ_SECONDS=$(FUZZ_SECONDS) $(CARGO) test --locked --workspace --test fuzz -- --nocapture
 	VLLOC_FUZZ_SECONDS=$(FUZZ_SECONDS) $(CARGO) test --locked --workspace --bin vlloc fuzz_ -- --nocapture
 	VLLOC_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(VENV)/bin/python -m pytest -q tools/tests/test_rxr_pairs_fuzz.py
+
+# The browser of the page's end-to-end test (tests/it/browser.rs): Debian's chromium and
+# chromium-driver, installed with apt-get when /usr/bin/chromedriver is missing (as root;
+# otherwise a message says what to run). VLLOC_SKIP_BROWSER=1 makes the test skip instead.
+browser:
+	@if [ -x /usr/bin/chromedriver ] && [ -x /usr/bin/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "== installing chromium and chromium-driver (the page's browser test)"; \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium chromium-driver \
+		|| { apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium chromium-driver; }; \
+	else \
+		echo "make browser: /usr/bin/chromedriver is missing; install Debian's chromium and chromium-driver:"; \
+		echo "    sudo apt-get install chromium chromium-driver"; \
+		echo "(or set VLLOC_SKIP_BROWSER=1 to skip the page's browser test)"; \
+		[ "$$VLLOC_SKIP_BROWSER" = 1 ]; \
+	fi
 
 lint:
 	$(CARGO) fmt --all -- --check
