@@ -6,7 +6,6 @@
 //!
 //! A missing browser fails the test with the command that installs it (`make browser`);
 //! `VLLOC_SKIP_BROWSER=1` turns that into a loud skip.
-use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -14,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use crate::util::{copy_of_tiny_model, run_ok, tempdir, vlloc};
+use crate::util::{copy_of_tiny_model, run_ok, tempdir};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const CHROMIUM: &str = "/usr/bin/chromium";
@@ -244,31 +243,8 @@ fn base64_decode(text: &str) -> Vec<u8> {
     out
 }
 
-fn start_server(index: &str, data: &str) -> (Killed, String) {
-    let mut child = vlloc()
-        .args([
-            "serve",
-            "--index",
-            index,
-            "--data",
-            data,
-            "--listen",
-            "127.0.0.1:0",
-        ])
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let mut lines = BufReader::new(stderr).lines();
-    let url = loop {
-        let line = lines.next().expect("server output").unwrap();
-        if let Some(rest) = line.split("listening on ").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    (Killed(child), url)
+fn start_server(index: &str, data: &str) -> crate::util::Served {
+    crate::util::serve(&["--index", index, "--data", data])
 }
 
 fn screenshots() -> PathBuf {
@@ -309,7 +285,8 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     let mut calibration: Value = serde_json::from_slice(&std::fs::read(demo).unwrap()).unwrap();
     calibration["model_fingerprint"] = info["model"]["fingerprint"].clone();
     std::fs::write(model.join("calibration.json"), calibration.to_string()).unwrap();
-    let (_server, url) = start_server(i, d);
+    let server = start_server(i, d);
+    let url = server.url.clone();
     let ready = Instant::now();
 
     driver.goto(&format!("{url}/"));

@@ -434,38 +434,8 @@ fn measure() {
     }
 }
 
-/// A `vlloc serve` child on an ephemeral loopback port, killed on drop.
-struct Server(std::process::Child, String);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn serve(idx: &Path) -> Server {
-    let mut child = vlloc()
-        .args([
-            "serve",
-            "--index",
-            idx.to_str().unwrap(),
-            "--listen",
-            "127.0.0.1:0",
-        ])
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let url = loop {
-        let line = lines.next().expect("server output").unwrap();
-        if let Some(rest) = line.split("listening on ").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    Server(child, url)
+fn serve(idx: &Path) -> crate::util::Served {
+    crate::util::serve(&["--index", idx.to_str().unwrap()])
 }
 
 #[test]
@@ -483,7 +453,7 @@ fn serve_and_locate_server_accept_approx() {
         .into();
     let body = serde_json::json!({ "text": TEXT, "top": 4, "approx": true }).to_string();
     let mut r = agent
-        .post(&format!("{}/locate", server.1))
+        .post(&format!("{}/locate", server.url))
         .header("Content-Type", "application/json")
         .send(&body)
         .unwrap();
@@ -506,7 +476,7 @@ fn serve_and_locate_server_accept_approx() {
         "--index",
         idx.to_str().unwrap(),
         "--server",
-        &server.1,
+        &server.url,
         "--approx",
         "--top",
         "4",

@@ -1,41 +1,12 @@
 //! `vlloc serve` on loopback: same answers as `locate`, clear 4xx errors, reload on commit.
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Stdio};
+
 use std::time::{Duration, Instant};
 
 use crate::util::{SMALL_SCANS, image_dataset, index_tiny, run_ok, tempdir, tiny_model, vlloc};
 
-struct Server {
-    child: Child,
-    url: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start(index: &str) -> Server {
-    let mut child = vlloc()
-        .args(["serve", "--index", index, "--listen", "127.0.0.1:0"])
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let mut lines = BufReader::new(stderr).lines();
-    let url = loop {
-        let line = lines.next().expect("server output").unwrap();
-        if let Some(rest) = line.split("listening on ").nth(1) {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    // Keep draining stderr so the server never blocks on a full pipe.
-    std::thread::spawn(move || for _ in lines {});
-    Server { child, url }
+fn start(index: &str) -> crate::util::Served {
+    crate::util::serve(&["--index", index])
 }
 
 fn agent() -> ureq::Agent {
@@ -384,7 +355,7 @@ fn raw_request(url: &str, raw: &[u8]) -> (u16, String) {
 }
 
 /// `vlloc serve` over a tiny-model index of one small scan built under `dir`.
-fn serve_one_small_scan(dir: &Path) -> Server {
+fn serve_one_small_scan(dir: &Path) -> crate::util::Served {
     let data = image_dataset(&dir.join("data"), &SMALL_SCANS[..1], 4);
     let idx = dir.join("index");
     let (d, i) = (data.to_str().unwrap(), idx.to_str().unwrap());
