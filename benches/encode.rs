@@ -49,6 +49,7 @@ fn options() -> EncoderOptions {
     EncoderOptions {
         intra_threads: threads,
         max_batch: 32,
+        ..EncoderOptions::default()
     }
 }
 

@@ -836,6 +836,7 @@ fn vision_rate(
     let enc = model.vision_encoder(&EncoderOptions {
         intra_threads: threads,
         max_batch: batch,
+        ..EncoderOptions::default()
     })?;
     let pixels = random_pixels(&enc, batch);
     enc.encode_pixels(&pixels, batch)?;

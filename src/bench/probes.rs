@@ -152,6 +152,7 @@ impl Probes<'_> {
         EncoderOptions {
             intra_threads: self.opts.threads,
             max_batch,
+            ..EncoderOptions::default()
         }
     }
 

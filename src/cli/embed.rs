@@ -108,6 +108,7 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
     let options = EncoderOptions {
         intra_threads: args.threads.get(),
         max_batch: args.batch.max(1),
+        ..EncoderOptions::default()
     };
     let text_encoder = if texts.is_empty() {
         None

@@ -298,6 +298,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
     let encoder = model.text_encoder(&EncoderOptions {
         intra_threads: config.threads.max(1),
         max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
+        ..EncoderOptions::default()
     })?;
     let (calibration, _) = calibration_for(&model, &snapshot.config.model.fingerprint)?;
     // Each query as the pieces of evidence its turns are encoded as, read the way `locate`

@@ -189,6 +189,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
             let opts = EncoderOptions {
                 intra_threads: options.threads.max(1),
                 max_batch: (options.batch * options.view_mode.vectors_per_view()).max(1),
+                ..EncoderOptions::default()
             };
             encoder = Some(model.vision_encoder(&opts)?);
         }

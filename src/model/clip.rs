@@ -17,10 +17,11 @@ use std::sync::Mutex;
 
 use image::DynamicImage;
 use ort::session::Session;
-use ort::session::builder::GraphOptimizationLevel;
+use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 use rayon::prelude::*;
 
+use super::ort_cache::{self, CacheKey, CacheStatus, Entry, SessionCache};
 use super::{
     ClipTokenizer, ModelDir, ModelError, Preprocessor, Result, TEXT_MODEL, Tokens, VISION_MODEL,
     l2_normalize, runtime,
@@ -34,6 +35,9 @@ pub struct EncoderOptions {
     /// Largest number of inputs sent to ONNX Runtime in one run (default 32); longer inputs are
     /// split into several runs.
     pub max_batch: usize,
+    /// The `.ort` session cache (default: [`SessionCache::from_env`], i.e. beside the model,
+    /// else per user, unless `VLLOC_ORT_CACHE` says otherwise).
+    pub cache: SessionCache,
 }
 
 impl Default for EncoderOptions {
@@ -41,6 +45,7 @@ impl Default for EncoderOptions {
         Self {
             intra_threads: 2,
             max_batch: 32,
+            cache: SessionCache::from_env(),
         }
     }
 }
@@ -90,23 +95,155 @@ fn onnx_err(
     }
 }
 
-fn open_session(path: &Path, options: &EncoderOptions) -> Result<Session> {
+/// A session and what holds its weights: with a cache hit, the mapped `.ort` entry (which
+/// must outlive the session: the session's initializers point into it).
+struct Opened {
+    session: Session,
+    entry: Option<Entry>,
+    cache: CacheStatus,
+}
+
+fn builder(
+    path: &Path,
+    options: &EncoderOptions,
+    level: GraphOptimizationLevel,
+) -> Result<SessionBuilder> {
     let env = runtime::environment()?;
-    let err = |e: ort::Error| ModelError::Onnx {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    };
-    let session = Session::builder(&env)
-        .map_err(err)?
-        .with_optimization_level(GraphOptimizationLevel::All)
+    Session::builder(&env)
+        .map_err(|e| ModelError::Onnx {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?
+        .with_optimization_level(level)
         .map_err(onnx_err(path))?
         .with_intra_threads(options.intra_threads.max(1))
         .map_err(onnx_err(path))?
         .with_inter_threads(1)
-        .map_err(onnx_err(path))?
+        .map_err(onnx_err(path))
+}
+
+fn plain_session(path: &Path, options: &EncoderOptions) -> Result<Session> {
+    builder(path, options, GraphOptimizationLevel::All)?
         .commit_from_file(path)
-        .map_err(err)?;
-    Ok(session)
+        .map_err(|e| ModelError::Onnx {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })
+}
+
+/// A session from a checked cache entry: the mapped bytes used in place, no optimisation
+/// (the entry holds the optimised graph).
+fn session_from_entry(
+    path: &Path,
+    options: &EncoderOptions,
+    entry: &Entry,
+) -> Result<Session, String> {
+    let text = |e: ort::Error<SessionBuilder>| e.to_string();
+    let mut b = builder(path, options, GraphOptimizationLevel::Disable)
+        .map_err(|e| e.to_string())?
+        .with_config_entry("session.use_ort_model_bytes_directly", "1")
+        .map_err(text)?
+        .with_config_entry("session.use_ort_model_bytes_for_initializers", "1")
+        .map_err(text)?;
+    b.commit_from_memory(entry.ort_bytes())
+        .map_err(|e| e.to_string())
+}
+
+/// Open the session of the tower `path`, through the `.ort` cache when `options.cache` has one
+/// (see [`super::ort_cache`]): a valid entry is mapped; otherwise the session is made from the
+/// `.onnx` file and its optimised graph saved as a new entry, if a cache directory is writable.
+/// The cache never fails a load that would succeed without it.
+fn open_session(path: &Path, options: &EncoderOptions) -> Result<Opened> {
+    let dirs = options.cache.dirs(path);
+    if dirs.is_empty() {
+        return Ok(Opened {
+            session: plain_session(path, options)?,
+            entry: None,
+            cache: CacheStatus::Off,
+        });
+    }
+    let version = runtime::info()?.version;
+    let key = match CacheKey::of(path, &version) {
+        Ok(k) => k,
+        Err(e) => {
+            // The model file itself cannot be read: let the plain load name the problem.
+            let session = plain_session(path, options)?;
+            return Ok(Opened {
+                session,
+                entry: None,
+                cache: CacheStatus::Unwritten(format!("{}: {e}", path.display())),
+            });
+        }
+    };
+    let mut replaced = None;
+    for dir in &dirs {
+        let file = dir.join(&key.file_name);
+        let problem = match Entry::open(&file, &key.key) {
+            Ok(None) => continue,
+            Ok(Some(entry)) => match session_from_entry(path, options, &entry) {
+                Ok(session) => {
+                    return Ok(Opened {
+                        session,
+                        entry: Some(entry),
+                        cache: CacheStatus::Hit(file),
+                    });
+                }
+                Err(e) => format!("ONNX Runtime refused it: {e}"),
+            },
+            Err(e) => e,
+        };
+        let _ = std::fs::remove_file(&file);
+        replaced.get_or_insert(format!("{}: {problem}", file.display()));
+    }
+    let mut why = Vec::new();
+    for dir in &dirs {
+        let tmp = match ort_cache::temp_entry(dir, &key) {
+            Ok(t) => t,
+            Err(e) => {
+                why.push(format!("{}: {e}", dir.display()));
+                continue;
+            }
+        };
+        let saved = builder(path, options, GraphOptimizationLevel::All)?
+            .with_optimized_model_path(&tmp)
+            .map_err(onnx_err(path))?
+            .with_config_entry("session.save_model_format", "ORT")
+            .map_err(onnx_err(path))?
+            .commit_from_file(path);
+        let session = match saved {
+            Ok(s) => s,
+            Err(e) => {
+                // Saving may be what failed (disk full): load once more without it.
+                let _ = std::fs::remove_file(&tmp);
+                let session = plain_session(path, options)?;
+                return Ok(Opened {
+                    session,
+                    entry: None,
+                    cache: CacheStatus::Unwritten(format!("{}: {e}", dir.display())),
+                });
+            }
+        };
+        let cache = match ort_cache::finish_entry(dir, &tmp, &key) {
+            Ok(dest) => CacheStatus::Written {
+                path: dest,
+                replaced,
+            },
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                CacheStatus::Unwritten(format!("{}: {e}", dir.display()))
+            }
+        };
+        return Ok(Opened {
+            session,
+            entry: None,
+            cache,
+        });
+    }
+    Ok(Opened {
+        session: plain_session(path, options)?,
+        entry: None,
+        cache: CacheStatus::Unwritten(why.join("; ")),
+    })
 }
 
 /// One tensor of a signature: name, element type and dims (`-1` dynamic).
@@ -221,7 +358,10 @@ const VISION_SIGNATURE: &str =
 /// The text tower with its tokenizer.
 #[derive(Debug)]
 pub struct TextEncoder {
+    // Declared before `entry`: the session must be dropped before the mapping it reads.
     session: Mutex<Session>,
+    entry: Option<Entry>,
+    cache: CacheStatus,
     path: PathBuf,
     tokenizer: ClipTokenizer,
     dim: usize,
@@ -234,7 +374,11 @@ impl TextEncoder {
     pub fn load(model: &ModelDir, options: &EncoderOptions) -> Result<Self> {
         let tokenizer = model.tokenizer()?;
         let path = model.file(TEXT_MODEL);
-        let session = open_session(&path, options)?;
+        let Opened {
+            session,
+            entry,
+            cache,
+        } = open_session(&path, options)?;
         let ids = tensor(session.inputs(), "input_ids", TensorElementType::Int64, 2);
         let mask = tensor(
             session.inputs(),
@@ -255,6 +399,8 @@ impl TextEncoder {
         let pad_id = i64::from(model.config().pad_token_id.unwrap_or(tokenizer.eos()));
         Ok(Self {
             session: Mutex::new(session),
+            entry,
+            cache,
             path,
             tokenizer,
             dim: model.dim(),
@@ -266,6 +412,16 @@ impl TextEncoder {
     /// Embedding dimension.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// What the `.ort` session cache did when this encoder was loaded.
+    pub fn cache_status(&self) -> &CacheStatus {
+        &self.cache
+    }
+
+    /// Whether the session runs from a mapped cache entry.
+    pub fn is_mapped(&self) -> bool {
+        self.entry.is_some()
     }
 
     /// The tokenizer.
@@ -352,7 +508,10 @@ impl TextEncoder {
 /// The vision tower with its preprocessor.
 #[derive(Debug)]
 pub struct VisionEncoder {
+    // Declared before `entry`: the session must be dropped before the mapping it reads.
     session: Mutex<Session>,
+    entry: Option<Entry>,
+    cache: CacheStatus,
     path: PathBuf,
     preprocessor: Preprocessor,
     dim: usize,
@@ -364,7 +523,11 @@ impl VisionEncoder {
     pub fn load(model: &ModelDir, options: &EncoderOptions) -> Result<Self> {
         let preprocessor = model.preprocessor();
         let path = model.file(VISION_MODEL);
-        let session = open_session(&path, options)?;
+        let Opened {
+            session,
+            entry,
+            cache,
+        } = open_session(&path, options)?;
         let input = tensor(
             session.inputs(),
             "pixel_values",
@@ -394,6 +557,8 @@ impl VisionEncoder {
         check_dim(&path, "image_embeds", out, model.dim())?;
         Ok(Self {
             session: Mutex::new(session),
+            entry,
+            cache,
             path,
             preprocessor,
             dim: model.dim(),
@@ -404,6 +569,16 @@ impl VisionEncoder {
     /// Embedding dimension.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// What the `.ort` session cache did when this encoder was loaded.
+    pub fn cache_status(&self) -> &CacheStatus {
+        &self.cache
+    }
+
+    /// Whether the session runs from a mapped cache entry.
+    pub fn is_mapped(&self) -> bool {
+        self.entry.is_some()
     }
 
     /// The preprocessor.

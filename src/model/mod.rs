@@ -36,6 +36,7 @@ pub mod clip;
 mod error;
 mod ftfy;
 pub mod identity;
+pub mod ort_cache;
 #[rustfmt::skip]
 mod ftfy_tables;
 pub mod preprocess;
@@ -46,6 +47,7 @@ pub mod tokenize;
 pub use clip::{Embeddings, EncoderOptions, TextEncoder, VisionEncoder};
 pub use error::ModelError;
 pub use identity::ModelLocation;
+pub use ort_cache::{CacheStatus, SessionCache};
 pub use preprocess::{Preprocessor, PreprocessorConfig, load_image};
 pub use tokenize::{ClipTokenizer, Tokens};
 
