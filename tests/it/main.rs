@@ -10,6 +10,7 @@ mod index;
 mod locate;
 mod malformed;
 mod model;
+mod model_cache;
 mod mp3d;
 mod negation;
 mod quantized;
