@@ -372,33 +372,13 @@ pub struct TextEncoder {
 impl TextEncoder {
     /// Load `text_model.onnx` and `tokenizer.json` of a model directory and check them.
     pub fn load(model: &ModelDir, options: &EncoderOptions) -> Result<Self> {
+        let tokenizer = model.tokenizer()?;
         let path = model.file(TEXT_MODEL);
-        // Parsing tokenizer.json (about 150 ms for CLIP's) overlaps the session's creation,
-        // which runs on this thread. A tokenizer error is reported first, as before.
-        let (tokenizer, opened) = std::thread::scope(|s| {
-            let tokenizer = s.spawn(|| model.tokenizer());
-            let opened = open_session(&path, options);
-            let tokenizer = tokenizer.join().unwrap_or_else(|panic| {
-                Err(ModelError::BadConfig {
-                    path: model.file(super::TOKENIZER),
-                    reason: format!(
-                        "loading it panicked: {}",
-                        panic
-                            .downcast_ref::<&str>()
-                            .map(|s| s.to_string())
-                            .or_else(|| panic.downcast_ref::<String>().cloned())
-                            .unwrap_or_default()
-                    ),
-                })
-            });
-            (tokenizer, opened)
-        });
-        let tokenizer = tokenizer?;
         let Opened {
             session,
             entry,
             cache,
-        } = opened?;
+        } = open_session(&path, options)?;
         let ids = tensor(session.inputs(), "input_ids", TensorElementType::Int64, 2);
         let mask = tensor(
             session.inputs(),
