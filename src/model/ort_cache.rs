@@ -9,12 +9,12 @@
 //! read, no copy) and graph optimisation disabled (it was done before saving). The graph run is
 //! the one the first load ran, so embeddings are bit for bit the same.
 //!
-//! **Where.** [`SessionCache::Auto`] (the default) looks in `.vlloc-cache/` beside the model's
-//! files, then in the per-user directory (`$XDG_CACHE_HOME/vlloc/ort`, else
-//! `$HOME/.cache/vlloc/ort`), and writes to the first of them it can write to; a read-only model
-//! directory therefore uses the per-user one, and with neither there is no cache (the session is
-//! made from the `.onnx` file as always). `VLLOC_ORT_CACHE=off` turns the cache off and
-//! `VLLOC_ORT_CACHE=DIR` uses only DIR ([`SessionCache::from_env`]).
+//! **Where.** [`SessionCache::Auto`] (the default) uses the per-user directory
+//! (`$XDG_CACHE_HOME/vlloc/ort`, else `$HOME/.cache/vlloc/ort`), so that a model directory is
+//! never written to; only without either variable, `.vlloc-cache/` beside the model's files. When
+//! that cannot be written there is no cache (the session is made from the `.onnx` file as
+//! always). `VLLOC_ORT_CACHE=off` turns the cache off and `VLLOC_ORT_CACHE=DIR` uses only DIR
+//! ([`SessionCache::from_env`]).
 //!
 //! **Key.** The file is `<tower>-<path hash>-<key>.ort`: the path hash is of the canonical
 //! `.onnx` path; the key is a hash of that path, the `.onnx` file's size, modification time,
@@ -57,7 +57,7 @@ pub const TRAILER_LEN: usize = 64;
 pub enum SessionCache {
     /// No cache: every load parses and optimises the `.onnx` file.
     Off,
-    /// Beside the model (`.vlloc-cache/`), else the per-user cache directory.
+    /// The per-user cache directory ([`user_cache_dir`]), else `.vlloc-cache/` beside the model.
     #[default]
     Auto,
     /// Only this directory.
@@ -84,16 +84,16 @@ impl SessionCache {
         match self {
             SessionCache::Off => Vec::new(),
             SessionCache::Dir(d) => vec![d.clone()],
-            SessionCache::Auto => {
-                let mut v = Vec::new();
-                if let Some(parent) = onnx.parent() {
-                    v.push(parent.join(MODEL_CACHE_DIR));
-                }
-                if let Some(user) = user_cache_dir() {
-                    v.push(user);
-                }
-                v
-            }
+            // Per user, so that a model directory is never written to (it may be shared,
+            // read-only, tracked by git or copied file by file); beside the model only when
+            // there is no per-user directory.
+            SessionCache::Auto => match user_cache_dir() {
+                Some(user) => vec![user],
+                None => onnx
+                    .parent()
+                    .map(|p| vec![p.join(MODEL_CACHE_DIR)])
+                    .unwrap_or_default(),
+            },
         }
     }
 }
@@ -377,10 +377,12 @@ mod tests {
             SessionCache::Dir("/c".into()).dirs(onnx),
             vec![PathBuf::from("/c")]
         );
-        assert_eq!(
-            SessionCache::Auto.dirs(onnx)[0],
-            PathBuf::from("/m/.vlloc-cache")
-        );
+        let auto = SessionCache::Auto.dirs(onnx);
+        assert_eq!(auto.len(), 1);
+        match user_cache_dir() {
+            Some(user) => assert_eq!(auto[0], user),
+            None => assert_eq!(auto[0], PathBuf::from("/m/.vlloc-cache")),
+        }
     }
 
     #[test]

@@ -187,29 +187,47 @@ fn model_cache_that_cannot_be_written_never_fails_the_load() {
     );
     assert!(matches!(&v, CacheStatus::Unwritten(_)), "{v:?}");
     assert_eq!((t, i), (t0, i0));
-    // Auto with the model directory unwritable (here: a file named like the cache directory)
-    // uses the per-user directory instead.
+}
+
+#[test]
+fn model_cache_auto_writes_per_user_and_never_into_the_model_directory() {
+    let dir = tempdir();
     let model = copy_of_tiny_model(dir.path());
-    std::fs::write(model.join(".vlloc-cache"), b"x").unwrap();
+    let listing = |d: &Path| {
+        let mut v: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        v.sort();
+        v
+    };
+    let before = listing(&model);
     let home = dir.path().join("home");
-    let out = vlloc()
-        .env("XDG_CACHE_HOME", &home)
-        .env_remove("VLLOC_ORT_CACHE")
-        .args([
-            "embed",
-            "--model",
-            model.to_str().unwrap(),
-            "--text",
-            "a bedroom",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    for _ in 0..2 {
+        let out = vlloc()
+            .env("XDG_CACHE_HOME", &home)
+            .env_remove("VLLOC_ORT_CACHE")
+            .args([
+                "embed",
+                "--model",
+                model.to_str().unwrap(),
+                "--text",
+                "a bedroom",
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     assert_eq!(entries(&home.join("vlloc/ort")).len(), 1);
+    assert_eq!(
+        listing(&model),
+        before,
+        "the model directory is left as it was"
+    );
 }
 
 #[test]

@@ -23,7 +23,14 @@ pub fn mp3d_dir() -> PathBuf {
 
 /// A `vlloc` command.
 pub fn vlloc() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_vlloc"))
+    let mut c = Command::new(env!("CARGO_BIN_EXE_vlloc"));
+    // The tests' models are mostly temporary copies: keep their `.ort` session cache entries
+    // under target/ rather than in the user's cache directory.
+    c.env(
+        "VLLOC_ORT_CACHE",
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join("ort-cache"),
+    );
+    c
 }
 
 /// Runs `vlloc ARGS`, returning its output.
