@@ -27,7 +27,6 @@ use crate::conversation::calibration::{
     base_rate_log_loss, fit_logistic, fit_turn_temperature, log_loss, mean_log_likelihood,
 };
 use crate::conversation::evidence::{NegationMode, Polarity};
-use crate::conversation::negation;
 use crate::dataset::DatasetError;
 use crate::dataset::facts::read_facts;
 use crate::dataset::queries::read_queries;
@@ -150,15 +149,6 @@ fn fit_visibility(pairs: &PairsByCategory, with_room: bool) -> Option<Visibility
     Some(Visibility { shared, categories })
 }
 
-/// The phrase a person's "there is no {name}" is read into ("a piano", "windows").
-pub fn phrase_of(name: &str) -> String {
-    negation::read(&format!("there is no {name}"))
-        .negated
-        .into_iter()
-        .next()
-        .unwrap_or_else(|| format!("a {name}"))
-}
-
 /// Fitting pairs per category name.
 type PairsByCategory = BTreeMap<String, Vec<Pair>>;
 
@@ -212,7 +202,10 @@ fn visibility_pairs(
         .flatten()
         .flat_map(|(_, n)| n.iter().copied())
         .collect();
-    let phrases: Vec<String> = names.iter().map(|n| phrase_of(n)).collect();
+    let phrases: Vec<String> = names
+        .iter()
+        .map(|n| crate::conversation::evidence::phrase_of(n))
+        .collect();
     let vectors = encode(encoder, &phrases)?;
     let vector_of: HashMap<&str, &[f32]> = names
         .iter()
@@ -228,7 +221,7 @@ fn visibility_pairs(
             .collect();
         for name in in_building {
             let scores = score_views(slice, vector_of[name], Pooling::Max);
-            let rooms = in_room(&slice.scan, &phrase_of(name));
+            let rooms = in_room(&slice.scan, &crate::conversation::evidence::phrase_of(name));
             for (v, names) in scan_views {
                 let Some(s) = scores[*v] else { continue };
                 let pair = |in_room| Pair {

@@ -103,6 +103,9 @@ pub const MAX_TURNS: usize = 32;
 /// the longest accepted length (4096 characters) is some 15 parts.
 pub const MAX_PARTS: usize = 128;
 
+/// The most questions one answer may suggest.
+pub const MAX_SUGGESTIONS: usize = 20;
+
 /// One query.
 #[derive(Debug, Clone)]
 pub struct LocateRequest {
@@ -121,6 +124,8 @@ pub struct LocateRequest {
     pub pooling: Pooling,
     /// What is done with negation: read (the default), or an evaluation's controls.
     pub negation: NegationMode,
+    /// How many yes/no questions to suggest (per scan only; at most [`MAX_SUGGESTIONS`]).
+    pub suggest: usize,
 }
 
 impl LocateRequest {
@@ -135,6 +140,7 @@ impl LocateRequest {
             temperature: 1.0,
             pooling: Pooling::Max,
             negation: NegationMode::Read,
+            suggest: 0,
         }
     }
 
@@ -228,6 +234,22 @@ pub struct Room {
     pub best_view: String,
 }
 
+/// A yes/no question that would tell the remaining candidates apart.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Suggestion {
+    /// How to ask it ("Do you see a piano?").
+    pub question: String,
+    /// The category, as facts.jsonl and the `.house` file name it ("piano").
+    pub category: String,
+    /// How a person says it ("a piano").
+    pub phrase: String,
+    /// The expected drop in entropy of the posterior (over rooms when the answer is
+    /// ambiguous between rooms), bits.
+    pub gain_bits: f64,
+    /// The probability of a yes under the posterior.
+    pub p_yes: f64,
+}
+
 /// A query's answer.
 #[derive(Debug, Clone)]
 pub struct LocateResult {
@@ -255,6 +277,8 @@ pub struct LocateResult {
     pub generation: i64,
     /// Things the user should be told (e.g. `approx` fell back to exact search).
     pub warnings: Vec<String>,
+    /// The questions that best tell the candidates apart, best first (when asked for).
+    pub suggestions: Vec<Suggestion>,
 }
 
 /// A loaded text encoder and index snapshot (both shared: a server swaps snapshots).
@@ -271,6 +295,8 @@ pub struct Locator {
     calibration: Option<Arc<Calibration>>,
     /// Why a calibration beside the model is not used, told with every answer.
     calibration_unused: Option<String>,
+    /// Text vectors of the phrases suggestions ask about, encoded once per process.
+    phrase_vectors: Arc<std::sync::Mutex<std::collections::HashMap<String, Vec<f32>>>>,
 }
 
 impl Locator {
@@ -297,6 +323,7 @@ impl Locator {
             approx: false,
             calibration: calibration.map(Arc::new),
             calibration_unused,
+            phrase_vectors: Arc::default(),
         })
     }
 
@@ -315,6 +342,7 @@ impl Locator {
             approx: self.approx,
             calibration: self.calibration.clone(),
             calibration_unused: self.calibration_unused.clone(),
+            phrase_vectors: Arc::clone(&self.phrase_vectors),
         }
     }
 
@@ -407,6 +435,12 @@ impl Locator {
         }
         result.truncated = result.turns.iter().any(|t| t.truncated);
         result.timings.encode_ms = encode_ms;
+        if request.suggest > 0 {
+            match self.suggest(request, &result)? {
+                Ok(suggestions) => result.suggestions = suggestions,
+                Err(why) => warnings.push(why),
+            }
+        }
         warnings.append(&mut result.warnings);
         result.warnings = warnings;
         Ok(result)
@@ -432,6 +466,141 @@ impl Locator {
         let mut result = self.answer(request, &[query], &[&whole])?;
         result.turns[0].text = request.description();
         Ok(result)
+    }
+
+    /// The `request.suggest` questions with the highest expected information gain over the
+    /// answer's posterior ([`crate::conversation::asking`]), about what the building's
+    /// annotation has (its objects' categories and room types) or, without one, the
+    /// calibration's categories; nothing the query already names. `Err` says why there
+    /// are none (no scan, no calibration).
+    fn suggest(
+        &self,
+        request: &LocateRequest,
+        result: &LocateResult,
+    ) -> Result<Result<Vec<Suggestion>, String>, LocateError> {
+        if request.suggest > MAX_SUGGESTIONS {
+            return Err(LocateError::Invalid(format!(
+                "at most {MAX_SUGGESTIONS} suggestions, not {}",
+                request.suggest
+            )));
+        }
+        let Some(scan) = &request.scan else {
+            return Ok(Err(
+                "suggestions need --scan: questions split one building's views".into(),
+            ));
+        };
+        let Some(calibration) = self.calibration.as_deref() else {
+            return Ok(Err(
+                "suggestions need the model's calibration.json (vlloc calibrate)".into(),
+            ));
+        };
+        let slice = &self.snapshot.scans[scan];
+        let said = request.description().to_lowercase();
+        let names: Vec<String> = asked_vocabulary(&slice.scan, calibration)
+            .into_iter()
+            .filter(|n| !said.contains(&n.to_lowercase()))
+            .collect();
+        let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
+        let vectors = self.phrase_vectors(&phrases)?;
+        let p: Vec<f64> = result
+            .probabilities
+            .iter()
+            .map(|p| p.map_or(0.0, f64::from))
+            .collect();
+        // Over rooms when the rooms are what is in doubt; a view without one is its own.
+        let rooms: Option<Vec<usize>> = result.ambiguous.then(|| {
+            let regions = slice.scan.regions.len();
+            slice
+                .scan
+                .views
+                .iter()
+                .enumerate()
+                .map(|(v, view)| view.region.unwrap_or(regions + v))
+                .collect()
+        });
+        let mut out: Vec<Suggestion> = names
+            .into_iter()
+            .zip(phrases)
+            .zip(&vectors)
+            .map(|((category, phrase), vector)| {
+                let scores = score_views(slice, vector, request.pooling);
+                let in_room = calibration
+                    .annotated
+                    .as_ref()
+                    .and_then(|_| crate::conversation::annotation::in_room(&slice.scan, &phrase));
+                let curve = match (&calibration.annotated, &in_room) {
+                    (Some(a), Some(_)) => *a.curve(&phrase),
+                    _ => *calibration.visibility.curve(&phrase),
+                };
+                let q: Vec<f64> = scores
+                    .iter()
+                    .enumerate()
+                    .map(|(v, s)| {
+                        let here = in_room.as_ref().is_some_and(|r| r[v]);
+                        s.map_or(0.0, |s| curve.probability(f64::from(s), here))
+                    })
+                    .collect();
+                let (gain_bits, p_yes) =
+                    crate::conversation::asking::expected_gain(&p, &q, rooms.as_deref());
+                let is_room = crate::dataset::REGION_LABELS
+                    .iter()
+                    .any(|(_, name)| name.eq_ignore_ascii_case(&category));
+                let question = if is_room {
+                    format!("Are you in {phrase}?")
+                } else {
+                    format!("Do you see {phrase}?")
+                };
+                Suggestion {
+                    question,
+                    category,
+                    phrase,
+                    gain_bits,
+                    p_yes,
+                }
+            })
+            .filter(|s| s.gain_bits > 1e-9)
+            .collect();
+        out.sort_by(|a, b| {
+            b.gain_bits
+                .total_cmp(&a.gain_bits)
+                .then_with(|| a.category.cmp(&b.category))
+        });
+        out.truncate(request.suggest);
+        Ok(Ok(out))
+    }
+
+    /// Text vectors of `phrases`, in order, encoding only those not seen before.
+    fn phrase_vectors(&self, phrases: &[String]) -> Result<Vec<Vec<f32>>, LocateError> {
+        let missing: Vec<&String> = {
+            let known = self
+                .phrase_vectors
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            let mut missing: Vec<&String> =
+                phrases.iter().filter(|p| !known.contains_key(*p)).collect();
+            missing.sort();
+            missing.dedup();
+            missing
+        };
+        if !missing.is_empty() {
+            let tokens = missing
+                .iter()
+                .map(|p| self.encoder.tokenizer().encode(p))
+                .collect::<Result<Vec<_>, _>>()?;
+            let embeddings = self.encoder.encode_tokens(&tokens)?;
+            let mut known = self
+                .phrase_vectors
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            for (p, row) in missing.into_iter().zip(embeddings.rows()) {
+                known.insert(p.clone(), row.to_vec());
+            }
+        }
+        let known = self
+            .phrase_vectors
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        Ok(phrases.iter().map(|p| known[p].clone()).collect())
     }
 
     /// The answer for one encoded vector per part (`queries`, L2-normalised), fused; the
@@ -591,6 +760,7 @@ impl Locator {
             },
             generation: self.snapshot.generation,
             warnings: Vec::new(),
+            suggestions: Vec::new(),
         };
         Ok((result, top_views))
     }
@@ -671,6 +841,7 @@ impl Locator {
             },
             generation: self.snapshot.generation,
             warnings,
+            suggestions: Vec::new(),
         };
         Ok((result, top_views))
     }
@@ -989,4 +1160,34 @@ pub fn calibration_for(
         )),
         None => Ok((None, None)),
     }
+}
+
+/// What can be asked about in `scan`: its annotated objects' categories (raw and mpcat40
+/// names, without the catch-alls) and its room types when it has objects, else the
+/// categories the calibration has curves for; sorted, without repeats.
+fn asked_vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
+    const CATCH_ALLS: [&str; 7] = [
+        "misc",
+        "objects",
+        "void",
+        "wall",
+        "floor",
+        "ceiling",
+        "unlabeled",
+    ];
+    let mut names: Vec<String> = if scan.objects.is_empty() {
+        calibration.visibility.categories.keys().cloned().collect()
+    } else {
+        scan.objects
+            .iter()
+            .flat_map(|o| [o.name.clone(), o.mpcat40.clone()])
+            .flatten()
+            .map(|n| n.replace('_', " "))
+            .chain(scan.regions.iter().map(|r| r.name().to_string()))
+            .collect()
+    };
+    names.retain(|n| !CATCH_ALLS.contains(&n.to_lowercase().as_str()) && !n.trim().is_empty());
+    names.sort();
+    names.dedup();
+    names
 }

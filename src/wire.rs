@@ -33,6 +33,9 @@ pub struct LocateBody {
     /// Without a scan: search through the HNSW graph (`locate --approx`; default false).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub approx: Option<bool>,
+    /// How many yes/no questions to suggest (`locate --suggest`; default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub suggest: Option<usize>,
 }
 
 /// The document of one answer: what `vlloc locate --json` prints.
@@ -55,6 +58,26 @@ pub struct LocateJson {
     pub rooms: Vec<RoomJson>,
     /// The runner-up room holds at least half the top room's mass.
     pub ambiguous: bool,
+    /// The questions that best tell the candidates apart, best first (only when asked for).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub suggestions: Vec<SuggestionJson>,
+}
+
+/// One suggested question of a [`LocateJson`].
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SuggestionJson {
+    /// How to ask it ("Do you see a piano?").
+    pub question: String,
+    /// The category, as the building's annotation names it.
+    pub category: String,
+    /// How a person says it.
+    pub phrase: String,
+    /// Expected information gain, bits (over rooms when the answer is ambiguous between
+    /// rooms).
+    pub gain_bits: f64,
+    /// Probability of a yes.
+    pub p_yes: f64,
 }
 
 /// One part of a [`LocateJson`]'s query.
@@ -189,6 +212,17 @@ impl LocateJson {
                 })
                 .collect(),
             ambiguous: result.ambiguous,
+            suggestions: result
+                .suggestions
+                .iter()
+                .map(|s| SuggestionJson {
+                    question: s.question.clone(),
+                    category: s.category.clone(),
+                    phrase: s.phrase.clone(),
+                    gain_bits: s.gain_bits,
+                    p_yes: s.p_yes,
+                })
+                .collect(),
         }
     }
 }
@@ -319,6 +353,7 @@ mod tests {
             timings: Timings::default(),
             generation: 1,
             warnings: Vec::new(),
+            suggestions: Vec::new(),
         };
         let request = |top| LocateRequest {
             scan: Some("s".into()),

@@ -39,6 +39,10 @@ pub struct LocateArgs {
     /// Softmax temperature (probabilities ∝ exp(logit_scale · score / T)).
     #[arg(long, value_name = "T", default_value_t = 1.0)]
     pub temperature: f32,
+    /// Suggest the N yes/no questions that best tell the remaining views apart (expected
+    /// information gain; needs --scan and the model's calibration; at most 20).
+    #[arg(long, value_name = "N", default_value_t = 0, requires = "scan")]
+    pub suggest: usize,
     #[command(flatten)]
     pub output: Output,
     /// Write a top-down SVG map of the scan's probabilities (needs --scan).
@@ -100,6 +104,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         temperature: args.temperature,
         pooling: args.pooling,
         negation: NegationMode::Read,
+        suggest: args.suggest,
     };
     let result = locator.locate(&request)?;
     for warning in &result.warnings {
@@ -197,6 +202,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         rerank: Some(args.rerank.to_string()),
         temperature: Some(args.temperature),
         approx: args.approx.then_some(true),
+        suggest: (args.suggest > 0).then_some(args.suggest),
     };
     let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();
@@ -400,6 +406,15 @@ fn print_table(out: &mut impl Write, doc: &LocateJson, with_scan: bool) -> std::
     }
     if let Some(line) = rooms_line(doc, with_scan) {
         writeln!(out, "{line}")?;
+    }
+    for s in &doc.suggestions {
+        writeln!(
+            out,
+            "ask: {} ({:.2} bits; yes {:.0} %)",
+            s.question,
+            s.gain_bits,
+            100.0 * s.p_yes
+        )?;
     }
     Ok(())
 }

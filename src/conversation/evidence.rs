@@ -163,6 +163,16 @@ pub fn terms<'a>(
         .collect()
 }
 
+/// The phrase a person's "there is no {name}" is read into ("a piano", "windows"): how a
+/// category is phrased for its visibility curve, when fitted and when asked about.
+pub fn phrase_of(name: &str) -> String {
+    negation::read(&format!("there is no {name}"))
+        .negated
+        .into_iter()
+        .next()
+        .unwrap_or_else(|| format!("a {name}"))
+}
+
 /// Each piece's log-likelihood of each view of `scan` from its scores there (None where a
 /// view has none): `per_part[k][v]` is piece k's cosine with view v.
 pub fn log_likelihoods(

@@ -24,6 +24,8 @@
 //!   then splitting), each evidence for or against, and what each says about a view.
 //! - [`annotation`]: what a building's `.house` objects and room types say is in each room,
 //!   for a phrase: the second source of the visibility curves.
+//! - [`asking`]: the expected information gain of a yes/no question over the posterior, for
+//!   the questions vlloc suggests.
 //! - [`calibration`]: the model's fitted turn temperature and visibility curves q(c | v)
 //!   (`calibration.json`), and the estimators that fit them.
 //! - [`fusion`]: the turns' scores fused into one posterior over a scan's views (the
@@ -33,6 +35,7 @@
 //! clauses need the whole utterance), then [`split::split_to_fit`] on the positive text; each
 //! part and each negated phrase is encoded and fused as a piece of its own.
 pub mod annotation;
+pub mod asking;
 pub mod calibration;
 pub mod evidence;
 pub mod fusion;

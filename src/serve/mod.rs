@@ -188,6 +188,7 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         temperature: body.temperature.unwrap_or(1.0),
         pooling: Pooling::Max,
         negation: NegationMode::Read,
+        suggest: body.suggest.unwrap_or(0),
     };
     let result = state
         .computing(|| locator.locate(&req))

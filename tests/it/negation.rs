@@ -411,7 +411,7 @@ fn with_the_buildings_objects_a_denied_thing_weighs_most_against_the_rooms_that_
     let (negated, _) = locate_json(&index, &scan_id, &["A room.", &denial]);
     let (p, n) = (by_view(&plain), by_view(&negated));
     // Which rooms have one, by the annotation's rule (its own unit test pins the rule).
-    let phrase = vlloc::calibrate::phrase_of(&name);
+    let phrase = vlloc::conversation::evidence::phrase_of(&name);
     let rooms = vlloc::conversation::annotation::in_room(&scan, &phrase).unwrap();
     let (mut with, mut without) = (Vec::new(), Vec::new());
     for (v, view) in scan.views.iter().enumerate() {
@@ -429,4 +429,78 @@ fn with_the_buildings_objects_a_denied_thing_weighs_most_against_the_rooms_that_
         max_with < min_without,
         "every view of a room with a {name} loses more than any other: {with:?} vs {without:?}"
     );
+}
+
+#[test]
+fn suggested_questions_are_about_the_building_ranked_by_gain_and_need_a_calibration() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    let scan = scan_of(&data);
+    let i = index.to_str().unwrap();
+    let args = [
+        "locate",
+        "--index",
+        i,
+        "--scan",
+        &scan,
+        "--suggest",
+        "3",
+        "--json",
+    ];
+    let mut uncalibrated = args.to_vec();
+    uncalibrated.push("A room.");
+    let out = crate::util::run(&uncalibrated);
+    assert!(out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("calibration.json"),
+        "said why there are no suggestions"
+    );
+    calibrate(&data, &index, &[]);
+    let mut asked = args.to_vec();
+    asked.push("A room with a sofa.");
+    let answer: Value = serde_json::from_str(&run_ok(&asked)).unwrap();
+    let suggestions = answer["suggestions"].as_array().unwrap();
+    assert!(
+        !suggestions.is_empty() && suggestions.len() <= 3,
+        "{answer}"
+    );
+    let building = vlloc::dataset::Dataset::open(&data)
+        .unwrap()
+        .load_scan(&scan)
+        .unwrap();
+    let known: Vec<String> = building
+        .objects
+        .iter()
+        .flat_map(|o| [o.name.clone(), o.mpcat40.clone()])
+        .flatten()
+        .map(|n| n.replace('_', " "))
+        .chain(building.regions.iter().map(|r| r.name().to_string()))
+        .collect();
+    let mut last = f64::INFINITY;
+    for s in suggestions {
+        let category = s["category"].as_str().unwrap();
+        assert!(
+            known.iter().any(|k| k == category),
+            "{category} is in the building"
+        );
+        assert_ne!(category, "sofa", "what the query names is not asked");
+        let gain = s["gain_bits"].as_f64().unwrap();
+        assert!(gain > 0.0 && gain <= last, "best first: {suggestions:?}");
+        last = gain;
+        let p_yes = s["p_yes"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p_yes));
+        let question = s["question"].as_str().unwrap();
+        assert!(question.ends_with('?') && question.contains(s["phrase"].as_str().unwrap()));
+    }
+    let too_many = run_err(&[
+        "locate",
+        "--index",
+        i,
+        "--scan",
+        &scan,
+        "--suggest",
+        "21",
+        "A room.",
+    ]);
+    assert!(too_many.contains("at most 20"), "{too_many}");
 }
