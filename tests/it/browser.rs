@@ -1,7 +1,7 @@
 //! `vlloc serve`'s page in a real headless Chromium, driven over the WebDriver protocol
 //! (plain HTTP to Debian's /usr/bin/chromedriver; nothing is downloaded): a description
-//! typed, the answer checked against `vlloc locate --json`, a second turn, a click on the
-//! map, the console read for errors, screenshots at a desktop and a phone width under
+//! typed, the answer checked against `vlloc locate --json`, a second turn, a suggested
+//! question answered with its Yes button, a click on the map, the console read for errors, screenshots at a desktop and a phone width under
 //! `target/screenshots/`.
 //!
 //! A missing browser fails the test with the command that installs it (`make browser`);
@@ -321,13 +321,16 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         );
         serde_json::from_value(v).unwrap()
     };
-    let locate = |turns: &[&str]| -> Value {
+    let locate_with = |extra: &[&str], turns: &[&str]| -> Value {
         let mut args = vec![
             "locate", "--index", i, "--json", "--scan", scan, "--top", "5",
         ];
+        args.extend(extra);
         args.extend(turns);
         serde_json::from_str(&run_ok(&args)).unwrap()
     };
+    let locate = |turns: &[&str]| locate_with(&[], turns);
+    let locate_suggesting = |turns: &[&str]| locate_with(&["--suggest", "3"], turns);
     let views = |doc: &Value| -> Vec<String> {
         doc["results"]
             .as_array()
@@ -414,6 +417,53 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     );
     assert_ne!(map_before, map_after, "the map is redrawn");
     assert!(map_after.as_str().unwrap().contains(second));
+
+    // Suggested questions, as the engine ranks them; a click on the first one's Yes sends
+    // the answer as a turn, and the conversation and the map follow.
+    driver.wait_for(
+        "the suggested questions",
+        "return document.querySelectorAll('#ask .questions li').length > 0",
+    );
+    let asked = driver.js(
+        "return [...document.querySelectorAll('#ask .questions li')].map(l => l.dataset.category)",
+        json!([]),
+    );
+    let cli_suggested = locate_suggesting(&[first, second]);
+    let expected: Vec<&str> = cli_suggested["suggestions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["category"].as_str().unwrap())
+        .collect();
+    assert_eq!(asked, json!(expected), "the page asks what locate suggests");
+    let yes = driver.js(
+        "return document.querySelector('#ask .questions li .answer').dataset.turn",
+        json!([]),
+    );
+    let yes = yes.as_str().unwrap().to_string();
+    assert!(yes.starts_with("Yes, "), "{yes}");
+    driver.click("#ask .questions li .answer");
+    driver.wait_for(
+        "the answer to the question",
+        "return document.body.dataset.answered === '3'",
+    );
+    assert_eq!(
+        driver.js(
+            "return document.querySelectorAll('#turns > li').length",
+            json!([])
+        ),
+        3
+    );
+    let cli = locate(&[first, second, &yes]);
+    assert_eq!(shown(&driver), views(&cli), "after the answer");
+    let map_answered = driver.js(
+        "return document.querySelector('#map svg').outerHTML",
+        json!([]),
+    );
+    assert_ne!(
+        map_after, map_answered,
+        "the map is redrawn after the answer"
+    );
 
     // A click on the map's second guess shows its panorama and its rank.
     driver.click("#map circle[data-rank='2']");

@@ -4,6 +4,7 @@
 "use strict";
 
 const TOP = 5;
+const SUGGESTIONS = 3;
 const $ = (id) => document.getElementById(id);
 const state = { turns: [], scan: null, panoramas: false, asked: 0 };
 
@@ -163,9 +164,37 @@ function choose(view) {
   figure.hidden = false;
 }
 
-async function ask() {
+// The questions vlloc suggests, each with Yes and No: an answer is a turn in words, read by
+// the same engine as anything typed ("No, I can't see a table." is a negation).
+function showSuggestions(answer) {
+  const box = $("ask");
+  box.replaceChildren();
+  const suggestions = answer.suggestions || [];
+  if (!suggestions.length) return;
+  box.append(el("h3", {}, "Ask next"));
+  const list = el("ul", { class: "questions" });
+  for (const s of suggestions) {
+    const room = s.question.startsWith("Are you in");
+    const yes = room ? `Yes, I'm in ${s.phrase}.` : `Yes, I can see ${s.phrase}.`;
+    const no = room ? `No, I'm not in ${s.phrase}.` : `No, I can't see ${s.phrase}.`;
+    const button = (label, turn) => {
+      const b = el("button", { type: "button", class: "answer", "data-turn": turn }, label);
+      b.addEventListener("click", () => ask(turn));
+      return b;
+    };
+    list.append(
+      el("li", { "data-category": s.category },
+        el("span", { class: "question" }, s.question),
+        el("span", { class: "gain" }, ` ${s.gain_bits.toFixed(2)} bits`),
+        el("span", { class: "answers" }, button("Yes", yes), button("No", no))),
+    );
+  }
+  box.append(list);
+}
+
+async function ask(said) {
   const input = $("text");
-  const text = input.value.trim();
+  const text = (typeof said === "string" ? said : input.value).trim();
   if (!text || !state.scan) return;
   state.turns.push(text);
   const asked = ++state.asked;
@@ -174,11 +203,15 @@ async function ask() {
   $("send").disabled = true;
   status(`Locating (${state.turns.length} turn${state.turns.length > 1 ? "s" : ""})…`);
   try {
-    const [answer, map] = await Promise.all([call("POST", "/locate", body), call("POST", "/map", body)]);
+    const [answer, map] = await Promise.all([
+      call("POST", "/locate", { ...body, suggest: SUGGESTIONS }),
+      call("POST", "/map", body),
+    ]);
     if (asked !== state.asked) return;
     input.value = "";
     showTurns(answer);
     showRoom(answer);
+    showSuggestions(answer);
     showGuesses(answer, map);
     showMap(map);
     $("pano").hidden = true;
@@ -202,7 +235,7 @@ function restart() {
   state.turns = [];
   state.order = null;
   state.asked++;
-  for (const id of ["turns", "room", "guesses", "map"]) $(id).replaceChildren();
+  for (const id of ["turns", "room", "ask", "guesses", "map"]) $(id).replaceChildren();
   $("guesses-title").hidden = true;
   $("map-hint").hidden = false;
   $("pano").hidden = true;
@@ -218,7 +251,7 @@ document.addEventListener("DOMContentLoaded", async () => {
   $("text").addEventListener("keydown", (e) => {
     if (e.key === "Enter") { e.preventDefault(); ask(); }
   });
-  $("send").addEventListener("click", ask);
+  $("send").addEventListener("click", () => ask());
   $("restart").addEventListener("click", restart);
   $("scan").addEventListener("change", (e) => { state.scan = e.target.value; restart(); });
   try {
