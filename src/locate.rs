@@ -600,7 +600,14 @@ impl Locator {
             .phrase_vectors
             .lock()
             .unwrap_or_else(|e| e.into_inner());
-        Ok(phrases.iter().map(|p| known[p].clone()).collect())
+        phrases
+            .iter()
+            .map(|p| {
+                known.get(p).cloned().ok_or_else(|| {
+                    LocateError::Invalid(format!("the text encoder gave no vector for {p:?}"))
+                })
+            })
+            .collect()
     }
 
     /// The answer for one encoded vector per part (`queries`, L2-normalised), fused; the
