@@ -269,17 +269,7 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     // The tiny model with a calibration (the demo model's curves under its fingerprint), so
     // that a negated phrase counts against views.
     let model = copy_of_tiny_model(dir.path());
-    run_ok(&[
-        "index",
-        "--data",
-        d,
-        "--all",
-        "--model",
-        model.to_str().unwrap(),
-        "--index",
-        i,
-        "-q",
-    ]);
+    crate::util::index_with(d, model.to_str().unwrap(), i);
     let info: Value = serde_json::from_str(&run_ok(&["info", "--index", i, "--json"])).unwrap();
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/demo/calibration.json");
     let mut calibration: Value = serde_json::from_slice(&std::fs::read(demo).unwrap()).unwrap();

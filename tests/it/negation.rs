@@ -30,17 +30,11 @@ fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
         "--negations-per-view",
         "1",
     ]);
-    run_ok(&[
-        "index",
-        "--data",
+    crate::util::index_with(
         data.to_str().unwrap(),
-        "--all",
-        "--model",
         model.to_str().unwrap(),
-        "--index",
         index.to_str().unwrap(),
-        "-q",
-    ]);
+    );
     (data, index, model)
 }
 

@@ -131,17 +131,13 @@ pub fn write_panorama(path: &Path, id: &str, seed: u32) {
 
 /// `vlloc index --data DATA --all --model <tiny CLIP> --index INDEX -q`, asserting success.
 pub fn index_tiny(data: &str, index: &str) {
-    let model = tiny_model();
+    index_with(data, tiny_model().to_str().unwrap(), index);
+}
+
+/// `vlloc index --data DATA --all --model MODEL --index INDEX -q`, asserting success.
+pub fn index_with(data: &str, model: &str, index: &str) {
     run_ok(&[
-        "index",
-        "--data",
-        data,
-        "--all",
-        "--model",
-        model.to_str().unwrap(),
-        "--index",
-        index,
-        "-q",
+        "index", "--data", data, "--all", "--model", model, "--index", index, "-q",
     ]);
 }
 
