@@ -126,6 +126,18 @@ pub struct LocateRequest {
     pub negation: NegationMode,
     /// How many yes/no questions to suggest (per scan only; at most [`MAX_SUGGESTIONS`]).
     pub suggest: usize,
+    /// Structured answers to questions ("table" = yes), fused after the turns: a yes weighs
+    /// each view by q(thing | view), a no by 1 − q. At most [`MAX_TURNS`].
+    pub answers: Vec<Answer>,
+}
+
+/// A structured answer: whether the person sees a thing (a category as suggestions name it).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Answer {
+    /// The category ("table", "kitchen").
+    pub category: String,
+    /// Yes, it is in view (or: yes, I am in that room).
+    pub yes: bool,
 }
 
 impl LocateRequest {
@@ -141,6 +153,7 @@ impl LocateRequest {
             pooling: Pooling::Max,
             negation: NegationMode::Read,
             suggest: 0,
+            answers: Vec::new(),
         }
     }
 
@@ -386,18 +399,43 @@ impl Locator {
         let t0 = Instant::now();
         let tokenizer = self.encoder.tokenizer();
         let mut read = read_turns(tokenizer, &request.turns, request.negation)?;
+        if request.answers.len() > MAX_TURNS {
+            return Err(LocateError::Invalid(format!(
+                "{} answers are over the limit of {MAX_TURNS}",
+                request.answers.len()
+            )));
+        }
+        for (k, answer) in request.answers.iter().enumerate() {
+            let phrase = evidence::phrase_of(answer.category.trim());
+            let tokens = tokenizer.encode(&phrase)?;
+            read.parts.push((
+                Evidence {
+                    turn: request.turns.len() + k,
+                    part: crate::conversation::split::Part {
+                        text: phrase,
+                        kind: PartKind::Whole,
+                        tokens: tokens.untruncated_len,
+                        clause_exceeds_context: tokens.truncated,
+                    },
+                    polarity: if answer.yes {
+                        Polarity::Present
+                    } else {
+                        Polarity::Against
+                    },
+                },
+                tokens,
+            ));
+        }
         let mut warnings = Vec::new();
-        if self.calibration.is_none()
-            && read.parts.iter().any(|p| p.0.polarity == Polarity::Against)
-        {
+        if self.calibration.is_none() && read.parts.iter().any(|p| p.0.polarity != Polarity::For) {
             let phrases: Vec<&str> = read
                 .parts
                 .iter()
-                .filter(|p| p.0.polarity == Polarity::Against)
+                .filter(|p| p.0.polarity != Polarity::For)
                 .map(|p| p.0.part.text.as_str())
                 .collect();
             warnings.push(format!(
-                "{}; what the query says is absent ({}) was not used",
+                "{}; what the query says is or is not in view ({}) was not used",
                 self.calibration_unused
                     .as_deref()
                     .unwrap_or("the model has no calibration.json (fit one with vlloc calibrate)"),

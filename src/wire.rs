@@ -99,8 +99,9 @@ pub struct TurnJson {
     pub split: String,
     /// Still longer than the context, so cut by the encoder.
     pub truncated: bool,
-    /// `for` (a description of the place) or `against` (a phrase said to be absent, which
-    /// weighs each view by the probability that it does not show it).
+    /// `for` (a description of the place), `against` (a phrase said to be absent, which
+    /// weighs each view by the probability that it does not show it) or `present` (a
+    /// structured yes, weighing each view by the probability that it shows it).
     pub evidence: String,
 }
 

@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 
 use super::args::{IndexDir, IndexModel, Output, Threads, read_at_most};
 use vlloc::conversation::evidence::NegationMode;
-use vlloc::locate::{LocateRequest, LocateResult, Locator, MAX_TURNS};
+use vlloc::locate::{Answer, LocateRequest, LocateResult, Locator, MAX_TURNS};
 use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
 use vlloc::rerank::RerankMode;
@@ -43,6 +43,10 @@ pub struct LocateArgs {
     /// information gain; needs --scan and the model's calibration; at most 20).
     #[arg(long, value_name = "N", default_value_t = 0, requires = "scan")]
     pub suggest: usize,
+    /// A structured answer to a question, CATEGORY=yes|no ("table=no"), fused after the
+    /// turns; repeatable. Needs the model's calibration.
+    #[arg(long = "answer", value_name = "CATEGORY=yes|no", value_parser = parse_answer)]
+    pub answers: Vec<Answer>,
     #[command(flatten)]
     pub output: Output,
     /// Write a top-down SVG map of the scan's probabilities (needs --scan).
@@ -105,6 +109,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         pooling: args.pooling,
         negation: NegationMode::Read,
         suggest: args.suggest,
+        answers: args.answers.clone(),
     };
     let result = locator.locate(&request)?;
     for warning in &result.warnings {
@@ -188,6 +193,9 @@ pub(crate) fn write_scan_map(
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
+    if !args.answers.is_empty() {
+        bail!("--answer is not sent to a server yet: say the answer as a turn (\"no table\")");
+    }
     let mut turns = turns_of(args)?;
     let (text, turns) = if turns.len() == 1 {
         (turns.pop(), None)
@@ -272,6 +280,25 @@ fn read_turns(path: &Path) -> Result<Vec<String>> {
         bail!("--turns {}: the file has no turns", path.display());
     }
     Ok(turns)
+}
+
+/// `CATEGORY=yes|no` of `--answer`.
+fn parse_answer(text: &str) -> Result<Answer, String> {
+    let (category, said) = text
+        .rsplit_once('=')
+        .ok_or_else(|| format!("{text:?}: expected CATEGORY=yes or CATEGORY=no"))?;
+    let yes = match said.trim().to_lowercase().as_str() {
+        "yes" | "y" | "true" => true,
+        "no" | "n" | "false" => false,
+        other => return Err(format!("{text:?}: the answer is yes or no, not {other:?}")),
+    };
+    if category.trim().is_empty() {
+        return Err(format!("{text:?}: no category before the ="));
+    }
+    Ok(Answer {
+        category: category.trim().to_string(),
+        yes,
+    })
 }
 
 /// Warns for each part the encoder still had to cut: a clause (or word) longer than the

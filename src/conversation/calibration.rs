@@ -155,6 +155,11 @@ impl Logistic {
     pub fn log_absent(&self, s: f64, in_room: bool) -> f64 {
         -softplus(self.logit(s, in_room))
     }
+
+    /// ln q, exact where q is within rounding of 0.
+    pub fn log_present(&self, s: f64, in_room: bool) -> f64 {
+        -softplus(-self.logit(s, in_room))
+    }
 }
 
 /// One fitting example: a phrase's score against a view, whether the building's annotation

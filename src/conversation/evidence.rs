@@ -28,6 +28,8 @@ pub enum Polarity {
     For,
     /// The text names something said to be absent.
     Against,
+    /// The text names something a person said yes to seeing (a structured answer).
+    Present,
 }
 
 impl Polarity {
@@ -36,6 +38,7 @@ impl Polarity {
         match self {
             Polarity::For => "for",
             Polarity::Against => "against",
+            Polarity::Present => "present",
         }
     }
 }
@@ -215,6 +218,15 @@ pub enum Term {
         /// one; used in the scans whose annotation can tell ([`Term::annotated`]).
         annotated: Option<Logistic>,
     },
+    /// ln q: a phrase a person said yes to seeing.
+    Present {
+        /// The phrase ("a table").
+        phrase: String,
+        /// Its curve of the score alone.
+        curve: Logistic,
+        /// Its annotated curve, as for [`Term::Against`].
+        annotated: Option<Logistic>,
+    },
 }
 
 impl Term {
@@ -233,6 +245,11 @@ impl Term {
                 curve: *c.visibility.curve(text),
                 annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
             }),
+            Polarity::Present => calibration.map(|c| Term::Present {
+                phrase: text.to_string(),
+                curve: *c.visibility.curve(text),
+                annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
+            }),
         }
     }
 
@@ -242,6 +259,11 @@ impl Term {
     pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<bool>> {
         match self {
             Term::Against {
+                phrase,
+                annotated: Some(_),
+                ..
+            }
+            | Term::Present {
                 phrase,
                 annotated: Some(_),
                 ..
@@ -263,6 +285,14 @@ impl Term {
                 Some(in_room),
             ) => curve.log_absent(f64::from(s), in_room),
             (Term::Against { curve, .. }, _) => curve.log_absent(f64::from(s), false),
+            (
+                Term::Present {
+                    annotated: Some(curve),
+                    ..
+                },
+                Some(in_room),
+            ) => curve.log_present(f64::from(s), in_room),
+            (Term::Present { curve, .. }, _) => curve.log_present(f64::from(s), false),
         }
     }
 }

@@ -189,6 +189,7 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         pooling: Pooling::Max,
         negation: NegationMode::Read,
         suggest: body.suggest.unwrap_or(0),
+        answers: Vec::new(),
     };
     let result = state
         .computing(|| locator.locate(&req))

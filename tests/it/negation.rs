@@ -202,6 +202,40 @@ fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
             u / z
         );
     }
+    // A structured answer: no is the same evidence as the negation, yes weighs by q.
+    let (answered_no, _) = locate_json(&index, &scan, &["--answer", "window=no", "A bathroom."]);
+    assert_eq!(by_view(&answered_no), n);
+    let (answered_yes, _) = locate_json(&index, &scan, &["--answer", "window=yes", "A bathroom."]);
+    assert_eq!(answered_yes["turns"][1]["evidence"], "present");
+    let y = by_view(&answered_yes);
+    let unnormalised: Vec<(String, f64)> = p
+        .iter()
+        .map(|(v, (_, prob))| {
+            let q = 1.0 / (1.0 + (-(a * w[v].0 + b)).exp());
+            (v.clone(), prob * q)
+        })
+        .collect();
+    let z: f64 = unnormalised.iter().map(|u| u.1).sum();
+    for (v, u) in &unnormalised {
+        assert!(
+            (y[v].1 - u / z).abs() < 1e-5,
+            "view {v}: {} against {}",
+            y[v].1,
+            u / z
+        );
+    }
+    let bad = run_err(&[
+        "locate",
+        "--index",
+        index.to_str().unwrap(),
+        "--scan",
+        &scan,
+        "--answer",
+        "window=maybe",
+        "A hall.",
+    ]);
+    assert!(bad.contains("yes or no"), "{bad}");
+
     // A dialogue of two descriptions is fused at the fitted temperature.
     let (one, _) = locate_json(&index, &scan, &["A bathroom."]);
     let (other, _) = locate_json(&index, &scan, &["There's a sink."]);
