@@ -427,21 +427,15 @@ impl Locator {
             ));
         }
         let mut warnings = Vec::new();
-        if self.calibration.is_none() && read.parts.iter().any(|p| p.0.polarity != Polarity::For) {
-            let phrases: Vec<&str> = read
-                .parts
-                .iter()
-                .filter(|p| p.0.polarity != Polarity::For)
-                .map(|p| p.0.part.text.as_str())
-                .collect();
+        let unweighed = read.keep_weighable(self.calibration.is_some());
+        if !unweighed.is_empty() {
             warnings.push(format!(
                 "{}; what the query says is or is not in view ({}) was not used",
                 self.calibration_unused
                     .as_deref()
                     .unwrap_or("the model has no calibration.json (fit one with vlloc calibrate)"),
-                phrases.join(", ")
+                unweighed.join(", ")
             ));
-            read.parts.retain(|p| p.0.polarity == Polarity::For);
         }
         for &turn in &read.unasked_answers {
             warnings.push(format!(
@@ -450,13 +444,7 @@ impl Locator {
                 request.turns[turn]
             ));
         }
-        if read.parts.is_empty() {
-            return Err(LocateError::Invalid(
-                "the query names nothing to look for: say what you see (what is not there \
-                 counts too: \"there is no window\")"
-                    .into(),
-            ));
-        }
+        read.check_not_empty()?;
         let tokens: Vec<Tokens> = read.parts.iter().map(|(_, t)| t.clone()).collect();
         let embeddings = self.encoder.encode_tokens(&tokens)?;
         let encode_ms = ms(t0);
@@ -1135,6 +1123,33 @@ pub struct ReadQuery {
     pub parts: Vec<(Evidence, Tokens)>,
     /// Turns that are a bare "no" to a question not asked here: no evidence.
     pub unasked_answers: Vec<usize>,
+}
+
+impl ReadQuery {
+    /// Without a calibration (`calibrated` false), leaves out the pieces only a calibration
+    /// can weigh (what is said to be or not to be in view) and returns their texts.
+    pub fn keep_weighable(&mut self, calibrated: bool) -> Vec<String> {
+        if calibrated {
+            return Vec::new();
+        }
+        let (kept, left): (Vec<_>, Vec<_>) = std::mem::take(&mut self.parts)
+            .into_iter()
+            .partition(|(e, _)| e.polarity == Polarity::For);
+        self.parts = kept;
+        left.into_iter().map(|(e, _)| e.part.text).collect()
+    }
+
+    /// Refuses a query left with nothing to encode.
+    pub fn check_not_empty(&self) -> Result<(), LocateError> {
+        if self.parts.is_empty() {
+            return Err(LocateError::Invalid(
+                "the query names nothing to look for: say what you see (what is not there \
+                 counts too: \"there is no window\")"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Reads a query's turns into evidence, at most [`MAX_PARTS`] pieces. `vlloc eval` reads

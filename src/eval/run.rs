@@ -313,28 +313,20 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         } else {
             &q.turns[..]
         };
-        let read = crate::locate::read_turns(encoder.tokenizer(), turns, config.negation).map_err(
-            |e| {
-                EvalRunError::Locate(crate::locate::LocateError::Invalid(format!(
-                    "query {}: {e}",
-                    q.id
-                )))
-            },
-        )?;
+        let in_query = |e: LocateError| {
+            EvalRunError::Locate(LocateError::Invalid(format!("query {}: {e}", q.id)))
+        };
+        let mut read = crate::locate::read_turns(encoder.tokenizer(), turns, config.negation)
+            .map_err(in_query)?;
         over_context += read.parts.iter().filter(|(_, t)| t.truncated).count();
         // Without a calibration a phrase said to be absent cannot be weighed, as in locate.
+        read.keep_weighable(calibration.is_some());
+        read.check_not_empty().map_err(in_query)?;
         let pieces: Vec<(Polarity, String)> = read
             .parts
             .into_iter()
-            .filter(|(e, _)| calibration.is_some() || e.polarity == Polarity::For)
             .map(|(e, _)| (e.polarity, e.part.text))
             .collect();
-        if pieces.is_empty() {
-            return Err(EvalRunError::Locate(LocateError::Invalid(format!(
-                "query {}: it names nothing to look for",
-                q.id
-            ))));
-        }
         parts.insert(q.id.as_str(), pieces);
     }
     // Encode each distinct part once, in batches of similar token length (a batch is
