@@ -299,16 +299,8 @@ fn dialogue_examples(
     Ok(examples)
 }
 
-/// Text vectors of `texts`, in order, in batches the encoder accepts.
+/// Text vectors of `texts`, in order.
 fn encode(encoder: &TextEncoder, texts: &[String]) -> Result<Vec<Vec<f32>>, CalibrateError> {
-    let mut out = Vec::with_capacity(texts.len());
-    for chunk in texts.chunks(crate::index::MAX_BATCH.min(64)) {
-        let tokens = chunk
-            .iter()
-            .map(|t| encoder.tokenizer().encode(t))
-            .collect::<Result<Vec<_>, _>>()?;
-        let embeddings = encoder.encode_tokens(&tokens)?;
-        out.extend(embeddings.rows().map(<[f32]>::to_vec));
-    }
-    Ok(out)
+    let (_, embeddings) = encoder.encode_texts(texts)?;
+    Ok(embeddings.rows().map(<[f32]>::to_vec).collect())
 }

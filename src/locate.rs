@@ -609,11 +609,7 @@ impl Locator {
             missing
         };
         if !missing.is_empty() {
-            let tokens = missing
-                .iter()
-                .map(|p| self.encoder.tokenizer().encode(p))
-                .collect::<Result<Vec<_>, _>>()?;
-            let embeddings = self.encoder.encode_tokens(&tokens)?;
+            let (_, embeddings) = self.encoder.encode_texts(&missing)?;
             let mut known = self
                 .phrase_vectors
                 .lock()
