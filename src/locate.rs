@@ -548,24 +548,12 @@ impl Locator {
             .into_iter()
             .zip(phrases)
             .zip(&vectors)
-            .map(|((category, phrase), vector)| {
-                let scores = score_views(slice, vector, request.pooling);
-                let in_room = calibration
-                    .annotated
-                    .as_ref()
-                    .and_then(|_| crate::conversation::annotation::in_room(&slice.scan, &phrase));
-                let curve = match (&calibration.annotated, &in_room) {
-                    (Some(a), Some(_)) => *a.curve(&phrase),
-                    _ => *calibration.visibility.curve(&phrase),
-                };
-                let q: Vec<f64> = scores
-                    .iter()
-                    .enumerate()
-                    .map(|(v, s)| {
-                        let here = in_room.as_ref().is_some_and(|r| r[v]);
-                        s.map_or(0.0, |s| curve.probability(f64::from(s), here))
-                    })
-                    .collect();
+            .filter_map(|((category, phrase), vector)| {
+                // q(thing | view) as a yes would weigh it: the same curve, annotated or not.
+                let present = Term::new(Polarity::Present, &phrase, 0.0, Some(calibration))?;
+                let scores = vec![score_views(slice, vector, request.pooling)];
+                let ln_q = evidence::log_likelihoods(&scores, &[present], &slice.scan);
+                let q: Vec<f64> = ln_q[0].iter().map(|l| l.map_or(0.0, f64::exp)).collect();
                 let (gain_bits, p_yes) =
                     crate::conversation::asking::expected_gain(&p, &q, rooms.as_deref());
                 let is_room = crate::dataset::REGION_LABELS
@@ -576,13 +564,13 @@ impl Locator {
                 } else {
                     format!("Do you see {phrase}?")
                 };
-                Suggestion {
+                Some(Suggestion {
                     question,
                     category,
                     phrase,
                     gain_bits,
                     p_yes,
-                }
+                })
             })
             .filter(|s| s.gain_bits > 1e-9)
             .collect();
