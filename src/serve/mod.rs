@@ -11,8 +11,8 @@
 //! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
 //! - `GET /scans` → the index's scans, for the page's picker.
 //! - `POST /map` (the body of `/locate`, with a scan) → `{"scan", "svg", "distances",
-//!   "order"}`: `locate --map`'s drawing, each result's graph distance to the best guess, the
-//!   whole ranking.
+//!   "order", "answer"}`: `locate --map`'s drawing, each result's graph distance to the best
+//!   guess, the whole ranking, and `/locate`'s own answer (so the page locates once a turn).
 //! - `GET /thumbnail/<scan>/<view>`, `GET /panorama/<scan>/<view>` → a JPEG of the view's
 //!   panorama from `--data`, cached in the index directory ([`thumbs`]).
 //!
@@ -208,6 +208,17 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
 fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
     let Located { req, result, .. } = locate_body(state, body)?;
+    let answer = answer_document(state, &req, &result, started);
+    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
+}
+
+/// The document `/locate` answers with (warnings printed once per generation).
+fn answer_document(
+    state: &State,
+    req: &LocateRequest,
+    result: &vlloc::locate::LocateResult,
+    started: Instant,
+) -> Answer {
     if !result.warnings.is_empty() {
         let mut warned = state.warned.lock().unwrap_or_else(|p| p.into_inner());
         if *warned != Some(result.generation) {
@@ -217,20 +228,20 @@ fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
             }
         }
     }
-    let answer = Answer {
-        locate: LocateJson::new(&req, &result),
+    Answer {
+        locate: LocateJson::new(req, result),
         generation: result.generation,
         timings: TimingsJson {
             stages: result.timings,
             total_ms: started.elapsed().as_secs_f64() * 1e3,
         },
-    };
-    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
+    }
 }
 
 /// `POST /map`: the same body as `/locate` (a scan is needed), answered with the map of
 /// `vlloc locate --map` and each result's graph distance to the best guess.
 fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
+    let started = Instant::now();
     let Located {
         req,
         result,
@@ -257,13 +268,23 @@ fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
         .iter()
         .map(|&v| slice.scan.views[v].id.as_str())
         .collect();
-    let answer = serde_json::json!({
-        "scan": scan,
-        "svg": String::from_utf8_lossy(&svg),
-        "distances": distances,
-        "order": order,
-    });
-    Ok(answer.to_string())
+    // A struct, not a json! value: its f32s print as /locate prints them.
+    #[derive(serde::Serialize)]
+    struct MapAnswer<'a> {
+        scan: &'a str,
+        svg: std::borrow::Cow<'a, str>,
+        distances: Vec<Option<f32>>,
+        order: Vec<&'a str>,
+        answer: Answer,
+    }
+    let answer = MapAnswer {
+        scan,
+        svg: String::from_utf8_lossy(&svg),
+        distances,
+        order,
+        answer: answer_document(state, &req, &result, started),
+    };
+    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
 }
 
 /// `GET /scans`: the index's scans, for the page's picker.

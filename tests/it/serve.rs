@@ -320,6 +320,17 @@ fn every_route_refuses_foreign_hosts_and_origins_and_the_page_has_a_csp() {
     );
     let (status, text) = raw_request(&server.url, raw.as_bytes());
     assert_eq!(status, 400, "{text}");
+    // POST /map carries /locate's own answer for the same body: the page locates once.
+    let (_, located) = post(&server.url, &body);
+    let mut map = agent()
+        .post(&format!("{}/map", server.url))
+        .header("Content-Type", "application/json")
+        .send(&body)
+        .unwrap();
+    let map: serde_json::Value =
+        serde_json::from_str(&map.body_mut().read_to_string().unwrap()).unwrap();
+    assert_eq!(map["answer"]["results"], located["results"]);
+    assert_eq!(map["answer"]["rooms"], located["rooms"]);
     for path in [
         format!("/thumbnail/{scan}/..%2F..%2Fetc%2Fpasswd"),
         "/thumbnail/NOPE/x".to_string(),

@@ -1,5 +1,5 @@
-// vlloc serve's page: a conversation about where a person is, answered by POST /locate,
-// drawn by POST /map (the SVG of `vlloc locate --map`). No framework, nothing from
+// vlloc serve's page: a conversation about where a person is, answered and drawn by one
+// POST /map (/locate's answer and the SVG of `vlloc locate --map`). No framework, nothing from
 // elsewhere; every text from a request or an answer goes in as text, never as markup.
 "use strict";
 
@@ -203,10 +203,9 @@ async function ask(said) {
   $("send").disabled = true;
   status(`Locating (${state.turns.length} turn${state.turns.length > 1 ? "s" : ""})…`);
   try {
-    const [answer, map] = await Promise.all([
-      call("POST", "/locate", { ...body, suggest: SUGGESTIONS }),
-      call("POST", "/map", body),
-    ]);
+    // One request: /map answers with the drawing and /locate's own document.
+    const map = await call("POST", "/map", { ...body, suggest: SUGGESTIONS });
+    const answer = map.answer;
     if (asked !== state.asked) return;
     input.value = "";
     showTurns(answer);
