@@ -340,11 +340,6 @@ impl Locator {
         })
     }
 
-    /// The model's conversation calibration, if it has one fitted for it.
-    pub fn calibration(&self) -> Option<&Calibration> {
-        self.calibration.as_deref()
-    }
-
     /// The same encoder over another snapshot (the server's reload on commit).
     pub fn with_snapshot(&self, snapshot: Snapshot) -> Locator {
         Locator {
@@ -709,7 +704,7 @@ impl Locator {
             }
             Scoring::Fused(terms) => {
                 let log_likelihoods = evidence::log_likelihoods(&per_part, terms, &slice.scan);
-                let log_p = fusion::log_posterior_of(&log_likelihoods);
+                let log_p = fusion::log_posterior(&log_likelihoods);
                 (
                     mean_scores(&per_part, terms),
                     fusion::probabilities(&log_p),

@@ -19,8 +19,11 @@
 //! still has an answer) on pairs (score of "a c" against v, whether the synthetic renderer
 //! drew c in v) from `facts.jsonl`. A category with enough pairs of both kinds
 //! ([`MIN_PAIRS_PER_CLASS`]) gets a curve of its own; every other phrase uses the shared
-//! curve fitted on all pairs. A negated phrase then weighs a view by 1 − q
-//! ([`Visibility::log_absent`]).
+//! curve fitted on all pairs. Where the validation buildings annotate their objects, the same
+//! curves are also fitted with a second input, whether the building's `.house` objects put c
+//! in v's room ([`Calibration::annotated`], [`super::annotation`]). A negated phrase then
+//! weighs a view by 1 − q ([`Logistic::log_absent`]), a structured yes by q
+//! ([`Logistic::log_present`]).
 //!
 //! Without a calibration (a model nobody calibrated) fused turns use T = 1 and negated phrases
 //! are not used at all: a made-up curve could count a denial for what it denies.

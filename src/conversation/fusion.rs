@@ -20,7 +20,7 @@
 //! over-count evidence that repeats itself, so T for several turns is fitted on synthetic
 //! *validation* buildings by maximising the log-likelihood of the true view over dialogue
 //! queries. Evidence against (a phrase said to be absent) enters as its own log-likelihood
-//! term ([`log_posterior_of`], [`super::evidence`]).
+//! term ([`log_posterior`], [`super::evidence`]).
 //!
 //! **Rooms.** [`room_masses`] sums the posterior per room: P(r) = Σ_{v in r} p(v). A view
 //! without a room is a room of its own (the caller gives it a key of its own). The answer is
@@ -30,27 +30,10 @@
 use std::collections::HashMap;
 use std::hash::Hash;
 
-/// The fused, normalised log-posterior of every view: `Σ_k scale · scores[k][v] − log Z`.
-///
-/// `scores[k][v]` is turn k's score of view v (`None`: the view has no vector, for every
-/// turn); `scale` is λ = logit_scale / T. A view that any turn leaves without a score is
-/// `None` in the result and takes no part in Z. Every turn must score the same views.
-pub fn log_posterior(scores: &[Vec<Option<f32>>], scale: f64) -> Vec<Option<f64>> {
-    let terms: Vec<Vec<Option<f64>>> = scores
-        .iter()
-        .map(|turn| {
-            turn.iter()
-                .map(|s| s.map(|s| scale * f64::from(s)))
-                .collect()
-        })
-        .collect();
-    log_posterior_of(&terms)
-}
-
 /// The normalised log-posterior of every view from each piece of evidence's log-likelihood
 /// of it (`terms[k][v]`, up to a constant per k): `Σ_k terms[k][v] − log Z`. A view that any
 /// piece leaves without a term is `None` and takes no part in Z.
-pub fn log_posterior_of(terms: &[Vec<Option<f64>>]) -> Vec<Option<f64>> {
+pub fn log_posterior(terms: &[Vec<Option<f64>>]) -> Vec<Option<f64>> {
     let views = terms.first().map_or(0, Vec::len);
     let fused: Vec<Option<f64>> = (0..views)
         .map(|v| terms.iter().map(|t| t.get(v).copied().flatten()).sum())
@@ -132,6 +115,18 @@ pub fn ambiguous(mut masses: impl Iterator<Item = f64>) -> bool {
 mod tests {
     use super::*;
 
+    /// Each turn's descriptions' log-likelihood terms: its scores times λ.
+    fn scaled(scores: &[Vec<Option<f32>>], scale: f64) -> Vec<Vec<Option<f64>>> {
+        scores
+            .iter()
+            .map(|turn| {
+                turn.iter()
+                    .map(|s| s.map(|s| scale * f64::from(s)))
+                    .collect()
+            })
+            .collect()
+    }
+
     #[test]
     fn fusion_is_the_renormalised_product_of_per_turn_softmaxes() {
         let turns = vec![
@@ -139,7 +134,7 @@ mod tests {
             vec![Some(0.05f32), Some(0.20), None, Some(0.15)],
         ];
         let scale = 100.0;
-        let log_p = log_posterior(&turns, scale);
+        let log_p = log_posterior(&scaled(&turns, scale));
         let softmax = |t: &[Option<f32>]| -> Vec<f64> {
             let e: Vec<f64> = t
                 .iter()
@@ -163,17 +158,17 @@ mod tests {
     #[test]
     fn many_sharp_turns_keep_their_order_where_probabilities_underflow() {
         let turn = vec![Some(0.9f32), Some(0.5), Some(0.1)];
-        let log_p = log_posterior(&vec![turn; 30], 100.0);
+        let log_p = log_posterior(&scaled(&vec![turn; 30], 100.0));
         let p = probabilities(&log_p);
         assert_eq!(p, vec![1.0, 0.0, 0.0]);
         assert_eq!(ranked_by_log_probability(&log_p), vec![0, 1, 2]);
         assert!(log_p.iter().flatten().all(|l| l.is_finite()));
         assert!(
-            log_posterior(&[vec![None, None]], 1.0)
+            log_posterior(&scaled(&[vec![None, None]], 1.0))
                 .iter()
                 .all(Option::is_none)
         );
-        assert!(log_posterior(&[], 1.0).is_empty());
+        assert!(log_posterior(&[]).is_empty());
     }
 
     #[test]
