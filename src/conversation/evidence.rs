@@ -208,62 +208,46 @@ pub enum Term {
         /// λ = logit_scale / T.
         scale: f64,
     },
-    /// ln(1 − q): a phrase said to be absent.
-    Against {
+    /// ln(1 − q) for a phrase said to be absent, ln q for a structured yes.
+    Visible {
         /// The phrase ("a window").
         phrase: String,
+        /// A yes (the thing is in view); else it is said to be absent.
+        seen: bool,
         /// Its curve of the score alone.
         curve: Logistic,
         /// Its curve of the score and the building's annotation, when the calibration has
         /// one; used in the scans whose annotation can tell ([`Term::annotated`]).
         annotated: Option<Logistic>,
     },
-    /// ln q: a phrase a person said yes to seeing.
-    Present {
-        /// The phrase ("a table").
-        phrase: String,
-        /// Its curve of the score alone.
-        curve: Logistic,
-        /// Its annotated curve, as for [`Term::Against`].
-        annotated: Option<Logistic>,
-    },
 }
 
 impl Term {
     /// The term of a piece of evidence: `scale` for what is there, the phrase's curves for
-    /// what is not (None for that without a calibration).
+    /// what is said to be or not to be in view (None for that without a calibration).
     pub fn new(
         polarity: Polarity,
         text: &str,
         scale: f64,
         calibration: Option<&Calibration>,
     ) -> Option<Term> {
-        match polarity {
-            Polarity::For => Some(Term::For { scale }),
-            Polarity::Against => calibration.map(|c| Term::Against {
-                phrase: text.to_string(),
-                curve: *c.visibility.curve(text),
-                annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
-            }),
-            Polarity::Present => calibration.map(|c| Term::Present {
-                phrase: text.to_string(),
-                curve: *c.visibility.curve(text),
-                annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
-            }),
+        if polarity == Polarity::For {
+            return Some(Term::For { scale });
         }
+        calibration.map(|c| Term::Visible {
+            phrase: text.to_string(),
+            seen: polarity == Polarity::Present,
+            curve: *c.visibility.curve(text),
+            annotated: c.annotated.as_ref().map(|a| *a.curve(text)),
+        })
     }
 
-    /// For a phrase said to be absent with an annotated curve, whether the scan's annotation
-    /// puts it in each view's room ([`super::annotation::in_room`]); None otherwise (or when
-    /// the scan has no annotated objects).
+    /// For a phrase with an annotated curve, whether the scan's annotation puts it in each
+    /// view's room ([`super::annotation::in_room`]); None otherwise (or when the scan has no
+    /// annotated objects).
     pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<bool>> {
         match self {
-            Term::Against {
-                phrase,
-                annotated: Some(_),
-                ..
-            }
-            | Term::Present {
+            Term::Visible {
                 phrase,
                 annotated: Some(_),
                 ..
@@ -275,24 +259,24 @@ impl Term {
     /// The log-likelihood (up to a constant) of a view with score `s`; `in_room` is the
     /// annotation's word on it, where [`Term::annotated`] gave one.
     pub fn log_likelihood(&self, s: f32, in_room: Option<bool>) -> f64 {
-        match (self, in_room) {
-            (Term::For { scale }, _) => scale * f64::from(s),
-            (
-                Term::Against {
-                    annotated: Some(curve),
-                    ..
-                },
-                Some(in_room),
-            ) => curve.log_absent(f64::from(s), in_room),
-            (Term::Against { curve, .. }, _) => curve.log_absent(f64::from(s), false),
-            (
-                Term::Present {
-                    annotated: Some(curve),
-                    ..
-                },
-                Some(in_room),
-            ) => curve.log_present(f64::from(s), in_room),
-            (Term::Present { curve, .. }, _) => curve.log_present(f64::from(s), false),
+        match self {
+            Term::For { scale } => scale * f64::from(s),
+            Term::Visible {
+                seen,
+                curve,
+                annotated,
+                ..
+            } => {
+                let (curve, in_room) = match (annotated, in_room) {
+                    (Some(annotated), Some(in_room)) => (annotated, in_room),
+                    _ => (curve, false),
+                };
+                if *seen {
+                    curve.log_present(f64::from(s), in_room)
+                } else {
+                    curve.log_absent(f64::from(s), in_room)
+                }
+            }
         }
     }
 }
