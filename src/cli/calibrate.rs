@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use super::args::{IndexDir, IndexModel, Output, Threads};
 use vlloc::calibrate::{CalibrateRun, calibrate};
 use vlloc::conversation::calibration::CALIBRATION_FILE;
-use vlloc::store::fs::{rename_durably, temp_name};
+use vlloc::store::fs::{sync_dir, write_file_atomically};
 
 /// Arguments of `vlloc calibrate`.
 #[derive(Debug, clap::Args)]
@@ -51,12 +51,9 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
     let c = &fitted.calibration;
     let mut text = serde_json::to_string_pretty(c)?;
     text.push('\n');
-    let temp = temp_name(&path);
-    std::fs::write(&temp, &text).with_context(|| format!("writing {}", temp.display()))?;
-    std::fs::File::open(&temp)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", temp.display()))?;
-    rename_durably(&temp, &path)?;
+    write_file_atomically(&path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    sync_dir(&path)?;
     let mut out = std::io::stdout().lock();
     if args.output.json {
         serde_json::to_writer(&mut out, c)?;

@@ -10,7 +10,7 @@
 //! Files are written under a temporary name and renamed into place, so a reader never sees
 //! half of one; an index directory that cannot be written is served without a cache.
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use sha2::{Digest, Sha256};
 use vlloc::dataset::Dataset;
@@ -45,8 +45,6 @@ pub struct Thumbnails {
     pub dir: PathBuf,
     /// Set once the cache could not be written (said once on stderr).
     unwritable: AtomicBool,
-    /// Tells temporary files of concurrent requests apart.
-    counter: AtomicU64,
 }
 
 /// Why there is no image: HTTP status and message.
@@ -59,7 +57,6 @@ impl Thumbnails {
             data,
             dir: index.join(FOLDER),
             unwritable: AtomicBool::new(false),
-            counter: AtomicU64::new(0),
         }
     }
 
@@ -121,24 +118,10 @@ impl Thumbnails {
         Ok(jpeg)
     }
 
-    /// Writes `bytes` to `path` atomically: a temporary file, fsynced, then renamed.
+    /// Writes `bytes` to `path` atomically (a cache: no directory fsync).
     fn store(&self, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-        use std::io::Write;
         std::fs::create_dir_all(&self.dir)?;
-        let n = self.counter.fetch_add(1, Ordering::Relaxed);
-        let temp = self
-            .dir
-            .join(format!(".thumbnail.tmp-{}-{n}", std::process::id()));
-        let written = (|| {
-            let mut file = std::fs::File::create(&temp)?;
-            file.write_all(bytes)?;
-            file.sync_all()?;
-            std::fs::rename(&temp, path)
-        })();
-        if written.is_err() {
-            let _ = std::fs::remove_file(&temp);
-        }
-        written
+        vlloc::store::fs::write_file_atomically(path, bytes)
     }
 }
 

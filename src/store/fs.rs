@@ -35,6 +35,28 @@ pub fn temp_name(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
+/// Writes `bytes` to `path` so that it appears whole or not at all: a temporary file next to
+/// it (unique to this call, so concurrent writers of one path do not share it), fsynced,
+/// then renamed over `path`; the temporary file is removed when a step fails. Durable across
+/// a crash only after [`sync_dir`].
+pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static WRITES: AtomicU64 = AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, Ordering::Relaxed);
+    let temp = PathBuf::from(format!("{}-{n}", temp_name(path).display()));
+    let written = (|| {
+        let mut file = File::create(&temp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&temp, path)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&temp);
+    }
+    written
+}
+
 /// fsyncs the directory holding `path`, so a rename in it is durable.
 pub fn sync_dir(path: &Path) -> Result<(), StoreError> {
     let dir = path
@@ -56,6 +78,19 @@ pub fn rename_durably(from: &Path, to: &Path) -> Result<(), StoreError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_atomic_write_replaces_the_file_and_leaves_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.json");
+        write_file_atomically(&path, b"one").unwrap();
+        write_file_atomically(&path, b"two").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"two");
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().collect();
+        assert_eq!(names.len(), 1, "no temporary left behind");
+        let missing = dir.path().join("no/such/dir/f.json");
+        assert!(write_file_atomically(&missing, b"x").is_err());
+    }
 
     #[test]
     fn the_lock_is_exclusive_until_dropped() {
