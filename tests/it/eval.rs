@@ -1,7 +1,7 @@
 //! `vlloc eval` end to end with the tiny CLIP: every query accounted for, the random row
 //! equal to its analytic value, deterministic choices:N, per-query records.
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
@@ -231,20 +231,7 @@ fn choices_protocol_is_deterministic_and_per_query_records_are_complete() {
 #[test]
 fn synthetic_queries_with_the_tiny_model_random_row_including_same_room() {
     let dir = tempdir();
-    let data = dir.path().join("synth");
-    run_ok(&[
-        "synth",
-        "--out",
-        data.to_str().unwrap(),
-        "--scans",
-        "1",
-        "--seed",
-        "3",
-        "--width",
-        "256",
-    ]);
-    let idx = dir.path().join("index");
-    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
+    let (data, idx) = one_synthetic_scan_indexed(dir.path());
     let queries = data.join("queries.jsonl");
     let lines = std::fs::read_to_string(&queries)
         .unwrap()
@@ -410,21 +397,8 @@ fn way_episode(id: Value, scan: &str, view: &str, observer: &[&str]) -> Value {
 #[test]
 fn way_data_files_are_evaluated_as_dialogues_with_the_led_metrics() {
     let dir = tempdir();
-    let data = dir.path().join("synth");
-    run_ok(&[
-        "synth",
-        "--out",
-        data.to_str().unwrap(),
-        "--scans",
-        "1",
-        "--seed",
-        "3",
-        "--width",
-        "256",
-    ]);
-    let idx = dir.path().join("index");
+    let (data, idx) = one_synthetic_scan_indexed(dir.path());
     let i = idx.to_str().unwrap();
-    index_tiny(data.to_str().unwrap(), i);
     let dataset = vlloc::dataset::Dataset::open(&data).unwrap();
     let scan_id = dataset.scan_ids().unwrap()[0].clone();
     let scan = dataset.load_scan(&scan_id).unwrap();
@@ -719,4 +693,24 @@ fn way_damaged_files_are_errors_naming_the_file() {
         stderr.contains("jsonl") && stderr.contains("way"),
         "{stderr}"
     );
+}
+
+/// One synthetic building (seed 3, 256 px wide) under `dir/synth`, indexed with the tiny
+/// model under `dir/index`: (data, index).
+fn one_synthetic_scan_indexed(dir: &Path) -> (PathBuf, PathBuf) {
+    let data = dir.join("synth");
+    run_ok(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--scans",
+        "1",
+        "--seed",
+        "3",
+        "--width",
+        "256",
+    ]);
+    let idx = dir.join("index");
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
+    (data, idx)
 }
