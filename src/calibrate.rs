@@ -264,7 +264,7 @@ fn dialogue_examples(
         if slice.rows[target].is_empty() {
             continue;
         }
-        let read = read_turns(encoder.tokenizer(), &q.turns, NegationMode::Read)
+        let read = read_turns(encoder.tokenizer(), &q.turns, &[], NegationMode::Read)
             .map_err(|e| LocateError::Invalid(format!("query {}: {e}", q.id)))?;
         if read
             .parts

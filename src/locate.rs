@@ -23,6 +23,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::conversation::asking::{self, Question};
 use crate::conversation::calibration::{CALIBRATION_FILE, Calibration};
 use crate::conversation::evidence::{self, Evidence, NegationMode, Polarity, Term};
 use crate::conversation::fusion;
@@ -129,6 +130,10 @@ pub struct LocateRequest {
     /// Structured answers to questions ("table" = yes), fused after the turns: a yes weighs
     /// each view by q(thing | view), a no by 1 − q. At most [`MAX_TURNS`].
     pub answers: Vec<Answer>,
+    /// `asked[k]`: the category asked about before turn k, whose reply that turn is ("no",
+    /// "yes, there is one"); see [`crate::conversation::reply`]. Shorter than `turns` (or
+    /// empty) where nothing was asked.
+    pub asked: Vec<Option<String>>,
 }
 
 /// A structured answer: whether the person sees a thing (a category as suggestions name it).
@@ -154,6 +159,7 @@ impl LocateRequest {
             negation: NegationMode::Read,
             suggest: 0,
             answers: Vec::new(),
+            asked: Vec::new(),
         }
     }
 
@@ -294,6 +300,10 @@ pub struct LocateResult {
     pub suggestions: Vec<Suggestion>,
 }
 
+/// Questions per (scan, pooling), shared by a locator's clones of one snapshot.
+type QuestionCache =
+    Arc<std::sync::Mutex<std::collections::HashMap<(String, Pooling), Arc<Vec<Question>>>>>;
+
 /// A loaded text encoder and index snapshot (both shared: a server swaps snapshots).
 #[derive(Clone)]
 pub struct Locator {
@@ -308,8 +318,9 @@ pub struct Locator {
     calibration: Option<Arc<Calibration>>,
     /// Why a calibration beside the model is not used, told with every answer.
     calibration_unused: Option<String>,
-    /// Text vectors of the phrases suggestions ask about, encoded once per process.
-    phrase_vectors: Arc<std::sync::Mutex<std::collections::HashMap<String, Vec<f32>>>>,
+    /// The questions suggestions choose among, per scan and pooling, computed once per
+    /// snapshot ([`Locator::questions`]).
+    questions: QuestionCache,
 }
 
 impl Locator {
@@ -336,7 +347,7 @@ impl Locator {
             approx: false,
             calibration: calibration.map(Arc::new),
             calibration_unused,
-            phrase_vectors: Arc::default(),
+            questions: Arc::default(),
         })
     }
 
@@ -350,7 +361,7 @@ impl Locator {
             approx: self.approx,
             calibration: self.calibration.clone(),
             calibration_unused: self.calibration_unused.clone(),
-            phrase_vectors: Arc::clone(&self.phrase_vectors),
+            questions: Arc::default(),
         }
     }
 
@@ -393,7 +404,14 @@ impl Locator {
         check_turns(&request.turns)?;
         let t0 = Instant::now();
         let tokenizer = self.encoder.tokenizer();
-        let mut read = read_turns(tokenizer, &request.turns, request.negation)?;
+        if request.asked.len() > request.turns.len() {
+            return Err(LocateError::Invalid(format!(
+                "{} asked questions for {} turns: each reply is a turn",
+                request.asked.len(),
+                request.turns.len()
+            )));
+        }
+        let mut read = read_turns(tokenizer, &request.turns, &request.asked, request.negation)?;
         if request.answers.len() > MAX_TURNS {
             return Err(LocateError::Invalid(format!(
                 "{} answers are over the limit of {MAX_TURNS}",
@@ -517,102 +535,63 @@ impl Locator {
         };
         let slice = &self.snapshot.scans[scan];
         let said = request.description().to_lowercase();
-        let names: Vec<String> = asked_vocabulary(&slice.scan, calibration)
-            .into_iter()
-            .filter(|n| !said.contains(&n.to_lowercase()))
-            .collect();
-        let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
-        let vectors = self.phrase_vectors(&phrases)?;
+        let questions = self.questions(scan, calibration, request.pooling)?;
         let p: Vec<f64> = result
             .probabilities
             .iter()
             .map(|p| p.map_or(0.0, f64::from))
             .collect();
         // Over rooms when the rooms are what is in doubt; a view without one is its own.
-        let rooms: Option<Vec<usize>> = result.ambiguous.then(|| {
-            let regions = slice.scan.regions.len();
-            slice
-                .scan
-                .views
-                .iter()
-                .enumerate()
-                .map(|(v, view)| view.region.unwrap_or(regions + v))
-                .collect()
-        });
-        let mut out: Vec<Suggestion> = names
-            .into_iter()
-            .zip(phrases)
-            .zip(&vectors)
-            .filter_map(|((category, phrase), vector)| {
-                // q(thing | view) as a yes would weigh it: the same curve, annotated or not.
-                let present = Term::new(Polarity::Present, &phrase, 0.0, Some(calibration))?;
-                let scores = vec![score_views(slice, vector, request.pooling)];
-                let ln_q = evidence::log_likelihoods(&scores, &[present], &slice.scan);
-                let q: Vec<f64> = ln_q[0].iter().map(|l| l.map_or(0.0, f64::exp)).collect();
-                let (gain_bits, p_yes) =
-                    crate::conversation::asking::expected_gain(&p, &q, rooms.as_deref());
-                let is_room = crate::dataset::REGION_LABELS
-                    .iter()
-                    .any(|(_, name)| name.eq_ignore_ascii_case(&category));
-                let question = if is_room {
-                    format!("Are you in {phrase}?")
-                } else {
-                    format!("Do you see {phrase}?")
-                };
-                Some(Suggestion {
-                    question,
-                    category,
-                    phrase,
+        let rooms = result.ambiguous.then(|| room_of_each_view(&slice.scan));
+        let mut out: Vec<Suggestion> =
+            crate::conversation::asking::rank(&questions, &p, rooms.as_deref())
+                .into_iter()
+                .filter(|&(i, _, _)| !said.contains(&questions[i].category.to_lowercase()))
+                .map(|(i, gain_bits, p_yes)| Suggestion {
+                    question: questions[i].text(),
+                    category: questions[i].category.clone(),
+                    phrase: questions[i].phrase.clone(),
                     gain_bits,
                     p_yes,
                 })
-            })
-            .filter(|s| s.gain_bits > 1e-9)
-            .collect();
-        out.sort_by(|a, b| {
-            b.gain_bits
-                .total_cmp(&a.gain_bits)
-                .then_with(|| a.category.cmp(&b.category))
-        });
+                .collect();
         out.truncate(request.suggest);
         Ok(Ok(out))
     }
 
-    /// Text vectors of `phrases`, in order, encoding only those not seen before.
-    fn phrase_vectors(&self, phrases: &[String]) -> Result<Vec<Vec<f32>>, LocateError> {
-        let missing: Vec<&String> = {
-            let known = self
-                .phrase_vectors
-                .lock()
-                .unwrap_or_else(|e| e.into_inner());
-            let mut missing: Vec<&String> =
-                phrases.iter().filter(|p| !known.contains_key(*p)).collect();
-            missing.sort();
-            missing.dedup();
-            missing
+    /// The questions that can be asked about `scan` ([`asking::vocabulary`]) with their q
+    /// over its views: encoded and computed on the first suggestion for the scan, then kept
+    /// for this snapshot.
+    fn questions(
+        &self,
+        scan: &str,
+        calibration: &Calibration,
+        pooling: Pooling,
+    ) -> Result<Arc<Vec<Question>>, LocateError> {
+        let cached = |known: &std::collections::HashMap<(String, Pooling), Arc<Vec<Question>>>| {
+            known.get(&(scan.to_string(), pooling)).cloned()
         };
-        if !missing.is_empty() {
-            let (_, embeddings) = self.encoder.encode_texts(&missing)?;
-            let mut known = self
-                .phrase_vectors
-                .lock()
-                .unwrap_or_else(|e| e.into_inner());
-            for (p, row) in missing.into_iter().zip(embeddings.rows()) {
-                known.insert(p.clone(), row.to_vec());
-            }
+        if let Some(q) = cached(&self.questions.lock().unwrap_or_else(|e| e.into_inner())) {
+            return Ok(q);
         }
-        let known = self
-            .phrase_vectors
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        phrases
+        let slice = &self.snapshot.scans[scan];
+        let names = asking::vocabulary(&slice.scan, calibration);
+        let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
+        let (_, embeddings) = self.encoder.encode_texts(&phrases)?;
+        let questions: Vec<Question> = names
             .iter()
-            .map(|p| {
-                known.get(p).cloned().ok_or_else(|| {
-                    LocateError::Invalid(format!("the text encoder gave no vector for {p:?}"))
-                })
+            .zip(embeddings.rows())
+            .filter_map(|(name, vector)| {
+                let cosines = score_views(slice, vector, pooling);
+                Question::new(name, cosines, calibration, &slice.scan)
             })
-            .collect()
+            .collect();
+        let questions = Arc::new(questions);
+        self.questions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert((scan.to_string(), pooling), Arc::clone(&questions));
+        Ok(questions)
     }
 
     /// The answer for one encoded vector per part (`queries`, L2-normalised), fused; the
@@ -1136,6 +1115,7 @@ impl ReadQuery {
 pub fn read_turns(
     tokenizer: &crate::model::tokenize::ClipTokenizer,
     turns: &[String],
+    asked: &[Option<String>],
     negation: NegationMode,
 ) -> Result<ReadQuery, LocateError> {
     let context = tokenizer.context_length();
@@ -1148,7 +1128,7 @@ pub fn read_turns(
             .encode(t)
             .map_or(usize::MAX, |t| t.untruncated_len)
     };
-    let read = evidence::read_turns(turns, negation, context, count);
+    let read = evidence::read_turns(turns, asked, negation, context, count);
     if read.evidence.len() > MAX_PARTS {
         return Err(LocateError::Invalid(format!(
             "the query splits into more than {MAX_PARTS} parts of {context} tokens: say it in \
@@ -1201,32 +1181,12 @@ pub fn calibration_for(
     }
 }
 
-/// What can be asked about in `scan`: its annotated objects' categories (raw and mpcat40
-/// names, without the catch-alls) and its room types when it has objects, else the
-/// categories the calibration has curves for; sorted, without repeats.
-fn asked_vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
-    const CATCH_ALLS: [&str; 7] = [
-        "misc",
-        "objects",
-        "void",
-        "wall",
-        "floor",
-        "ceiling",
-        "unlabeled",
-    ];
-    let mut names: Vec<String> = if scan.objects.is_empty() {
-        calibration.visibility.categories.keys().cloned().collect()
-    } else {
-        scan.objects
-            .iter()
-            .flat_map(|o| [o.name.clone(), o.mpcat40.clone()])
-            .flatten()
-            .map(|n| n.replace('_', " "))
-            .chain(scan.regions.iter().map(|r| r.name().to_string()))
-            .collect()
-    };
-    names.retain(|n| !CATCH_ALLS.contains(&n.to_lowercase().as_str()) && !n.trim().is_empty());
-    names.sort();
-    names.dedup();
-    names
+/// Each view's room for the gain over rooms: its region, or a room of its own.
+pub fn room_of_each_view(scan: &Scan) -> Vec<usize> {
+    let regions = scan.regions.len();
+    scan.views
+        .iter()
+        .enumerate()
+        .map(|(v, view)| view.region.unwrap_or(regions + v))
+        .collect()
 }

@@ -348,12 +348,23 @@ fn utterance(data: &[u8]) -> Outcome {
     // Up to three turns, split where the input has a form feed.
     let turns: Vec<String> = text.split('\u{c}').take(3).map(str::to_string).collect();
     let words = |t: &str| t.split_whitespace().count() + 2;
-    for mode in [
+    // Read as said unprompted, and as replies to "Do you see a mirror?".
+    let replies = vec![Some("mirror".to_string()); turns.len()];
+    for (mode, asked) in [
         NegationMode::Read,
         NegationMode::Drop,
         NegationMode::Literal,
-    ] {
-        let read = read_turns(&turns, mode, 12, words);
+    ]
+    .into_iter()
+    .flat_map(|m| [(m, &[][..]), (m, &replies[..])])
+    {
+        let read = read_turns(&turns, asked, mode, 12, words);
+        if !asked.is_empty() {
+            assert!(
+                read.unasked_answers.is_empty(),
+                "every turn was asked: {read:?}"
+            );
+        }
         for e in &read.evidence {
             assert!(
                 e.turn < turns.len(),
@@ -364,7 +375,14 @@ fn utterance(data: &[u8]) -> Outcome {
                 assert!(words(&e.part.text) <= 12, "a piece over the context: {e:?}");
             }
             if mode != NegationMode::Read {
-                assert_eq!(e.polarity, Polarity::For, "{mode:?} kept evidence against");
+                assert_ne!(
+                    e.polarity,
+                    Polarity::Against,
+                    "{mode:?} kept evidence against"
+                );
+            }
+            if mode == NegationMode::Literal || asked.is_empty() {
+                assert_ne!(e.polarity, Polarity::Present, "a yes nobody was asked for");
             }
         }
         if mode == NegationMode::Literal {
@@ -373,7 +391,13 @@ fn utterance(data: &[u8]) -> Outcome {
     }
     // A turn without a negation word is one piece for, unchanged, when it fits.
     let plain = "a bed and a lamp by the window".to_string();
-    let read = read_turns(std::slice::from_ref(&plain), NegationMode::Read, 77, words);
+    let read = read_turns(
+        std::slice::from_ref(&plain),
+        &[],
+        NegationMode::Read,
+        77,
+        words,
+    );
     assert_eq!(read.evidence.len(), 1);
     assert_eq!(read.evidence[0].part.text, plain);
     Ok(())

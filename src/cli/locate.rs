@@ -47,6 +47,11 @@ pub struct LocateArgs {
     /// turns; repeatable. Needs the model's calibration.
     #[arg(long = "answer", value_name = "CATEGORY=yes|no", value_parser = parse_answer)]
     pub answers: Vec<Answer>,
+    /// The last turn replies to the question about CATEGORY (a suggestion's "category":
+    /// "mirror" for "Do you see a mirror?"), so "no", "I don't see one" or "yes" is read
+    /// as being about it. Needs the model's calibration.
+    #[arg(long, value_name = "CATEGORY")]
+    pub asked: Option<String>,
     #[command(flatten)]
     pub output: Output,
     /// Write a top-down SVG map of the scan's probabilities (needs --scan).
@@ -100,6 +105,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         _ => None,
     };
     let turns = turns_of(&args)?;
+    let turns_len = turns.len();
     let request = LocateRequest {
         turns,
         scan: args.scan.clone(),
@@ -110,6 +116,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         negation: NegationMode::Read,
         suggest: args.suggest,
         answers: args.answers.clone(),
+        asked: asked_of(&args, turns_len),
     };
     let result = locator.locate(&request)?;
     for warning in &result.warnings {
@@ -193,8 +200,10 @@ pub(crate) fn write_scan_map(
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
-    if !args.answers.is_empty() {
-        bail!("--answer is not sent to a server yet: say the answer as a turn (\"no table\")");
+    if !args.answers.is_empty() || args.asked.is_some() {
+        bail!(
+            "--answer and --asked are not sent to a server yet: say the answer as a turn (\"no table\")"
+        );
     }
     let mut turns = turns_of(args)?;
     let (text, turns) = if turns.len() == 1 {
@@ -221,6 +230,18 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         print_table(&mut out, &answer.locate, args.scan.is_none())?;
     }
     Ok(())
+}
+
+/// `--asked`: the question the last of `turns` turns replies to.
+fn asked_of(args: &LocateArgs, turns: usize) -> Vec<Option<String>> {
+    match &args.asked {
+        Some(category) if turns > 0 => {
+            let mut asked = vec![None; turns];
+            asked[turns - 1] = Some(category.trim().to_string());
+            asked
+        }
+        _ => Vec::new(),
+    }
 }
 
 /// The most bytes `--turns FILE` may have: [`MAX_TURNS`] turns of the longest accepted

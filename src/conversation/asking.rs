@@ -14,6 +14,116 @@
 //! ambiguous between rooms, the question that separates rooms is what helps the person, so
 //! the gain is taken over the room posterior instead (the views' masses summed per room; a
 //! view without a room is a room of its own). Pure arithmetic: nothing here encodes or reads.
+//!
+//! What can be asked about a building ([`vocabulary`]) and each question's q over its views
+//! ([`Question::new`], from the phrase's CLIP scores through the same curve a "yes" is
+//! weighed by) are computed once per scan; [`rank`] then orders them for a posterior.
+use super::calibration::Calibration;
+use super::evidence::{self, Polarity, Term};
+use crate::dataset::Scan;
+
+/// A yes/no question about one building: is this thing in view (or: is this the room)?
+#[derive(Debug, Clone, PartialEq)]
+pub struct Question {
+    /// The category, as facts.jsonl and the `.house` file name it ("piano", "kitchen").
+    pub category: String,
+    /// How a person says it ("a piano").
+    pub phrase: String,
+    /// It asks for a room type ("Are you in a kitchen?").
+    pub is_room: bool,
+    /// q(v): the probability of a yes at each of the scan's views (0 where a view has no
+    /// vector).
+    pub q: Vec<f64>,
+}
+
+impl Question {
+    /// The question about `category`, its q from the phrase's scores at the scan's views
+    /// (`cosines[v]`) through the curve a yes is weighed by (annotated where the scan's
+    /// annotation can tell); None when the calibration has no curve for it.
+    pub fn new(
+        category: &str,
+        cosines: Vec<Option<f32>>,
+        calibration: &Calibration,
+        scan: &Scan,
+    ) -> Option<Question> {
+        let phrase = evidence::phrase_of(category);
+        let present = Term::new(Polarity::Present, &phrase, 0.0, Some(calibration))?;
+        let ln_q = evidence::log_likelihoods(&[cosines], &[present], scan);
+        let q = ln_q[0].iter().map(|l| l.map_or(0.0, f64::exp)).collect();
+        Some(Question {
+            is_room: is_room_type(category),
+            category: category.to_string(),
+            phrase,
+            q,
+        })
+    }
+
+    /// How it is asked: "Do you see a piano?", "Are you in a kitchen?".
+    pub fn text(&self) -> String {
+        if self.is_room {
+            format!("Are you in {}?", self.phrase)
+        } else {
+            format!("Do you see {}?", self.phrase)
+        }
+    }
+}
+
+/// Whether `name` is a Matterport room type ("kitchen").
+pub fn is_room_type(name: &str) -> bool {
+    crate::dataset::REGION_LABELS
+        .iter()
+        .any(|(_, label)| label.eq_ignore_ascii_case(name))
+}
+
+/// What can be asked about in `scan`: its annotated objects' categories (raw and mpcat40
+/// names, without the catch-alls) and its room types when it has objects, else the
+/// categories the calibration has curves for; sorted, without repeats.
+pub fn vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
+    const CATCH_ALLS: [&str; 7] = [
+        "misc",
+        "objects",
+        "void",
+        "wall",
+        "floor",
+        "ceiling",
+        "unlabeled",
+    ];
+    let mut names: Vec<String> = if scan.objects.is_empty() {
+        calibration.visibility.categories.keys().cloned().collect()
+    } else {
+        scan.objects
+            .iter()
+            .flat_map(|o| [o.name.clone(), o.mpcat40.clone()])
+            .flatten()
+            .map(|n| n.replace('_', " "))
+            .chain(scan.regions.iter().map(|r| r.name().to_string()))
+            .collect()
+    };
+    names.retain(|n| !CATCH_ALLS.contains(&n.to_lowercase().as_str()) && !n.trim().is_empty());
+    names.sort();
+    names.dedup();
+    names
+}
+
+/// The questions worth asking over the posterior `p` (over the scan's views; `rooms` as in
+/// [`expected_gain`]), best first: (index into `questions`, gain in bits, p_yes), those that
+/// tell nothing left out, ties by category.
+pub fn rank(questions: &[Question], p: &[f64], rooms: Option<&[usize]>) -> Vec<(usize, f64, f64)> {
+    let mut ranked: Vec<(usize, f64, f64)> = questions
+        .iter()
+        .enumerate()
+        .map(|(i, question)| {
+            let (gain, p_yes) = expected_gain(p, &question.q, rooms);
+            (i, gain, p_yes)
+        })
+        .filter(|&(_, gain, _)| gain > 1e-9)
+        .collect();
+    ranked.sort_by(|a, b| {
+        b.1.total_cmp(&a.1)
+            .then_with(|| questions[a.0].category.cmp(&questions[b.0].category))
+    });
+    ranked
+}
 
 /// The expected information gain, in bits, of asking about a thing visible from view v with
 /// probability `q[v]`, over the posterior `p` (over views, or over the views' rooms when
@@ -87,6 +197,46 @@ mod tests {
         assert!(expected_gain(&p, &[0.5; 4], None).0 < 1e-12);
         let (one_bit, _) = expected_gain(&[0.25; 4], &[1.0, 1.0, 0.0, 0.0], None);
         assert!((one_bit - 1.0).abs() < 1e-12);
+    }
+
+    fn question(category: &str, q: &[f64]) -> Question {
+        Question {
+            category: category.into(),
+            phrase: format!("a {category}"),
+            is_room: false,
+            q: q.to_vec(),
+        }
+    }
+
+    #[test]
+    fn the_question_that_splits_two_equal_rooms_ranks_first() {
+        // Two rooms of two views each, equally likely: a bathtub only in room 1 splits them;
+        // a lamp in every view, and a door in none, tell nothing and are not offered.
+        let p = [0.25; 4];
+        let rooms = [0, 0, 1, 1];
+        let questions = [
+            question("lamp", &[0.9; 4]),
+            question("door", &[0.0; 4]),
+            question("towel", &[0.6, 0.4, 0.6, 0.4]),
+            question("bathtub", &[0.05, 0.05, 0.95, 0.95]),
+        ];
+        let ranked = rank(&questions, &p, Some(&rooms));
+        let order: Vec<&str> = ranked
+            .iter()
+            .map(|r| questions[r.0].category.as_str())
+            .collect();
+        assert_eq!(
+            order,
+            ["bathtub"],
+            "within-room questions tell nothing about rooms"
+        );
+        let over_views = rank(&questions, &p, None);
+        let order: Vec<&str> = over_views
+            .iter()
+            .map(|r| questions[r.0].category.as_str())
+            .collect();
+        assert_eq!(order, ["bathtub", "towel"]);
+        assert!((over_views[0].2 - 0.5).abs() < 1e-12, "p_yes");
     }
 
     #[test]

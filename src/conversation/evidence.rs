@@ -103,16 +103,46 @@ pub struct ReadTurns {
 
 /// Reads every turn into evidence (see the module docs); `count_tokens` counts a text's
 /// tokens as the encoder will (bos and eos included) and `context` is the encoder's limit.
+///
+/// `asked[k]`, where given, is the category vlloc asked about before turn k ("mirror" for
+/// "Do you see a mirror?"): that turn is read as the reply ([`super::reply`]). A "no" ("no",
+/// "I don't see one") is evidence against the asked thing; a "yes" is evidence that it is in
+/// view (ln q, as a structured yes), with what follows the yes read as more description
+/// unless it only restates the thing. Without a question asked, a bare "no" is no evidence
+/// ([`ReadTurns::unasked_answers`]) and a "yes" is read as written.
 pub fn read_turns(
     turns: &[String],
+    asked: &[Option<String>],
     mode: NegationMode,
     context: usize,
     count_tokens: impl Fn(&str) -> usize,
 ) -> ReadTurns {
     let mut out = ReadTurns::default();
     for (turn, utterance) in turns.iter().enumerate() {
+        let asked = asked.get(turn).and_then(Option::as_deref);
         let reading = (mode != NegationMode::Literal).then(|| negation::read(utterance));
-        let positive = reading.as_ref().map_or(utterance.as_str(), |r| &r.positive);
+        let mut positive = reading.as_ref().map_or(utterance.as_str(), |r| &r.positive);
+        let mut seen = None;
+        if let (Some(category), Some(r)) = (asked, &reading)
+            && !r.negated_answer
+            && let Some(rest) = super::reply::affirmation(positive)
+        {
+            seen = Some(phrase_of(category));
+            positive = if super::reply::restates(rest, category) {
+                ""
+            } else {
+                rest
+            };
+        }
+        if let Some(phrase) = seen {
+            out.evidence.push(phrase_evidence(
+                turn,
+                phrase,
+                Polarity::Present,
+                context,
+                &count_tokens,
+            ));
+        }
         if !positive.trim().is_empty() {
             for part in split_to_fit(positive, context, &count_tokens) {
                 out.evidence.push(Evidence {
@@ -123,28 +153,54 @@ pub fn read_turns(
             }
         }
         let Some(reading) = reading else { continue };
+        let mut negated = reading.negated;
         if reading.negated_answer {
-            out.unasked_answers.push(turn);
+            match asked {
+                // The asked thing is what the "no" denies (once, if it was also named).
+                Some(category) => {
+                    let phrase = phrase_of(category);
+                    negated.retain(|p| *p != phrase);
+                    negated.insert(0, phrase);
+                }
+                None => out.unasked_answers.push(turn),
+            }
         }
         if mode == NegationMode::Drop {
             continue;
         }
-        for phrase in reading.negated {
-            let tokens = count_tokens(&phrase);
-            out.evidence.push(Evidence {
+        for phrase in negated {
+            out.evidence.push(phrase_evidence(
                 turn,
-                part: Part {
-                    text: phrase,
-                    kind: PartKind::Whole,
-                    tokens,
-                    // A phrase is a few words; one over the context is cut by the encoder.
-                    clause_exceeds_context: tokens > context,
-                },
-                polarity: Polarity::Against,
-            });
+                phrase,
+                Polarity::Against,
+                context,
+                &count_tokens,
+            ));
         }
     }
     out
+}
+
+/// A phrase said to be or not to be in view, as a piece of evidence.
+fn phrase_evidence(
+    turn: usize,
+    phrase: String,
+    polarity: Polarity,
+    context: usize,
+    count_tokens: impl Fn(&str) -> usize,
+) -> Evidence {
+    let tokens = count_tokens(&phrase);
+    Evidence {
+        turn,
+        part: Part {
+            text: phrase,
+            kind: PartKind::Whole,
+            tokens,
+            // A phrase is a few words; one over the context is cut by the encoder.
+            clause_exceeds_context: tokens > context,
+        },
+        polarity,
+    }
 }
 
 /// The terms of a query's pieces (polarity and text, in order) at λ = `scale` (the
@@ -305,7 +361,7 @@ mod tests {
             NegationMode::Drop,
             NegationMode::Literal,
         ] {
-            let r = read_turns(&turns, mode, 77, words);
+            let r = read_turns(&turns, &[], mode, 77, words);
             assert_eq!(texts(&r), [(0, turns[0].as_str(), Polarity::For)]);
             assert_eq!(r.evidence[0].part.kind, PartKind::Whole);
             assert!(r.unasked_answers.is_empty());
@@ -318,7 +374,7 @@ mod tests {
             "A bathroom with a sink.".to_string(),
             "There is no window.".to_string(),
         ];
-        let read = read_turns(&turns, NegationMode::Read, 77, words);
+        let read = read_turns(&turns, &[], NegationMode::Read, 77, words);
         assert_eq!(
             texts(&read),
             [
@@ -326,12 +382,12 @@ mod tests {
                 (1, "a window", Polarity::Against)
             ]
         );
-        let dropped = read_turns(&turns, NegationMode::Drop, 77, words);
+        let dropped = read_turns(&turns, &[], NegationMode::Drop, 77, words);
         assert_eq!(
             texts(&dropped),
             [(0, "A bathroom with a sink.", Polarity::For)]
         );
-        let literal = read_turns(&turns, NegationMode::Literal, 77, words);
+        let literal = read_turns(&turns, &[], NegationMode::Literal, 77, words);
         assert_eq!(
             texts(&literal),
             [
@@ -344,15 +400,87 @@ mod tests {
     #[test]
     fn a_bare_no_is_an_unasked_answer_and_no_evidence() {
         let turns = vec!["A kitchen.".to_string(), "No.".to_string()];
-        let r = read_turns(&turns, NegationMode::Read, 77, words);
+        let r = read_turns(&turns, &[], NegationMode::Read, 77, words);
         assert_eq!(texts(&r), [(0, "A kitchen.", Polarity::For)]);
         assert_eq!(r.unasked_answers, [1]);
+    }
+
+    /// Each reply to "Do you see {asked}?" after a first description, as evidence.
+    fn replied(asked: &str, reply: &str) -> Vec<(String, Polarity)> {
+        let turns = vec!["A bathroom.".to_string(), reply.to_string()];
+        let r = read_turns(
+            &turns,
+            &[None, Some(asked.to_string())],
+            NegationMode::Read,
+            77,
+            words,
+        );
+        assert!(r.unasked_answers.is_empty(), "{reply:?}");
+        r.evidence
+            .iter()
+            .filter(|e| e.turn == 1)
+            .map(|e| (e.part.text.clone(), e.polarity))
+            .collect()
+    }
+
+    #[test]
+    fn a_reply_to_an_asked_question_is_evidence_about_the_asked_thing() {
+        let against = vec![("a mirror".to_string(), Polarity::Against)];
+        let present = vec![("a mirror".to_string(), Polarity::Present)];
+        for no in [
+            "no",
+            "No.",
+            "nope",
+            "I don't see one",
+            "no, there isn't",
+            "no, I don't see a mirror",
+            "there is no mirror",
+        ] {
+            assert_eq!(replied("mirror", no), against, "{no:?}");
+        }
+        for yes in [
+            "yes",
+            "Yeah!",
+            "yes, there is a mirror",
+            "I can see one",
+            "yep, I see the mirror",
+        ] {
+            assert_eq!(replied("mirror", yes), present, "{yes:?}");
+        }
+        assert_eq!(
+            replied("mirror", "yes, a big one above the sink"),
+            [
+                ("a mirror".to_string(), Polarity::Present),
+                ("a big one above the sink".to_string(), Polarity::For)
+            ]
+        );
+        assert_eq!(
+            replied("mirror", "no, but there is a sink"),
+            [
+                ("there is a sink".to_string(), Polarity::For),
+                ("a mirror".to_string(), Polarity::Against)
+            ]
+        );
+        // Rooms: "Are you in a kitchen?"
+        assert_eq!(
+            replied("kitchen", "no, I'm not in a kitchen"),
+            [("a kitchen".to_string(), Polarity::Against)]
+        );
+        assert_eq!(
+            replied("kitchen", "yes, I'm in a kitchen"),
+            [("a kitchen".to_string(), Polarity::Present)]
+        );
+        // Not a reply: read as any turn.
+        assert_eq!(
+            replied("mirror", "there's a sink"),
+            [("there's a sink".to_string(), Polarity::For)]
+        );
     }
 
     #[test]
     fn a_long_positive_text_is_split_and_its_negation_kept_apart() {
         let long = "There is a bed here. ".repeat(20) + "I can't see a piano.";
-        let r = read_turns(&[long], NegationMode::Read, 30, words);
+        let r = read_turns(&[long], &[], NegationMode::Read, 30, words);
         let fors = r
             .evidence
             .iter()
@@ -399,6 +527,7 @@ mod tests {
         };
         let r = read_turns(
             &["A hall. No window here.".to_string()],
+            &[],
             NegationMode::Read,
             77,
             words,

@@ -22,6 +22,8 @@
 //!
 //! - [`evidence`]: a query's turns read into the pieces that are encoded (negation first,
 //!   then splitting), each evidence for or against, and what each says about a view.
+//! - [`reply`]: a turn read as the reply to the question vlloc asked ("yes", "I don't see
+//!   one"), evidence about the asked thing.
 //! - [`annotation`]: what a building's `.house` objects and room types say is in each room,
 //!   for a phrase: the second source of the visibility curves.
 //! - [`asking`]: the expected information gain of a yes/no question over the posterior, for
@@ -40,4 +42,5 @@ pub mod calibration;
 pub mod evidence;
 pub mod fusion;
 pub mod negation;
+pub mod reply;
 pub mod split;

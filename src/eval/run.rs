@@ -316,7 +316,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         let in_query = |e: LocateError| {
             EvalRunError::Locate(LocateError::Invalid(format!("query {}: {e}", q.id)))
         };
-        let mut read = crate::locate::read_turns(encoder.tokenizer(), turns, config.negation)
+        let mut read = crate::locate::read_turns(encoder.tokenizer(), turns, &[], config.negation)
             .map_err(in_query)?;
         over_context += read.parts.iter().filter(|(_, t)| t.truncated).count();
         // Without a calibration a phrase said to be absent cannot be weighed, as in locate.

@@ -16,7 +16,7 @@ pub mod lse;
 pub use exact::{ScanHit, search_all_scans};
 
 /// How the scores of a view's several vectors (crops) become one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Pooling {
     /// The best-matching crop: a description usually names what is in one direction.
     #[default]

@@ -190,6 +190,7 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         negation: NegationMode::Read,
         suggest: body.suggest.unwrap_or(0),
         answers: Vec::new(),
+        asked: Vec::new(),
     };
     let result = state
         .computing(|| locator.locate(&req))
