@@ -21,10 +21,11 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
-use crate::conversation::annotation::in_room;
+use crate::conversation::annotation::placements;
 use crate::conversation::calibration::{
-    CALIBRATION_FORMAT, Calibration, FittedOn, FusedExample, MIN_PAIRS_PER_CLASS, Pair, Visibility,
-    base_rate_log_loss, fit_logistic, fit_turn_temperature, log_loss, mean_log_likelihood,
+    CALIBRATION_FORMAT, Calibration, FittedOn, FusedExample, MIN_PAIRS_PER_CLASS, Pair, Placement,
+    Visibility, base_rate_log_loss, fit_logistic, fit_turn_temperature, log_loss,
+    mean_log_likelihood,
 };
 use crate::conversation::evidence::{NegationMode, Polarity};
 use crate::dataset::DatasetError;
@@ -221,20 +222,23 @@ fn visibility_pairs(
             .collect();
         for name in in_building {
             let scores = score_views(slice, vector_of[name], Pooling::Max);
-            let rooms = in_room(&slice.scan, &crate::conversation::evidence::phrase_of(name));
+            let placed = placements(&slice.scan, &crate::conversation::evidence::phrase_of(name));
             for (v, names) in scan_views {
                 let Some(s) = scores[*v] else { continue };
-                let pair = |in_room| Pair {
+                let pair = |at| Pair {
                     score: f64::from(s),
-                    in_room,
+                    at,
                     visible: names.contains(name),
                 };
-                plain.entry(name.to_string()).or_default().push(pair(false));
-                if let Some(rooms) = &rooms {
+                plain
+                    .entry(name.to_string())
+                    .or_default()
+                    .push(pair(Placement::OUTSIDE));
+                if let Some(placed) = &placed {
                     annotated
                         .entry(name.to_string())
                         .or_default()
-                        .push(pair(rooms[*v]));
+                        .push(pair(placed[*v]));
                 }
             }
         }

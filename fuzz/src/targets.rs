@@ -404,7 +404,7 @@ fn utterance(data: &[u8]) -> Outcome {
 }
 
 fn calibration(data: &[u8]) -> Outcome {
-    use vlloc::conversation::calibration::Calibration;
+    use vlloc::conversation::calibration::{Calibration, Placement};
     let Ok(c) = serde_json::from_slice::<Calibration>(data) else {
         return Ok(());
     };
@@ -415,13 +415,14 @@ fn calibration(data: &[u8]) -> Outcome {
             for s in [-1.0, 0.0, 0.3, 1.0] {
                 for phrase in ["a window", "windows", "", "the kitchen"] {
                     let curve = visibility.curve(phrase);
-                    for in_room in [false, true] {
-                        let q = curve.probability(s, in_room);
+                    let near_and_far = [0.0, 3.0, 1e9].map(Placement::inside);
+                    for at in [Placement::OUTSIDE].into_iter().chain(near_and_far) {
+                        let q = curve.probability(s, at);
                         assert!((0.0..=1.0).contains(&q), "q {q} for {phrase:?}");
-                        assert!(
-                            !curve.log_absent(s, in_room).is_nan(),
-                            "ln(1 - q) NaN for {phrase:?}"
-                        );
+                        for ln in [curve.log_absent(s, at), curve.log_present(s, at)] {
+                            // Finite: an accepted curve never makes a view impossible.
+                            assert!(ln.is_finite() && ln <= 0.0, "ln {ln} for {phrase:?}");
+                        }
                     }
                 }
             }

@@ -84,10 +84,13 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         (Some(a), Some(loss)) => writeln!(
             out,
             "with the buildings' annotated objects: shared curve q = sigmoid({:.2} s {:+.2} {:+.2} \
-             [in the view's room]), log-loss {loss:.3}; {} categories with curves of their own",
+             [in the view's room] {:+.2} [its metres from the view there, at most {}]), log-loss \
+             {loss:.3}; {} categories with curves of their own",
             a.shared.a,
             a.shared.b,
             a.shared.room,
+            a.shared.distance,
+            vlloc::conversation::calibration::MAX_DISTANCE_M,
             a.categories.len()
         )?,
         _ => writeln!(

@@ -12,6 +12,7 @@ use serde::Serialize;
 use vlloc::conversation::evidence::NegationMode;
 
 use super::args::{IndexDir, IndexModel, Output, Threads, batch_size};
+use vlloc::eval::ask::{AskReport, Asker};
 use vlloc::eval::run::{EvalReport, EvalRun, QueryFormat, run as run_eval};
 use vlloc::eval::{Accumulator, Breakdown, EvalOptions, Metrics, Protocol, WITHIN_M};
 use vlloc::rerank::RerankMode;
@@ -30,9 +31,16 @@ pub struct EvalArgs {
     #[arg(long, value_name = "FORMAT", default_value = "jsonl")]
     pub format: QueryFormat,
     /// Candidates: `all` views of the scan (Table 2) or `choices:N` (the target and N-1
-    /// random views of its scan; choices:20 is the human-baseline protocol, Table 3).
+    /// random views of its scan; choices:20 is the human-baseline protocol, Table 3), or
+    /// `ask:K`: all views, and after each query's turns K questions asked by vlloc and
+    /// answered by a simulated person from facts.jsonl, reported turn by turn beside
+    /// random questions and no questions (needs the model's calibration; K at most 10).
     #[arg(long, value_name = "PROTOCOL", default_value = "all")]
     pub protocol: Protocol,
+    /// ask:K: the facts.jsonl the simulated person answers from (`vlloc synth` writes it;
+    /// default: facts.jsonl beside --queries).
+    #[arg(long, value_name = "FILE")]
+    pub facts: Option<PathBuf>,
     /// Seed of the choices:N draws.
     #[arg(long, value_name = "S", default_value_t = 0)]
     pub seed: u64,
@@ -47,7 +55,8 @@ pub struct EvalArgs {
     /// Print Markdown tables (percent, as in the paper; --json gives fractions).
     #[arg(long, conflicts_with = "json")]
     pub markdown: bool,
-    /// Write one JSON line per query and mode to this file.
+    /// Write one JSON line per query and mode to this file (with ask:K, then one per query,
+    /// asker and turn: the question asked, the reply, the guess and the rank).
     #[arg(long, value_name = "OUT.jsonl")]
     pub per_query: Option<PathBuf>,
     #[command(flatten)]
@@ -171,8 +180,78 @@ fn to_json(report: &EvalReport, args: &EvalArgs) -> serde_json::Value {
         "close_threshold_m": args.close,
         "within_m": WITHIN_M,
         "seed": args.seed,
+        "asking": report.asking.as_ref().map(asking_json),
         "rules": RULES,
     })
+}
+
+/// ask:K's turns: per asker, the metrics after each turn (0: the query's own), overall and
+/// per kind.
+fn asking_json(a: &AskReport) -> serde_json::Value {
+    let mut turns = serde_json::Map::new();
+    let mut per_kind = serde_json::Map::new();
+    for (asker, breakdowns) in &a.turns {
+        let overall: Vec<_> = breakdowns
+            .iter()
+            .map(|b| metrics_value(Some(&b.overall)))
+            .collect();
+        turns.insert(asker.as_str().into(), overall.into());
+        for kind in breakdowns[0].per_kind.keys() {
+            let row: Vec<_> = breakdowns
+                .iter()
+                .map(|b| metrics_value(b.per_kind.get(kind)))
+                .collect();
+            let entry = per_kind
+                .entry(kind.as_str().to_string())
+                .or_insert_with(|| serde_json::Map::new().into());
+            if let Some(m) = entry.as_object_mut() {
+                m.insert(asker.as_str().into(), row.into());
+            }
+        }
+    }
+    serde_json::json!({
+        "follow_ups": a.follow_ups,
+        "mode": a.mode.to_string(),
+        "without_facts": a.without_facts,
+        "turns": turns,
+        "per_kind": per_kind,
+    })
+}
+
+/// ask:K's table: turn 0 (no question yet, and the no-question control at every turn), then
+/// each turn of vlloc's questions and of random ones.
+fn print_asking(out: &mut impl Write, a: &AskReport, md: bool) -> std::io::Result<()> {
+    let mut rows: Vec<Row<'_>> = Vec::new();
+    for (asker, breakdowns) in &a.turns {
+        match asker {
+            Asker::None => {}
+            _ => {
+                for (turn, b) in breakdowns.iter().enumerate().skip(1) {
+                    rows.push((
+                        format!("{} question {turn}", asker.as_str()),
+                        b.overall.metrics(),
+                    ));
+                }
+            }
+        }
+    }
+    if let Some((_, none)) = a.turns.iter().find(|(asker, _)| *asker == Asker::None) {
+        rows.insert(0, ("no question".to_string(), none[0].overall.metrics()));
+    }
+    print_rows(out, &rows, md)?;
+    writeln!(
+        out,
+        "asked under rerank {}; \"no question\" is the query's own answer, the control at every turn{}",
+        a.mode,
+        if a.without_facts > 0 {
+            format!(
+                "; {} queries left out: facts.jsonl does not describe their target",
+                a.without_facts
+            )
+        } else {
+            String::new()
+        }
+    )
 }
 
 fn pct(x: f64) -> String {
@@ -323,6 +402,16 @@ fn print_report(out: &mut impl Write, report: &EvalReport, args: &EvalArgs) -> s
             print_rows(out, &group_rows(report, |b| b.per_kind.get(kind)), md)?;
         }
     }
+    if let Some(asking) = &report.asking {
+        heading(
+            out,
+            &format!(
+                "asking: {} questions answered by a simulated person (facts.jsonl), against random questions",
+                asking.follow_ups
+            ),
+        )?;
+        print_asking(out, asking, md)?;
+    }
     if report.random.per_scan.len() > 1 {
         for scan in report.random.per_scan.keys() {
             heading(out, &format!("scan {scan}"))?;
@@ -391,6 +480,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         temperature: args.temperature,
         negation: args.negation,
         first_turn_only: args.first_turn_only,
+        facts: args.facts.clone(),
     };
     let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
         ProgressBar::new(0).with_style(
@@ -421,6 +511,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
         let mut w = std::io::BufWriter::new(file);
         for r in &report.records {
+            serde_json::to_writer(&mut w, r)?;
+            writeln!(w)?;
+        }
+        for r in report.asking.iter().flat_map(|a| &a.records) {
             serde_json::to_writer(&mut w, r)?;
             writeln!(w)?;
         }

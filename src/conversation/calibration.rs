@@ -15,8 +15,9 @@
 //!
 //! **Visibility.** q(c | v), the probability that c ("a piano") is visible from view v, is a
 //! logistic curve over the phrase's score, q = σ(a·s + b) ([`Logistic`]), fitted by maximum
-//! likelihood ([`fit_logistic`]: Newton's method with a small ridge, so that separable data
-//! still has an answer) on pairs (score of "a c" against v, whether the synthetic renderer
+//! likelihood under a wide Gaussian prior ([`fit_logistic`]: Newton's method with step
+//! halving; the prior keeps separable data, such as a thing annotated in exactly the rooms
+//! where it is seen, from an infinitely steep curve) on pairs (score of "a c" against v, whether the synthetic renderer
 //! drew c in v) from `facts.jsonl`. A category with enough pairs of both kinds
 //! ([`MIN_PAIRS_PER_CLASS`]) gets a curve of its own; every other phrase uses the shared
 //! curve fitted on all pairs. Where the validation buildings annotate their objects, the same
@@ -66,7 +67,7 @@ pub struct Calibration {
 
 impl Calibration {
     /// Why its values cannot be used (another format, a temperature outside
-    /// [`TURN_TEMPERATURE_RANGE`], a curve that is not finite), if so.
+    /// [`TURN_TEMPERATURE_RANGE`], a curve that is not finite or out of range), if so.
     pub fn check(&self) -> Result<(), String> {
         if self.format != CALIBRATION_FORMAT {
             return Err(format!(
@@ -86,8 +87,13 @@ impl Calibration {
             let curves = std::iter::once(("shared", &visibility.shared))
                 .chain(visibility.categories.iter().map(|(c, l)| (c.as_str(), l)));
             for (name, curve) in curves {
-                if !(curve.a.is_finite() && curve.b.is_finite() && curve.room.is_finite()) {
-                    return Err(format!("the visibility curve of {name:?} is not finite"));
+                if !curve.is_sane() {
+                    return Err(format!(
+                        "the visibility curve of {name:?} (a {}, b {}, room {}) is not finite \
+                         or has a parameter over {MAX_CURVE_PARAMETER:e} in size; refit it with \
+                         vlloc calibrate",
+                        curve.a, curve.b, curve.room
+                    ));
                 }
             }
         }
@@ -132,6 +138,51 @@ pub struct Logistic {
     /// Weight of "the annotation puts it in the view's room" (0: not used).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub room: f64,
+    /// Weight per metre from the view to the nearest of them in its room, capped at
+    /// [`MAX_DISTANCE_M`] (0: not used; negative when nearer things are seen more often).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub distance: f64,
+}
+
+/// Distances to an annotated thing count up to this many metres: beyond, a thing in the same
+/// room is as (un)likely to be seen as at this distance.
+pub const MAX_DISTANCE_M: f64 = 10.0;
+
+/// What a building's annotation says about a thing at a view: whether it puts the thing in
+/// the view's room, and how far from the view the nearest of them is (0 for a room type: a
+/// person in the room is in it).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Placement {
+    /// The annotation puts the thing in the view's room.
+    pub in_room: bool,
+    /// Metres (horizontal) from the view to the nearest of them in its room; 0 when not in
+    /// it.
+    pub distance_m: f64,
+}
+
+impl Placement {
+    /// Not in the view's room (or: no annotation to tell).
+    pub const OUTSIDE: Placement = Placement {
+        in_room: false,
+        distance_m: 0.0,
+    };
+
+    /// In the view's room, the nearest `distance_m` away.
+    pub fn inside(distance_m: f64) -> Placement {
+        Placement {
+            in_room: true,
+            distance_m,
+        }
+    }
+
+    /// The curve's inputs beside the score: [in room, capped distance when in room].
+    fn features(&self) -> [f64; 2] {
+        if self.in_room {
+            [1.0, self.distance_m.clamp(0.0, MAX_DISTANCE_M)]
+        } else {
+            [0.0, 0.0]
+        }
+    }
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -141,27 +192,32 @@ fn is_zero(x: &f64) -> bool {
 impl Logistic {
     /// The curve a·s + b of the score alone.
     pub fn of_score(a: f64, b: f64) -> Logistic {
-        Logistic { a, b, room: 0.0 }
+        Logistic {
+            a,
+            b,
+            room: 0.0,
+            distance: 0.0,
+        }
     }
 
-    fn logit(&self, s: f64, in_room: bool) -> f64 {
-        let room = if in_room { self.room } else { 0.0 };
-        self.a * s + room + self.b
+    fn logit(&self, s: f64, at: Placement) -> f64 {
+        let [in_room, distance] = at.features();
+        self.a * s + self.room * in_room + self.distance * distance + self.b
     }
 
-    /// q at score `s`, with `in_room` whether the annotation puts the thing in the room.
-    pub fn probability(&self, s: f64, in_room: bool) -> f64 {
-        sigmoid(self.logit(s, in_room))
+    /// q at score `s`, where the annotation places the thing `at`.
+    pub fn probability(&self, s: f64, at: Placement) -> f64 {
+        sigmoid(self.logit(s, at))
     }
 
     /// ln(1 − q), exact where q is within rounding of 1.
-    pub fn log_absent(&self, s: f64, in_room: bool) -> f64 {
-        -softplus(self.logit(s, in_room))
+    pub fn log_absent(&self, s: f64, at: Placement) -> f64 {
+        -softplus(self.logit(s, at))
     }
 
     /// ln q, exact where q is within rounding of 0.
-    pub fn log_present(&self, s: f64, in_room: bool) -> f64 {
-        -softplus(-self.logit(s, in_room))
+    pub fn log_present(&self, s: f64, at: Placement) -> f64 {
+        -softplus(-self.logit(s, at))
     }
 }
 
@@ -171,8 +227,8 @@ impl Logistic {
 pub struct Pair {
     /// The phrase's cosine with the view.
     pub score: f64,
-    /// The annotation puts the thing in the view's room.
-    pub in_room: bool,
+    /// What the annotation says about the thing at the view.
+    pub at: Placement,
     /// The view shows it (the label).
     pub visible: bool,
 }
@@ -245,28 +301,61 @@ pub fn softplus(z: f64) -> f64 {
     }
 }
 
-/// The maximum-likelihood logistic curve over pairs, of the score alone or (`with_room`) of
-/// the score and the annotation, with a ridge of `1e-6 · n` on the weights (so that separable
-/// pairs give a steep curve, not an infinite one): Newton's method, the log-likelihood being
-/// concave. `None` without pairs of both kinds.
+/// The standard deviations of the Gaussian prior on a curve's (a, b, room, distance): wide next to what
+/// the data fit (slopes of a few to a few tens per unit of cosine, an annotation weight of a
+/// few), so that with 30 or more pairs of each kind the data decide, yet finite when the pairs
+/// are separable (a thing annotated in exactly the rooms where it is seen), where the
+/// maximum-likelihood curve is infinitely steep.
+const PRIOR_SD: [f64; 4] = [100.0, 10.0, 10.0, 10.0];
+
+/// The largest curve parameter a calibration may carry: the prior keeps fitted ones far
+/// below it, so a larger one is a damaged file (or a fit by another tool) and is refused.
+pub const MAX_CURVE_PARAMETER: f64 = 1e4;
+
+/// The maximum a-posteriori logistic curve over pairs, of the score alone or (`with_room`) of
+/// the score and the annotation, under the Gaussian prior [`PRIOR_SD`]: Newton's method with
+/// step halving, the penalised log-likelihood being strictly concave. `None` without pairs of
+/// both kinds.
 pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
     let positives = pairs.iter().filter(|p| p.visible).count();
     if positives == 0 || positives == pairs.len() {
         return None;
     }
     let n = pairs.len() as f64;
-    let ridge = 1e-6 * n;
-    let dims = if with_room { 3 } else { 2 };
-    // Weights (a, b, r); start at the base rate with no slope.
+    let dims = if with_room { 4 } else { 2 };
+    let precision = PRIOR_SD.map(|sd| 1.0 / (sd * sd));
+    let features = |p: &Pair| {
+        let [in_room, distance] = p.at.features();
+        [p.score, 1.0, in_room, distance]
+    };
+    let objective = |w: &[f64; 4]| -> f64 {
+        let fit: f64 = pairs
+            .iter()
+            .map(|p| {
+                let x = features(p);
+                let z: f64 = (0..dims).map(|k| w[k] * x[k]).sum();
+                // ln σ(z) or ln(1 − σ(z)), without overflow.
+                if p.visible {
+                    -softplus(-z)
+                } else {
+                    -softplus(z)
+                }
+            })
+            .sum();
+        fit - (0..dims)
+            .map(|k| 0.5 * precision[k] * w[k] * w[k])
+            .sum::<f64>()
+    };
+    // Weights (a, b, room, distance); start at the base rate with no slope.
     let rate = positives as f64 / n;
-    let mut w = [0.0, (rate / (1.0 - rate)).ln(), 0.0];
-    let features = |p: &Pair| [p.score, 1.0, f64::from(u8::from(p.in_room))];
+    let mut w = [0.0, (rate / (1.0 - rate)).ln(), 0.0, 0.0];
+    let mut current = objective(&w);
     for _ in 0..100 {
-        let mut grad = [0.0; 3];
-        let mut hess = [[0.0; 3]; 3];
-        for k in [0, 2] {
-            grad[k] = -ridge * w[k];
-            hess[k][k] = ridge;
+        let mut grad = [0.0; 4];
+        let mut hess = [[0.0; 4]; 4];
+        for k in 0..dims {
+            grad[k] = -precision[k] * w[k];
+            hess[k][k] = precision[k];
         }
         for p in pairs {
             let x = features(p);
@@ -284,28 +373,53 @@ pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
         let Some(step) = solve(&hess, &grad, dims) else {
             break;
         };
-        for k in 0..dims {
-            w[k] += step[k];
+        // A full Newton step can overshoot where the curve saturates: halve it until the
+        // objective does not get worse.
+        let mut scale = 1.0;
+        let mut moved = false;
+        for _ in 0..40 {
+            let mut next = w;
+            for k in 0..dims {
+                next[k] += scale * step[k];
+            }
+            let value = objective(&next);
+            if value >= current {
+                w = next;
+                current = value;
+                moved = true;
+                break;
+            }
+            scale *= 0.5;
         }
-        if step[..dims].iter().all(|d| d.abs() < 1e-10) {
+        if !moved || step[..dims].iter().all(|d| (scale * d).abs() < 1e-10) {
             break;
         }
     }
     let curve = Logistic {
         a: w[0],
         b: w[1],
-        room: if with_room { w[2] } else { 0.0 },
+        room: w[2],
+        distance: w[3],
     };
-    (curve.a.is_finite() && curve.b.is_finite() && curve.room.is_finite()).then_some(curve)
+    curve.is_sane().then_some(curve)
+}
+
+impl Logistic {
+    /// Finite, and no parameter over [`MAX_CURVE_PARAMETER`] in size.
+    pub fn is_sane(&self) -> bool {
+        [self.a, self.b, self.room, self.distance]
+            .iter()
+            .all(|x| x.is_finite() && x.abs() <= MAX_CURVE_PARAMETER)
+    }
 }
 
 /// The solution x of H x = g for the leading `dims` × `dims` block (Gaussian elimination with
 /// partial pivoting); `None` when it is singular.
-fn solve(h: &[[f64; 3]; 3], g: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
-    let mut m = [[0.0; 4]; 3];
+fn solve(h: &[[f64; 4]; 4], g: &[f64; 4], dims: usize) -> Option<[f64; 4]> {
+    let mut m = [[0.0; 5]; 4];
     for i in 0..dims {
         m[i][..dims].copy_from_slice(&h[i][..dims]);
-        m[i][3] = g[i];
+        m[i][4] = g[i];
     }
     for col in 0..dims {
         let pivot = (col..dims).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
@@ -323,9 +437,9 @@ fn solve(h: &[[f64; 3]; 3], g: &[f64; 3], dims: usize) -> Option<[f64; 3]> {
             }
         }
     }
-    let mut x = [0.0; 3];
+    let mut x = [0.0; 4];
     for i in 0..dims {
-        x[i] = m[i][3] / m[i][i];
+        x[i] = m[i][4] / m[i][i];
     }
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
@@ -345,7 +459,7 @@ pub fn log_loss(curve: &Logistic, pairs: &[Pair]) -> f64 {
     let total: f64 = pairs
         .iter()
         .map(|p| {
-            let z = curve.logit(p.score, p.in_room);
+            let z = curve.logit(p.score, p.at);
             // −ln σ(z) = softplus(−z); −ln(1 − σ(z)) = softplus(z).
             if p.visible { softplus(-z) } else { softplus(z) }
         })
@@ -420,16 +534,20 @@ mod tests {
             a: 20.0,
             b: -4.0,
             room: 3.0,
+            distance: -0.5,
         };
         let mut pairs = Vec::new();
         for i in 0..=40 {
             let score = f64::from(i) / 100.0;
-            for in_room in [false, true] {
-                let visible = (truth.probability(score, in_room) * 200.0).round() as usize;
+            let placements = [Placement::OUTSIDE]
+                .into_iter()
+                .chain([0.0, 2.0, 4.0, 8.0].map(Placement::inside));
+            for at in placements {
+                let visible = (truth.probability(score, at) * 200.0).round() as usize;
                 for k in 0..200 {
                     pairs.push(Pair {
                         score,
-                        in_room,
+                        at,
                         visible: k < visible,
                     });
                 }
@@ -439,9 +557,10 @@ mod tests {
         assert!((fit.a - truth.a).abs() < 0.5, "{fit:?}");
         assert!((fit.b - truth.b).abs() < 0.15, "{fit:?}");
         assert!((fit.room - truth.room).abs() < 0.15, "{fit:?}");
+        assert!((fit.distance - truth.distance).abs() < 0.05, "{fit:?}");
         assert!(log_loss(&fit, &pairs) <= log_loss(&truth, &pairs) + 1e-6);
         let plain = fit_logistic(&pairs, false).expect("both kinds");
-        assert_eq!(plain.room, 0.0);
+        assert_eq!((plain.room, plain.distance), (0.0, 0.0));
         assert!(
             log_loss(&fit, &pairs) < log_loss(&plain, &pairs),
             "the room helps"
@@ -450,7 +569,7 @@ mod tests {
         assert!(log_loss(&plain, &pairs) < base && base <= 2f64.ln() + 1e-12);
         let one = Pair {
             score: 0.1,
-            in_room: false,
+            at: Placement::OUTSIDE,
             visible: true,
         };
         assert_eq!(base_rate_log_loss(&[one]), 0.0);
@@ -460,7 +579,7 @@ mod tests {
     fn one_kind_of_label_has_no_curve_and_separable_labels_a_finite_one() {
         let pair = |score, visible| Pair {
             score,
-            in_room: false,
+            at: Placement::OUTSIDE,
             visible,
         };
         assert_eq!(
@@ -476,16 +595,45 @@ mod tests {
         ];
         let fit = fit_logistic(&separable, false).expect("both kinds");
         assert!(fit.a.is_finite() && fit.a > 10.0, "{fit:?}");
-        assert!(fit.probability(0.4, false) > 0.9 && fit.probability(0.1, false) < 0.1);
+        let outside = Placement::OUTSIDE;
+        assert!(fit.probability(0.4, outside) > 0.9 && fit.probability(0.1, outside) < 0.1);
+    }
+
+    #[test]
+    fn pairs_the_annotation_separates_give_a_steep_bounded_curve() {
+        // The thing is seen exactly where the annotation puts it, and rarely: maximum
+        // likelihood would send the room weight to infinity and the intercept to minus
+        // infinity (an unpenalised Newton's method overflowed to -2.5e41 on such data).
+        let mut pairs = Vec::new();
+        for i in 0..2000 {
+            let in_room = i % 50 == 0;
+            pairs.push(Pair {
+                score: 0.2 + f64::from(i % 7) / 100.0,
+                at: if in_room {
+                    Placement::inside(1.0)
+                } else {
+                    Placement::OUTSIDE
+                },
+                visible: in_room,
+            });
+        }
+        let fit = fit_logistic(&pairs, true).expect("both kinds");
+        assert!(fit.is_sane(), "{fit:?}");
+        assert!(fit.room > 5.0 && fit.room < 50.0, "{fit:?}");
+        assert!(fit.a.abs() < 100.0 && fit.b.abs() < 50.0, "{fit:?}");
+        assert!(fit.probability(0.22, Placement::inside(1.0)) > 0.9);
+        assert!(fit.probability(0.22, Placement::OUTSIDE) < 0.01);
+        assert!(!Logistic::of_score(1.0, -2.5e41).is_sane(), "out of range");
     }
 
     #[test]
     fn log_absent_is_exact_at_the_extremes() {
         let c = Logistic::of_score(1.0, 0.0);
-        assert!((c.log_absent(0.0, true) - 0.5f64.ln()).abs() < 1e-15);
-        assert!((c.log_absent(-50.0, false) - (-(-50f64).exp())).abs() < 1e-30);
+        let (inside, outside) = (Placement::inside(2.0), Placement::OUTSIDE);
+        assert!((c.log_absent(0.0, inside) - 0.5f64.ln()).abs() < 1e-15);
+        assert!((c.log_absent(-50.0, outside) - (-(-50f64).exp())).abs() < 1e-30);
         assert!(
-            (c.log_absent(800.0, false) + 800.0).abs() < 1e-9,
+            (c.log_absent(800.0, outside) + 800.0).abs() < 1e-9,
             "no overflow"
         );
         assert!((sigmoid(-800.0)).abs() < 1e-300 && sigmoid(800.0) == 1.0);

@@ -17,7 +17,7 @@
 //! [`NegationMode`] exists for the controls of an evaluation: the same queries with the
 //! negated clauses dropped, or embedded as written (which is what a reader that ignores
 //! negation does, and counts a denial for what it denies).
-use super::calibration::{Calibration, Logistic};
+use super::calibration::{Calibration, Logistic, Placement};
 use super::negation;
 use super::split::{Part, PartKind, split_to_fit};
 
@@ -243,13 +243,13 @@ pub fn log_likelihoods(
         .iter()
         .zip(terms)
         .map(|(scores, term)| {
-            let rooms = term.annotated(scan);
+            let placed = term.annotated(scan);
             scores
                 .iter()
                 .enumerate()
                 .map(|(v, s)| {
-                    let in_room = rooms.as_ref().and_then(|r| r.get(v).copied());
-                    s.map(|s| term.log_likelihood(s, in_room))
+                    let at = placed.as_ref().and_then(|p| p.get(v).copied());
+                    s.map(|s| term.log_likelihood(s, at))
                 })
                 .collect()
         })
@@ -299,22 +299,22 @@ impl Term {
     }
 
     /// For a phrase with an annotated curve, whether the scan's annotation puts it in each
-    /// view's room ([`super::annotation::in_room`]); None otherwise (or when the scan has no
-    /// annotated objects).
-    pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<bool>> {
+    /// view's room and how near ([`super::annotation::placements`]); None otherwise (or when
+    /// the scan has no annotated objects).
+    pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<Placement>> {
         match self {
             Term::Visible {
                 phrase,
                 annotated: Some(_),
                 ..
-            } => super::annotation::in_room(scan, phrase),
+            } => super::annotation::placements(scan, phrase),
             _ => None,
         }
     }
 
-    /// The log-likelihood (up to a constant) of a view with score `s`; `in_room` is the
+    /// The log-likelihood (up to a constant) of a view with score `s`; `at` is the
     /// annotation's word on it, where [`Term::annotated`] gave one.
-    pub fn log_likelihood(&self, s: f32, in_room: Option<bool>) -> f64 {
+    pub fn log_likelihood(&self, s: f32, at: Option<Placement>) -> f64 {
         match self {
             Term::For { scale } => scale * f64::from(s),
             Term::Visible {
@@ -323,14 +323,14 @@ impl Term {
                 annotated,
                 ..
             } => {
-                let (curve, in_room) = match (annotated, in_room) {
-                    (Some(annotated), Some(in_room)) => (annotated, in_room),
-                    _ => (curve, false),
+                let (curve, at) = match (annotated, at) {
+                    (Some(annotated), Some(at)) => (annotated, at),
+                    _ => (curve, Placement::OUTSIDE),
                 };
                 if *seen {
-                    curve.log_present(f64::from(s), in_room)
+                    curve.log_present(f64::from(s), at)
                 } else {
-                    curve.log_absent(f64::from(s), in_room)
+                    curve.log_absent(f64::from(s), at)
                 }
             }
         }
@@ -511,6 +511,7 @@ mod tests {
                     a: 10.0,
                     b: -2.0,
                     room: 4.0,
+                    distance: -0.5,
                 },
                 categories: Default::default(),
             }),
@@ -542,14 +543,16 @@ mod tests {
         let q = calibration
             .visibility
             .shared
-            .probability(f64::from(0.3f32), false);
+            .probability(f64::from(0.3f32), Placement::OUTSIDE);
         assert!((terms[1].log_likelihood(0.3, None) - (1.0 - q).ln()).abs() < 1e-12);
         let q_room = 1.0 / (1.0 + (-(10.0 * f64::from(0.3f32) - 2.0 + 4.0)).exp());
-        assert!((terms[1].log_likelihood(0.3, Some(true)) - (1.0 - q_room).ln()).abs() < 1e-12);
+        let in_room = Some(Placement::inside(0.0));
+        assert!((terms[1].log_likelihood(0.3, in_room) - (1.0 - q_room).ln()).abs() < 1e-12);
         // Evidence against falls as the phrase's score rises, and where the annotation has it.
         assert!(terms[1].log_likelihood(0.1, None) > terms[1].log_likelihood(0.5, None));
         assert!(
-            terms[1].log_likelihood(0.3, Some(false)) > terms[1].log_likelihood(0.3, Some(true))
+            terms[1].log_likelihood(0.3, Some(Placement::OUTSIDE))
+                > terms[1].log_likelihood(0.3, in_room)
         );
         assert_eq!(
             super::terms(pieces, 50.0, None),

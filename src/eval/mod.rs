@@ -94,6 +94,7 @@ use crate::rerank::{
     RerankError, RerankMode, Reranked, Reranker, default_unreachable_penalty, rerank_with_penalty,
 };
 
+pub mod ask;
 pub mod metrics;
 pub mod protocol;
 pub mod run;

@@ -5,6 +5,9 @@
 //! - `choices:N`: the target plus `N − 1` other views of the same scan (among those with
 //!   a vector) drawn uniformly without replacement (the human-baseline task, Table 2,
 //!   `N = 20`). A scan with fewer than `N` such views gives all of them.
+//! - `ask:K`: every view, as `all`, and after the query's own turns K questions asked by
+//!   vlloc and answered by a simulated person, with a random-question and a no-question
+//!   control beside them (see [`super::ask`]); at most [`MAX_FOLLOW_UPS`].
 //!
 //! The draw for a query depends only on `(seed, query id)`: a ChaCha8 generator seeded
 //! with SHA-256 of a domain tag, the seed (little-endian) and the id's UTF-8 bytes, then a
@@ -32,7 +35,15 @@ pub enum Protocol {
         /// Number of candidates, at least 1.
         n: usize,
     },
+    /// Every view, and `follow_ups` questions asked after the query's turns (`ask:K`).
+    Ask {
+        /// Questions asked, 1 to [`MAX_FOLLOW_UPS`].
+        follow_ups: usize,
+    },
 }
+
+/// The most questions `ask:K` asks: each is a turn, and a query's turns are bounded.
+pub const MAX_FOLLOW_UPS: usize = 10;
 
 impl Protocol {
     /// The paper's human-baseline protocol, `choices:20`.
@@ -56,7 +67,7 @@ impl Protocol {
             return Err(ProtocolError::TargetUnavailable { target });
         }
         let n = match *self {
-            Protocol::All => return Ok(pool),
+            Protocol::All | Protocol::Ask { .. } => return Ok(pool),
             Protocol::Choices { n: 0 } => return Err(ProtocolError::ZeroChoices),
             Protocol::Choices { n } => n,
         };
@@ -82,6 +93,7 @@ impl fmt::Display for Protocol {
         match self {
             Protocol::All => f.write_str("all"),
             Protocol::Choices { n } => write!(f, "choices:{n}"),
+            Protocol::Ask { follow_ups } => write!(f, "ask:{follow_ups}"),
         }
     }
 }
@@ -119,11 +131,20 @@ impl FromStr for Protocol {
                     "the number of choices must be a whole number, e.g. `choices:20`",
                 )),
             },
+            Some(("ask", k)) => match k.trim().parse::<usize>() {
+                Ok(k) if (1..=MAX_FOLLOW_UPS).contains(&k) => Ok(Protocol::Ask { follow_ups: k }),
+                _ => Err(err(&format!(
+                    "the number of questions must be a whole number from 1 to {MAX_FOLLOW_UPS}, e.g. `ask:3`"
+                ))),
+            },
+            None if s.trim() == "ask" => Err(err(
+                "`ask` needs the number of questions: `ask:K`, e.g. `ask:3`",
+            )),
             None if s.trim() == "choices" => Err(err(
                 "`choices` needs the number of candidates: `choices:N`, e.g. `choices:20`",
             )),
             _ => Err(err(
-                "expected `all` (every view of the scan) or `choices:N` (the target and N-1 random views, e.g. `choices:20`)",
+                "expected `all` (every view of the scan), `choices:N` (the target and N-1 random views, e.g. `choices:20`) or `ask:K` (every view, and K questions answered from facts.jsonl, e.g. `ask:3`)",
             )),
         }
     }
@@ -144,15 +165,21 @@ pub enum ProtocolError {
 }
 
 fn query_rng(seed: u64, query_id: &str) -> ChaCha8Rng {
+    seeded_rng(b"vlloc/eval/choices/v1\0", seed, query_id)
+}
+
+/// A generator for one draw of one query: ChaCha8 seeded with SHA-256 of a domain tag, the
+/// seed (little-endian) and the query id, so that no draw depends on another query.
+pub(crate) fn seeded_rng(domain: &[u8], seed: u64, query_id: &str) -> ChaCha8Rng {
     let mut h = Sha256::new();
-    h.update(b"vlloc/eval/choices/v1\0");
+    h.update(domain);
     h.update(seed.to_le_bytes());
     h.update(query_id.as_bytes());
     ChaCha8Rng::from_seed(h.finalize().into())
 }
 
 /// Uniform integer in `0..bound` (`bound >= 1`) by rejection, without modulo bias.
-fn uniform_below(rng: &mut impl RngCore, bound: u64) -> u64 {
+pub(crate) fn uniform_below(rng: &mut impl RngCore, bound: u64) -> u64 {
     // Accept x below the largest multiple of `bound` that fits in u64.
     let limit = u64::MAX - u64::MAX % bound;
     loop {
@@ -175,7 +202,11 @@ mod tests {
             "choices:20".parse::<Protocol>().unwrap(),
             Protocol::HUMAN_BASELINE
         );
-        for p in [Protocol::All, Protocol::Choices { n: 7 }] {
+        for p in [
+            Protocol::All,
+            Protocol::Choices { n: 7 },
+            Protocol::Ask { follow_ups: 3 },
+        ] {
             assert_eq!(p.to_string().parse::<Protocol>().unwrap(), p);
         }
         let msg = |s: &str| s.parse::<Protocol>().unwrap_err().to_string();
@@ -185,6 +216,9 @@ mod tests {
         assert!(msg("choices:-3").contains("whole number"));
         assert!(msg("random").contains("expected `all`"));
         assert!(msg("all:3").contains("expected `all`"));
+        assert!(msg("ask").contains("ask:K"));
+        assert!(msg("ask:0").contains("from 1 to"));
+        assert!(msg("ask:11").contains("from 1 to"));
     }
 
     #[test]

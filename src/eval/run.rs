@@ -14,6 +14,7 @@ use std::str::FromStr;
 
 use serde::Serialize;
 
+use super::ask::{AskReport, Person, Simulation};
 use super::{
     Breakdown, EvalError, EvalOptions, Metrics, Protocol, QueryOutcome, ScanData, Scores, evaluate,
     random_expectation,
@@ -142,6 +143,9 @@ pub struct EvalRun {
     pub negation: NegationMode,
     /// Only each query's first turn (the control for dialogues).
     pub first_turn_only: bool,
+    /// `ask:K`'s facts: what the simulated person sees (default: `facts.jsonl` beside the
+    /// queries).
+    pub facts: Option<PathBuf>,
 }
 
 /// Why queries were left out.
@@ -212,6 +216,8 @@ pub struct EvalReport {
     pub format: QueryFormat,
     /// WAY/LED files: empty Observer messages left out of their episodes' turns.
     pub empty_turns_dropped: usize,
+    /// `ask:K`: the simulated conversations, turn by turn, with their controls.
+    pub asking: Option<AskReport>,
 }
 
 /// Why an evaluation failed.
@@ -237,6 +243,9 @@ pub enum EvalRunError {
         /// What went wrong.
         source: super::ProtocolError,
     },
+    /// `ask:K` cannot run: what is missing.
+    #[error("{0}")]
+    Ask(String),
     /// The metrics.
     #[error("query {id}: {source}")]
     Eval {
@@ -276,6 +285,22 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         }
         kept.push((q, target));
     }
+    // ask:K: only the queries whose target the simulated person can stand at.
+    let person = match config.protocol {
+        Protocol::Ask { .. } => {
+            let facts = facts_path(config)?;
+            Some(Person::new(&crate::dataset::facts::read_facts(&facts)?))
+        }
+        _ => None,
+    };
+    let mut without_facts = 0;
+    if let Some(person) = &person {
+        kept.retain(|(q, _)| {
+            let known = person.knows(&q.scan, &q.view);
+            without_facts += usize::from(!known);
+            known
+        });
+    }
     let mut report = EvalReport {
         protocol: config.protocol,
         queries: queries.len(),
@@ -290,6 +315,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         truncated: 0,
         format: config.format,
         empty_turns_dropped,
+        asking: None,
     };
     if kept.is_empty() {
         return Ok(report);
@@ -300,7 +326,30 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         max_batch: config.batch.clamp(1, crate::index::MAX_BATCH),
         ..EncoderOptions::default()
     })?;
-    let (calibration, _) = calibration_for(&model, &snapshot.config.model.fingerprint)?;
+    let (calibration, unused) = calibration_for(&model, &snapshot.config.model.fingerprint)?;
+    let mut simulation = match (config.protocol, person) {
+        (Protocol::Ask { follow_ups }, Some(person)) => {
+            let calibration = calibration.as_ref().ok_or_else(|| {
+                EvalRunError::Ask(format!(
+                    "--protocol {}: the questions and replies need the model's calibration.json ({})",
+                    config.protocol,
+                    unused.as_deref().unwrap_or("there is none: fit one with vlloc calibrate")
+                ))
+            })?;
+            let mut s = Simulation::new(
+                follow_ups,
+                config.modes.first().copied().unwrap_or(RerankMode::None),
+                &encoder,
+                calibration,
+                person,
+                config.seed,
+                config.options,
+            );
+            s.report.without_facts = without_facts;
+            Some(s)
+        }
+        _ => None,
+    };
     // Each query as the pieces of evidence its turns are encoded as, read the way `locate`
     // reads them (negation read; a turn that fits is one part, a longer one is split, not
     // truncated). Its posterior is the fused one: the softmax of the pieces' summed
@@ -372,7 +421,9 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
         let available: Vec<usize> = (0..slice.rows.len())
             .filter(|&v| !slice.rows[v].is_empty())
             .collect();
-        if matches!(config.protocol, Protocol::All) && available.len() == slice.rows.len() {
+        if matches!(config.protocol, Protocol::All | Protocol::Ask { .. })
+            && available.len() == slice.rows.len()
+        {
             data.prepare(&config.modes)
                 .map_err(|source| EvalRunError::Eval {
                     id: scan_id.into(),
@@ -401,7 +452,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                 &part_cosines,
                 &candidates,
                 scale,
-                &calibration,
+                calibration.as_ref(),
                 &slice.scan,
             )
             .ok_or_else(|| {
@@ -426,20 +477,55 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                 breakdown.add(scan_id, q.kind, outcome);
                 report.records.push(record(q, &slice.scan, *mode, outcome));
             }
+            if let (Some(simulation), Some(first)) = (&mut simulation, outcomes.first()) {
+                simulation.converse(
+                    q,
+                    slice,
+                    &data,
+                    &candidates,
+                    target,
+                    pieces,
+                    &part_cosines,
+                    scale,
+                    first,
+                )?;
+            }
         }
     }
+    report.asking = simulation.map(|s| s.report);
     Ok(report)
+}
+
+/// `ask:K`'s facts file: `--facts`, or `facts.jsonl` beside the queries.
+fn facts_path(config: &EvalRun) -> Result<PathBuf, EvalRunError> {
+    if let Some(path) = &config.facts {
+        return Ok(path.clone());
+    }
+    let beside = config
+        .queries
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("facts.jsonl");
+    if beside.is_file() {
+        Ok(beside)
+    } else {
+        Err(EvalRunError::Ask(format!(
+            "--protocol {}: the simulated person answers from facts.jsonl, and there is none              beside {} (give one with --facts)",
+            config.protocol,
+            config.queries.display()
+        )))
+    }
 }
 
 /// The logits of the candidates: one description's are exactly its scaled cosines, as
 /// before fusion existed; anything else is the pieces' summed log-likelihoods, several
 /// descriptions at the calibrated turn temperature (as `locate` scores them).
-fn query_logits(
+pub(super) fn query_logits(
     pieces: &[(Polarity, String)],
     part_cosines: &[Vec<Option<f32>>],
     candidates: &[usize],
     scale: f32,
-    calibration: &Option<crate::conversation::calibration::Calibration>,
+    calibration: Option<&crate::conversation::calibration::Calibration>,
     scan: &crate::dataset::Scan,
 ) -> Option<Vec<f32>> {
     if let [(Polarity::For, _)] = pieces {
@@ -453,7 +539,7 @@ fn query_logits(
     let terms = crate::conversation::evidence::terms(
         pieces.iter().map(|(p, text)| (*p, text.as_str())),
         f64::from(scale),
-        calibration.as_ref(),
+        calibration,
     )?;
     let log_likelihoods =
         crate::conversation::evidence::log_likelihoods(part_cosines, &terms, scan);

@@ -2,6 +2,7 @@
 mod util;
 
 mod architecture;
+mod asking;
 mod browser;
 mod demo_model;
 mod embed;

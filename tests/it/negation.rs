@@ -9,7 +9,7 @@ use crate::util::{copy_of_tiny_model, run_err, run_ok, tempdir};
 
 /// A one-flat synthetic dataset with dialogues and negations, indexed with a copy of the tiny
 /// model: (data, index, model copy).
-fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+pub(crate) fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let data = dir.join("data");
     let index = dir.join("index");
     let model = copy_of_tiny_model(dir);
@@ -38,7 +38,7 @@ fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     (data, index, model)
 }
 
-fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
+pub(crate) fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
     let facts = data.join("facts.jsonl");
     let queries = data.join("queries.jsonl");
     let mut args = vec![
@@ -54,7 +54,7 @@ fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
     run_ok(&args)
 }
 
-fn locate_json(index: &Path, scan: &str, turns: &[&str]) -> (Value, String) {
+pub(crate) fn locate_json(index: &Path, scan: &str, turns: &[&str]) -> (Value, String) {
     let mut args = vec![
         "locate",
         "--index",
@@ -91,7 +91,7 @@ fn locate_err(index: &Path, scan: &str, text: &str) -> String {
 }
 
 /// view id -> (score, probability) of a `locate --top 0 --json` answer.
-fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
+pub(crate) fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
     answer["results"]
         .as_array()
         .unwrap()
@@ -108,7 +108,7 @@ fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
         .collect()
 }
 
-fn scan_of(data: &Path) -> String {
+pub(crate) fn scan_of(data: &Path) -> String {
     std::fs::read_to_string(data.join("connectivity/scans.txt"))
         .unwrap()
         .lines()
@@ -440,7 +440,11 @@ fn with_the_buildings_objects_a_denied_thing_weighs_most_against_the_rooms_that_
     let (p, n) = (by_view(&plain), by_view(&negated));
     // Which rooms have one, by the annotation's rule (its own unit test pins the rule).
     let phrase = vlloc::conversation::evidence::phrase_of(&name);
-    let rooms = vlloc::conversation::annotation::in_room(&scan, &phrase).unwrap();
+    let rooms: Vec<bool> = vlloc::conversation::annotation::placements(&scan, &phrase)
+        .unwrap()
+        .iter()
+        .map(|at| at.in_room)
+        .collect();
     let (mut with, mut without) = (Vec::new(), Vec::new());
     for (v, view) in scan.views.iter().enumerate() {
         let ratio = n[&view.id].1 / p[&view.id].1;

@@ -1,0 +1,221 @@
+//! Asking end to end: a reply in words to an asked question weighs as the structured answer
+//! does, and `eval --protocol ask:K` has a simulated person answer vlloc's questions from
+//! facts.jsonl, beside random questions and no questions.
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use serde_json::Value;
+
+use crate::negation::{by_view, calibrate, calibrated_setup, locate_json, scan_of};
+use crate::util::{run_err, run_ok, tempdir};
+
+#[test]
+fn a_reply_in_words_to_an_asked_question_weighs_as_the_structured_answer() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan = scan_of(&data);
+    for (reply, answer) in [
+        ("no", "sofa=no"),
+        ("I don't see one", "sofa=no"),
+        ("yes, there is a sofa", "sofa=yes"),
+        ("yeah", "sofa=yes"),
+    ] {
+        let (said, _) = locate_json(&index, &scan, &["A room.", reply, "--asked", "sofa"]);
+        let (structured, _) = locate_json(&index, &scan, &["A room.", "--answer", answer]);
+        let turns = said["turns"].as_array().unwrap();
+        assert_eq!(turns.len(), 2, "{said}");
+        assert_eq!(turns[1]["text"], "a sofa", "{reply:?}: {said}");
+        let (got, want) = (by_view(&said), by_view(&structured));
+        assert_eq!(got.len(), want.len());
+        for (view, (_, p)) in &want {
+            assert!(
+                (got[view].1 - p).abs() < 1e-6,
+                "{reply:?} at {view}: {} vs {p}",
+                got[view].1
+            );
+        }
+    }
+    // Unasked, a bare "no" is no evidence: the answer is the first turn's alone.
+    let (alone, _) = locate_json(&index, &scan, &["A room."]);
+    let (unasked, _) = locate_json(&index, &scan, &["A room.", "no"]);
+    assert_eq!(by_view(&alone), by_view(&unasked));
+}
+
+/// Every line of a `--per-query` file.
+fn records(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn eval_ask(index: &Path, queries: &Path, extra: &[&str], per_query: &Path) -> Value {
+    let mut args = vec![
+        "eval",
+        "--index",
+        index.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+        "--protocol",
+        "ask:2",
+        "--rerank",
+        "none",
+        "--per-query",
+        per_query.to_str().unwrap(),
+        "--json",
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    serde_json::from_str(&run_ok(&args)).unwrap()
+}
+
+#[test]
+fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    let queries = data.join("queries.jsonl");
+    let no_calibration = run_err(&[
+        "eval",
+        "--index",
+        index.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+        "--protocol",
+        "ask:2",
+    ]);
+    assert!(
+        no_calibration.contains("calibration.json"),
+        "{no_calibration}"
+    );
+    calibrate(&data, &index, &[]);
+    let per_query = dir.path().join("per-query.jsonl");
+    let report = eval_ask(&index, &queries, &[], &per_query);
+    let asking = &report["asking"];
+    assert_eq!(asking["follow_ups"], 2);
+    let n = report["modes"]["none"]["n"].as_u64().unwrap();
+    assert!(n > 0);
+    for asker in ["best", "random", "none"] {
+        let turns = asking["turns"][asker].as_array().unwrap();
+        assert_eq!(turns.len(), 3, "turns 0..=2 of {asker}");
+        assert_eq!(
+            turns[0], report["modes"]["none"],
+            "turn 0 is the query's own answer"
+        );
+        assert!(turns.iter().all(|t| t["n"].as_u64() == Some(n)));
+    }
+    let none = asking["turns"]["none"].as_array().unwrap();
+    assert!(
+        none.iter().all(|t| *t == none[0]),
+        "no questions, no change"
+    );
+
+    // The replies are the truth of facts.jsonl at the target, and nothing else.
+    let facts: BTreeMap<(String, String), BTreeSet<String>> =
+        std::fs::read_to_string(data.join("facts.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Value = serde_json::from_str(l).unwrap();
+                let key = (
+                    f["scan"].as_str().unwrap().to_string(),
+                    f["view"].as_str().unwrap().to_string(),
+                );
+                let shown = f["visible"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .chain(f["objects"].as_array().unwrap())
+                    .map(|n| n.as_str().unwrap().replace('_', " "))
+                    .chain([f["room_type"].as_str().unwrap().to_string()])
+                    .collect();
+                (key, shown)
+            })
+            .collect();
+    let asked: Vec<Value> = records(&per_query)
+        .into_iter()
+        .filter(|r| r.get("asker").is_some())
+        .collect();
+    assert_eq!(
+        asked.len() as u64,
+        n * 3 * 3,
+        "a record per query, asker and turn"
+    );
+    let mut questions = BTreeMap::<&str, usize>::new();
+    for r in &asked {
+        let Some(category) = r["question"].as_str() else {
+            assert!(
+                r["turn"] == 0 || r["asker"] == "none" || r["asker"] == "best",
+                "{r}"
+            );
+            continue;
+        };
+        *questions.entry(r["asker"].as_str().unwrap()).or_default() += 1;
+        let reply = r["reply"].as_str().unwrap().to_lowercase();
+        let shown = &facts[&(
+            r["scan"].as_str().unwrap().to_string(),
+            r["target"].as_str().unwrap().to_string(),
+        )];
+        let yes = reply.starts_with("yes") || reply.starts_with("yeah");
+        assert_eq!(yes, shown.contains(category), "{r}");
+    }
+    assert!(
+        questions["best"] > 0 && questions["random"] > 0,
+        "{questions:?}"
+    );
+
+    // A person told that every view shows nothing says no to everything.
+    let empty = dir.path().join("empty-facts.jsonl");
+    let blank: Vec<String> = std::fs::read_to_string(data.join("facts.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut f: Value = serde_json::from_str(l).unwrap();
+            f["visible"] = Value::Array(vec![]);
+            f["objects"] = Value::Array(vec![]);
+            f["room_type"] = Value::String("no room".into());
+            f.to_string()
+        })
+        .collect();
+    std::fs::write(&empty, blank.join("\n") + "\n").unwrap();
+    let blank_per_query = dir.path().join("blank-per-query.jsonl");
+    eval_ask(
+        &index,
+        &queries,
+        &["--facts", empty.to_str().unwrap()],
+        &blank_per_query,
+    );
+    let replies: Vec<String> = records(&blank_per_query)
+        .iter()
+        .filter_map(|r| {
+            r.get("reply")
+                .and_then(Value::as_str)
+                .map(str::to_lowercase)
+        })
+        .collect();
+    assert!(!replies.is_empty());
+    assert!(
+        replies
+            .iter()
+            .all(|r| r.starts_with("no") || r.starts_with("i don't") || r == "nope"),
+        "{replies:?}"
+    );
+
+    // Without facts.jsonl the protocol says what it needs.
+    let moved = dir.path().join("queries.jsonl");
+    std::fs::copy(&queries, &moved).unwrap();
+    let missing = run_err(&[
+        "eval",
+        "--index",
+        index.to_str().unwrap(),
+        "--queries",
+        moved.to_str().unwrap(),
+        "--protocol",
+        "ask:2",
+    ]);
+    assert!(
+        missing.contains("facts.jsonl") && missing.contains("--facts"),
+        "{missing}"
+    );
+}
