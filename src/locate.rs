@@ -403,69 +403,137 @@ impl Locator {
     pub fn locate(&self, request: &LocateRequest) -> Result<LocateResult, LocateError> {
         check_turns(&request.turns)?;
         let t0 = Instant::now();
+        let read = self.read_query(
+            &request.turns,
+            &request.asked,
+            request.negation,
+            &request.answers,
+        )?;
+        let encoded = self.encode_read(read)?;
+        let encode_ms = ms(t0);
+        let mut result = self.locate_encoded(request, &encoded)?;
+        result.timings.encode_ms = encode_ms;
+        Ok(result)
+    }
+
+    /// A query's turns read into evidence ([`read_turns`]; `asked[k]`: the category asked
+    /// about before turn k, see [`LocateRequest::asked`]), with a structured answer's piece
+    /// after them for each of `answers` (at most [`MAX_TURNS`]).
+    pub fn read_query(
+        &self,
+        turns: &[String],
+        asked: &[Option<String>],
+        negation: NegationMode,
+        answers: &[Answer],
+    ) -> Result<ReadQuery, LocateError> {
         let tokenizer = self.encoder.tokenizer();
-        if request.asked.len() > request.turns.len() {
+        if asked.len() > turns.len() {
             return Err(LocateError::Invalid(format!(
                 "{} asked questions for {} turns: each reply is a turn",
-                request.asked.len(),
-                request.turns.len()
+                asked.len(),
+                turns.len()
             )));
         }
-        let mut read = read_turns(tokenizer, &request.turns, &request.asked, request.negation)?;
-        if request.answers.len() > MAX_TURNS {
+        let mut read = read_turns(tokenizer, turns, asked, negation)?;
+        if answers.len() > MAX_TURNS {
             return Err(LocateError::Invalid(format!(
                 "{} answers are over the limit of {MAX_TURNS}",
-                request.answers.len()
+                answers.len()
             )));
         }
-        for (k, answer) in request.answers.iter().enumerate() {
-            let phrase = evidence::phrase_of(answer.category.trim());
-            let tokens = tokenizer.encode(&phrase)?;
-            read.parts.push((
-                Evidence {
-                    turn: request.turns.len() + k,
-                    part: crate::conversation::split::Part {
-                        text: phrase,
-                        kind: PartKind::Whole,
-                        tokens: tokens.untruncated_len,
-                        clause_exceeds_context: tokens.truncated,
-                    },
-                    polarity: if answer.yes {
-                        Polarity::Present
-                    } else {
-                        Polarity::Against
-                    },
-                },
-                tokens,
-            ));
+        for (k, answer) in answers.iter().enumerate() {
+            read.parts
+                .push(self.answer_piece(turns.len() + k, &answer.category, answer.yes)?);
         }
-        let mut warnings = Vec::new();
+        Ok(read)
+    }
+
+    /// The piece of evidence of a yes or no about `category` (said in turn `turn`): a yes
+    /// weighs each view by q(thing | view), a no by 1 − q.
+    fn answer_piece(
+        &self,
+        turn: usize,
+        category: &str,
+        yes: bool,
+    ) -> Result<(Evidence, Tokens), LocateError> {
+        let phrase = evidence::phrase_of(category.trim());
+        let tokens = self.encoder.tokenizer().encode(&phrase)?;
+        let evidence = Evidence {
+            turn,
+            part: crate::conversation::split::Part {
+                text: phrase,
+                kind: PartKind::Whole,
+                tokens: tokens.untruncated_len,
+                clause_exceeds_context: tokens.truncated,
+            },
+            polarity: if yes {
+                Polarity::Present
+            } else {
+                Polarity::Against
+            },
+        };
+        Ok((evidence, tokens))
+    }
+
+    /// Encodes a query's pieces (those only a calibration can weigh left out without one,
+    /// and named in [`EncodedQuery::unweighed`]).
+    pub fn encode_read(&self, mut read: ReadQuery) -> Result<EncodedQuery, LocateError> {
         let unweighed = read.keep_weighable(self.calibration.is_some());
-        if !unweighed.is_empty() {
+        let tokens: Vec<Tokens> = read.parts.iter().map(|(_, t)| t.clone()).collect();
+        let vectors = if tokens.is_empty() {
+            Vec::new()
+        } else {
+            self.encoder.encode_tokens(&tokens)?.into_rows()
+        };
+        Ok(EncodedQuery {
+            parts: read.parts,
+            vectors,
+            unasked_answers: read.unasked_answers,
+            unweighed,
+        })
+    }
+
+    /// Answers `request` from its pieces already encoded (`query`, of `request.turns`):
+    /// what [`Locator::locate`] does after encoding, so that a conversation kept across
+    /// requests ([`crate::session::Conversation`]) answers as one query of all its turns.
+    /// Its `encode_ms` is 0: the caller knows what it encoded.
+    pub fn locate_encoded(
+        &self,
+        request: &LocateRequest,
+        query: &EncodedQuery,
+    ) -> Result<LocateResult, LocateError> {
+        let mut warnings = Vec::new();
+        if !query.unweighed.is_empty() {
             warnings.push(format!(
                 "{}; what the query says is or is not in view ({}) was not used",
                 self.calibration_unused
                     .as_deref()
                     .unwrap_or("the model has no calibration.json (fit one with vlloc calibrate)"),
-                unweighed.join(", ")
+                query.unweighed.join(", ")
             ));
         }
-        for &turn in &read.unasked_answers {
+        for &turn in &query.unasked_answers {
             warnings.push(format!(
                 "turn {} ({:?}) answers a question that was not asked; it adds no evidence",
                 turn + 1,
-                request.turns[turn]
+                request.turns.get(turn).map_or("", String::as_str)
             ));
         }
-        read.check_not_empty()?;
-        let tokens: Vec<Tokens> = read.parts.iter().map(|(_, t)| t.clone()).collect();
-        let embeddings = self.encoder.encode_tokens(&tokens)?;
-        let encode_ms = ms(t0);
-        let queries: Vec<&[f32]> = embeddings.rows().collect();
-        let evidence: Vec<&Evidence> = read.parts.iter().map(|(e, _)| e).collect();
+        if query.parts.is_empty() {
+            return Err(nothing_to_look_for());
+        }
+        if query.vectors.len() != query.parts.len() {
+            return Err(LocateError::Invalid(format!(
+                "{} pieces of evidence but {} text vectors",
+                query.parts.len(),
+                query.vectors.len()
+            )));
+        }
+        let queries: Vec<&[f32]> = query.vectors.iter().map(Vec::as_slice).collect();
+        let evidence: Vec<&Evidence> = query.parts.iter().map(|(e, _)| e).collect();
         let mut result = self.answer(request, &queries, &evidence)?;
-        for (report, (evidence, tokens)) in result.turns.iter_mut().zip(read.parts) {
-            report.text = evidence.part.text;
+        for (report, (evidence, tokens)) in result.turns.iter_mut().zip(&query.parts) {
+            report.text = evidence.part.text.clone();
             report.part_of = evidence.turn;
             report.split = evidence.part.kind;
             report.polarity = evidence.polarity;
@@ -473,7 +541,6 @@ impl Locator {
             report.truncated = tokens.truncated;
         }
         result.truncated = result.turns.iter().any(|t| t.truncated);
-        result.timings.encode_ms = encode_ms;
         if request.suggest > 0 {
             match self.suggest(request, &result)? {
                 Ok(suggestions) => result.suggestions = suggestions,
@@ -536,6 +603,14 @@ impl Locator {
         let slice = &self.snapshot.scans[scan];
         let said = request.description().to_lowercase();
         let questions = self.questions(scan, calibration, request.pooling)?;
+        // Nor what a piece of its own already said is or is not there (a reply to a question
+        // asked before, a structured answer): its phrase is the question's.
+        let answered: Vec<&str> = result
+            .turns
+            .iter()
+            .filter(|t| t.polarity != Polarity::For)
+            .map(|t| t.text.as_str())
+            .collect();
         let p: Vec<f64> = result
             .probabilities
             .iter()
@@ -547,6 +622,7 @@ impl Locator {
             crate::conversation::asking::rank(&questions, &p, rooms.as_deref())
                 .into_iter()
                 .filter(|&(i, _, _)| !said.contains(&questions[i].category.to_lowercase()))
+                .filter(|&(i, _, _)| !answered.contains(&questions[i].phrase.as_str()))
                 .map(|(i, gain_bits, p_yes)| Suggestion {
                     question: questions[i].text(),
                     category: questions[i].category.clone(),
@@ -1100,13 +1176,43 @@ impl ReadQuery {
     /// Refuses a query left with nothing to encode.
     pub fn check_not_empty(&self) -> Result<(), LocateError> {
         if self.parts.is_empty() {
-            return Err(LocateError::Invalid(
-                "the query names nothing to look for: say what you see (what is not there \
-                 counts too: \"there is no window\")"
-                    .into(),
-            ));
+            return Err(nothing_to_look_for());
         }
         Ok(())
+    }
+}
+
+/// The refusal of a query left with nothing to encode.
+fn nothing_to_look_for() -> LocateError {
+    LocateError::Invalid(
+        "the query names nothing to look for: say what you see (what is not there counts \
+         too: \"there is no window\")"
+            .into(),
+    )
+}
+
+/// A query's pieces of evidence read and encoded: what [`Locator::locate_encoded`] fuses.
+/// [`Locator::locate`] makes one for a whole query; a [`crate::session::Conversation`]
+/// keeps one per turn and joins them, so that a new turn encodes only its own text.
+#[derive(Debug, Clone, Default)]
+pub struct EncodedQuery {
+    /// Every piece with its tokens, in order (as [`ReadQuery::parts`]).
+    pub parts: Vec<(Evidence, Tokens)>,
+    /// Each piece's text vector (L2-normalised), in the same order.
+    pub vectors: Vec<Vec<f32>>,
+    /// Turns that are a bare "no" to a question not asked here: no evidence.
+    pub unasked_answers: Vec<usize>,
+    /// The texts of pieces left out because only a calibration can weigh them.
+    pub unweighed: Vec<String>,
+}
+
+impl EncodedQuery {
+    /// Appends `other`'s pieces (of later turns) after these.
+    pub fn append(&mut self, other: &EncodedQuery) {
+        self.parts.extend(other.parts.iter().cloned());
+        self.vectors.extend(other.vectors.iter().cloned());
+        self.unasked_answers.extend(&other.unasked_answers);
+        self.unweighed.extend(other.unweighed.iter().cloned());
     }
 }
 
