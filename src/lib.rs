@@ -14,7 +14,8 @@
 //! `vlloc-dataset` crate), `graph`, `model`, `projection` and `conversation` (pure text
 //! functions for queries of several turns) import nothing else of the engine; `store` builds
 //! on `graph` and `model`; `search` on `store`; `rerank` on `graph`; `locate`, `index` and
-//! `eval` put them together; `wire` is the JSON of `locate`.
+//! `eval` put them together; `session` keeps a conversation's turns encoded across
+//! `locate`'s answers; `wire` is the JSON of `locate`.
 #![warn(missing_docs)]
 // The library never prints: warnings travel in return values and the binary prints them.
 #![cfg_attr(not(test), deny(clippy::print_stdout, clippy::print_stderr))]
@@ -32,5 +33,6 @@ pub mod output;
 pub mod projection;
 pub mod rerank;
 pub mod search;
+pub mod session;
 pub mod store;
 pub mod wire;
