@@ -1,7 +1,7 @@
 //! The JSON that crosses a process boundary, in one place: the document `vlloc locate --json`
-//! prints, the `POST /locate` body and answer of `vlloc serve`, and the client that
-//! `locate --server` uses. The CLI, the server and the tests all read and write these types,
-//! so the formats cannot drift apart.
+//! prints, the `POST /locate` body and answer of `vlloc serve`, its sessions' bodies and
+//! documents, and the client that `locate --server` uses. The CLI, the server and the tests
+//! all read and write these types, so the formats cannot drift apart.
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
@@ -36,6 +36,65 @@ pub struct LocateBody {
     /// How many yes/no questions to suggest (`locate --suggest`; default 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub suggest: Option<usize>,
+}
+
+/// A `POST /sessions` body: the building and the settings of every answer of the session
+/// (each as in [`LocateBody`]; `suggest` defaults to 3 here, since a conversation asks).
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionBody {
+    /// The scan the person is in.
+    pub scan: String,
+    /// Number of results (default 5, 0 = all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top: Option<usize>,
+    /// Rerank mode (default none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rerank: Option<String>,
+    /// Softmax temperature (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<f32>,
+    /// How many yes/no questions each answer suggests (default 3; 0: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub suggest: Option<usize>,
+}
+
+/// A `POST /sessions/{id}/turns` body: what the person says next.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TurnBody {
+    /// The turn.
+    pub text: String,
+}
+
+/// A session as `POST /sessions` and `GET /sessions/{id}` give it.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionJson {
+    /// Its id (32 hex digits, random): the one way to reach it.
+    pub id: String,
+    /// The scan.
+    pub scan: String,
+    /// The settings of its answers.
+    pub top: usize,
+    /// The rerank mode.
+    pub rerank: String,
+    /// The softmax temperature.
+    pub temperature: f32,
+    /// Questions suggested per answer.
+    pub suggest: usize,
+    /// The turns said so far, in order.
+    pub turns: Vec<String>,
+    /// For each turn, the category asked about before it (the first question the answer
+    /// before it suggested; null where none was): the turn was read as the reply where it
+    /// is one ("no", "yes"), as written otherwise.
+    pub asked: Vec<Option<String>>,
+    /// The category the next turn replies to (null: no question asked).
+    pub asked_next: Option<String>,
+    /// Seconds the session may stay unused before it is forgotten.
+    pub idle_timeout_s: u64,
+    /// The answer to the last turn (null before the first).
+    pub answer: Option<Answer>,
 }
 
 /// The document of one answer: what `vlloc locate --json` prints.
@@ -296,29 +355,62 @@ pub enum WireError {
 /// The client side of `vlloc locate --server URL`: posts one request, returns the answer
 /// (an error status carries the server's message).
 pub fn post_locate(server: &str, body: &LocateBody) -> Result<Answer, WireError> {
+    exchange(&endpoint(server, "/locate"), body)
+}
+
+/// `locate --server URL --session new`: starts a session.
+pub fn create_session(server: &str, body: &SessionBody) -> Result<SessionJson, WireError> {
+    exchange(&endpoint(server, "/sessions"), body)
+}
+
+/// `locate --server URL --session ID TEXT`: says `text` as the session's next turn and
+/// returns the answer to every turn so far. `id` must be a session id (hex digits), so
+/// that it cannot name another path.
+pub fn post_turn(server: &str, id: &str, text: &str) -> Result<Answer, WireError> {
+    let url = endpoint(server, &format!("/sessions/{id}/turns"));
+    if id.is_empty() || !id.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(WireError::Transport {
+            url,
+            message: format!("{id:?} is not a session id (hex digits)"),
+        });
+    }
+    let body = TurnBody {
+        text: text.to_string(),
+    };
+    exchange(&url, &body)
+}
+
+fn endpoint(server: &str, path: &str) -> String {
+    format!("{}{path}", server.trim_end_matches('/'))
+}
+
+/// Posts `body` as JSON to `url` and reads a 2xx answer as `T`.
+fn exchange<T: serde::de::DeserializeOwned>(
+    url: &str,
+    body: &impl Serialize,
+) -> Result<T, WireError> {
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_global(Some(Duration::from_secs(120)))
         .build()
         .into();
-    let url = format!("{}/locate", server.trim_end_matches('/'));
     let transport = |e: ureq::Error| WireError::Transport {
-        url: url.clone(),
+        url: url.to_string(),
         message: e.to_string(),
     };
-    let mut response = agent.post(&url).send_json(body).map_err(transport)?;
+    let mut response = agent.post(url).send_json(body).map_err(transport)?;
     let status = response.status().as_u16();
     let text = response.body_mut().read_to_string().map_err(transport)?;
-    if status != 200 {
+    if !(200..300).contains(&status) {
         let message = serde_json::from_str::<ErrorJson>(&text).map_or(text, |e| e.error);
         return Err(WireError::Status {
-            url,
+            url: url.to_string(),
             status,
             message,
         });
     }
     serde_json::from_str(&text).map_err(|e| WireError::Answer {
-        url: url.clone(),
+        url: url.to_string(),
         message: e.to_string(),
         body: text,
     })
