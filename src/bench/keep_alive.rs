@@ -177,6 +177,8 @@ fn start_server(dir: &Path, model: &Path, threads: usize) -> anyhow::Result<Sock
                 allow_remote: false,
                 threads,
                 workers: 4,
+                session_idle: Duration::from_secs(crate::serve::SESSION_IDLE_S),
+                max_sessions: crate::serve::MAX_SESSIONS,
             };
             let result = crate::serve::serve(options, |addr| {
                 let _ = sent.send(Ok(addr));

@@ -29,6 +29,16 @@ pub struct ServeArgs {
     /// Locate requests computed at once (more connections are accepted and wait).
     #[arg(long, value_name = "N", default_value_t = 4, value_parser = super::args::thread_count)]
     pub workers: usize,
+    /// Seconds a session (POST /sessions) may stay unused before it is forgotten (1 to
+    /// 86400).
+    #[arg(long, value_name = "SECS", default_value_t = crate::serve::SESSION_IDLE_S,
+          value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    pub session_idle: u64,
+    /// The most sessions kept at once (1 to 10000); a new one beyond evicts the session
+    /// used longest ago. Each holds its turns' text vectors (at most 128 pieces).
+    #[arg(long, value_name = "N", default_value_t = crate::serve::MAX_SESSIONS as u64,
+          value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    pub max_sessions: u64,
 }
 
 /// Runs `vlloc serve`.
@@ -43,6 +53,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
             allow_remote: args.allow_remote,
             threads: args.threads.get(),
             workers: args.workers,
+            session_idle: std::time::Duration::from_secs(args.session_idle),
+            max_sessions: args.max_sessions as usize,
         },
         |addr| {
             if remote {
@@ -53,7 +65,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
                 );
             }
             eprintln!(
-                "vlloc serve: listening on http://{addr} (the page at /; POST /locate, POST /map, GET /scans, GET /health)"
+                "vlloc serve: listening on http://{addr} (the page at /; POST /locate, POST /map, \
+                 POST /sessions, GET /scans, GET /health)"
             );
         },
     )

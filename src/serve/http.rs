@@ -382,11 +382,15 @@ fn find_head_end(buf: &[u8]) -> Option<usize> {
 fn reason(status: u16) -> &'static str {
     match status {
         200 => "OK",
+        201 => "Created",
+        204 => "No Content",
         400 => "Bad Request",
         403 => "Forbidden",
         404 => "Not Found",
         405 => "Method Not Allowed",
         408 => "Request Timeout",
+        409 => "Conflict",
+        410 => "Gone",
         411 => "Length Required",
         413 => "Content Too Large",
         415 => "Unsupported Media Type",
@@ -405,12 +409,20 @@ fn write_response(stream: &mut TcpStream, response: &Response, close: bool) -> s
         .iter()
         .map(|(name, value)| format!("{name}: {value}\r\n"))
         .collect();
+    // A 204 has no body, and so neither a type nor a length (RFC 9110, 8.6).
+    let framing = if response.status == 204 {
+        String::new()
+    } else {
+        format!(
+            "Content-Type: {}\r\nContent-Length: {}\r\n",
+            response.content_type,
+            response.body.len()
+        )
+    };
     let head = format!(
-        "HTTP/1.1 {} {}\r\nContent-Type: {}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\n{extra}{}\r\n",
+        "HTTP/1.1 {} {}\r\n{framing}Cache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\n{extra}{}\r\n",
         response.status,
         reason(response.status),
-        response.content_type,
-        response.body.len(),
         if close { "Connection: close\r\n" } else { "" }
     );
     let mut out = Vec::with_capacity(head.len() + response.body.len());

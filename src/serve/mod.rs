@@ -7,7 +7,7 @@
 //! Endpoints (JSON in and out):
 //! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?}` → the document
 //!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
-//! - `GET /health` → `{"status": "ok", "generation", "scans"}`.
+//! - `GET /health` → `{"status": "ok", "generation", "scans", "sessions"}`.
 //! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
 //! - `GET /scans` → the index's scans, for the page's picker.
 //! - `POST /map` (the body of `/locate`, with a scan) → `{"scan", "svg", "distances",
@@ -15,6 +15,19 @@
 //!   guess, the whole ranking, and `/locate`'s own answer (so the page locates once a turn).
 //! - `GET /thumbnail/<scan>/<view>`, `GET /panorama/<scan>/<view>` → a JPEG of the view's
 //!   panorama from `--data`, cached in the index directory ([`thumbs`]).
+//! - `POST /sessions` `{"scan", "top"?, "rerank"?, "temperature"?, "suggest"?}` → 201 and the
+//!   session's document `{"id", "scan", "top", "rerank", "temperature", "suggest", "turns",
+//!   "asked", "asked_next", "idle_timeout_s", "answer"}`: a conversation the server keeps
+//!   ([`vlloc::session::Conversation`]; `suggest` defaults to 3). `POST /sessions/{id}/turns`
+//!   `{"text"}` → `/locate`'s document for every turn so far, encoding only the new one and
+//!   reading it as the reply to the question the last answer put first ("no", "yes");
+//!   `GET /sessions/{id}` → the document, with the last answer; `DELETE /sessions/{id}` → 204.
+//!   An unknown, deleted, evicted or expired id is 404; a 33rd turn 409; a session whose
+//!   scan left the index 410. The table ([`sessions`]) forgets a session unused for
+//!   `--session-idle` and keeps at most `--max-sessions` (a new one evicts the one used
+//!   longest ago); ids are 128 random bits. A session's turns are serialised by its own
+//!   lock, and each is answered from the current snapshot, so a session goes on over a new
+//!   generation.
 //!
 //! Requests cannot name files: the index, model and dataset are fixed when the server starts,
 //! and an image is asked for by scan and view id, looked up in the index.
@@ -31,17 +44,29 @@ use std::time::{Duration, Instant};
 
 mod http;
 mod page;
+mod sessions;
 mod thumbs;
 
 use http::{Limits, Request, Response, host_is_address, host_is_local, origin_is_local};
 use thumbs::{Size, Thumbnails};
 
 use vlloc::conversation::evidence::NegationMode;
-use vlloc::locate::{LocateError, LocateRequest, Locator, check_turns};
+use vlloc::locate::{
+    LocateError, LocateRequest, Locator, MAX_SUGGESTIONS, MAX_TEMPERATURE, MAX_TURNS,
+    MIN_TEMPERATURE, check_turns,
+};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
+use vlloc::session::Conversation;
 use vlloc::store::index_dir::IndexReader;
-use vlloc::wire::{Answer, LocateBody, LocateJson, TimingsJson};
+use vlloc::wire::{
+    Answer, LocateBody, LocateJson, SessionBody, SessionJson, TimingsJson, TurnBody,
+};
+
+/// How long a session may stay unused by default (`--session-idle`), seconds.
+pub const SESSION_IDLE_S: u64 = 1800;
+/// The most sessions kept by default (`--max-sessions`).
+pub const MAX_SESSIONS: usize = 1000;
 
 /// Largest request body accepted, bytes.
 pub const MAX_BODY: usize = 64 * 1024;
@@ -63,6 +88,15 @@ struct State {
     thumbnails: Thumbnails,
     /// `--allow-remote`: a Host or Origin naming the server by an IP address is its own too.
     remote: bool,
+    /// The conversations kept between requests (`POST /sessions`).
+    sessions: sessions::Table<Session>,
+}
+
+/// A conversation kept by the server: its turns encoded, and the last answer.
+struct Session {
+    id: String,
+    conversation: Conversation,
+    answer: Option<Answer>,
 }
 
 impl State {
@@ -194,16 +228,21 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
     };
     let result = state
         .computing(|| locator.locate(&req))
-        .map_err(|e| match e {
-            LocateError::Invalid(m) => Failure(400, m),
-            LocateError::Rerank(e) => Failure(400, e.to_string()),
-            other => Failure(500, other.to_string()),
-        })?;
+        .map_err(locate_failure)?;
     Ok(Located {
         req,
         result,
         locator,
     })
+}
+
+/// The status of a failed locate: the request's fault (400) or the server's (500).
+fn locate_failure(e: LocateError) -> Failure {
+    match e {
+        LocateError::Invalid(m) => Failure(400, m),
+        LocateError::Rerank(e) => Failure(400, e.to_string()),
+        other => Failure(500, other.to_string()),
+    }
 }
 
 fn handle_locate(state: &State, body: &[u8]) -> Result<String, Failure> {
@@ -288,6 +327,191 @@ fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
     serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
 }
 
+/// `POST /sessions`: a new conversation about one scan, with the settings of its answers.
+fn handle_new_session(state: &State, body: &[u8]) -> Result<Response, Failure> {
+    let body: SessionBody =
+        serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
+    let rerank: RerankMode = match &body.rerank {
+        None => RerankMode::None,
+        Some(r) => r
+            .parse()
+            .map_err(|e| Failure(400, format!("rerank: {e}")))?,
+    };
+    let temperature = body.temperature.unwrap_or(1.0);
+    if !(MIN_TEMPERATURE..=MAX_TEMPERATURE).contains(&temperature) {
+        return Err(Failure(
+            400,
+            format!("temperature must be from {MIN_TEMPERATURE} to {MAX_TEMPERATURE}"),
+        ));
+    }
+    let suggest = body.suggest.unwrap_or(3);
+    if suggest > MAX_SUGGESTIONS {
+        return Err(Failure(
+            400,
+            format!("at most {MAX_SUGGESTIONS} suggestions, not {suggest}"),
+        ));
+    }
+    if !state.locator().snapshot.scans.contains_key(&body.scan) {
+        return Err(Failure(
+            404,
+            format!("scan {} is not in the index", body.scan),
+        ));
+    }
+    let conversation = Conversation::new(LocateRequest {
+        turns: Vec::new(),
+        scan: Some(body.scan),
+        top: body.top.unwrap_or(5),
+        rerank,
+        temperature,
+        pooling: Pooling::Max,
+        negation: NegationMode::Read,
+        suggest,
+        answers: Vec::new(),
+        asked: Vec::new(),
+    })
+    .map_err(locate_failure)?;
+    let (_, session) = state.sessions.insert(Instant::now(), |id| Session {
+        id: id.to_string(),
+        conversation,
+        answer: None,
+    });
+    let document = session_document(state, &lock(&session));
+    let text = serde_json::to_string(&document).map_err(|e| Failure(500, e.to_string()))?;
+    Ok(Response::json(201, text))
+}
+
+/// The session `id`, or the 404 that says why it may be gone.
+fn session_of(state: &State, id: &str) -> Result<sessions::Shared<Session>, Failure> {
+    state
+        .sessions
+        .get(id, Instant::now())
+        .ok_or_else(|| no_session(state, id))
+}
+
+/// The 404 of a session that is not (or no longer) kept.
+fn no_session(state: &State, id: &str) -> Failure {
+    // Only an id of the form the server gives is repeated back.
+    let named = if id.len() == 32 && id.bytes().all(|b| b.is_ascii_hexdigit()) {
+        format!("no session {id}")
+    } else {
+        "no such session".to_string()
+    };
+    Failure(
+        404,
+        format!(
+            "{named}: it was deleted, unused for over {} s, evicted (at most {} are kept), \
+             or never existed; POST /sessions starts one",
+            state.sessions.idle().as_secs(),
+            state.sessions.max()
+        ),
+    )
+}
+
+fn lock(session: &sessions::Shared<Session>) -> std::sync::MutexGuard<'_, Session> {
+    session.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// What `POST /sessions` and `GET /sessions/{id}` answer.
+fn session_document(state: &State, session: &Session) -> SessionJson {
+    let conversation = &session.conversation;
+    let request = conversation.request();
+    SessionJson {
+        id: session.id.clone(),
+        scan: conversation.scan().to_string(),
+        top: request.top,
+        rerank: request.rerank.to_string(),
+        temperature: request.temperature,
+        suggest: request.suggest,
+        turns: conversation.turns().map(str::to_string).collect(),
+        asked: conversation
+            .asked()
+            .map(|a| a.map(str::to_string))
+            .collect(),
+        asked_next: conversation.asked_next().map(str::to_string),
+        idle_timeout_s: state.sessions.idle().as_secs(),
+        answer: session.answer.clone(),
+    }
+}
+
+/// `POST /sessions/{id}/turns`: the next turn, answered with `/locate`'s document for every
+/// turn so far. The session's lock is held throughout: its turns land one at a time.
+fn handle_turn(state: &State, id: &str, body: &[u8]) -> Result<String, Failure> {
+    let started = Instant::now();
+    let TurnBody { text } =
+        serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
+    if text.chars().count() > MAX_TEXT {
+        return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
+    }
+    let session = session_of(state, id)?;
+    let mut session = lock(&session);
+    if session.conversation.turns().len() >= MAX_TURNS {
+        return Err(Failure(
+            409,
+            format!("the session has {MAX_TURNS} turns, the limit: start a new one"),
+        ));
+    }
+    let locator = state.locator();
+    let scan = session.conversation.scan().to_string();
+    if !locator.snapshot.scans.contains_key(&scan) {
+        return Err(Failure(
+            410,
+            format!(
+                "scan {scan} is no longer in the index (generation {}): the session cannot go \
+                 on; start a new one",
+                locator.snapshot.generation
+            ),
+        ));
+    }
+    let result = state
+        .computing(|| session.conversation.say(&locator, &text))
+        .map_err(locate_failure)?;
+    let answer = answer_document(state, session.conversation.request(), &result, started);
+    let text = serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))?;
+    session.answer = Some(answer);
+    Ok(text)
+}
+
+/// `/sessions/{id}` and `/sessions/{id}/turns`.
+fn route_session(
+    state: &State,
+    method: &str,
+    rest: &str,
+    body: &[u8],
+) -> Result<Answered, Failure> {
+    match (method, rest.split_once('/')) {
+        ("POST", Some((id, "turns"))) => handle_turn(state, id, body).map(Answered::Json),
+        (_, Some((_, "turns"))) => Err(Failure(
+            405,
+            format!("{method} is not allowed on the turns of a session: POST a turn"),
+        )),
+        ("GET", None) => {
+            let session = session_of(state, rest)?;
+            let document = session_document(state, &lock(&session));
+            serde_json::to_string(&document)
+                .map(Answered::Json)
+                .map_err(|e| Failure(500, e.to_string()))
+        }
+        ("DELETE", None) => {
+            if !state.sessions.remove(rest, Instant::now()) {
+                return Err(no_session(state, rest));
+            }
+            Ok(Answered::Done(Response::bytes(
+                204,
+                "application/json",
+                Vec::new(),
+            )))
+        }
+        (_, None) => Err(Failure(
+            405,
+            format!("{method} is not allowed on a session: GET or DELETE it"),
+        )),
+        (_, Some(_)) => Err(Failure(
+            404,
+            "a session has /sessions/{id} and /sessions/{id}/turns".into(),
+        )),
+    }
+}
+
 /// `GET /scans`: the index's scans, for the page's picker.
 fn handle_scans(state: &State) -> String {
     let locator = state.locator();
@@ -354,9 +578,14 @@ fn route(state: &State, request: &Request) -> Result<Answered, Failure> {
     match (request.method.as_str(), path) {
         ("POST", "/locate") => json(handle_locate(state, &request.body)),
         ("POST", "/map") => json(handle_map(state, &request.body)),
+        ("POST", "/sessions") => handle_new_session(state, &request.body).map(Answered::Done),
+        (method, _) if path.starts_with("/sessions/") => {
+            route_session(state, method, &path["/sessions/".len()..], &request.body)
+        }
         ("GET", "/health") => {
             let l = state.locator();
-            Ok(Answered::Json(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len() }).to_string()))
+            let sessions = state.sessions.len(Instant::now());
+            Ok(Answered::Json(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len(), "sessions": sessions }).to_string()))
         }
         ("GET", "/scans") => Ok(Answered::Json(handle_scans(state))),
         ("GET", _) if path.starts_with("/thumbnail/") || path.starts_with("/panorama/") => {
@@ -375,7 +604,8 @@ fn route(state: &State, request: &Request) -> Result<Answered, Failure> {
         _ => Err(Failure(
             404,
             format!(
-                "no endpoint {path}: use GET / (the page), POST /locate, POST /map, GET /scans or GET /health"
+                "no endpoint {path}: use GET / (the page), POST /locate, POST /map, POST /sessions, \
+                 GET /scans or GET /health"
             ),
         )),
     }
@@ -383,8 +613,10 @@ fn route(state: &State, request: &Request) -> Result<Answered, Failure> {
 
 /// Whether `path` is one of the server's routes (for 405 against 404).
 fn is_route(path: &str) -> bool {
-    matches!(path, "/locate" | "/map" | "/health" | "/scans")
-        || page::is_asset(path)
+    matches!(
+        path,
+        "/locate" | "/map" | "/health" | "/scans" | "/sessions"
+    ) || page::is_asset(path)
         || path.starts_with("/thumbnail/")
         || path.starts_with("/panorama/")
 }
@@ -451,8 +683,6 @@ fn content_type_check(request: &Request) -> Result<(), Failure> {
     Ok(())
 }
 
-/// Serves until the process is stopped. `ready` is called with the bound address once the
-/// model and index are loaded and the socket listens.
 /// What `vlloc serve` is asked to do.
 pub struct Options<'a> {
     /// The index directory.
@@ -469,8 +699,14 @@ pub struct Options<'a> {
     pub threads: usize,
     /// Locate computations at once.
     pub workers: usize,
+    /// How long a session may stay unused before it is forgotten.
+    pub session_idle: Duration,
+    /// The most sessions kept at once.
+    pub max_sessions: usize,
 }
 
+/// Serves until the process is stopped. `ready` is called with the bound address once the
+/// model and index are loaded and the socket listens.
 pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result<()> {
     let Options {
         index,
@@ -480,6 +716,8 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
         allow_remote,
         threads,
         workers,
+        session_idle,
+        max_sessions,
     } = options;
     if !listen.ip().is_loopback() && !allow_remote {
         anyhow::bail!(
@@ -507,6 +745,7 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
         workers: workers.max(1),
         thumbnails: Thumbnails::new(index, data),
         remote: !listen.ip().is_loopback(),
+        sessions: sessions::Table::new(session_idle, max_sessions),
     };
     let limits = Limits {
         max_body: MAX_BODY,
