@@ -11,7 +11,9 @@ use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
-use vlloc::wire::{LocateBody, LocateJson, RoomJson, post_locate};
+use vlloc::wire::{
+    LocateBody, LocateJson, RoomJson, SessionBody, create_session, post_locate, post_turn,
+};
 
 /// Arguments of `vlloc locate`.
 #[derive(Debug, clap::Args)]
@@ -19,7 +21,7 @@ pub struct LocateArgs {
     /// What the person says about where they are; further arguments are further turns of
     /// the conversation ("I'm in a bedroom" "there's a window on my left"), fused into one
     /// answer.
-    #[arg(value_name = "TURN", required_unless_present = "turns_file")]
+    #[arg(value_name = "TURN", required_unless_present_any = ["turns_file", "session"])]
     pub turns: Vec<String>,
     /// Read the turns from FILE, one per line (empty lines are skipped; a line of only
     /// spaces is an error).
@@ -30,19 +32,21 @@ pub struct LocateArgs {
     /// The building to search; without it, every scan of the index.
     #[arg(long, value_name = "SCAN")]
     pub scan: Option<String>,
-    /// Number of results (0 = every view).
-    #[arg(long, value_name = "K", default_value_t = 5)]
-    pub top: usize,
-    /// Reranking: none, expected-distance, within:R (metres), smooth:SIGMA (metres).
-    #[arg(long, value_name = "MODE", default_value = "none")]
-    pub rerank: RerankMode,
-    /// Softmax temperature (probabilities ∝ exp(logit_scale · score / T)).
-    #[arg(long, value_name = "T", default_value_t = 1.0)]
-    pub temperature: f32,
+    /// Number of results (0 = every view) [default: 5].
+    #[arg(long, value_name = "K")]
+    pub top: Option<usize>,
+    /// Reranking: none, expected-distance, within:R (metres), smooth:SIGMA (metres)
+    /// [default: none].
+    #[arg(long, value_name = "MODE")]
+    pub rerank: Option<RerankMode>,
+    /// Softmax temperature (probabilities ∝ exp(logit_scale · score / T)) [default: 1].
+    #[arg(long, value_name = "T")]
+    pub temperature: Option<f32>,
     /// Suggest the N yes/no questions that best tell the remaining views apart (expected
-    /// information gain; needs --scan and the model's calibration; at most 20).
-    #[arg(long, value_name = "N", default_value_t = 0, requires = "scan")]
-    pub suggest: usize,
+    /// information gain; needs --scan and the model's calibration; at most 20) [default: 0;
+    /// 3 in a session].
+    #[arg(long, value_name = "N", requires = "scan")]
+    pub suggest: Option<usize>,
     /// A structured answer to a question, CATEGORY=yes|no ("table=no"), fused after the
     /// turns; repeatable. Needs the model's calibration.
     #[arg(long = "answer", value_name = "CATEGORY=yes|no", value_parser = parse_answer)]
@@ -66,6 +70,16 @@ pub struct LocateArgs {
     /// model and index here: warm latency.
     #[arg(long, value_name = "URL", conflicts_with_all = ["map", "target", "model"])]
     pub server: Option<String>,
+    /// With --server: say the turns as the next turns of a kept conversation (a session of
+    /// the server, which encodes only the new turns and reads each as the reply to the
+    /// question it suggested first, as --asked does), printing the answer to all its turns
+    /// so far. `--session new --scan S` starts one with this command's --top, --rerank,
+    /// --temperature and --suggest (3 unless given) and prints its id, on stderr as
+    /// "vlloc: session ID" (and alone on stdout, or as the session's JSON with --json, when
+    /// no turn is given); `--session ID` continues it, under the settings it was started
+    /// with. Sessions unused for the server's --session-idle are forgotten.
+    #[arg(long, value_name = "ID|new", requires = "server", conflicts_with_all = ["approx", "answers", "asked"])]
+    pub session: Option<String>,
     /// Without --scan: search through the HNSW graph built at index time instead of every
     /// view (faster on large indexes, may miss a few of the best views).
     ///
@@ -84,6 +98,9 @@ pub struct LocateArgs {
 
 /// Runs `vlloc locate`.
 pub fn run(args: LocateArgs) -> Result<()> {
+    if let (Some(server), Some(session)) = (&args.server, &args.session) {
+        return run_session(server, session, &args);
+    }
     if let Some(server) = &args.server {
         return run_remote(server, &args);
     }
@@ -109,12 +126,12 @@ pub fn run(args: LocateArgs) -> Result<()> {
     let request = LocateRequest {
         turns,
         scan: args.scan.clone(),
-        top: args.top,
-        rerank: args.rerank,
-        temperature: args.temperature,
+        top: args.top.unwrap_or(5),
+        rerank: args.rerank.unwrap_or(RerankMode::None),
+        temperature: args.temperature.unwrap_or(1.0),
         pooling: args.pooling,
         negation: NegationMode::Read,
-        suggest: args.suggest,
+        suggest: args.suggest.unwrap_or(0),
         answers: args.answers.clone(),
         asked: asked_of(&args, turns_len),
     };
@@ -215,11 +232,16 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         text,
         turns,
         scan: args.scan.clone(),
-        top: Some(args.top),
-        rerank: Some(args.rerank.to_string()),
-        temperature: Some(args.temperature),
+        top: Some(args.top.unwrap_or(5)),
+        rerank: Some(
+            args.rerank
+                .as_ref()
+                .unwrap_or(&RerankMode::None)
+                .to_string(),
+        ),
+        temperature: Some(args.temperature.unwrap_or(1.0)),
         approx: args.approx.then_some(true),
-        suggest: (args.suggest > 0).then_some(args.suggest),
+        suggest: args.suggest.filter(|&n| n > 0),
     };
     let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();
@@ -242,6 +264,74 @@ fn asked_of(args: &LocateArgs, turns: usize) -> Vec<Option<String>> {
         }
         _ => Vec::new(),
     }
+}
+
+/// `--server URL --session ID|new`: the turns said in a session of the server, the answer
+/// to all of its turns printed as `--server` prints one.
+fn run_session(server: &str, session: &str, args: &LocateArgs) -> Result<()> {
+    let turns = if args.turns.is_empty() && args.turns_file.is_none() {
+        Vec::new()
+    } else {
+        turns_of(args)?
+    };
+    let id = if session == "new" {
+        let Some(scan) = &args.scan else {
+            bail!("--session new needs --scan: a conversation is about one building");
+        };
+        let body = SessionBody {
+            scan: scan.clone(),
+            top: args.top,
+            rerank: args.rerank.map(|r| r.to_string()),
+            temperature: args.temperature,
+            suggest: args.suggest,
+        };
+        let created = create_session(server, &body)?;
+        eprintln!("vlloc: session {}", created.id);
+        if turns.is_empty() {
+            let mut out = std::io::stdout().lock();
+            if args.output.json {
+                serde_json::to_writer(&mut out, &created)?;
+                writeln!(out)?;
+            } else {
+                writeln!(out, "{}", created.id)?;
+            }
+            return Ok(());
+        }
+        created.id
+    } else {
+        let given = [
+            ("--scan", args.scan.is_some()),
+            ("--top", args.top.is_some()),
+            ("--rerank", args.rerank.is_some()),
+            ("--temperature", args.temperature.is_some()),
+            ("--suggest", args.suggest.is_some()),
+        ];
+        if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
+            bail!(
+                "{flag} is a setting of the session, fixed when it was started (--session new \
+                 {flag} ...): leave it out to continue session {session}"
+            );
+        }
+        if turns.is_empty() {
+            bail!("--session {session}: say the next turn (TURN or --turns FILE)");
+        }
+        session.to_string()
+    };
+    let mut answer = None;
+    for turn in &turns {
+        answer = Some(post_turn(server, &id, turn)?);
+    }
+    let Some(answer) = answer else {
+        return Ok(());
+    };
+    let mut out = std::io::stdout().lock();
+    if args.output.json {
+        serde_json::to_writer(&mut out, &answer.locate)?;
+        writeln!(out)?;
+    } else {
+        print_table(&mut out, &answer.locate, false)?;
+    }
+    Ok(())
 }
 
 /// The most bytes `--turns FILE` may have: [`MAX_TURNS`] turns of the longest accepted
