@@ -9,7 +9,7 @@ use crate::util::{copy_of_tiny_model, run_err, run_ok, tempdir};
 
 /// A one-flat synthetic dataset with dialogues and negations, indexed with a copy of the tiny
 /// model: (data, index, model copy).
-fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+pub(crate) fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let data = dir.join("data");
     let index = dir.join("index");
     let model = copy_of_tiny_model(dir);
@@ -38,7 +38,7 @@ fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     (data, index, model)
 }
 
-fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
+pub(crate) fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
     let facts = data.join("facts.jsonl");
     let queries = data.join("queries.jsonl");
     let mut args = vec![
@@ -108,7 +108,7 @@ fn by_view(answer: &Value) -> std::collections::BTreeMap<String, (f64, f64)> {
         .collect()
 }
 
-fn scan_of(data: &Path) -> String {
+pub(crate) fn scan_of(data: &Path) -> String {
     std::fs::read_to_string(data.join("connectivity/scans.txt"))
         .unwrap()
         .lines()

@@ -346,7 +346,7 @@ fn every_route_refuses_foreign_hosts_and_origins_and_the_page_has_a_csp() {
 
 /// Sends `raw` on a fresh connection and returns the status of the answer (0: none) and the
 /// answer's text.
-fn raw_request(url: &str, raw: &[u8]) -> (u16, String) {
+pub(crate) fn raw_request(url: &str, raw: &[u8]) -> (u16, String) {
     use std::io::{Read, Write};
     let addr = url.trim_start_matches("http://");
     let mut stream = std::net::TcpStream::connect(addr).unwrap();
