@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -152,6 +152,17 @@ demo-conversation: build ort
 	$(VLLOC) index --data $(DEMO_CALIB)/held --all --model $(DEMO_MODEL_OUT) --index $(DEMO_CALIB)/held-index -q
 	$(PYTHON) tools/conversation_eval.py --vlloc $(VLLOC) --index $(DEMO_CALIB)/held-index \
 		--queries $(DEMO_CALIB)/held/queries.jsonl
+
+# The asking figures of models/demo/README.md: ask:3 (vlloc's questions, answered by a
+# simulated person from facts.jsonl) against random questions and none, with bootstrap
+# intervals, on held-out buildings of their own (seed 3000: never looked at while the
+# questions and the curves were designed). About a minute.
+demo-asking: build ort
+	rm -rf $(DEMO_CALIB)/ask $(DEMO_CALIB)/ask-index
+	$(VLLOC) synth --out $(DEMO_CALIB)/ask --scans 12 --seed 3000 --dialogues-per-view 1 --negations-per-view 1
+	$(VLLOC) index --data $(DEMO_CALIB)/ask --all --model $(DEMO_MODEL_OUT) --index $(DEMO_CALIB)/ask-index -q
+	$(PYTHON) tools/asking_eval.py --vlloc $(VLLOC) --index $(DEMO_CALIB)/ask-index \
+		--queries $(DEMO_CALIB)/ask/queries.jsonl --k 3
 
 # A random-weight model of exactly the ViT-B/32 shape, for speed measurements.
 bench-model: $(BENCH_MODEL)/config.json
