@@ -29,7 +29,9 @@ use crate::dataset::{Dataset, DatasetError};
 use crate::graph::DistMatrix;
 use crate::model::{EncoderOptions, ModelDir, ModelError, VisionEncoder};
 use crate::store::StoreError;
-use crate::store::index_dir::{Failure, IndexConfig, ModelInfo, ViewEntry, ViewVectors, Writer};
+use crate::store::index_dir::{
+    Failure, IndexConfig, ModelInfo, ScanSink, ViewEntry, ViewVectors, Writer,
+};
 use crate::store::vectors::Dtype;
 use prepare::{PrepareError, ReadPanorama, prepare, read_panorama};
 
@@ -135,25 +137,10 @@ pub enum IndexError {
 /// Indexes `options.scans` into a new generation of `options.index`.
 pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSummary, IndexError> {
     let started = Instant::now();
-    if !(1..=MAX_BATCH).contains(&options.batch) {
-        return Err(IndexError::Options(format!(
-            "batch {} is out of range: 1 to {MAX_BATCH} views per model run",
-            options.batch
-        )));
-    }
+    check_batch(options)?;
     let dataset = Dataset::open(&options.data)?;
     let model = ModelDir::open(&options.model)?;
-    let config = IndexConfig {
-        model: ModelInfo {
-            name: model.name(),
-            fingerprint: model.fingerprint()?.to_string(),
-            dim: model.dim(),
-            logit_scale: model.logit_scale(),
-        },
-        view_mode: options.view_mode.to_string(),
-        vectors_per_view: options.view_mode.vectors_per_view(),
-        dtype: options.dtype,
-    };
+    let config = index_config(&model, options)?;
     // Read every scan first: a malformed file fails the run before any work is done.
     let scans = options
         .scans
@@ -164,8 +151,6 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     if let Ok(location) = crate::model::ModelLocation::of(&options.model) {
         writer.set_model_location(location);
     }
-    let mut encoder: Option<VisionEncoder> = None;
-    progress.start(scans.iter().map(|s| s.views.len()).sum());
     let mut summary = IndexSummary {
         generation: writer.generation(),
         scans: scans.len(),
@@ -179,7 +164,109 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         hnsw: None,
         warnings: Vec::new(),
     };
-    for scan in &scans {
+    let counts = match encode_scans(&mut writer, &dataset, &model, &scans, options, progress) {
+        Ok(counts) => counts,
+        Err(e @ IndexError::Strict { .. }) => {
+            writer.abort()?;
+            return Err(e);
+        }
+        Err(e) => return Err(e),
+    };
+    summary.views = counts.views;
+    summary.indexed = counts.indexed;
+    summary.failed = counts.failures.len();
+    summary.skipped = counts.views - counts.indexed - summary.failed;
+    summary.failures = counts.failures;
+    summary.seconds = started.elapsed().as_secs_f64();
+    summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
+    crate::store::failpoint::hit("before-commit");
+    let commit = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
+    summary.generation = commit.generation;
+    summary.warnings.extend(commit.warnings);
+    summary.hnsw = build_hnsw(&options.index, &mut summary.warnings);
+    Ok(summary)
+}
+
+/// Refuses a batch size out of range before anything runs.
+pub(crate) fn check_batch(options: &IndexOptions) -> Result<(), IndexError> {
+    if !(1..=MAX_BATCH).contains(&options.batch) {
+        return Err(IndexError::Options(format!(
+            "batch {} is out of range: 1 to {MAX_BATCH} views per model run",
+            options.batch
+        )));
+    }
+    Ok(())
+}
+
+/// Builds the HNSW graph of the live generation for `locate --approx`: derived data, after
+/// the commit and outside it, so a failure or a crash here leaves the committed generation
+/// intact (see `crate::search::hnsw`). A failure is a warning, and None.
+pub(crate) fn build_hnsw(
+    index: &std::path::Path,
+    warnings: &mut Vec<String>,
+) -> Option<crate::search::hnsw::BuildReport> {
+    let params = crate::search::hnsw::HnswParams::default();
+    match crate::search::hnsw::build_for_live(index, &params) {
+        Ok(report) => {
+            warnings.extend(report.warnings.iter().cloned());
+            Some(report)
+        }
+        Err(e) => {
+            warnings.push(format!(
+                "the HNSW graph for `locate --approx` was not built ({e}); --approx searches exactly until the next `vlloc index`"
+            ));
+            None
+        }
+    }
+}
+
+/// The configuration of the vectors a run over `model` with `options` writes.
+pub(crate) fn index_config(
+    model: &ModelDir,
+    options: &IndexOptions,
+) -> Result<IndexConfig, IndexError> {
+    Ok(IndexConfig {
+        model: ModelInfo {
+            name: model.name(),
+            fingerprint: model.fingerprint()?.to_string(),
+            dim: model.dim(),
+            logit_scale: model.logit_scale(),
+        },
+        view_mode: options.view_mode.to_string(),
+        vectors_per_view: options.view_mode.vectors_per_view(),
+        dtype: options.dtype,
+    })
+}
+
+/// What [`encode_scans`] did, over every scan.
+pub(crate) struct Encoded {
+    /// Views looked at.
+    pub views: usize,
+    /// Views that went through the model.
+    pub indexed: usize,
+    /// Views without a vector.
+    pub failures: Vec<Failure>,
+}
+
+/// Encodes `scans` in order into `sink`, one durable scan at a time; the caller commits (an
+/// index) or finishes (a bundle). With `options.strict`, the first scan with a failed view
+/// stops the run with [`IndexError::Strict`] before that scan is written.
+pub(crate) fn encode_scans(
+    sink: &mut dyn ScanSink,
+    dataset: &Dataset,
+    model: &ModelDir,
+    scans: &[crate::dataset::Scan],
+    options: &IndexOptions,
+    progress: &dyn Progress,
+) -> Result<Encoded, IndexError> {
+    let mut encoder: Option<VisionEncoder> = None;
+    progress.start(scans.iter().map(|s| s.views.len()).sum());
+    let mut done = Encoded {
+        views: 0,
+        indexed: 0,
+        failures: Vec::new(),
+    };
+    for scan in scans {
         progress.scan(&scan.id);
         let distances = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
         let lookups = dataset.panoramas(scan)?;
@@ -197,7 +284,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
             progress.encoding(lookups.len());
         }
         let entries = index_scan(
-            &mut writer,
+            sink,
             encoder.as_ref(),
             &scan.id,
             &lookups,
@@ -219,40 +306,19 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
             })
             .collect();
         if options.strict && !scan_failures.is_empty() {
-            writer.abort()?;
             return Err(IndexError::Strict {
                 failures: scan_failures,
             });
         }
-        summary.views += entries.len();
-        summary.failed += scan_failures.len();
-        summary.indexed += entries
+        done.views += entries.len();
+        done.indexed += entries
             .iter()
             .filter(|e| matches!(e.vectors, ViewVectors::Encoded(_)))
             .count();
-        summary.failures.extend(scan_failures);
-        writer.write_scan(scan, distances, entries)?;
+        done.failures.extend(scan_failures);
+        sink.write_scan(scan, distances, entries)?;
     }
-    summary.skipped = summary.views - summary.indexed - summary.failed;
-    summary.seconds = started.elapsed().as_secs_f64();
-    summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
-    crate::store::failpoint::hit("before-commit");
-    let commit = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
-    summary.generation = commit.generation;
-    summary.warnings.extend(commit.warnings);
-    // Derived data, after the commit and outside it: a failure or a crash here leaves the
-    // committed generation intact (see `crate::search::hnsw`).
-    let params = crate::search::hnsw::HnswParams::default();
-    match crate::search::hnsw::build_for_live(&options.index, &params) {
-        Ok(report) => {
-            summary.warnings.extend(report.warnings.iter().cloned());
-            summary.hnsw = Some(report);
-        }
-        Err(e) => summary.warnings.push(format!(
-            "the HNSW graph for `locate --approx` was not built ({e}); --approx searches exactly until the next `vlloc index`"
-        )),
-    }
-    Ok(summary)
+    Ok(done)
 }
 
 fn failed(hash: Option<String>, e: PrepareError) -> ViewEntry {
@@ -323,7 +389,7 @@ struct Pending {
 /// batches of the views left to encode (consecutive in catalog order, whatever the timing,
 /// so a resumed run produces the same bytes as an uninterrupted one).
 fn index_scan(
-    writer: &mut Writer,
+    writer: &mut dyn ScanSink,
     encoder: Option<&VisionEncoder>,
     scan: &str,
     lookups: &[Lookup],

@@ -112,6 +112,54 @@ pub struct Commit {
     pub warnings: Vec<String>,
 }
 
+/// What [`Writer::write_scan`] (or a bundle's) did with a scan's vectors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SegmentWrite {
+    /// A new segment file was written.
+    Written,
+    /// An existing segment with the same views and contents was reused; nothing was written.
+    Reused,
+}
+
+/// Where the indexer puts encoded scans: a generation of an index ([`Writer`]) or a bundle
+/// (`super::bundle::BundleWriter`). Both find vectors already stored by content hash, so a
+/// resumed run copies instead of encoding.
+pub trait ScanSink {
+    /// The configuration every vector written must have.
+    fn config(&self) -> &IndexConfig;
+    /// Content hashes that may have stored vectors for `scan` (see [`Writer::stored_hashes`]).
+    fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError>;
+    /// The stored vectors of an image with this content hash, checked, as encoded bytes.
+    fn stored_vectors(&mut self, content_hash: &str) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Makes one scan's vectors durable (see [`Writer::write_scan`]).
+    fn write_scan(
+        &mut self,
+        scan: &Scan,
+        distances: DistMatrix,
+        views: Vec<ViewEntry>,
+    ) -> Result<SegmentWrite, StoreError>;
+}
+
+impl ScanSink for Writer {
+    fn config(&self) -> &IndexConfig {
+        Writer::config(self)
+    }
+    fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError> {
+        Writer::stored_hashes(self, scan)
+    }
+    fn stored_vectors(&mut self, content_hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        Writer::stored_vectors(self, content_hash)
+    }
+    fn write_scan(
+        &mut self,
+        scan: &Scan,
+        distances: DistMatrix,
+        views: Vec<ViewEntry>,
+    ) -> Result<SegmentWrite, StoreError> {
+        Writer::write_scan(self, scan, distances, views)
+    }
+}
+
 impl Writer {
     /// Takes the lock of `root` (creating the directory), checks `config` against the index,
     /// and starts a new generation.
@@ -197,21 +245,8 @@ impl Writer {
         scan: &Scan,
         distances: DistMatrix,
         views: Vec<ViewEntry>,
-    ) -> Result<(), StoreError> {
-        if views.len() != scan.views.len() {
-            return Err(StoreError::Invalid(format!(
-                "scan {}: {} view entries for {} views",
-                scan.id,
-                views.len(),
-                scan.views.len()
-            )));
-        }
-        let k = self.config.vectors_per_view;
-        let dim = self.config.model.dim;
-        let row_count = |v: &ViewEntry| match &v.vectors {
-            ViewVectors::Failed { .. } => 0,
-            _ => k,
-        };
+    ) -> Result<SegmentWrite, StoreError> {
+        let layout = segment_layout(scan, &views, self.config.vectors_per_view)?;
         for (view, entry) in scan.views.iter().zip(&views) {
             if let ViewVectors::Failed { path, reason } = &entry.vectors {
                 self.failures.push(Failure {
@@ -222,60 +257,17 @@ impl Writer {
                 });
             }
         }
-        let layout: Vec<SegmentView> = scan
-            .views
-            .iter()
-            .zip(&views)
-            .map(|(v, e)| SegmentView {
-                view: v.id.clone(),
-                content_hash: e.content_hash.clone(),
-                row_count: row_count(e),
-            })
-            .collect();
         if let Some(segment) = self.live_segment_with_layout(&scan.id, &layout)? {
             self.pending.push(PendingScan {
                 scan: scan.clone(),
                 distances,
                 segment,
             });
-            return Ok(());
+            return Ok(SegmentWrite::Reused);
         }
         let rel = format!("{VECTORS_DIR}/{}-g{}.vec", scan.id, self.generation);
         let path = self.root.join(&rel);
-        let mut w = VectorWriter::create(&path, dim, self.config.dtype, self.fingerprint)?;
-        for (view, entry) in scan.views.iter().zip(&views) {
-            let bad = |what: String| {
-                StoreError::Invalid(format!("scan {} view {}: {what}", scan.id, view.id))
-            };
-            match &entry.vectors {
-                ViewVectors::Encoded(values) => {
-                    if values.len() != k * dim {
-                        return Err(bad(format!(
-                            "{} values, expected {k} x {dim}",
-                            values.len()
-                        )));
-                    }
-                    for row in values.chunks_exact(dim) {
-                        w.push(row)?;
-                    }
-                }
-                ViewVectors::Stored(bytes) => {
-                    let width = dim * self.config.dtype.size();
-                    if bytes.len() != k * width {
-                        return Err(bad(format!(
-                            "{} stored bytes, expected {}",
-                            bytes.len(),
-                            k * width
-                        )));
-                    }
-                    for row in bytes.chunks_exact(width) {
-                        w.push_encoded(row)?;
-                    }
-                }
-                ViewVectors::Failed { .. } => {}
-            }
-        }
-        let header = w.finish()?;
+        let header = write_segment(&path, &self.config, self.fingerprint, scan, &views)?;
         let segment = self.catalog.record_segment(
             &scan.id,
             &rel,
@@ -290,7 +282,7 @@ impl Writer {
             distances,
             segment,
         });
-        Ok(())
+        Ok(SegmentWrite::Written)
     }
 
     fn live_segment_with_layout(
@@ -398,6 +390,84 @@ impl Writer {
         }
         Ok(())
     }
+}
+
+/// The segment layout of a scan's view entries (one per view, catalog order), after checking
+/// there is one entry per view.
+pub(crate) fn segment_layout(
+    scan: &Scan,
+    views: &[ViewEntry],
+    vectors_per_view: usize,
+) -> Result<Vec<SegmentView>, StoreError> {
+    if views.len() != scan.views.len() {
+        return Err(StoreError::Invalid(format!(
+            "scan {}: {} view entries for {} views",
+            scan.id,
+            views.len(),
+            scan.views.len()
+        )));
+    }
+    Ok(scan
+        .views
+        .iter()
+        .zip(views)
+        .map(|(v, e)| SegmentView {
+            view: v.id.clone(),
+            content_hash: e.content_hash.clone(),
+            row_count: match &e.vectors {
+                ViewVectors::Failed { .. } => 0,
+                _ => vectors_per_view,
+            },
+        })
+        .collect())
+}
+
+/// Writes a scan's view entries to a new segment file at `path` (temporary name, fsync,
+/// rename): the one place segment bytes are made, so that an index and a bundle written from
+/// the same vectors hold the same bytes.
+pub(crate) fn write_segment(
+    path: &Path,
+    config: &IndexConfig,
+    fingerprint: [u8; 32],
+    scan: &Scan,
+    views: &[ViewEntry],
+) -> Result<super::vectors::Header, StoreError> {
+    let k = config.vectors_per_view;
+    let dim = config.model.dim;
+    let mut w = VectorWriter::create(path, dim, config.dtype, fingerprint)?;
+    for (view, entry) in scan.views.iter().zip(views) {
+        let bad = |what: String| {
+            StoreError::Invalid(format!("scan {} view {}: {what}", scan.id, view.id))
+        };
+        match &entry.vectors {
+            ViewVectors::Encoded(values) => {
+                if values.len() != k * dim {
+                    return Err(bad(format!(
+                        "{} values, expected {k} x {dim}",
+                        values.len()
+                    )));
+                }
+                for row in values.chunks_exact(dim) {
+                    w.push(row)?;
+                }
+            }
+            ViewVectors::Stored(bytes) => {
+                let width = dim * config.dtype.size();
+                if bytes.len() != k * width {
+                    return Err(bad(format!(
+                        "{} stored bytes, expected {}",
+                        bytes.len(),
+                        k * width
+                    )));
+                }
+                for row in bytes.chunks_exact(width) {
+                    w.push_encoded(row)?;
+                }
+            }
+            ViewVectors::Failed { .. } => {}
+        }
+    }
+    w.finish()
 }
 
 fn read_config(catalog: &Catalog) -> Result<Option<IndexConfig>, StoreError> {
