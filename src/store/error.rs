@@ -56,6 +56,14 @@ pub enum StoreError {
         /// The index directory (its lock is an flock on the directory itself).
         path: PathBuf,
     },
+    /// A bundle (`vlloc index --bundle`) is unfinished, damaged or cannot be written.
+    #[error("{}: {reason}", path.display())]
+    Bundle {
+        /// The bundle directory or the file concerned.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
     /// The catalog failed.
     #[error(transparent)]
     Catalog(#[from] crate::store::catalog::CatalogError),

@@ -1,4 +1,5 @@
 //! Persistent state of an index directory: the SQLite catalog and memory-mapped vector files.
+pub mod bundle;
 pub mod catalog;
 mod error;
 pub mod failpoint;
