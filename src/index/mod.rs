@@ -18,7 +18,9 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+pub mod merge;
 pub mod prepare;
+pub mod shard;
 pub mod verify;
 pub mod view_mode;
 
@@ -126,6 +128,9 @@ pub enum IndexError {
     /// Options out of range.
     #[error("{0}")]
     Options(String),
+    /// `vlloc merge` refused its bundles (they disagree); nothing was committed.
+    #[error("{0}")]
+    Merge(String),
     /// `--strict` and some panoramas could not be used; nothing was committed.
     #[error("--strict: {} view(s) have no usable panorama (first: {} {} {}: {}); the index keeps its previous generation", failures.len(), failures[0].scan, failures[0].view, failures[0].path.as_deref().unwrap_or("-"), failures[0].reason)]
     Strict {
