@@ -1,4 +1,5 @@
-//! `vlloc index`: encode the panoramas of one or many scans into an index generation.
+//! `vlloc index`: encode the panoramas of one or many scans into an index generation, or
+//! (`--bundle`, `--shard`) one shard's scans into a bundle for `vlloc merge`.
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 
@@ -28,6 +29,15 @@ pub struct IndexArgs {
     pub model: ModelChoice,
     #[command(flatten)]
     pub index: IndexDir,
+    /// Write a bundle to DIR instead of committing to an index: the segments and a manifest,
+    /// written last, for `vlloc merge` to commit. A rerun into DIR resumes an unfinished
+    /// bundle, does nothing if DIR holds this finished job, and refuses another job's.
+    #[arg(long, value_name = "DIR", conflicts_with = "index")]
+    pub bundle: Option<PathBuf>,
+    /// Index only shard I (0-based) of N: the scans whose sha256(id) % N is I (first 8 bytes,
+    /// big-endian), among --scans or --all. Needs --bundle.
+    #[arg(long, value_name = "I/N", requires = "bundle", value_parser = index::shard::parse_shard)]
+    pub shard: Option<index::shard::Shard>,
     /// Views per ONNX Runtime batch (1 to 1024).
     #[arg(long, value_name = "N", default_value_t = 8, value_parser = batch_size)]
     pub batch: usize,
@@ -102,19 +112,30 @@ pub fn run(args: IndexArgs) -> Result<()> {
         workers: args.workers.unwrap_or(cores),
     };
     let show_bar = !args.quiet && !args.output.json && std::io::stderr().is_terminal();
-    let summary = if show_bar {
-        let bar = ProgressBar::new(0).with_style(
+    let bar = show_bar.then(|| {
+        ProgressBar::new(0).with_style(
             ProgressStyle::with_template(
                 "{msg:12} {wide_bar} {pos}/{len} views  {per_sec}  ETA {eta}",
             )
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        let result = index::run(&options, &Bar(bar.clone()));
-        bar.finish_and_clear();
-        result?
-    } else {
-        index::run(&options, &Quiet)?
+        )
+    });
+    let progress: &dyn Progress = match &bar {
+        Some(bar) => &Bar(bar.clone()),
+        None => &Quiet,
     };
+    if let Some(bundle) = &args.bundle {
+        let result = index::shard::run(&options, bundle, args.shard, progress);
+        if let Some(bar) = &bar {
+            bar.finish_and_clear();
+        }
+        return print_bundle(&result?, args.output.json);
+    }
+    let result = index::run(&options, progress);
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
+    let summary = result?;
     for warning in &summary.warnings {
         eprintln!("vlloc: warning: {warning}");
     }
@@ -136,10 +157,55 @@ pub fn run(args: IndexArgs) -> Result<()> {
             summary.views_per_second
         )?;
     }
-    if !summary.failures.is_empty() {
+    print_failures(&summary.failures);
+    Ok(())
+}
+
+/// Prints what `vlloc index --bundle` did.
+fn print_bundle(summary: &index::shard::BundleSummary, json: bool) -> Result<()> {
+    for warning in &summary.warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
+    let mut out = std::io::stdout().lock();
+    if json {
+        serde_json::to_writer(&mut out, summary)?;
+        writeln!(out)?;
+    } else if summary.already_complete {
+        writeln!(
+            out,
+            "bundle {}: already complete ({} scans, {} views; images unchanged), nothing written",
+            summary.bundle.display(),
+            summary.scans,
+            summary.views
+        )?;
+    } else {
+        let shard = summary
+            .shard
+            .map_or(String::new(), |s| format!(" (shard {s})"));
+        writeln!(
+            out,
+            "bundle {}{shard}: {} scans ({} resumed), {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
+            summary.bundle.display(),
+            summary.scans,
+            summary.resumed,
+            summary.views,
+            summary.indexed,
+            summary.skipped,
+            summary.failed,
+            summary.seconds,
+            summary.views_per_second
+        )?;
+    }
+    print_failures(&summary.failures);
+    Ok(())
+}
+
+/// Lists the views without a vector on stderr and marks the run partial (exit status 1).
+pub(super) fn print_failures(failures: &[vlloc::store::index_dir::Failure]) {
+    if !failures.is_empty() {
         super::mark_partial();
-        eprintln!("vlloc: {} view(s) have no vector:", summary.failures.len());
-        for f in &summary.failures {
+        eprintln!("vlloc: {} view(s) have no vector:", failures.len());
+        for f in failures {
             eprintln!(
                 "  {} {}  {}  {}",
                 f.scan,
@@ -149,5 +215,4 @@ pub fn run(args: IndexArgs) -> Result<()> {
             );
         }
     }
-    Ok(())
 }

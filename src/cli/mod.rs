@@ -16,6 +16,7 @@ pub mod eval;
 pub mod index;
 pub mod info;
 pub mod locate;
+pub mod merge;
 pub mod serve;
 pub mod synth;
 pub mod verify;
@@ -38,6 +39,8 @@ pub enum Command {
     Embed(embed::EmbedArgs),
     /// Encode the panoramas of scans into an index (resumable, crash-safe).
     Index(index::IndexArgs),
+    /// Commit bundles of `vlloc index --bundle` (the shards of one job) as one new generation.
+    Merge(merge::MergeArgs),
     /// Rank a building's views by how well they match a description.
     Locate(locate::LocateArgs),
     /// The paper's metrics for a query file: random baseline and every rerank mode.
@@ -77,6 +80,7 @@ pub fn main() -> ExitCode {
         Command::Embed(args) => embed::run(args),
         Command::Index(args) => index::run(args),
         Command::Locate(args) => locate::run(args),
+        Command::Merge(args) => merge::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Bench(args) => bench::run(args),

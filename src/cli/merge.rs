@@ -1,0 +1,50 @@
+//! `vlloc merge`: commit the bundles of `vlloc index --bundle` as one new index generation.
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use super::args::{IndexDir, Output};
+use vlloc::index::merge;
+
+/// Arguments of `vlloc merge`.
+#[derive(Debug, clap::Args)]
+pub struct MergeArgs {
+    #[command(flatten)]
+    pub index: IndexDir,
+    /// Bundle directories written by `vlloc index --bundle` (1 to 65,536). A scan in several
+    /// bundles is taken once if its content is the same in each, else the merge is refused.
+    #[arg(value_name = "BUNDLE", required = true)]
+    pub bundles: Vec<PathBuf>,
+    #[command(flatten)]
+    pub output: Output,
+}
+
+/// Runs `vlloc merge`.
+pub fn run(args: MergeArgs) -> Result<()> {
+    let summary = merge::merge(&args.index.dir, &args.bundles)?;
+    for warning in &summary.warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
+    let mut out = std::io::stdout().lock();
+    if args.output.json {
+        serde_json::to_writer(&mut out, &summary)?;
+        writeln!(out)?;
+    } else {
+        writeln!(
+            out,
+            "generation {}: {} bundles, {} scans ({} deduplicated): {} segments written, {} kept from the live generation; {} views, {} failed in {:.1} s",
+            summary.generation,
+            summary.bundles,
+            summary.scans,
+            summary.deduplicated,
+            summary.written,
+            summary.reused,
+            summary.views,
+            summary.failed,
+            summary.seconds
+        )?;
+    }
+    super::index::print_failures(&summary.failures);
+    Ok(())
+}
