@@ -16,5 +16,6 @@ mod mp3d;
 mod negation;
 mod quantized;
 mod serve;
+mod shard;
 mod synth;
 mod verify;
