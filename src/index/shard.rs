@@ -156,7 +156,25 @@ pub fn run(
     }
     let location = crate::model::ModelLocation::of(&options.model).ok();
     let mut writer = BundleWriter::begin(bundle, config, shard, location)?;
-    let done = encode_scans(&mut writer, &dataset, &model, &scans, options, progress)?;
+    let done = match encode_scans(&mut writer, &dataset, &model, &scans, options, progress) {
+        Ok(done) => done,
+        // Strict's own message speaks of an index's previous generation.
+        Err(IndexError::Strict { failures }) => {
+            let f = &failures[0];
+            return Err(IndexError::Store(crate::store::StoreError::Bundle {
+                path: bundle.to_path_buf(),
+                reason: format!(
+                    "--strict: {} view(s) have no usable panorama (first: {} {} {}: {}); the bundle is not finished (no manifest), and a rerun resumes it",
+                    failures.len(),
+                    f.scan,
+                    f.view,
+                    f.path.as_deref().unwrap_or("-"),
+                    f.reason
+                ),
+            }));
+        }
+        Err(e) => return Err(e),
+    };
     summary.resumed = writer.resumed();
     summary.warnings = writer.finish()?;
     summary.views = done.views;

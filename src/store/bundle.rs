@@ -999,10 +999,6 @@ fn row_ranges(views: &[LayoutView]) -> Vec<Range<usize>> {
 }
 
 impl ScanSink for BundleWriter {
-    fn config(&self) -> &IndexConfig {
-        &self.config
-    }
-
     fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError> {
         Ok(self
             .partial

@@ -125,8 +125,6 @@ pub enum SegmentWrite {
 /// (`super::bundle::BundleWriter`). Both find vectors already stored by content hash, so a
 /// resumed run copies instead of encoding.
 pub trait ScanSink {
-    /// The configuration every vector written must have.
-    fn config(&self) -> &IndexConfig;
     /// Content hashes that may have stored vectors for `scan` (see [`Writer::stored_hashes`]).
     fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError>;
     /// The stored vectors of an image with this content hash, checked, as encoded bytes.
@@ -141,9 +139,6 @@ pub trait ScanSink {
 }
 
 impl ScanSink for Writer {
-    fn config(&self) -> &IndexConfig {
-        Writer::config(self)
-    }
     fn stored_hashes(&self, scan: &str) -> Result<HashSet<String>, StoreError> {
         Writer::stored_hashes(self, scan)
     }

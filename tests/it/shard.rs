@@ -360,6 +360,24 @@ fn an_empty_shard_is_a_bundle_too_and_the_shard_flags_are_checked() {
     assert!(e.contains("cannot be used with"), "{e}");
     let e = run_err(&["merge", "--index", s(&idx)]);
     assert!(e.contains("BUNDLE"), "{e}");
+    // --strict: a bad panorama leaves the bundle unfinished, and says so.
+    break_one_panorama(&data);
+    let strict = dir.path().join("strict");
+    let mut a = bundle_args(d, s(&strict), "1/3", &m);
+    a.push("--strict");
+    let e = run_err(&a);
+    assert!(
+        e.contains("--strict") && e.contains("the bundle is not finished"),
+        "{e}"
+    );
+    assert!(!strict.join("manifest.json").exists());
+    let out = run(&bundle_args(d, s(&strict), "1/3", &m));
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "partial: one view without a vector"
+    );
+    assert!(strict.join("manifest.json").exists());
 }
 
 #[test]
