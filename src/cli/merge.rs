@@ -33,7 +33,7 @@ pub fn run(args: MergeArgs) -> Result<()> {
     } else {
         writeln!(
             out,
-            "generation {}: {} bundles, {} scans ({} deduplicated): {} segments written, {} kept from the live generation; {} views, {} failed in {:.1} s",
+            "generation {}: {} bundles, {} scans ({} deduplicated): {} segments written, {} kept from the live generation; {} views, {} failed in {:.1} s (then {:.1} s for the HNSW graph)",
             summary.generation,
             summary.bundles,
             summary.scans,
@@ -42,7 +42,8 @@ pub fn run(args: MergeArgs) -> Result<()> {
             summary.reused,
             summary.views,
             summary.failed,
-            summary.seconds
+            summary.seconds,
+            summary.hnsw_seconds
         )?;
     }
     super::index::print_failures(&summary.failures);

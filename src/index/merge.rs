@@ -43,8 +43,11 @@ pub struct MergeSummary {
     pub views: usize,
     /// Views without a vector.
     pub failed: usize,
-    /// Wall time, seconds.
+    /// Wall time until the generation was committed, seconds.
     pub seconds: f64,
+    /// Wall time of the HNSW graph's build after the commit (the same build `vlloc index`
+    /// runs after its own), seconds.
+    pub hnsw_seconds: f64,
     /// The views without a vector, with why.
     pub failures: Vec<Failure>,
     /// The HNSW graph built after the commit (see [`super::IndexSummary::hnsw`]). Not in
@@ -92,6 +95,7 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
         views: 0,
         failed: 0,
         seconds: 0.0,
+        hnsw_seconds: 0.0,
         failures: Vec::new(),
         hnsw: None,
         warnings: shard_warnings(&opened),
@@ -128,8 +132,9 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
     let commit = writer.commit(&record)?;
     summary.generation = commit.generation;
     summary.warnings.extend(commit.warnings);
-    summary.hnsw = build_hnsw(index, &mut summary.warnings);
     summary.seconds = started.elapsed().as_secs_f64();
+    summary.hnsw = build_hnsw(index, &mut summary.warnings);
+    summary.hnsw_seconds = started.elapsed().as_secs_f64() - summary.seconds;
     Ok(summary)
 }
 

@@ -9,7 +9,8 @@
 //! memory. Batches are fixed slices of the scan's views left to encode, in catalog order,
 //! whatever the timing, so a resumed run produces the same bytes as an uninterrupted one.
 //! Each finished scan is written to a durable segment at once; the generation is committed at
-//! the end (see [`crate::store::index_dir`]).
+//! the end (see [`crate::store::index_dir`]). The same pipeline writes a shard's bundle
+//! instead ([`shard`]), which [`merge`] commits later.
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
