@@ -251,7 +251,9 @@ fn check_same_job(
             wanted.join(",")
         )));
     }
-    for (entry, scan) in m.scans.iter().zip(scans) {
+    for (i, (entry, scan)) in m.scans.iter().zip(scans).enumerate() {
+        // A damaged bundle is no finished job: say so now rather than at the merge.
+        bundle.verify_scan(i)?;
         if entry.content_hash != content_hash(scan) {
             return Err(refuse(format!(
                 "the metadata of scan {} has changed",

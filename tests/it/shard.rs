@@ -280,6 +280,15 @@ fn sharded_bundles_merge_to_the_bytes_of_one_run() {
             assert_eq!(catalog_dump(&idx), want_catalog, "{n} shards: catalog rows");
         }
     }
+    // A merge of some of the shards says which are missing.
+    let b = bundles(&data, dir.path(), "of3", 3);
+    let args = merge_args(&dir.path().join("partial"), &b[..2]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let stderr = String::from_utf8_lossy(&run(&args).stderr).into_owned();
+    assert!(
+        stderr.contains("shard(s) 2 of 3 are not in this merge"),
+        "{stderr}"
+    );
     // The same through a locate: identical answers.
     let idx = dir.path().join("merged-3");
     merge(&idx, &bundles(&data, dir.path(), "of3", 3));
@@ -415,6 +424,16 @@ fn a_finished_bundle_is_immutable_and_a_rerun_of_its_job_does_nothing() {
     let e = run_err(&bundle_args(s(&data), s(&b), "1/2", &m));
     assert!(e.contains("immutable") && e.contains("have changed"), "{e}");
     assert_eq!(tree(&b, &[]), before, "nothing written");
+    // A damaged finished bundle is not taken for a finished job.
+    let vec = b.join(format!("vectors/{}.vec", SCANS[0]));
+    let mut bytes = std::fs::read(&vec).unwrap();
+    bytes[200] ^= 1;
+    std::fs::write(&vec, bytes).unwrap();
+    let e = run_err(&bundle_args(s(&data), s(&b), "1/2", &m));
+    assert!(
+        e.contains(s(&vec)) && e.contains("damaged bundle file"),
+        "{e}"
+    );
 }
 
 #[test]
