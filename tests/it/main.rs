@@ -18,5 +18,6 @@ mod negation;
 mod quantized;
 mod serve;
 mod sessions;
+mod shard;
 mod synth;
 mod verify;
