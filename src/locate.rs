@@ -201,6 +201,10 @@ pub struct Timings {
     pub search_ms: f64,
     /// Reranking and building the result.
     pub rerank_ms: f64,
+    /// Choosing the suggested questions (with `suggest`; on a scan's first, encoding the
+    /// questions of its building too).
+    #[serde(default)]
+    pub suggest_ms: f64,
 }
 
 /// A view named by its scan and id.
@@ -363,6 +367,25 @@ impl Locator {
             calibration_unused: self.calibration_unused.clone(),
             questions: Arc::default(),
         }
+    }
+
+    /// The same locator with `calibration` instead of the one beside its model (the bench's
+    /// stand-in for a model nobody calibrated); it must be keyed to the index's model.
+    pub fn with_calibration(&self, calibration: Calibration) -> Result<Locator, LocateError> {
+        calibration
+            .check()
+            .map_err(|reason| LocateError::Invalid(format!("calibration: {reason}")))?;
+        if calibration.model_fingerprint != self.snapshot.config.model.fingerprint {
+            return Err(LocateError::Invalid(
+                "the calibration was fitted for another model than the index's".into(),
+            ));
+        }
+        Ok(Locator {
+            calibration: Some(Arc::new(calibration)),
+            calibration_unused: None,
+            questions: Arc::default(),
+            ..self.clone()
+        })
     }
 
     /// The same locator (sharing encoder, snapshot and graph) answering queries without a
@@ -542,10 +565,12 @@ impl Locator {
         }
         result.truncated = result.turns.iter().any(|t| t.truncated);
         if request.suggest > 0 {
+            let t = Instant::now();
             match self.suggest(request, &result)? {
                 Ok(suggestions) => result.suggestions = suggestions,
                 Err(why) => warnings.push(why),
             }
+            result.timings.suggest_ms = ms(t);
         }
         warnings.append(&mut result.warnings);
         result.warnings = warnings;
@@ -824,6 +849,7 @@ impl Locator {
                 encode_ms: 0.0,
                 search_ms,
                 rerank_ms,
+                suggest_ms: 0.0,
             },
             generation: self.snapshot.generation,
             warnings: Vec::new(),
@@ -905,6 +931,7 @@ impl Locator {
                 encode_ms: 0.0,
                 search_ms,
                 rerank_ms: 0.0,
+                suggest_ms: 0.0,
             },
             generation: self.snapshot.generation,
             warnings,

@@ -1116,6 +1116,17 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
             three.encode_ms, three.rest_ms, one.rest_ms
         ),
     });
+    // Suggestions on a building of about 350 views (a large house) and on the largest scan.
+    let house = locator
+        .snapshot
+        .scans
+        .iter()
+        .min_by_key(|(_, s)| s.scan.views.len().abs_diff(350))
+        .map(|(id, _)| id.clone())
+        .unwrap_or_else(|| largest.clone());
+    for scan in [&house, &largest] {
+        out.push(suggest_bench(&locator, scan, opts)?);
+    }
     // Cold: the one-shot CLI, process start to answer.
     let mut times = Vec::new();
     for i in 0..if opts.quick { 3 } else { 7 } {
@@ -1144,6 +1155,107 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
     });
     out.push(first_map_verification(&locator, &largest, &cold, opts)?);
     Ok(out)
+}
+
+/// The Matterport3D object categories (mpcat40) a bench calibration asks about.
+const MPCAT40: [&str; 34] = [
+    "chair",
+    "door",
+    "table",
+    "picture",
+    "cabinet",
+    "cushion",
+    "window",
+    "sofa",
+    "bed",
+    "curtain",
+    "chest_of_drawers",
+    "plant",
+    "sink",
+    "stairs",
+    "toilet",
+    "stool",
+    "towel",
+    "mirror",
+    "tv_monitor",
+    "shower",
+    "column",
+    "bathtub",
+    "counter",
+    "fireplace",
+    "lighting",
+    "beam",
+    "railing",
+    "shelving",
+    "blinds",
+    "gym_equipment",
+    "seating",
+    "board_panel",
+    "furniture",
+    "appliances",
+];
+
+/// A calibration for a model nobody calibrated: a curve per mpcat40 category, for timing
+/// the suggestions only (its values are not fitted).
+fn bench_calibration(locator: &Locator) -> vlloc::conversation::calibration::Calibration {
+    use vlloc::conversation::calibration::{
+        CALIBRATION_FORMAT, Calibration, FittedOn, Logistic, Visibility,
+    };
+    Calibration {
+        format: CALIBRATION_FORMAT,
+        model_fingerprint: locator.snapshot.config.model.fingerprint.clone(),
+        turn_temperature: 2.5,
+        visibility: Visibility {
+            shared: Logistic::of_score(10.0, -3.0),
+            categories: MPCAT40
+                .iter()
+                .map(|c| (c.replace('_', " "), Logistic::of_score(10.0, -3.0)))
+                .collect(),
+        },
+        annotated: None,
+        fitted_on: FittedOn {
+            data: "vlloc bench (not fitted)".into(),
+            views: 0,
+            dialogues: 0,
+            dialogue_log_likelihood: [0.0; 2],
+            pairs: 0,
+            visibility_log_loss: 0.0,
+            visibility_base_log_loss: 0.0,
+            annotated_log_loss: None,
+        },
+    }
+}
+
+/// What `--suggest 3` adds to a warm locate on `scan`: the first suggestion for the scan
+/// encodes its questions' phrases, every later one only computes their gains.
+fn suggest_bench(locator: &Locator, scan: &str, opts: &BenchOptions) -> anyhow::Result<Row> {
+    let asking = locator.with_calibration(bench_calibration(locator))?;
+    let request = |i: usize| LocateRequest {
+        suggest: 3,
+        ..locate_request(i, Some(scan.to_string()), RerankMode::None)
+    };
+    let first = asking.locate(&request(0))?;
+    anyhow::ensure!(
+        !first.suggestions.is_empty(),
+        "the bench calibration suggested nothing on {scan}: {:?}",
+        first.warnings
+    );
+    let runs = warm_locates(&asking, if opts.quick { 12 } else { 40 }, request)?;
+    let l = Latency::of(runs.iter().map(|r| r.1.suggest_ms).collect());
+    let views = locator.snapshot.scans[scan].scan.views.len();
+    Ok(Row {
+        section: "locate",
+        name: format!("suggest 3 questions, warm locate --scan {scan} ({views} views) (p50)"),
+        value: l.p50_ms,
+        unit: "ms",
+        detail: format!(
+            "the gains of {} questions over the posterior; p90 {:.3} ms; the scan's first \
+             suggestion, which encodes the questions, {:.1} ms",
+            MPCAT40.len(),
+            l.p90_ms,
+            first.timings.suggest_ms
+        ),
+    })
 }
 
 /// What the one-shot locate above pays for verifying its segment the first time the process
