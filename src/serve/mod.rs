@@ -38,14 +38,17 @@
 //! the browser of the person running it. The connection-level bounds (head and body sizes,
 //! timeouts, connections) are in [`http`].
 use std::net::{SocketAddr, TcpListener};
-use std::path::{Path, PathBuf};
-use std::sync::{Condvar, Mutex, RwLock};
+use std::path::Path;
+use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 mod http;
+pub mod live;
 mod page;
 mod sessions;
 mod thumbs;
+
+use live::Live;
 
 use http::{Limits, Request, Response, host_is_address, host_is_local, origin_is_local};
 use thumbs::{Size, Thumbnails};
@@ -58,7 +61,6 @@ use vlloc::locate::{
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
 use vlloc::session::Conversation;
-use vlloc::store::index_dir::IndexReader;
 use vlloc::wire::{
     Answer, LocateBody, LocateJson, SessionBody, SessionJson, TimingsJson, TurnBody,
 };
@@ -75,10 +77,8 @@ pub const MAX_BODY: usize = 64 * 1024;
 pub const MAX_TEXT: usize = vlloc::model::tokenize::MAX_TEXT_CHARS;
 
 struct State {
-    index: PathBuf,
-    reader: Mutex<IndexReader>,
-    locator: RwLock<Locator>,
-    last_check: Mutex<Instant>,
+    /// The locator, reloaded on a new generation (polled at most every 250 ms).
+    live: Live,
     /// The generation whose warnings (e.g. no HNSW graph) were last logged.
     warned: Mutex<Option<i64>>,
     /// Locate computations that may run at once (`--workers`), and how many run now.
@@ -122,48 +122,9 @@ impl State {
         work()
     }
 
-    /// The current locator, reloading the snapshot if a newer generation was committed.
+    /// The current locator ([`Live::current`]).
     fn locator(&self) -> Locator {
-        let due = {
-            let mut last = self.last_check.lock().unwrap_or_else(|p| p.into_inner());
-            let due = last.elapsed() >= Duration::from_millis(250);
-            if due {
-                *last = Instant::now();
-            }
-            due
-        };
-        if due {
-            let current = self
-                .locator
-                .read()
-                .unwrap_or_else(|p| p.into_inner())
-                .snapshot
-                .generation;
-            let reader = self.reader.lock().unwrap_or_else(|p| p.into_inner());
-            if let Ok(Some(live)) = reader.live_generation()
-                && live != current
-            {
-                match reader.snapshot(None) {
-                    Ok(snapshot) => {
-                        let mut guard = self.locator.write().unwrap_or_else(|p| p.into_inner());
-                        let next = guard.with_snapshot(snapshot);
-                        eprintln!(
-                            "vlloc serve: now answering from generation {} of {}",
-                            next.snapshot.generation,
-                            self.index.display()
-                        );
-                        *guard = next;
-                    }
-                    Err(e) => eprintln!(
-                        "vlloc serve: keeping generation {current}: cannot read generation {live}: {e}"
-                    ),
-                }
-            }
-        }
-        self.locator
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
+        self.live.current()
     }
 }
 
@@ -730,16 +691,18 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
         .map(vlloc::dataset::Dataset::open)
         .transpose()
         .map_err(|e| anyhow::anyhow!("--data: {e}"))?;
-    let locator = Locator::open(index, None, model, threads)?;
-    let reader = IndexReader::open(index)?;
+    let live = Live::open(
+        index,
+        model,
+        threads,
+        Duration::from_millis(250),
+        "vlloc serve",
+    )?;
     let listener =
         TcpListener::bind(listen).map_err(|e| anyhow::anyhow!("cannot listen on {listen}: {e}"))?;
     let bound = listener.local_addr().unwrap_or(listen);
     let state = State {
-        index: index.to_path_buf(),
-        reader: Mutex::new(reader),
-        locator: RwLock::new(locator),
-        last_check: Mutex::new(Instant::now()),
+        live,
         warned: Mutex::new(None),
         compute: (Mutex::new(0), Condvar::new()),
         workers: workers.max(1),
