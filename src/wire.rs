@@ -312,6 +312,133 @@ pub struct TimingsJson {
     pub total_ms: f64,
 }
 
+/// The version of the warm process's protocol ([`WarmRequest`], [`WarmReply`]): a process
+/// speaking another is not used (it is stopped and replaced).
+pub const WARM_PROTOCOL: u32 = 1;
+
+/// Who a warm process is: what it was started for and by which build. A client uses a warm
+/// process only when every field is the one it would start itself.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmIdentity {
+    /// [`WARM_PROTOCOL`].
+    pub protocol: u32,
+    /// The `vlloc` build: version, and the size and modification time of the executable (a
+    /// rebuilt binary may answer differently, so it does not use an older build's process).
+    pub build: String,
+    /// The index directory, canonical.
+    pub index: String,
+    /// The `--model` directory, canonical (null: the index's own).
+    pub model: Option<String>,
+}
+
+/// One request to a warm process. `expect`: the identity the client wants; a process that is
+/// not it answers [`WarmReply::Mismatch`] and does nothing else (status and stop need none).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmRequest {
+    /// The identity the client expects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expect: Option<WarmIdentity>,
+    /// What to do.
+    pub op: WarmOp,
+}
+
+/// What a warm process is asked to do.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum WarmOp {
+    /// Answer a `vlloc locate`.
+    Locate(WarmLocate),
+    /// Say who it is and how long it will stay.
+    Status,
+    /// Exit now.
+    Stop,
+}
+
+/// A `vlloc locate` request as the CLI makes it: every field of the engine's
+/// [`LocateRequest`] (with negation read, as `locate` reads it).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmLocate {
+    /// The turns.
+    pub turns: Vec<String>,
+    /// The scan (null: every scan).
+    pub scan: Option<String>,
+    /// Number of results (0 = all).
+    pub top: usize,
+    /// The rerank mode, as `--rerank` writes it.
+    pub rerank: String,
+    /// Softmax temperature.
+    pub temperature: f32,
+    /// `--approx`.
+    pub approx: bool,
+    /// Questions to suggest.
+    pub suggest: usize,
+    /// `--answer CATEGORY=yes|no`, in order: (category, yes).
+    pub answers: Vec<(String, bool)>,
+    /// `--asked`: per turn, the category it replies to.
+    pub asked: Vec<Option<String>>,
+    /// Pooling over crops ("max" or "mean").
+    pub pooling: String,
+}
+
+/// A warm process's answer to one [`WarmRequest`].
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum WarmReply {
+    /// The answer to [`WarmOp::Locate`].
+    Located(Box<WarmLocated>),
+    /// The answer to [`WarmOp::Status`].
+    Status(WarmStatus),
+    /// The answer to [`WarmOp::Stop`]: the process exits after sending it.
+    Stopping,
+    /// The process is not the one expected: its own identity.
+    Mismatch(WarmIdentity),
+    /// The process can no longer answer as a one-shot `locate` would (its model's files
+    /// changed, its index directory was replaced): it exits; why.
+    Stale(String),
+    /// The request failed (the client then runs it in-process, which says why in its own
+    /// words).
+    Error(String),
+}
+
+/// A located answer: what `locate` prints, on stdout and stderr.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmLocated {
+    /// What `locate --json` prints.
+    pub locate: LocateJson,
+    /// The generation that answered.
+    pub generation: i64,
+    /// The engine's warnings ([`LocateResult::warnings`]).
+    pub warnings: Vec<String>,
+    /// [`LocateResult::views_without_vectors`].
+    pub views_without_vectors: usize,
+    /// Milliseconds per stage, and from the request's arrival to the answer.
+    pub timings: TimingsJson,
+}
+
+/// The answer to [`WarmOp::Status`].
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmStatus {
+    /// Who it is.
+    pub identity: WarmIdentity,
+    /// Its process id.
+    pub pid: u32,
+    /// The generation it answers from now.
+    pub generation: i64,
+    /// Seconds it has been running.
+    pub uptime_s: f64,
+    /// Seconds of idleness after which it exits.
+    pub idle_timeout_s: u64,
+    /// Seconds left before it exits if no request comes.
+    pub idle_left_s: f64,
+    /// Locate requests answered.
+    pub answered: u64,
+}
+
 /// The body of every error answer of `vlloc serve`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 pub struct ErrorJson {

@@ -37,6 +37,9 @@
 //! POST must be `application/json` (415): a web page elsewhere cannot use the server through
 //! the browser of the person running it. The connection-level bounds (head and body sizes,
 //! timeouts, connections) are in [`http`].
+//!
+//! `vlloc serve --warm` is not HTTP: it is the per-user warm process of `vlloc locate
+//! --warm`, on a Unix socket ([`warm`]); both keep their locator in a [`live::Live`].
 use std::net::{SocketAddr, TcpListener};
 use std::path::Path;
 use std::sync::{Condvar, Mutex};
@@ -47,6 +50,7 @@ pub mod live;
 mod page;
 mod sessions;
 mod thumbs;
+pub mod warm;
 
 use live::Live;
 
