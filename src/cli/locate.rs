@@ -94,6 +94,92 @@ pub struct LocateArgs {
     pub pooling: Pooling,
     #[command(flatten)]
     pub threads: Threads,
+    /// Answer through a warm local process for this index (also VLLOC_WARM=1): the same
+    /// output, without loading the model and index each time. The first call starts one
+    /// (`vlloc serve --warm`, on a per-user Unix socket) and waits for it; it exits after
+    /// $VLLOC_WARM_IDLE seconds without a request (default 600). Whenever the warm process
+    /// cannot answer (none can start, a dead or foreign socket, an error), the call answers
+    /// in-process. --map and --target are answered in-process.
+    #[arg(long, conflicts_with = "server")]
+    pub warm: bool,
+}
+
+/// Whether `--warm` or `VLLOC_WARM` asks for the warm path.
+fn warm_asked(args: &LocateArgs) -> bool {
+    args.warm
+        || std::env::var(crate::serve::warm::WARM_ENV).is_ok_and(|v| {
+            matches!(
+                v.trim().to_ascii_lowercase().as_str(),
+                "1" | "true" | "yes" | "on"
+            )
+        })
+}
+
+/// The idle timeout of a warm process this call starts: `VLLOC_WARM_IDLE` (1 to 86400), else
+/// the default.
+fn warm_idle() -> u64 {
+    let Ok(text) = std::env::var(crate::serve::warm::IDLE_ENV) else {
+        return crate::serve::warm::IDLE_S;
+    };
+    match text.trim().parse::<u64>() {
+        Ok(s) if (1..=crate::serve::warm::MAX_IDLE_S).contains(&s) => s,
+        _ => {
+            eprintln!(
+                "vlloc: warning: {}={text:?} is not 1 to {} seconds; using {}",
+                crate::serve::warm::IDLE_ENV,
+                crate::serve::warm::MAX_IDLE_S,
+                crate::serve::warm::IDLE_S
+            );
+            crate::serve::warm::IDLE_S
+        }
+    }
+}
+
+/// The engine's request for `args` and its turns.
+fn request_of(args: &LocateArgs, turns: Vec<String>) -> LocateRequest {
+    let turns_len = turns.len();
+    LocateRequest {
+        turns,
+        scan: args.scan.clone(),
+        top: args.top.unwrap_or(5),
+        rerank: args.rerank.unwrap_or(RerankMode::None),
+        temperature: args.temperature.unwrap_or(1.0),
+        pooling: args.pooling,
+        negation: NegationMode::Read,
+        suggest: args.suggest.unwrap_or(0),
+        answers: args.answers.clone(),
+        asked: asked_of(args, turns_len),
+    }
+}
+
+/// Prints an answer as `locate` does, in-process or warm: the engine's warnings, the cut
+/// parts and the views without vectors on stderr, then the JSON or the table.
+fn print_answer(
+    out: &mut impl Write,
+    args: &LocateArgs,
+    doc: &LocateJson,
+    warnings: &[String],
+    views_without_vectors: usize,
+) -> Result<()> {
+    for warning in warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
+    warn_truncated(&doc.turns);
+    if views_without_vectors > 0 {
+        eprintln!(
+            "vlloc: note: {views_without_vectors} view(s) have no vector and cannot be answers (`vlloc info --index` lists them)",
+        );
+    }
+    if doc.results.is_empty() {
+        bail!("no view of the index has a vector to rank");
+    }
+    if args.output.json {
+        serde_json::to_writer(&mut *out, doc)?;
+        writeln!(out)?;
+    } else {
+        print_table(out, doc, args.scan.is_none())?;
+    }
+    Ok(())
 }
 
 /// Runs `vlloc locate`.
@@ -103,6 +189,29 @@ pub fn run(args: LocateArgs) -> Result<()> {
     }
     if let Some(server) = &args.server {
         return run_remote(server, &args);
+    }
+    if warm_asked(&args) && args.map.is_none() && args.target.is_none() {
+        let request = request_of(&args, turns_of(&args)?);
+        let start = crate::serve::warm::client::Start {
+            threads: args.threads.count,
+            idle_s: warm_idle(),
+        };
+        let wire = crate::serve::warm::to_wire(&request, args.approx);
+        if let Some(answer) = crate::serve::warm::client::locate(
+            &args.index.dir,
+            args.model.dir.as_deref(),
+            wire,
+            &start,
+        ) {
+            let mut out = std::io::stdout().lock();
+            return print_answer(
+                &mut out,
+                &args,
+                &answer.locate,
+                &answer.warnings,
+                answer.views_without_vectors,
+            );
+        }
     }
     let scans = args.scan.clone().map(|s| vec![s]);
     let locator = Locator::open(
@@ -121,42 +230,17 @@ pub fn run(args: LocateArgs) -> Result<()> {
         ),
         _ => None,
     };
-    let turns = turns_of(&args)?;
-    let turns_len = turns.len();
-    let request = LocateRequest {
-        turns,
-        scan: args.scan.clone(),
-        top: args.top.unwrap_or(5),
-        rerank: args.rerank.unwrap_or(RerankMode::None),
-        temperature: args.temperature.unwrap_or(1.0),
-        pooling: args.pooling,
-        negation: NegationMode::Read,
-        suggest: args.suggest.unwrap_or(0),
-        answers: args.answers.clone(),
-        asked: asked_of(&args, turns_len),
-    };
+    let request = request_of(&args, turns_of(&args)?);
     let result = locator.locate(&request)?;
-    for warning in &result.warnings {
-        eprintln!("vlloc: warning: {warning}");
-    }
-    warn_truncated(&result);
-    if result.views_without_vectors > 0 {
-        eprintln!(
-            "vlloc: note: {} view(s) have no vector and cannot be answers (`vlloc info --index` lists them)",
-            result.views_without_vectors
-        );
-    }
-    if result.results.is_empty() {
-        bail!("no view of the index has a vector to rank");
-    }
     let mut out = std::io::stdout().lock();
     let doc = LocateJson::new(&request, &result);
-    if args.output.json {
-        serde_json::to_writer(&mut out, &doc)?;
-        writeln!(out)?;
-    } else {
-        print_table(&mut out, &doc, args.scan.is_none())?;
-    }
+    print_answer(
+        &mut out,
+        &args,
+        &doc,
+        &result.warnings,
+        result.views_without_vectors,
+    )?;
     let mut note = None;
     if let (Some(scan), Some(t)) = (&args.scan, target) {
         let slice = &locator.snapshot.scans[scan];
@@ -414,8 +498,8 @@ fn parse_answer(text: &str) -> Result<Answer, String> {
 
 /// Warns for each part the encoder still had to cut: a clause (or word) longer than the
 /// context on its own. A long turn that splits into parts that fit is not cut at all.
-fn warn_truncated(result: &LocateResult) {
-    for t in result.turns.iter().filter(|t| t.truncated) {
+fn warn_truncated(turns: &[vlloc::wire::TurnJson]) {
+    for t in turns.iter().filter(|t| t.truncated) {
         eprintln!(
             "vlloc: warning: a part of turn {} is {} tokens even on its own, over the model's \
              context, and was cut: {:?}",

@@ -1,8 +1,12 @@
-//! `vlloc serve`: answer locate requests over loopback HTTP with the model kept warm.
+//! `vlloc serve`: answer locate requests over loopback HTTP with the model kept warm; or,
+//! with `--warm`, be the warm process of `locate --warm` for one index, and with `--status`
+//! and `--stop` report on or stop that process.
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
+
+use crate::serve::warm::client::{self, Found, Target};
 
 use super::args::{IndexDir, IndexModel, Threads};
 
@@ -39,10 +43,41 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", default_value_t = crate::serve::MAX_SESSIONS as u64,
           value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub max_sessions: u64,
+    /// Be the warm process of `vlloc locate --warm` for --index (and --model): answer on a
+    /// per-user Unix socket (mode 0600, in $VLLOC_RUNTIME_DIR, else $XDG_RUNTIME_DIR/vlloc,
+    /// else /tmp/vlloc-UID) instead of HTTP, in the foreground, until --idle seconds pass
+    /// without a request. `locate --warm` starts one by itself when none runs.
+    #[arg(long, conflicts_with_all = ["listen", "allow_remote", "data", "status", "stop"])]
+    pub warm: bool,
+    /// With --warm: exit after this many seconds without a locate request (1 to 86400).
+    #[arg(long, value_name = "SECS", requires = "warm", default_value_t = crate::serve::warm::IDLE_S,
+          value_parser = clap::value_parser!(u64).range(1..=crate::serve::warm::MAX_IDLE_S))]
+    pub idle: u64,
+    /// Say whether a warm process (of `locate --warm`) runs for --index (and --model): its
+    /// pid, generation and idle time left.
+    #[arg(long, conflicts_with_all = ["listen", "allow_remote", "data", "stop"])]
+    pub status: bool,
+    /// Stop the warm process (of `locate --warm`) for --index (and --model), if one runs.
+    #[arg(long, conflicts_with_all = ["listen", "allow_remote", "data"])]
+    pub stop: bool,
 }
 
 /// Runs `vlloc serve`.
 pub fn run(args: ServeArgs) -> Result<()> {
+    if args.warm {
+        return crate::serve::warm::server::run(
+            crate::serve::warm::server::Options {
+                index: &args.index.dir,
+                model: args.model.dir.as_deref(),
+                threads: args.threads.get(),
+                idle: std::time::Duration::from_secs(args.idle),
+            },
+            |_| {},
+        );
+    }
+    if args.status || args.stop {
+        return status_or_stop(&args);
+    }
     let remote = !args.listen.ip().is_loopback();
     crate::serve::serve(
         crate::serve::Options {
@@ -70,4 +105,42 @@ pub fn run(args: ServeArgs) -> Result<()> {
             );
         },
     )
+}
+
+/// `serve --status` and `serve --stop`.
+fn status_or_stop(args: &ServeArgs) -> Result<()> {
+    let target = Target::new(&args.index.dir, args.model.dir.as_deref())
+        .map_err(|e| anyhow::anyhow!("no warm path: {e}"))?;
+    let found = if args.stop {
+        client::stop(&target)
+    } else {
+        client::status(&target)
+    }
+    .map_err(anyhow::Error::msg)?;
+    let index = target.index.display();
+    let socket = target.paths.socket.display();
+    match found {
+        Found::Running(s) if args.stop => {
+            println!("stopped the warm process {} for {index}", s.pid);
+        }
+        Found::Running(s) => {
+            let other = if s.identity.build != crate::serve::warm::build().unwrap_or_default() {
+                " (another vlloc build: the next locate --warm replaces it)"
+            } else {
+                ""
+            };
+            println!(
+                "warm process for {index}: running, pid {}, generation {}, idle {:.0} s left of \
+                 {} s, {} answered, up {:.0} s{other}\nsocket {socket}",
+                s.pid, s.generation, s.idle_left_s, s.idle_timeout_s, s.answered, s.uptime_s
+            );
+        }
+        Found::None => println!("no warm process for {index} (socket {socket})"),
+        Found::Dead if args.stop => {
+            println!("no warm process for {index} (removed its dead socket {socket})")
+        }
+        Found::Dead => println!("no warm process for {index} (a dead socket {socket})"),
+        Found::Refused(why) => bail!("not using the warm socket: {why}"),
+    }
+    Ok(())
 }
