@@ -20,3 +20,4 @@ mod serve;
 mod sessions;
 mod synth;
 mod verify;
+mod warm;

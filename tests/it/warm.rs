@@ -1,0 +1,368 @@
+//! `locate --warm`: the warm process over a real Unix socket. The same bytes as in-process,
+//! a dead socket replaced, a foreign or loose one never used, one process for concurrent
+//! first calls, idle exit, a new generation picked up, `serve --status` and `--stop`. Each
+//! test has its own runtime directory (`VLLOC_RUNTIME_DIR`) and stops its processes.
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
+use std::os::unix::net::UnixListener;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::time::{Duration, Instant};
+
+use crate::util::{SMALL_SCANS, image_dataset, index_tiny, index_with, tempdir, tiny_model, vlloc};
+
+/// A test's runtime directory and index; stops the index's warm process when dropped.
+struct Warm {
+    runtime: PathBuf,
+    index: String,
+}
+
+impl Warm {
+    fn new(dir: &Path, index: &str) -> Warm {
+        Warm {
+            runtime: dir.join("run"),
+            index: index.to_string(),
+        }
+    }
+
+    fn run(&self, args: &[&str], env: &[(&str, &str)]) -> Output {
+        let mut c = vlloc();
+        c.args(args).env("VLLOC_RUNTIME_DIR", &self.runtime);
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    }
+
+    fn ok(&self, args: &[&str], env: &[(&str, &str)]) -> (String, String) {
+        let out = self.run(args, env);
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "vlloc {args:?} failed:\n{stderr}");
+        (String::from_utf8(out.stdout).unwrap(), stderr)
+    }
+
+    /// `locate ARGS --index INDEX`, warm or not: (stdout, stderr).
+    fn locate(&self, warm: bool, args: &[&str]) -> (String, String) {
+        let mut all = vec!["locate", "--index", &self.index, "--threads", "1"];
+        all.extend_from_slice(args);
+        if warm {
+            all.push("--warm");
+        }
+        self.ok(&all, &[])
+    }
+
+    fn status(&self) -> String {
+        self.ok(&["serve", "--status", "--index", &self.index], &[])
+            .0
+    }
+
+    /// The pid of the running warm process, if `--status` finds one.
+    fn pid(&self) -> Option<u32> {
+        let status = self.status();
+        let pid = status.split("pid ").nth(1)?;
+        Some(pid.split(',').next().unwrap().parse().unwrap())
+    }
+
+    fn socket(&self) -> PathBuf {
+        let status = self.status();
+        let at = status.find("socket ").expect("status names the socket") + "socket ".len();
+        let rest = &status[at..];
+        PathBuf::from(
+            rest.trim_end_matches([')', '\n'])
+                .split(')')
+                .next()
+                .unwrap()
+                .trim(),
+        )
+    }
+}
+
+impl Drop for Warm {
+    fn drop(&mut self) {
+        let _ = self.run(&["serve", "--stop", "--index", &self.index], &[]);
+    }
+}
+
+/// Whether process `pid` is alive (a zombie is not).
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/status")).is_ok_and(|s| {
+        !s.lines()
+            .any(|l| l.starts_with("State:") && l.contains('Z'))
+    })
+}
+
+/// The pids of warm processes serving `index`.
+fn warm_processes(index: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        if args.contains(&b"--warm".as_slice())
+            && args.iter().any(|a| a.ends_with(index.as_bytes()))
+            && alive(pid)
+        {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn build(dir: &Path, scans: &[&str]) -> String {
+    let data = image_dataset(&dir.join("data"), scans, 3);
+    let idx = dir.join("index");
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
+    std::fs::canonicalize(idx).unwrap().display().to_string()
+}
+
+fn wait_until(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + limit;
+    while !done() {
+        if Instant::now() > deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    true
+}
+
+#[test]
+fn warm_answers_are_byte_identical_and_status_and_stop_report_it() {
+    let dir = tempdir();
+    let idx = build(dir.path(), &SMALL_SCANS);
+    let warm = Warm::new(dir.path(), &idx);
+    assert!(warm.status().starts_with("no warm process for "));
+
+    let text = "a kitchen with a table";
+    let cases: Vec<Vec<&str>> = vec![
+        vec![text],
+        vec![text, "--json"],
+        vec![text, "--scan", "gZ6f7yhEvPG"],
+        vec![text, "--scan", "gZ6f7yhEvPG", "--json", "--top", "0"],
+        vec![
+            text,
+            "there is no sofa",
+            "--scan",
+            "YmJkqBEsHnH",
+            "--rerank",
+            "expected-distance",
+        ],
+        vec![text, "--approx", "--json", "--top", "3"],
+        vec![
+            text,
+            "--temperature",
+            "0.5",
+            "--rerank",
+            "smooth:1.5",
+            "--scan",
+            "GdvgFV5R1Z5",
+        ],
+    ];
+    let mut first = true;
+    for args in &cases {
+        let (cold, cold_err) = warm.locate(false, args);
+        let (hot, hot_err) = warm.locate(true, args);
+        assert_eq!(hot, cold, "stdout of {args:?}");
+        if first {
+            assert!(hot_err.contains("started a warm process"), "{hot_err}");
+            first = false;
+        } else {
+            assert_eq!(hot_err, cold_err, "stderr of {args:?}");
+        }
+    }
+    // VLLOC_WARM=1 asks for it too, and is answered by the same process.
+    let pid = warm.pid().expect("a warm process runs");
+    let args = ["locate", "--index", &idx, text, "--json"];
+    let (by_env, err) = warm.ok(&args, &[("VLLOC_WARM", "1")]);
+    assert_eq!(by_env, warm.locate(false, &[text, "--json"]).0);
+    assert!(!err.contains("started"), "{err}");
+    assert_eq!(warm.pid(), Some(pid));
+    assert_eq!(warm_processes(&idx), vec![pid]);
+
+    // The socket is 0600 in a 0700 directory.
+    let socket = warm.socket();
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&socket), 0o600);
+    assert_eq!(mode(&warm.runtime), 0o700);
+
+    let status = warm.status();
+    assert!(
+        status.contains("running") && status.contains("generation 1"),
+        "{status}"
+    );
+    assert!(
+        status.contains(&format!("{} answered", cases.len() + 1)),
+        "{status}"
+    );
+
+    let (stopped, _) = warm.ok(&["serve", "--stop", "--index", &idx], &[]);
+    assert!(
+        stopped.contains(&format!("stopped the warm process {pid}")),
+        "{stopped}"
+    );
+    assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
+    assert!(!socket.exists());
+    assert!(warm.status().starts_with("no warm process"));
+    let (again, _) = warm.ok(&["serve", "--stop", "--index", &idx], &[]);
+    assert!(again.starts_with("no warm process"), "{again}");
+}
+
+#[test]
+fn a_dead_socket_is_replaced_and_a_foreign_or_loose_one_is_never_used() {
+    let dir = tempdir();
+    let idx = build(dir.path(), &SMALL_SCANS[..1]);
+    let warm = Warm::new(dir.path(), &idx);
+    let socket = warm.socket();
+    let text = "a bedroom with a bed";
+    let (cold, _) = warm.locate(false, &[text]);
+
+    // A socket file nobody listens on (a warm process killed): replaced, no error.
+    drop(UnixListener::bind(&socket).unwrap());
+    std::fs::set_permissions(&socket, std::fs::Permissions::from_mode(0o600)).unwrap();
+    assert!(warm.status().contains("a dead socket"));
+    let (hot, err) = warm.locate(true, &[text]);
+    assert_eq!(hot, cold);
+    assert!(!err.contains("warning"), "{err}");
+    let pid = warm
+        .pid()
+        .expect("the dead socket was replaced by a live process");
+    warm.ok(&["serve", "--stop", "--index", &idx], &[]);
+    assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
+
+    // A listening socket of another user, and one of ours with mode 0666: never connected
+    // to, and left in place.
+    let listener = UnixListener::bind(&socket).unwrap();
+    listener.set_nonblocking(true).unwrap();
+    for (uid, mode) in [(65534, 0o600), (0, 0o666), (0, 0o660)] {
+        std::os::unix::fs::chown(&socket, Some(uid), None).unwrap();
+        std::fs::set_permissions(&socket, std::fs::Permissions::from_mode(mode)).unwrap();
+        let (hot, err) = warm.locate(true, &[text]);
+        assert_eq!(hot, cold, "uid {uid} mode {mode:o}");
+        assert!(err.contains("not using the warm socket"), "{err}");
+        if uid != 0 {
+            assert!(err.contains("owned by uid 65534"), "{err}");
+        } else {
+            assert!(err.contains(&format!("mode {mode:o}")), "{err}");
+        }
+        assert!(
+            listener.accept().is_err(),
+            "the refused socket was connected to (uid {uid} mode {mode:o})"
+        );
+        assert_eq!(std::fs::metadata(&socket).unwrap().uid(), uid);
+        assert!(warm_processes(&idx).is_empty());
+        let status = warm.run(&["serve", "--status", "--index", &idx], &[]);
+        assert!(!status.status.success());
+        assert!(String::from_utf8_lossy(&status.stderr).contains("not using the warm socket"));
+    }
+}
+
+#[test]
+fn concurrent_first_calls_all_answer_and_start_one_process() {
+    let dir = tempdir();
+    let idx = build(dir.path(), &SMALL_SCANS[..2]);
+    let warm = Warm::new(dir.path(), &idx);
+    let text = "a hallway with stairs";
+    let (cold, _) = warm.locate(false, &[text, "--json"]);
+    let calls: Vec<_> = (0..4)
+        .map(|_| {
+            let mut c = vlloc();
+            c.args([
+                "locate",
+                "--index",
+                &idx,
+                text,
+                "--json",
+                "--warm",
+                "--threads",
+                "1",
+            ])
+            .env("VLLOC_RUNTIME_DIR", &warm.runtime);
+            c.stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut started = 0;
+    for call in calls {
+        let out = call.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert_eq!(String::from_utf8(out.stdout).unwrap(), cold);
+        started += usize::from(err.contains("started a warm process"));
+    }
+    assert_eq!(started, 1, "exactly one call starts the warm process");
+    let pid = warm.pid().expect("it runs");
+    assert_eq!(warm_processes(&idx), vec![pid]);
+}
+
+#[test]
+fn the_warm_process_exits_when_idle() {
+    let dir = tempdir();
+    let idx = build(dir.path(), &SMALL_SCANS[..1]);
+    let warm = Warm::new(dir.path(), &idx);
+    let args = ["locate", "--index", &idx, "a bathroom", "--warm"];
+    warm.ok(&args, &[("VLLOC_WARM_IDLE", "2")]);
+    let pid = warm.pid().expect("it runs");
+    let socket = warm.socket();
+    assert!(warm.status().contains("of 2 s"));
+    // Status does not keep it alive; it goes within the idle time and a watchdog tick.
+    assert!(
+        wait_until(Duration::from_secs(10), || !alive(pid)),
+        "still running"
+    );
+    assert!(!socket.exists(), "its socket is removed");
+    assert!(warm.status().starts_with("no warm process"));
+}
+
+#[test]
+fn a_new_generation_is_answered_by_the_same_warm_process() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS, 3);
+    let d = data.to_str().unwrap();
+    let idx = dir.path().join("index");
+    let m = tiny_model();
+    let m = m.to_str().unwrap();
+    let index = |scans: &str| {
+        crate::util::run_ok(&[
+            "index",
+            "--data",
+            d,
+            "--scans",
+            scans,
+            "--model",
+            m,
+            "--index",
+            idx.to_str().unwrap(),
+            "-q",
+        ])
+    };
+    index("gZ6f7yhEvPG");
+    let idx = std::fs::canonicalize(&idx).unwrap().display().to_string();
+    let warm = Warm::new(dir.path(), &idx);
+    let text = ["a living room with a sofa", "--json", "--top", "0"];
+    let (before, _) = warm.locate(true, &text);
+    let pid = warm.pid().unwrap();
+    assert!(warm.status().contains("generation 1"));
+
+    index("gZ6f7yhEvPG,YmJkqBEsHnH");
+    let (cold, _) = warm.locate(false, &text);
+    let (hot, _) = warm.locate(true, &text);
+    assert_eq!(hot, cold);
+    assert_ne!(hot, before, "the new scan's views are in the answer");
+    assert_eq!(warm.pid(), Some(pid), "the same process");
+    assert!(warm.status().contains("generation 2"));
+
+    // A new index made in the same directory: the process is stale, exits, and the call is
+    // answered as a one-shot locate answers it (by a new warm process).
+    std::fs::remove_dir_all(&idx).unwrap();
+    index_with(d, m, &idx);
+    let (cold, _) = warm.locate(false, &text);
+    let (hot, _) = warm.locate(true, &text);
+    assert_eq!(hot, cold);
+    assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
+    assert_ne!(warm.pid(), Some(pid));
+}
