@@ -366,3 +366,54 @@ fn a_new_generation_is_answered_by_the_same_warm_process() {
     assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
     assert_ne!(warm.pid(), Some(pid));
 }
+
+#[test]
+fn a_process_of_another_build_or_a_changed_model_is_replaced() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 3);
+    let model = crate::util::copy_of_tiny_model(dir.path());
+    let idx = dir.path().join("index");
+    index_with(
+        data.to_str().unwrap(),
+        model.to_str().unwrap(),
+        idx.to_str().unwrap(),
+    );
+    let idx = std::fs::canonicalize(&idx).unwrap().display().to_string();
+    let warm = Warm::new(dir.path(), &idx);
+    let text = ["a kitchen", "--json"];
+    let (cold, _) = warm.locate(false, &text);
+
+    // Another build (a copy of the binary: another modification time) started by hand.
+    let old = dir.path().join("vlloc-old");
+    std::fs::copy(env!("CARGO_BIN_EXE_vlloc"), &old).unwrap();
+    let mut other = std::process::Command::new(&old);
+    other
+        .args(["serve", "--warm", "--index", &idx, "--idle", "60", "--threads", "1"])
+        .env("VLLOC_RUNTIME_DIR", &warm.runtime)
+        .env("VLLOC_ORT_CACHE", "off")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    let mut other = other.spawn().unwrap();
+    assert!(wait_until(Duration::from_secs(60), || warm.pid().is_some()));
+    assert!(warm.status().contains("another vlloc build"));
+    let (hot, err) = warm.locate(true, &text);
+    assert_eq!(hot, cold);
+    assert!(err.contains("started a warm process"), "{err}");
+    // The old build's process was asked to stop.
+    assert!(wait_until(Duration::from_secs(5), || other.try_wait().unwrap().is_some()));
+    let pid = warm.pid().unwrap();
+    assert_ne!(pid, other.id());
+
+    // The model's files change (same bytes, a new modification time): the process is
+    // stale, exits, and a new one answers.
+    let file = model.join("text_model.onnx");
+    let f = std::fs::File::options().write(true).open(&file).unwrap();
+    f.set_modified(std::time::SystemTime::now() + Duration::from_secs(5))
+        .unwrap();
+    let (hot, err) = warm.locate(true, &text);
+    assert_eq!(hot, cold);
+    assert!(err.contains("started a warm process"), "{err}");
+    assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
+    assert_ne!(warm.pid(), Some(pid));
+}
