@@ -350,6 +350,8 @@ pub struct WarmRequest {
 pub enum WarmOp {
     /// Answer a `vlloc locate`.
     Locate(WarmLocate),
+    /// Encode descriptions as `vlloc embed --text` does (at most [`MAX_WARM_EMBED`]).
+    Embed(Vec<String>),
     /// Say who it is and how long it will stay.
     Status,
     /// Exit now.
@@ -389,6 +391,8 @@ pub struct WarmLocate {
 pub enum WarmReply {
     /// The answer to [`WarmOp::Locate`].
     Located(Box<WarmLocated>),
+    /// The answer to [`WarmOp::Embed`]: each description's tokens and vector, in order.
+    Embedded(Vec<WarmEmbedding>),
     /// The answer to [`WarmOp::Status`].
     Status(WarmStatus),
     /// The answer to [`WarmOp::Stop`]: the process exits after sending it.
@@ -419,6 +423,26 @@ pub struct WarmLocated {
     pub timings: TimingsJson,
 }
 
+/// The most descriptions one [`WarmOp::Embed`] may carry: eight batches of 32, so that the
+/// warm encoder's batches are the ones `vlloc embed` runs.
+pub const MAX_WARM_EMBED: usize = 256;
+
+/// One description encoded by a warm process.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmEmbedding {
+    /// Its token ids (bos and eos included), as encoded.
+    pub token_ids: Vec<i64>,
+    /// It was cut to the model's context.
+    pub truncated: bool,
+    /// Its token count before the cut.
+    pub untruncated_len: usize,
+    /// The model's context length.
+    pub context: usize,
+    /// The L2-normalised embedding.
+    pub embedding: Vec<f32>,
+}
+
 /// The answer to [`WarmOp::Status`].
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -435,7 +459,7 @@ pub struct WarmStatus {
     pub idle_timeout_s: u64,
     /// Seconds left before it exits if no request comes.
     pub idle_left_s: f64,
-    /// Locate requests answered.
+    /// Locate and embed requests answered.
     pub answered: u64,
 }
 

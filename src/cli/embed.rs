@@ -36,6 +36,14 @@ pub struct EmbedArgs {
     /// Largest number of inputs per ONNX Runtime run (1 to 1024).
     #[arg(long, default_value_t = 32, hide = true, value_parser = batch_size)]
     pub batch: usize,
+    /// Encode the descriptions with the warm process of `vlloc locate --warm` for --index
+    /// (its model: the index's, or --model), starting one if none runs: the same output,
+    /// without loading the model. Images, and a call it cannot serve, are encoded here.
+    #[arg(long, requires = "index")]
+    pub warm: bool,
+    /// With --warm: the index whose warm process encodes.
+    #[arg(long, value_name = "DIR", requires = "warm")]
+    pub index: Option<PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -104,6 +112,38 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
     if texts.is_empty() && args.images.is_empty() {
         bail!("nothing to embed: give --text, --text-file or --image");
     }
+    // Texts alone, at the batch the warm encoder runs: the warm process's bytes are these.
+    if let Some(index) = args.index.as_deref().filter(|_| args.warm)
+        && args.images.is_empty()
+        && args.batch == EncoderOptions::default().max_batch
+    {
+        let start = crate::serve::warm::client::Start {
+            threads: args.threads.count,
+            idle_s: super::locate::warm_idle(),
+        };
+        if let Some(rows) =
+            crate::serve::warm::client::embed(index, args.model.dir.as_deref(), &texts, &start)
+        {
+            for (i, (text, row)) in texts.iter().zip(&rows).enumerate() {
+                let tokens = vlloc::model::tokenize::Tokens {
+                    ids: row.token_ids.clone(),
+                    truncated: row.truncated,
+                    untruncated_len: row.untruncated_len,
+                };
+                print_text(
+                    out,
+                    err,
+                    i,
+                    text,
+                    &tokens,
+                    row.context,
+                    &row.embedding,
+                    args.output.json,
+                )?;
+            }
+            return Ok(());
+        }
+    }
     let model = ModelDir::open(args.model.resolve()?)?;
     let options = EncoderOptions {
         intra_threads: args.threads.get(),
@@ -128,30 +168,7 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
         let (tokens, embeddings) = encoder.encode_texts(&texts)?;
         let context = encoder.tokenizer().context_length();
         for (i, ((text, tok), e)) in texts.iter().zip(&tokens).zip(embeddings.rows()).enumerate() {
-            if tok.truncated {
-                writeln!(
-                    err,
-                    "vlloc: warning: description {} has {} tokens, more than the model's {context}: \
-                     only its first {} are encoded (EOS kept): {:?}",
-                    i + 1,
-                    tok.untruncated_len,
-                    context - 2,
-                    preview(text)
-                )?;
-            }
-            if args.output.json {
-                serde_json::to_writer(
-                    &mut *out,
-                    &TextOut {
-                        text,
-                        token_ids: &tok.ids,
-                        embedding: e,
-                    },
-                )?;
-                writeln!(out)?;
-            } else {
-                writeln!(out, "text:{text:?}\t{}", join(e))?;
-            }
+            print_text(out, err, i, text, tok, context, e, args.output.json)?;
         }
     }
     if let Some(encoder) = &vision_encoder {
@@ -170,6 +187,45 @@ pub fn run_to(args: EmbedArgs, out: &mut dyn Write, err: &mut dyn Write) -> Resu
                 writeln!(out, "image:{}\t{}", path.display(), join(e))?;
             }
         }
+    }
+    Ok(())
+}
+
+/// Prints description `i` (0-based), its warning if it was cut, then its line.
+#[allow(clippy::too_many_arguments)]
+fn print_text(
+    out: &mut dyn Write,
+    err: &mut dyn Write,
+    i: usize,
+    text: &str,
+    tok: &vlloc::model::tokenize::Tokens,
+    context: usize,
+    e: &[f32],
+    json: bool,
+) -> Result<()> {
+    if tok.truncated {
+        writeln!(
+            err,
+            "vlloc: warning: description {} has {} tokens, more than the model's {context}: \
+             only its first {} are encoded (EOS kept): {:?}",
+            i + 1,
+            tok.untruncated_len,
+            context - 2,
+            preview(text)
+        )?;
+    }
+    if json {
+        serde_json::to_writer(
+            &mut *out,
+            &TextOut {
+                text,
+                token_ids: &tok.ids,
+                embedding: e,
+            },
+        )?;
+        writeln!(out)?;
+    } else {
+        writeln!(out, "text:{text:?}\t{}", join(e))?;
     }
     Ok(())
 }
@@ -212,6 +268,8 @@ mod tests {
             output: Default::default(),
             threads: Default::default(),
             batch: 32,
+            warm: false,
+            index: None,
         };
         let e = run_to(args, &mut Vec::new(), &mut Vec::new()).unwrap_err();
         assert!(e.to_string().contains("nothing to embed"), "{e}");

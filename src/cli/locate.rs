@@ -117,7 +117,7 @@ fn warm_asked(args: &LocateArgs) -> bool {
 
 /// The idle timeout of a warm process this call starts: `VLLOC_WARM_IDLE` (1 to 86400), else
 /// the default.
-fn warm_idle() -> u64 {
+pub(super) fn warm_idle() -> u64 {
     let Ok(text) = std::env::var(crate::serve::warm::IDLE_ENV) else {
         return crate::serve::warm::IDLE_S;
     };

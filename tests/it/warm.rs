@@ -388,7 +388,16 @@ fn a_process_of_another_build_or_a_changed_model_is_replaced() {
     std::fs::copy(env!("CARGO_BIN_EXE_vlloc"), &old).unwrap();
     let mut other = std::process::Command::new(&old);
     other
-        .args(["serve", "--warm", "--index", &idx, "--idle", "60", "--threads", "1"])
+        .args([
+            "serve",
+            "--warm",
+            "--index",
+            &idx,
+            "--idle",
+            "60",
+            "--threads",
+            "1",
+        ])
         .env("VLLOC_RUNTIME_DIR", &warm.runtime)
         .env("VLLOC_ORT_CACHE", "off")
         .stdin(std::process::Stdio::null())
@@ -401,7 +410,10 @@ fn a_process_of_another_build_or_a_changed_model_is_replaced() {
     assert_eq!(hot, cold);
     assert!(err.contains("started a warm process"), "{err}");
     // The old build's process was asked to stop.
-    assert!(wait_until(Duration::from_secs(5), || other.try_wait().unwrap().is_some()));
+    assert!(wait_until(Duration::from_secs(5), || other
+        .try_wait()
+        .unwrap()
+        .is_some()));
     let pid = warm.pid().unwrap();
     assert_ne!(pid, other.id());
 
@@ -416,4 +428,43 @@ fn a_process_of_another_build_or_a_changed_model_is_replaced() {
     assert!(err.contains("started a warm process"), "{err}");
     assert!(wait_until(Duration::from_secs(5), || !alive(pid)));
     assert_ne!(warm.pid(), Some(pid));
+}
+
+#[test]
+fn embed_text_through_the_warm_process_prints_the_same_bytes() {
+    let dir = tempdir();
+    let idx = build(dir.path(), &SMALL_SCANS[..1]);
+    let warm = Warm::new(dir.path(), &idx);
+    let long = "a very long description of a room ".repeat(20);
+    let m = tiny_model();
+    for json in [false, true] {
+        let mut args = vec![
+            "embed",
+            "--text",
+            "a kitchen",
+            "--text",
+            &long,
+            "--threads",
+            "1",
+        ];
+        args.extend(["--text", "a hall with stairs"]);
+        if json {
+            args.push("--json");
+        }
+        let mut cold_args = args.clone();
+        cold_args.extend(["--model", m.to_str().unwrap()]);
+        let (cold, cold_err) = warm.ok(&cold_args, &[]);
+        let mut hot_args = args.clone();
+        hot_args.extend(["--warm", "--index", &idx]);
+        let (hot, hot_err) = warm.ok(&hot_args, &[]);
+        assert_eq!(hot, cold);
+        assert_eq!(cold.lines().count(), 3);
+        fn warning(e: &str) -> Vec<&str> {
+            e.lines().filter(|l| l.contains("tokens")).collect()
+        }
+        assert_eq!(warning(&hot_err), warning(&cold_err));
+        assert_eq!(warning(&cold_err).len(), 1, "{cold_err}");
+    }
+    let status = warm.status();
+    assert!(status.contains("2 answered"), "{status}");
 }

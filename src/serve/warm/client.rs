@@ -1,5 +1,6 @@
-//! The client side: `locate --warm` asks the warm process for its index, starting one when
-//! none runs, and answers in-process whenever the warm path cannot answer.
+//! The client side: `locate --warm` (and `embed --text --warm`) asks the warm process for its
+//! index, starting one when none runs, and answers in-process whenever the warm path cannot
+//! answer.
 //!
 //! **One call.** Connect to `<key>.sock` (only a socket file of this user with mode 0600,
 //! and only a peer of this user); send the request with the identity expected. A located
@@ -31,7 +32,8 @@ use std::time::{Duration, Instant};
 use super::frame;
 use super::runtime::{self, Paths, SocketFile};
 use vlloc::wire::{
-    WarmIdentity, WarmLocate, WarmLocated, WarmOp, WarmReply, WarmRequest, WarmStatus,
+    MAX_WARM_EMBED, WarmEmbedding, WarmIdentity, WarmLocate, WarmLocated, WarmOp, WarmReply,
+    WarmRequest, WarmStatus,
 };
 
 /// How long a call waits for a warm process to start.
@@ -127,9 +129,10 @@ fn exchange(
         .ok_or_else(|| std::io::Error::new(ErrorKind::UnexpectedEof, "closed without an answer"))
 }
 
-/// How one locate attempt ended.
+/// How one attempt ended.
 enum Attempt {
-    Answered(Box<WarmLocated>),
+    /// A located or embedded answer.
+    Answered(WarmReply),
     /// No process to use: start one.
     Start,
     /// Answer in-process (with a warning to print, if any).
@@ -146,7 +149,7 @@ fn attempt(target: &Target, request: &WarmRequest) -> Attempt {
         Err(NoConnection::Failed(why)) => return Attempt::InProcess(Some(why)),
     };
     match exchange(stream, request, LOCATE_TIMEOUT) {
-        Ok(WarmReply::Located(answer)) => Attempt::Answered(answer),
+        Ok(reply @ (WarmReply::Located(_) | WarmReply::Embedded(_))) => Attempt::Answered(reply),
         Ok(WarmReply::Mismatch(_)) => {
             stop_and_wait(&target.paths.socket);
             Attempt::Start
@@ -185,21 +188,50 @@ pub fn locate(
     request: WarmLocate,
     start: &Start,
 ) -> Option<WarmLocated> {
-    let target = match Target::new(index, model) {
-        Ok(t) => t,
-        Err(why) => {
-            eprintln!("vlloc: warning: --warm: {why}; answering in-process");
-            return None;
+    let target = target_or_warn(index, model)?;
+    match ask(&target, WarmOp::Locate(request), start)? {
+        WarmReply::Located(answer) => Some(*answer),
+        _ => None,
+    }
+}
+
+/// `embed --text --warm`: the tokens and vector of each of `texts`, in order, encoded by the
+/// warm process for `index` and `model` (in requests of [`MAX_WARM_EMBED`] descriptions);
+/// None: encode in-process.
+pub fn embed(
+    index: &Path,
+    model: Option<&Path>,
+    texts: &[String],
+    start: &Start,
+) -> Option<Vec<WarmEmbedding>> {
+    let target = target_or_warn(index, model)?;
+    let mut all = Vec::with_capacity(texts.len());
+    for chunk in texts.chunks(MAX_WARM_EMBED) {
+        match ask(&target, WarmOp::Embed(chunk.to_vec()), start)? {
+            WarmReply::Embedded(rows) if rows.len() == chunk.len() => all.extend(rows),
+            _ => return None,
         }
-    };
+    }
+    Some(all)
+}
+
+fn target_or_warn(index: &Path, model: Option<&Path>) -> Option<Target> {
+    Target::new(index, model)
+        .map_err(|why| eprintln!("vlloc: warning: --warm: {why}; answering in-process"))
+        .ok()
+}
+
+/// Sends `op` to the target's process, starting one if needed: its located or embedded
+/// reply, or None (answer in-process; any warning already printed).
+fn ask(target: &Target, op: WarmOp, start: &Start) -> Option<WarmReply> {
     let request = WarmRequest {
         expect: Some(target.identity.clone()),
-        op: WarmOp::Locate(request),
+        op,
     };
     // A start, then the answer; the third attempt is for a process replaced in between.
     for _ in 0..3 {
-        match attempt(&target, &request) {
-            Attempt::Answered(answer) => return Some(*answer),
+        match attempt(target, &request) {
+            Attempt::Answered(reply) => return Some(reply),
             Attempt::InProcess(warning) => {
                 if let Some(w) = warning {
                     eprintln!("vlloc: warning: --warm: {w}; answering in-process");
@@ -207,7 +239,7 @@ pub fn locate(
                 return None;
             }
             Attempt::Start => {
-                if !start_or_wait(&target, start) {
+                if !start_or_wait(target, start) {
                     return None;
                 }
             }

@@ -4,8 +4,9 @@
 //! makes it 0600 and renames it onto `<key>.sock` (so the socket never exists with looser
 //! permissions, and a client sees the old file, none or the ready one). Each connection gets
 //! a thread (at most [`MAX_CONNECTIONS`]; the peer must be this user, by `SO_PEERCRED`) and
-//! may send a few requests, each read within [`READ_TIMEOUT`]. Locate computations run at
-//! most [`WORKERS`] at once. Before each locate the live generation is read (as a one-shot
+//! may send a few requests, each read within [`READ_TIMEOUT`]. Locate (and embed: `vlloc
+//! embed --text --warm`, with the locator's text encoder) computations run at most [`WORKERS`]
+//! at once. Before each locate the live generation is read (as a one-shot
 //! `locate` reads it) and the process checks it still answers as one would: a model file or
 //! the calibration changed, or the index's catalog replaced, makes it answer
 //! [`WarmReply::Stale`] and exit.
@@ -30,7 +31,8 @@ use vlloc::conversation::calibration::CALIBRATION_FILE;
 use vlloc::model::identity::stat_signature;
 use vlloc::store::index_dir::CATALOG_FILE;
 use vlloc::wire::{
-    LocateJson, TimingsJson, WarmIdentity, WarmLocated, WarmOp, WarmReply, WarmRequest, WarmStatus,
+    LocateJson, MAX_WARM_EMBED, TimingsJson, WarmEmbedding, WarmIdentity, WarmLocated, WarmOp,
+    WarmReply, WarmRequest, WarmStatus,
 };
 
 /// Connections served at once; more are closed unanswered (their clients answer in-process).
@@ -198,6 +200,37 @@ impl Warm {
         }
     }
 
+    fn embed(&self, texts: Vec<String>) -> WarmReply {
+        if texts.len() > MAX_WARM_EMBED {
+            return WarmReply::Error(format!("at most {MAX_WARM_EMBED} descriptions a request"));
+        }
+        let locator = self.live.current();
+        if let Some(why) = self.fresh.stale(&locator) {
+            return WarmReply::Stale(why);
+        }
+        let encoder = locator.encoder();
+        let context = encoder.tokenizer().context_length();
+        match self.computing(|| encoder.encode_texts(&texts)) {
+            Ok((tokens, embeddings)) => {
+                self.answered.fetch_add(1, Ordering::Relaxed);
+                WarmReply::Embedded(
+                    tokens
+                        .into_iter()
+                        .zip(embeddings.rows())
+                        .map(|(t, e)| WarmEmbedding {
+                            token_ids: t.ids,
+                            truncated: t.truncated,
+                            untruncated_len: t.untruncated_len,
+                            context,
+                            embedding: e.to_vec(),
+                        })
+                        .collect(),
+                )
+            }
+            Err(e) => WarmReply::Error(e.to_string()),
+        }
+    }
+
     /// Answers the requests of one connection.
     fn serve(&self, mut stream: UnixStream) {
         match runtime::peer(&stream) {
@@ -227,10 +260,14 @@ impl Warm {
                     let _ = frame::write(&mut stream, &WarmReply::Stopping);
                     self.exit("asked to stop");
                 }
-                WarmOp::Locate(wire) => {
+                op @ (WarmOp::Locate(_) | WarmOp::Embed(_)) => {
                     self.in_flight.fetch_add(1, Ordering::SeqCst);
                     *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
-                    let reply = self.locate(wire);
+                    let reply = match op {
+                        WarmOp::Locate(wire) => self.locate(wire),
+                        WarmOp::Embed(texts) => self.embed(texts),
+                        _ => unreachable!("matched above"),
+                    };
                     *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
                     self.in_flight.fetch_sub(1, Ordering::SeqCst);
                     if let WarmReply::Stale(why) = &reply {
