@@ -173,6 +173,29 @@ fn warm_answers_are_byte_identical_and_status_and_stop_report_it() {
             assert_eq!(hot_err, cold_err, "stderr of {args:?}");
         }
     }
+    // A request the engine refuses is refused in the same words, and a directory that is not
+    // an index starts nothing.
+    let refused = |args: &[&str]| {
+        let out = warm.run(args, &[]);
+        assert_eq!(out.status.code(), Some(2));
+        String::from_utf8(out.stderr).unwrap()
+    };
+    let bad = [
+        "locate",
+        "--index",
+        &idx,
+        text,
+        "--scan",
+        "nope",
+        "--threads",
+        "1",
+    ];
+    assert_eq!(refused(&[&bad[..], &["--warm"]].concat()), refused(&bad));
+    let none = dir.path().join("none");
+    let none = none.to_str().unwrap();
+    let bad = ["locate", "--index", none, text];
+    assert_eq!(refused(&[&bad[..], &["--warm"]].concat()), refused(&bad));
+
     // VLLOC_WARM=1 asks for it too, and is answered by the same process.
     let pid = warm.pid().expect("a warm process runs");
     let args = ["locate", "--index", &idx, text, "--json"];

@@ -31,6 +31,7 @@ use std::time::{Duration, Instant};
 
 use super::frame;
 use super::runtime::{self, Paths, SocketFile};
+use vlloc::store::index_dir::CATALOG_FILE;
 use vlloc::wire::{
     MAX_WARM_EMBED, WarmEmbedding, WarmIdentity, WarmLocate, WarmLocated, WarmOp, WarmReply,
     WarmRequest, WarmStatus,
@@ -215,7 +216,12 @@ pub fn embed(
     Some(all)
 }
 
+/// The target, or None with a warning; silently None for what is not an index, so that the
+/// in-process answer says what is wrong with it in its own words.
 fn target_or_warn(index: &Path, model: Option<&Path>) -> Option<Target> {
+    if !index.join(CATALOG_FILE).is_file() || model.is_some_and(|m| !m.is_dir()) {
+        return None;
+    }
     Target::new(index, model)
         .map_err(|why| eprintln!("vlloc: warning: --warm: {why}; answering in-process"))
         .ok()
