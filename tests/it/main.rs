@@ -21,3 +21,4 @@ mod sessions;
 mod shard;
 mod synth;
 mod verify;
+mod warm;
