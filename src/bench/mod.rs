@@ -952,6 +952,7 @@ fn index_pipeline_rate(
         strict: false,
         threads,
         workers: threads,
+        device: vlloc::model::Device::Cpu,
     };
     vlloc::index::run(&options, &stamps)?;
     let started = stamps.started.into_inner();

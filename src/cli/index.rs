@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::args::{IndexDir, ModelChoice, Output, Threads, batch_size};
 use vlloc::dataset::Dataset;
 use vlloc::index::{self, IndexOptions, Progress, Quiet, ViewMode};
-use vlloc::model::bundled;
+use vlloc::model::{Device, bundled};
 use vlloc::store::vectors::Dtype;
 
 /// Arguments of `vlloc index`.
@@ -59,6 +59,11 @@ pub struct IndexArgs {
     pub output: Output,
     #[command(flatten)]
     pub threads: Threads,
+    /// Where the vision tower runs: cpu, or cuda[:N] (ONNX Runtime's CUDA execution provider:
+    /// `make ort-gpu`, the CUDA libraries and a GPU; a missing one is an error, never a silent
+    /// fallback to the CPU).
+    #[arg(long, value_name = "DEVICE", default_value_t = Device::Cpu)]
+    pub device: Device,
     /// Image decoding threads (default: all cores).
     #[arg(long, value_name = "N", hide = true)]
     pub workers: Option<usize>,
@@ -110,6 +115,7 @@ pub fn run(args: IndexArgs) -> Result<()> {
         strict: args.strict,
         threads: args.threads.get(),
         workers: args.workers.unwrap_or(cores),
+        device: args.device,
     };
     let show_bar = !args.quiet && !args.output.json && std::io::stderr().is_terminal();
     let bar = show_bar.then(|| {

@@ -30,7 +30,7 @@ pub use view_mode::ViewMode;
 use crate::dataset::panorama::{Lookup, Panorama};
 use crate::dataset::{Dataset, DatasetError};
 use crate::graph::DistMatrix;
-use crate::model::{EncoderOptions, ModelDir, ModelError, VisionEncoder};
+use crate::model::{Device, EncoderOptions, ModelDir, ModelError, VisionEncoder};
 use crate::store::StoreError;
 use crate::store::index_dir::{
     Failure, IndexConfig, ModelInfo, ScanSink, ViewEntry, ViewVectors, Writer,
@@ -64,6 +64,30 @@ pub struct IndexOptions {
     pub threads: usize,
     /// Image preparation worker threads.
     pub workers: usize,
+    /// Where the vision tower runs (a GPU that cannot be used fails the run before anything
+    /// is written: [`check_device`]).
+    pub device: Device,
+}
+
+/// The vision tower's session settings for a run.
+fn encoder_options(options: &IndexOptions) -> EncoderOptions {
+    EncoderOptions {
+        intra_threads: options.threads.max(1),
+        max_batch: (options.batch * options.view_mode.vectors_per_view()).max(1),
+        device: options.device,
+        ..EncoderOptions::default()
+    }
+}
+
+/// With a GPU device, starts the vision tower there once before anything is written, so that
+/// a missing GPU build of ONNX Runtime, CUDA library or GPU fails the run with nothing written
+/// (and never falls back to the CPU). Nothing to do for the CPU.
+pub(crate) fn check_device(model: &ModelDir, options: &IndexOptions) -> Result<(), IndexError> {
+    if options.device.is_gpu() {
+        crate::model::runtime::check_device(options.device)?;
+        drop(model.vision_encoder(&encoder_options(options))?);
+    }
+    Ok(())
 }
 
 /// Receives progress events (the CLI draws a bar; tests ignore them).
@@ -146,6 +170,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     check_batch(options)?;
     let dataset = Dataset::open(&options.data)?;
     let model = ModelDir::open(&options.model)?;
+    check_device(&model, options)?;
     let config = index_config(&model, options)?;
     // Read every scan first: a malformed file fails the run before any work is done.
     let scans = options
@@ -279,12 +304,7 @@ pub(crate) fn encode_scans(
         if encoder.is_none() && lookups.iter().any(|l| matches!(l, Lookup::Found(_))) {
             // Loaded before the scan's images are read, so that reading, decoding and
             // encoding overlap from the first view on (and `vlloc bench` times all of it).
-            let opts = EncoderOptions {
-                intra_threads: options.threads.max(1),
-                max_batch: (options.batch * options.view_mode.vectors_per_view()).max(1),
-                ..EncoderOptions::default()
-            };
-            encoder = Some(model.vision_encoder(&opts)?);
+            encoder = Some(model.vision_encoder(&encoder_options(options))?);
         }
         if encoder.is_some() {
             progress.encoding(lookups.len());

@@ -118,6 +118,7 @@ pub fn run(
     check_batch(options)?;
     let dataset = Dataset::open(&options.data)?;
     let model = ModelDir::open(&options.model)?;
+    super::check_device(&model, options)?;
     let config = index_config(&model, options)?;
     let ids = select(&options.scans, shard);
     let scans = ids

@@ -23,8 +23,8 @@ use rayon::prelude::*;
 
 use super::ort_cache::{self, CacheKey, CacheStatus, Entry, SessionCache};
 use super::{
-    ClipTokenizer, ModelDir, ModelError, Preprocessor, Result, TEXT_MODEL, Tokens, VISION_MODEL,
-    l2_normalize, runtime,
+    ClipTokenizer, Device, ModelDir, ModelError, Preprocessor, Result, TEXT_MODEL, Tokens,
+    VISION_MODEL, l2_normalize, runtime,
 };
 
 /// ONNX Runtime session settings of an encoder.
@@ -36,8 +36,11 @@ pub struct EncoderOptions {
     /// split into several runs.
     pub max_batch: usize,
     /// The `.ort` session cache (default: [`SessionCache::from_env`], i.e. beside the model,
-    /// else per user, unless `VLLOC_ORT_CACHE` says otherwise).
+    /// else per user, unless `VLLOC_ORT_CACHE` says otherwise). Not used on a GPU: the
+    /// optimised graph saved there is the CPU provider's.
     pub cache: SessionCache,
+    /// Where the session runs (default the CPU); a GPU that cannot be used is an error.
+    pub device: Device,
 }
 
 impl Default for EncoderOptions {
@@ -46,6 +49,7 @@ impl Default for EncoderOptions {
             intra_threads: 2,
             max_batch: 32,
             cache: SessionCache::from_env(),
+            device: Device::Cpu,
         }
     }
 }
@@ -108,8 +112,8 @@ fn builder(
     options: &EncoderOptions,
     level: GraphOptimizationLevel,
 ) -> Result<SessionBuilder> {
-    let env = runtime::environment()?;
-    Session::builder(&env)
+    let env = runtime::environment_for(options.device)?;
+    let b = Session::builder(&env)
         .map_err(|e| ModelError::Onnx {
             path: path.to_path_buf(),
             reason: e.to_string(),
@@ -119,15 +123,31 @@ fn builder(
         .with_intra_threads(options.intra_threads.max(1))
         .map_err(onnx_err(path))?
         .with_inter_threads(1)
-        .map_err(onnx_err(path))
+        .map_err(onnx_err(path))?;
+    match options.device {
+        Device::Cpu => Ok(b),
+        Device::Cuda(n) => runtime::cuda_provider(b, n).map_err(|problem| ModelError::Device {
+            device: options.device.to_string(),
+            problem,
+        }),
+    }
 }
 
 fn plain_session(path: &Path, options: &EncoderOptions) -> Result<Session> {
     builder(path, options, GraphOptimizationLevel::All)?
         .commit_from_file(path)
-        .map_err(|e| ModelError::Onnx {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
+        .map_err(|e| match options.device {
+            Device::Cpu => ModelError::Onnx {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            },
+            device => ModelError::Device {
+                device: device.to_string(),
+                problem: format!(
+                    "ONNX Runtime could not start {} on it (is there an NVIDIA GPU and driver?): {e}",
+                    path.display()
+                ),
+            },
         })
 }
 
@@ -155,7 +175,7 @@ fn session_from_entry(
 /// The cache never fails a load that would succeed without it.
 fn open_session(path: &Path, options: &EncoderOptions) -> Result<Opened> {
     let dirs = options.cache.dirs(path);
-    if dirs.is_empty() {
+    if dirs.is_empty() || options.device.is_gpu() {
         return Ok(Opened {
             session: plain_session(path, options)?,
             entry: None,

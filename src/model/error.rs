@@ -60,6 +60,15 @@ pub enum ModelError {
         /// The accepted versions, as `1.31.x`.
         wanted_series: String,
     },
+    /// The device asked for cannot run the towers (no GPU build of ONNX Runtime, no CUDA
+    /// execution provider or libraries, no GPU); nothing falls back to the CPU.
+    #[error("device {device}: {problem}")]
+    Device {
+        /// The device, as `cuda:0`.
+        device: String,
+        /// What is missing, and how to get it.
+        problem: String,
+    },
     /// ONNX Runtime failed to load a model or run it.
     #[error("{path}: ONNX Runtime: {reason}")]
     Onnx {

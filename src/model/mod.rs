@@ -31,6 +31,7 @@ use sha2::{Digest, Sha256};
 
 pub mod bundled;
 pub mod clip;
+pub mod device;
 mod error;
 mod ftfy;
 pub mod identity;
@@ -43,6 +44,7 @@ pub mod runtime;
 pub mod tokenize;
 
 pub use clip::{Embeddings, EncoderOptions, TextEncoder, VisionEncoder};
+pub use device::Device;
 pub use error::ModelError;
 pub use identity::ModelLocation;
 pub use ort_cache::{CacheStatus, SessionCache};

@@ -15,13 +15,21 @@
 //!
 //! The version is read from the library's `OrtGetApiBase()->GetVersionString()` before `ort`
 //! uses it, so a missing or wrong library gives one [`ModelError::Runtime`] saying how to fix it.
+//!
+//! The GPU build (`--device cuda`, [`Device::Cuda`]) is found the same way with
+//! `.deps/onnxruntime-gpu/` in place of `.deps/onnxruntime/` (`make ort-gpu` puts the PyPI
+//! `onnxruntime-gpu` wheel's libraries there), `ORT_DYLIB_PATH` first. A process loads one
+//! library, chosen by the device of its first encoder; a GPU device then needs that library to
+//! have the CUDA execution provider, and the provider to load: otherwise a
+//! [`ModelError::Device`] names what is missing. Nothing falls back to the CPU.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ort::environment::Environment;
+use ort::ep::ExecutionProvider;
 
-use super::{ModelError, Result};
+use super::{Device, ModelError, Result};
 
 /// The ONNX Runtime version `make ort` installs.
 pub const ORT_VERSION: &str = "1.31.1";
@@ -29,6 +37,10 @@ pub const ORT_VERSION: &str = "1.31.1";
 pub const ORT_MINOR: u32 = ort::MINOR_VERSION;
 /// The environment variable that names the library explicitly.
 pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
+/// The directory under `.deps/` of the CPU build (`make ort`).
+pub const CPU_DIR: &str = "onnxruntime";
+/// The directory under `.deps/` of the GPU build (`make ort-gpu`).
+pub const GPU_DIR: &str = "onnxruntime-gpu";
 
 /// Where the library was found and its version.
 #[derive(Debug, Clone)]
@@ -37,9 +49,11 @@ pub struct RuntimeInfo {
     pub path: PathBuf,
     /// Its version string, e.g. `1.31.1`.
     pub version: String,
+    /// Whether it has the CUDA execution provider (the GPU build).
+    pub cuda: bool,
 }
 
-static ENVIRONMENT: OnceLock<std::result::Result<(Environment, RuntimeInfo), String>> =
+static ENVIRONMENT: OnceLock<std::result::Result<(Environment, RuntimeInfo), InitError>> =
     OnceLock::new();
 
 fn runtime_error(problem: String) -> ModelError {
@@ -67,8 +81,13 @@ fn lib_file_names() -> Vec<String> {
     }
 }
 
-/// The places searched after `ORT_DYLIB_PATH`, in order.
+/// The places searched after `ORT_DYLIB_PATH`, in order (the CPU build's).
 pub fn search_paths() -> Vec<PathBuf> {
+    search_paths_in(CPU_DIR)
+}
+
+/// The places searched after `ORT_DYLIB_PATH` for the build under `.deps/<dir>`, in order.
+fn search_paths_in(dir: &str) -> Vec<PathBuf> {
     let mut roots = vec![PathBuf::from(env!("CARGO_MANIFEST_DIR"))];
     let exe_dir = std::env::current_exe()
         .ok()
@@ -79,17 +98,13 @@ pub fn search_paths() -> Vec<PathBuf> {
     let mut out = Vec::new();
     for root in roots {
         for name in lib_file_names() {
-            let p = root
-                .join(".deps")
-                .join("onnxruntime")
-                .join("lib")
-                .join(name);
+            let p = root.join(".deps").join(dir).join("lib").join(name);
             if !out.contains(&p) {
                 out.push(p);
             }
         }
     }
-    if let Some(dir) = exe_dir {
+    if let (Some(dir), CPU_DIR) = (exe_dir, dir) {
         out.extend(lib_file_names().into_iter().map(|n| dir.join(n)));
     }
     out
@@ -97,6 +112,12 @@ pub fn search_paths() -> Vec<PathBuf> {
 
 /// Find the library by the discovery order (without loading it).
 pub fn find_library() -> Result<PathBuf> {
+    find_library_for(Device::Cpu)
+}
+
+/// Find the library a process whose first encoder runs on `device` loads: `ORT_DYLIB_PATH`,
+/// else the CPU build for the CPU, the GPU build (`.deps/onnxruntime-gpu/`) for a GPU.
+pub fn find_library_for(device: Device) -> Result<PathBuf> {
     if let Some(p) = std::env::var_os(ORT_DYLIB_ENV).filter(|p| !p.is_empty()) {
         let p = PathBuf::from(p);
         if !p.is_file() {
@@ -106,6 +127,22 @@ pub fn find_library() -> Result<PathBuf> {
             )));
         }
         return Ok(p);
+    }
+    if device.is_gpu() {
+        let looked = search_paths_in(GPU_DIR);
+        return looked.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
+            device_error(
+                device,
+                format!(
+                    "no GPU build of ONNX Runtime found: {ORT_DYLIB_ENV} is not set and there is no \
+                     .deps/{GPU_DIR}/lib/{} in {} or above the executable. Run `make ort-gpu` \
+                     (the onnxruntime-gpu {ORT_VERSION} wheel's libraries) or set {ORT_DYLIB_ENV} \
+                     to the libonnxruntime of an onnxruntime-gpu {ORT_VERSION} install",
+                    lib_file_names()[0],
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+            )
+        });
     }
     search_paths()
         .into_iter()
@@ -170,20 +207,81 @@ fn check_version(path: &Path, version: &str) -> Result<()> {
     }
 }
 
+fn device_error(device: Device, problem: String) -> ModelError {
+    ModelError::Device {
+        device: device.to_string(),
+        problem,
+    }
+}
+
 /// Find, check and initialise ONNX Runtime once; later calls return the same environment.
 pub fn environment() -> Result<Environment> {
-    init().map(|(env, _)| env)
+    init(Device::Cpu).map(|(env, _)| env)
+}
+
+/// The environment for sessions on `device`: initialised from the library for `device` if this
+/// is the process's first use of ONNX Runtime; for a GPU, an error unless the library loaded has
+/// the CUDA execution provider.
+pub fn environment_for(device: Device) -> Result<Environment> {
+    let (env, info) = init(device)?;
+    if device.is_gpu() && !info.cuda {
+        return Err(device_error(
+            device,
+            format!(
+                "{} (ONNX Runtime {}) has no CUDA execution provider: it is the CPU build. Run \
+                 `make ort-gpu` and use .deps/{GPU_DIR}/ (or set {ORT_DYLIB_ENV} to the libonnxruntime \
+                 of onnxruntime-gpu {ORT_VERSION})",
+                info.path.display(),
+                info.version
+            ),
+        ));
+    }
+    Ok(env)
+}
+
+/// Checks that sessions can be put on `device` without building one: for a GPU, that the
+/// library has the CUDA execution provider and that the provider and the CUDA libraries it
+/// needs load. A missing GPU shows only when a session starts on it.
+pub fn check_device(device: Device) -> Result<()> {
+    let env = environment_for(device)?;
+    if let Device::Cuda(n) = device {
+        let builder = ort::session::Session::builder(&env)
+            .map_err(|e| device_error(device, e.to_string()))?;
+        cuda_provider(builder, n).map_err(|e| device_error(device, e))?;
+    }
+    Ok(())
+}
+
+/// `builder` with the CUDA execution provider on device `n`, registered so that a failure is
+/// an error (never `ort`'s default of carrying on with the CPU).
+pub(crate) fn cuda_provider(
+    builder: ort::session::builder::SessionBuilder,
+    n: u32,
+) -> std::result::Result<ort::session::builder::SessionBuilder, String> {
+    let id = i32::try_from(n).map_err(|_| format!("CUDA device {n} is out of range"))?;
+    builder
+        .with_execution_providers([ort::ep::CUDA::default()
+            .with_device_id(id)
+            .build()
+            .error_on_failure()])
+        .map_err(|e| {
+            format!(
+                "the CUDA execution provider did not load: {e}. It needs the CUDA and cuDNN \
+                 libraries onnxruntime-gpu {ORT_VERSION} was built for on the library path \
+                 (LD_LIBRARY_PATH) and an NVIDIA driver"
+            )
+        })
 }
 
 /// Where ONNX Runtime was loaded from and its version (initialising it if needed).
 pub fn info() -> Result<RuntimeInfo> {
-    init().map(|(_, info)| info)
+    init(Device::Cpu).map(|(_, info)| info)
 }
 
-fn init() -> Result<(Environment, RuntimeInfo)> {
+fn init(device: Device) -> Result<(Environment, RuntimeInfo)> {
     let r = ENVIRONMENT.get_or_init(|| {
         let go = || -> Result<(Environment, RuntimeInfo)> {
-            let path = find_library()?;
+            let path = find_library_for(device)?;
             let version = library_version(&path)?;
             check_version(&path, &version)?;
             let env = ort::init_from(&path)
@@ -192,17 +290,37 @@ fn init() -> Result<(Environment, RuntimeInfo)> {
                 .with_telemetry(false)
                 .build()
                 .map_err(|e| runtime_error(format!("cannot create the environment: {e}")))?;
-            Ok((env, RuntimeInfo { path, version }))
+            let cuda = ort::ep::CUDA::is_available().unwrap_or(false);
+            Ok((
+                env,
+                RuntimeInfo {
+                    path,
+                    version,
+                    cuda,
+                },
+            ))
         };
         go().map_err(|e| match e {
-            ModelError::Runtime { problem, .. } => problem,
-            other => other.to_string(),
+            ModelError::Runtime { problem, .. } => InitError::Runtime(problem),
+            ModelError::Device { device, problem } => InitError::Device(device, problem),
+            other => InitError::Runtime(other.to_string()),
         })
     });
     match r {
         Ok((env, info)) => Ok((env.clone(), info.clone())),
-        Err(problem) => Err(runtime_error(problem.clone())),
+        Err(InitError::Runtime(problem)) => Err(runtime_error(problem.clone())),
+        Err(InitError::Device(device, problem)) => Err(ModelError::Device {
+            device: device.clone(),
+            problem: problem.clone(),
+        }),
     }
+}
+
+/// Why the one initialisation failed, kept for every later call.
+#[derive(Debug)]
+enum InitError {
+    Runtime(String),
+    Device(String, String),
 }
 
 #[cfg(test)]

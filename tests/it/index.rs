@@ -265,6 +265,7 @@ fn batch_sizes_out_of_range_are_refused_before_anything_runs() {
         strict: false,
         threads: 1,
         workers: 1,
+        device: vlloc::model::Device::Cpu,
     };
     let e = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap_err();
     assert!(e.to_string().contains("1 to 1024"), "{e}");
@@ -510,6 +511,7 @@ fn indexing_reads_each_panorama_once() {
         strict: true,
         threads: 1,
         workers: 2,
+        device: vlloc::model::Device::Cpu,
     };
     let before = bytes_read();
     let first = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap();

@@ -5,6 +5,7 @@ mod architecture;
 mod asking;
 mod browser;
 mod demo_model;
+mod device;
 mod embed;
 mod eval;
 mod hnsw;
