@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort ort-gpu venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -87,6 +87,15 @@ lint:
 ort: $(ORT_LIB)
 $(ORT_LIB): tools/install_ort.py
 	$(PYTHON) tools/install_ort.py
+
+# The GPU build for `--device cuda`: the onnxruntime-gpu 1.31.1 wheel's libraries (ONNX
+# Runtime and its CUDA provider; a 256 MB download) into .deps/onnxruntime-gpu/lib/. The CUDA
+# and cuDNN libraries it loads come from the machine (a CUDA install, or the nvidia-* wheels
+# on LD_LIBRARY_PATH). Not needed to build or test; not part of `make test`.
+ORT_GPU_LIB := .deps/onnxruntime-gpu/lib/libonnxruntime.so.1.31.1
+ort-gpu: $(ORT_GPU_LIB)
+$(ORT_GPU_LIB): tools/install_ort.py
+	$(PYTHON) tools/install_ort.py --gpu
 
 # Python tools (export, fixtures, Python baseline); not needed to build or test. The slow
 # (ftfy) CLIPTokenizer that the golden token ids come from only exists in transformers 4.x:

@@ -11,6 +11,14 @@ Standard library only, so it runs on a fresh clone before any virtualenv exists:
 
     python3 tools/install_ort.py            # what `make ort` runs
     python3 tools/install_ort.py --check    # exit 1 unless the library is in place
+    python3 tools/install_ort.py --gpu      # what `make ort-gpu` runs
+
+--gpu takes the `onnxruntime-gpu` wheel instead (about 256 MB) and installs its ONNX Runtime
+with the CUDA execution provider's libraries (libonnxruntime_providers_cuda.so and
+libonnxruntime_providers_shared.so, which ONNX Runtime loads from its own directory) into
+.deps/onnxruntime-gpu/lib/, where `vlloc index --device cuda` looks. The CUDA and cuDNN
+libraries those load are not in the wheel: they come from the machine's CUDA install or the
+nvidia-* wheels, found through the dynamic loader (LD_LIBRARY_PATH).
 
 vlloc finds the result through its discovery order (src/model/runtime.rs): `ORT_DYLIB_PATH`,
 then `.deps/onnxruntime/lib/` of this checkout.
@@ -29,6 +37,8 @@ import zipfile
 from pathlib import Path
 
 VERSION = "1.31.1"
+# What the GPU build adds beside libonnxruntime (Linux names).
+PROVIDER_LIBS = ["libonnxruntime_providers_shared.so", "libonnxruntime_providers_cuda.so"]
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -61,43 +71,49 @@ def main() -> int:
     ap.add_argument(
         "--dest",
         type=Path,
-        default=ROOT / ".deps" / "onnxruntime",
-        help="install directory (default .deps/onnxruntime of this checkout)",
+        help="install directory (default .deps/onnxruntime, or .deps/onnxruntime-gpu with --gpu)",
     )
+    ap.add_argument("--gpu", action="store_true",
+                    help="the onnxruntime-gpu wheel: ONNX Runtime with its CUDA provider")
     ap.add_argument("--check", action="store_true", help="only check that it is installed")
     ap.add_argument("--force", action="store_true", help="reinstall even if present")
     args = ap.parse_args()
-    dest: Path = args.dest
+    package = "onnxruntime-gpu" if args.gpu else "onnxruntime"
+    dest: Path = args.dest or ROOT / ".deps" / package
+    extras = PROVIDER_LIBS if args.gpu else []
 
     if installed(dest, args.version) and not args.force:
         print(f"install_ort: ONNX Runtime {args.version} already at {dest / 'lib'}")
         return 0
     if args.check:
-        print(f"install_ort: ONNX Runtime {args.version} is not installed at {dest}; run `make ort`")
+        print(f"install_ort: ONNX Runtime {args.version} is not installed at {dest}; run `make {'ort-gpu' if args.gpu else 'ort'}`")
         return 1
 
     with tempfile.TemporaryDirectory(prefix="vlloc-ort-") as tmp:
         cmd = [
             sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-            "--disable-pip-version-check", "-q", "-d", tmp, f"onnxruntime=={args.version}",
+            "--disable-pip-version-check", "-q", "-d", tmp, f"{package}=={args.version}",
         ]
         print("install_ort:", " ".join(cmd[2:]))
         subprocess.run(cmd, check=True)
-        wheels = sorted(Path(tmp).glob("onnxruntime-*.whl"))
+        wheels = sorted(Path(tmp).glob(package.replace("-", "_") + "-*.whl"))
         if not wheels:
-            raise SystemExit("install_ort: pip downloaded no onnxruntime wheel")
+            raise SystemExit(f"install_ort: pip downloaded no {package} wheel")
         want = lib_name(args.version)
         with zipfile.ZipFile(wheels[0]) as zf:
-            members = [n for n in zf.namelist() if n.startswith("onnxruntime/capi/") and n.endswith(want)]
-            if not members:
-                raise SystemExit(f"install_ort: {wheels[0].name} has no onnxruntime/capi/{want}")
-            (dest / "lib").mkdir(parents=True, exist_ok=True)
+            # The library itself last: it is what `installed` and vlloc look for.
+            for name in [*extras, want]:
+                members = [n for n in zf.namelist() if n.startswith("onnxruntime/capi/") and n.endswith(name)]
+                if not members:
+                    raise SystemExit(f"install_ort: {wheels[0].name} has no onnxruntime/capi/{name}")
+                (dest / "lib").mkdir(parents=True, exist_ok=True)
+                target = dest / "lib" / name
+                part = target.with_suffix(target.suffix + ".part")
+                with zf.open(members[0]) as src, open(part, "wb") as out:
+                    shutil.copyfileobj(src, out)
+                os.chmod(part, 0o755)
+                os.replace(part, target)
             target = dest / "lib" / want
-            part = target.with_suffix(target.suffix + ".part")
-            with zf.open(members[0]) as src, open(part, "wb") as out:
-                shutil.copyfileobj(src, out)
-            os.chmod(part, 0o755)
-            os.replace(part, target)
         link = dest / "lib" / link_name()
         if link.name != want:
             if link.is_symlink() or link.exists():
