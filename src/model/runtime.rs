@@ -266,9 +266,10 @@ pub(crate) fn cuda_provider(
             .error_on_failure()])
         .map_err(|e| {
             format!(
-                "the CUDA execution provider did not load: {e}. It needs the CUDA and cuDNN \
+                "the CUDA execution provider did not load: {}. It needs the CUDA and cuDNN \
                  libraries onnxruntime-gpu {ORT_VERSION} was built for on the library path \
-                 (LD_LIBRARY_PATH) and an NVIDIA driver"
+                 (LD_LIBRARY_PATH) and an NVIDIA driver",
+                e.to_string().trim_end()
             )
         })
 }
