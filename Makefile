@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort ort-gpu venv browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort ort-gpu venv venv-ray browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -42,8 +42,9 @@ demo: build ort
 	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
 # The whole test suite, as CI runs it: Rust (lint, unit, integration, benches built) and the
-# Python tools' tests (rxr_pairs, finetune: needs the venv with torch, installed here).
-test: browser test-rust venv
+# Python tools' tests (rxr_pairs, finetune: needs the venv with torch, installed here; ray_index
+# on a local Ray instance of 2 CPUs with the vlloc that test-rust built: venv-ray).
+test: browser test-rust venv venv-ray
 	$(VENV)/bin/python -m pytest -q tools/tests
 
 # The Rust part alone: no Python venv (ONNX Runtime is still installed, from its wheel).
@@ -107,6 +108,12 @@ $(VENV)/.installed: tools/requirements.txt
 	$(VENV)/bin/pip install --no-deps open_clip_torch==3.3.0
 	$(VENV)/bin/pip install --no-deps --target $(VENV)/reference-tx4 transformers==4.57.6 tokenizers==0.22.2 huggingface_hub==0.36.2
 	$(VENV)/bin/pip install --target $(VENV)/reference-tx4 requests
+	touch $@
+
+# Ray in the same venv, for tools/ray_index.py and its test (tools/requirements-ray.txt).
+venv-ray: $(VENV)/.installed-ray
+$(VENV)/.installed-ray: tools/requirements-ray.txt $(VENV)/.installed
+	$(VENV)/bin/pip install -r tools/requirements-ray.txt
 	touch $@
 
 # Regenerate tests/fixtures/tiny-clip (model) and tests/fixtures/tiny-clip-golden (transformers' outputs).
