@@ -277,6 +277,27 @@ def _vision_wrapper(vision):
     return ImageEmbeds(vision).eval()
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def torch_device(name: str, tool: str):
+    """--device auto|cpu|cuda as a torch.device: auto is cuda when torch sees a GPU, else cpu; cuda
+    without one is an error naming what is missing (never a silent run on the CPU)."""
+    import torch
+
+    if name not in DEVICES:
+        raise SystemExit(f"{tool}: --device {name!r}: expected one of {', '.join(DEVICES)}")
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        built = torch.version.cuda
+        why = (f"this torch ({torch.__version__}) is built without CUDA" if not built else
+               f"this torch ({torch.__version__}, CUDA {built}) sees no GPU (no NVIDIA driver or device, "
+               f"or CUDA_VISIBLE_DEVICES hides it)")
+        raise SystemExit(f"{tool}: --device cuda: {why}; use --device cpu or auto")
+    return torch.device("cuda")
+
+
 def export_onnx(module, args: tuple, path: Path, input_names, output_names, dynamic_axes) -> None:
     import torch
 
@@ -297,10 +318,13 @@ def sample_ids(tokenizer, texts: list[str], pad_to: int | None = None):
 
 
 def verify(model, tokenizer, out: Path, image_size: int, threads: int = 2) -> dict:
-    """Run the exported towers with onnxruntime against the PyTorch CLIPModel."""
+    """Run the exported towers with onnxruntime against the PyTorch CLIPModel (on the CPU, so that
+    the reference is the same whatever --device exported it)."""
     import numpy as np
     import onnxruntime as ort
     import torch
+
+    model = model.cpu()
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
@@ -350,22 +374,25 @@ def _features(out):
 
 
 def export(checkpoint: str, out: Path, random_init: bool = False, seed: int = 0, name: str | None = None,
-           verify_export: bool = True, source: str | None = None) -> dict:
+           verify_export: bool = True, source: str | None = None, device: str = "cpu") -> dict:
     import torch
     import transformers
 
+    dev = torch_device(device, "export_clip")
     model, tokenizer, preprocessor, loaded_from = load(checkpoint, random_init, seed)
+    model = model.to(dev)
     source = source or loaded_from
     text, vision = towers(model)
     config = model.config
     out.mkdir(parents=True, exist_ok=True)
 
     ids, mask = sample_ids(tokenizer, ["a photo of a kitchen", "a bathroom with a mirror and a towel"])
+    ids, mask = ids.to(dev), mask.to(dev)
     export_onnx(_text_wrapper(text), (ids, mask), out / "text_model.onnx", ["input_ids", "attention_mask"],
                 ["text_embeds"], {"input_ids": {0: "batch", 1: "sequence"}, "attention_mask": {0: "batch", 1: "sequence"},
                                   "text_embeds": {0: "batch"}})
     image_size = config.vision_config.image_size
-    pixels = torch.zeros(2, config.vision_config.num_channels, image_size, image_size)
+    pixels = torch.zeros(2, config.vision_config.num_channels, image_size, image_size, device=dev)
     export_onnx(_vision_wrapper(vision), (pixels,), out / "vision_model.onnx", ["pixel_values"], ["image_embeds"],
                 {"pixel_values": {0: "batch"}, "image_embeds": {0: "batch"}})
 
@@ -413,16 +440,21 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="torch seed for --random-init (default %(default)s)")
     ap.add_argument("--name", help="model name recorded in config.json")
     ap.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-transformers check")
+    ap.add_argument("--device", choices=DEVICES, default="cpu",
+                    help="torch device the towers are traced on: auto (cuda if torch sees a GPU), cpu or cuda "
+                         "(default %(default)s); the ONNX files run on any device")
     ap.add_argument("--quantize", choices=quantize_model.PRECISIONS,
                     help="write reduced-precision towers (tools/quantize_model.py; settings below)")
     quantize_model.add_arguments(ap.add_argument_group("quantisation (with --quantize)"))
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
     if not args.quantize:
-        export(args.checkpoint, args.out, args.random_init, args.seed, args.name, not args.no_verify)
+        export(args.checkpoint, args.out, args.random_init, args.seed, args.name, not args.no_verify,
+               device=args.device)
         return 0
     with tempfile.TemporaryDirectory(prefix="export_clip-fp32-") as tmp:
-        export(args.checkpoint, Path(tmp), args.random_init, args.seed, args.name, not args.no_verify)
+        export(args.checkpoint, Path(tmp), args.random_init, args.seed, args.name, not args.no_verify,
+               device=args.device)
         quantize_model.quantize_model_dir(Path(tmp), args.out, args.quantize, **quantize_model.settings_from(args))
     return 0
 

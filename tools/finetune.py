@@ -364,7 +364,7 @@ def load_checkpoint(run: Path):
     model = CLIPModel.from_pretrained(str(ck), attn_implementation="eager", local_files_only=True).float()
     tok = AutoTokenizer.from_pretrained(str(ck))
     pre = json.loads((ck / "preprocessor_config.json").read_text())
-    state = torch.load(ck / "trainer_state.pt", weights_only=False)
+    state = torch.load(ck / "trainer_state.pt", weights_only=False, map_location="cpu")
     return model, tok, pre, state
 
 
@@ -497,13 +497,15 @@ def encode_texts(model, ids_list, pad_id: int):
     for i, x in enumerate(ids_list):
         ids[i, :len(x)] = torch.tensor(x, dtype=torch.int64)
         mask[i, :len(x)] = 1
-    t = _embeds(model.get_text_features(input_ids=ids, attention_mask=mask))
+    dev = model.logit_scale.device
+    t = _embeds(model.get_text_features(input_ids=ids.to(dev), attention_mask=mask.to(dev)))
     return torch.nn.functional.normalize(t, dim=-1)
 
 
 def encode_images(model, pixels):
     import torch
 
+    pixels = pixels.to(model.logit_scale.device)
     return torch.nn.functional.normalize(_embeds(model.get_image_features(pixel_values=pixels)), dim=-1)
 
 
@@ -511,7 +513,7 @@ def logit_scale_value(model, fixed: float | None):
     import torch
 
     if fixed is not None:
-        return torch.tensor(fixed)
+        return torch.tensor(fixed, device=model.logit_scale.device)
     return model.logit_scale.exp().clamp(max=MAX_SCALE)
 
 
@@ -593,6 +595,9 @@ def parse_args(argv):
                          "table (same updates for those rows, far less optimizer work; the other rows keep "
                          "their start values instead of decaying); default all")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu",
+                    help="torch device: auto (cuda if torch sees a GPU), cpu or cuda (default %(default)s: the "
+                         "demo model's figures are the CPU's; a run may --resume on another device)")
     ap.add_argument("--workers", type=int, default=2, help="image preprocessing processes (default 2)")
     ap.add_argument("--seed", type=int, default=0, help="seed of init, batch order and augmentation")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -607,6 +612,11 @@ SAVED = ("pairs", "data", "init", "init_random", "view_mode", "epochs", "max_ste
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     run: Path = args.out
+    try:
+        import export_clip
+    except ImportError as e:
+        raise SystemExit(f"finetune: needs torch ({e}); run `make venv`")
+    device = export_clip.torch_device(args.device, "finetune")  # before anything is written
     if args.resume:
         saved = json.loads((run / "args.json").read_text())
         overrides = {k: getattr(args, k) for k in ("epochs", "max_steps") if getattr(args, k) is not None}
@@ -676,6 +686,7 @@ def main(argv: list[str] | None = None) -> int:
         total = min(total, args.max_steps)
     if args.train_vocab == "used":
         compact_vocab(model, sorted({t for x in ids for t in x}))
+    model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     opt_cls = torch.optim.Adam if args.optimizer == "adam" else torch.optim.AdamW
     opt = opt_cls(params, lr=args.lr, weight_decay=args.weight_decay)

@@ -154,3 +154,28 @@ def test_refuses_to_overwrite_a_run(data, tmp_path):
     assert finetune.main(base_args(data, run, "--max-steps", "1")) == 0
     with pytest.raises(SystemExit, match="already holds a run"):
         finetune.main(base_args(data, run, "--max-steps", "1"))
+
+
+def test_the_device_is_checked_before_anything_is_written(data, tmp_path):
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit) as e:
+        finetune.parse_args(base_args(data, run, "--device", "gpu"))
+    assert e.value.code == 2, "argparse refuses the value"
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match=r"--device cuda: this torch .* (sees no GPU|without CUDA)"):
+            finetune.main(base_args(data, run, "--device", "cuda", "--max-steps", "1"))
+        assert not run.exists(), "nothing written"
+    assert finetune.main(base_args(data, run, "--device", "auto", "--max-steps", "1")) == 0
+    assert len(losses(run)) == 1
+
+
+def test_export_clip_takes_the_same_devices():
+    import export_clip
+
+    assert str(export_clip.torch_device("cpu", "export_clip")) == "cpu"
+    assert str(export_clip.torch_device("auto", "export_clip")) == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(SystemExit, match="expected one of auto, cpu, cuda"):
+        export_clip.torch_device("tpu", "export_clip")
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="export_clip: --device cuda: .*use --device cpu or auto"):
+            export_clip.torch_device("cuda", "export_clip")
