@@ -119,7 +119,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--index", type=Path, required=True, help="index directory the merge commits to")
     ap.add_argument("--bundles", type=Path,
                     help="where the shards' bundles go (default INDEX.bundles beside the index)")
-    ap.add_argument("--address", help="join this Ray cluster (auto, HOST:PORT, ray://...)")
+    ap.add_argument("--address", help="join this Ray cluster (auto, or HOST:PORT of its head)")
     ap.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (no --address)")
     ap.add_argument("--cpus-per-shard", type=int, default=1,
                     help="CPUs a task holds, and vlloc's --threads (default %(default)s)")
