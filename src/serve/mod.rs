@@ -42,19 +42,21 @@
 //! --warm`, on a Unix socket ([`warm`]); both keep their locator in a [`live::Live`].
 use std::net::{SocketAddr, TcpListener};
 use std::path::Path;
-use std::sync::{Condvar, Mutex};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 mod http;
 pub mod live;
 mod page;
 mod sessions;
+mod slots;
 mod thumbs;
 pub mod warm;
 
 use live::Live;
 
 use http::{Limits, Request, Response, host_is_address, host_is_local, origin_is_local};
+use slots::Slots;
 use thumbs::{Size, Thumbnails};
 
 use vlloc::conversation::evidence::NegationMode;
@@ -85,9 +87,8 @@ struct State {
     live: Live,
     /// The generation whose warnings (e.g. no HNSW graph) were last logged.
     warned: Mutex<Option<i64>>,
-    /// Locate computations that may run at once (`--workers`), and how many run now.
-    compute: (Mutex<usize>, Condvar),
-    workers: usize,
+    /// Locate computations that may run at once (`--workers`).
+    compute: Slots,
     /// The page's panorama images.
     thumbnails: Thumbnails,
     /// `--allow-remote`: a Host or Origin naming the server by an IP address is its own too.
@@ -104,26 +105,9 @@ struct Session {
 }
 
 impl State {
-    /// Runs `work` when fewer than `workers` computations are running (connections beyond
-    /// that wait here, not on the CPU).
+    /// Runs `work` when fewer than `--workers` computations are running.
     fn computing<T>(&self, work: impl FnOnce() -> T) -> T {
-        let (count, freed) = &self.compute;
-        let mut running = count.lock().unwrap_or_else(|p| p.into_inner());
-        while *running >= self.workers {
-            running = freed.wait(running).unwrap_or_else(|p| p.into_inner());
-        }
-        *running += 1;
-        drop(running);
-        /// Gives the slot back even if `work` panics.
-        struct Slot<'a>(&'a (Mutex<usize>, Condvar));
-        impl Drop for Slot<'_> {
-            fn drop(&mut self) {
-                *self.0.0.lock().unwrap_or_else(|p| p.into_inner()) -= 1;
-                self.0.1.notify_one();
-            }
-        }
-        let _slot = Slot(&self.compute);
-        work()
+        self.compute.run(work)
     }
 
     /// The current locator ([`Live::current`]).
@@ -708,8 +692,7 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
     let state = State {
         live,
         warned: Mutex::new(None),
-        compute: (Mutex::new(0), Condvar::new()),
-        workers: workers.max(1),
+        compute: Slots::new(workers),
         thumbnails: Thumbnails::new(index, data),
         remote: !listen.ip().is_loopback(),
         sessions: sessions::Table::new(session_idle, max_sessions),

@@ -71,12 +71,9 @@ fn eval_ask(index: &Path, queries: &Path, extra: &[&str], per_query: &Path) -> V
     serde_json::from_str(&run_ok(&args)).unwrap()
 }
 
-#[test]
-fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
-    let dir = tempdir();
-    let (data, index, _) = calibrated_setup(dir.path());
-    let queries = data.join("queries.jsonl");
-    let no_calibration = run_err(&[
+/// The error of `eval --protocol ask:2`.
+fn ask_err(index: &Path, queries: &Path) -> String {
+    run_err(&[
         "eval",
         "--index",
         index.to_str().unwrap(),
@@ -84,7 +81,15 @@ fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
         queries.to_str().unwrap(),
         "--protocol",
         "ask:2",
-    ]);
+    ])
+}
+
+#[test]
+fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    let queries = data.join("queries.jsonl");
+    let no_calibration = ask_err(&index, &queries);
     assert!(
         no_calibration.contains("calibration.json"),
         "{no_calibration}"
@@ -205,15 +210,7 @@ fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
     // Without facts.jsonl the protocol says what it needs.
     let moved = dir.path().join("queries.jsonl");
     std::fs::copy(&queries, &moved).unwrap();
-    let missing = run_err(&[
-        "eval",
-        "--index",
-        index.to_str().unwrap(),
-        "--queries",
-        moved.to_str().unwrap(),
-        "--protocol",
-        "ask:2",
-    ]);
+    let missing = ask_err(&index, &moved);
     assert!(
         missing.contains("facts.jsonl") && missing.contains("--facts"),
         "{missing}"

@@ -19,7 +19,7 @@ use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -27,6 +27,7 @@ use anyhow::{Context, Result, bail};
 use super::frame;
 use super::runtime::{self, Paths};
 use crate::serve::live::Live;
+use crate::serve::slots::Slots;
 use vlloc::conversation::calibration::CALIBRATION_FILE;
 use vlloc::model::identity::stat_signature;
 use vlloc::store::index_dir::CATALOG_FILE;
@@ -116,7 +117,7 @@ struct Warm {
     in_flight: AtomicUsize,
     connections: AtomicUsize,
     answered: AtomicU64,
-    compute: (Mutex<usize>, Condvar),
+    compute: Slots,
 }
 
 impl Warm {
@@ -136,22 +137,7 @@ impl Warm {
 
     /// Runs `work` when fewer than [`WORKERS`] computations run.
     fn computing<T>(&self, work: impl FnOnce() -> T) -> T {
-        let (count, freed) = &self.compute;
-        let mut running = count.lock().unwrap_or_else(|p| p.into_inner());
-        while *running >= WORKERS {
-            running = freed.wait(running).unwrap_or_else(|p| p.into_inner());
-        }
-        *running += 1;
-        drop(running);
-        struct Slot<'a>(&'a (Mutex<usize>, Condvar));
-        impl Drop for Slot<'_> {
-            fn drop(&mut self) {
-                *self.0.0.lock().unwrap_or_else(|p| p.into_inner()) -= 1;
-                self.0.1.notify_one();
-            }
-        }
-        let _slot = Slot(&self.compute);
-        work()
+        self.compute.run(work)
     }
 
     fn status(&self) -> WarmStatus {
@@ -354,7 +340,7 @@ pub fn run(options: Options, ready: impl FnOnce(&Path)) -> Result<()> {
         in_flight: AtomicUsize::new(0),
         connections: AtomicUsize::new(0),
         answered: AtomicU64::new(0),
-        compute: (Mutex::new(0), Condvar::new()),
+        compute: Slots::new(WORKERS),
     });
     eprintln!(
         "vlloc warm: pid {} answering for {} (generation {}) on {}, exits after {} s idle",
