@@ -142,54 +142,65 @@ pub fn run(args: IndexArgs) -> Result<()> {
         bar.finish_and_clear();
     }
     let summary = result?;
-    for warning in &summary.warnings {
-        eprintln!("vlloc: warning: {warning}");
-    }
-    let mut out = std::io::stdout().lock();
-    if args.output.json {
-        serde_json::to_writer(&mut out, &summary)?;
-        writeln!(out)?;
-    } else {
-        writeln!(
-            out,
-            "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
-            summary.generation,
-            summary.scans,
-            summary.views,
-            summary.indexed,
-            summary.skipped,
-            summary.failed,
-            summary.seconds,
-            summary.views_per_second
-        )?;
-    }
-    print_failures(&summary.failures);
-    Ok(())
+    print_summary(
+        &summary,
+        &summary.warnings,
+        &summary.failures,
+        args.output.json,
+        || {
+            format!(
+                "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
+                summary.generation,
+                summary.scans,
+                summary.views,
+                summary.indexed,
+                summary.skipped,
+                summary.failed,
+                summary.seconds,
+                summary.views_per_second
+            )
+        },
+    )
 }
 
-/// Prints what `vlloc index --bundle` did.
-fn print_bundle(summary: &index::shard::BundleSummary, json: bool) -> Result<()> {
-    for warning in &summary.warnings {
+/// Prints what an indexing command did: its warnings (stderr), the summary as JSON or as
+/// the line `text` makes, and the views without a vector (which mark the run partial).
+pub(super) fn print_summary<S: serde::Serialize>(
+    summary: &S,
+    warnings: &[String],
+    failures: &[vlloc::store::index_dir::Failure],
+    json: bool,
+    text: impl FnOnce() -> String,
+) -> Result<()> {
+    for warning in warnings {
         eprintln!("vlloc: warning: {warning}");
     }
     let mut out = std::io::stdout().lock();
     if json {
         serde_json::to_writer(&mut out, summary)?;
-        writeln!(out)?;
-    } else if summary.already_complete {
-        writeln!(
-            out,
-            "bundle {}: already complete ({} scans, {} views; images unchanged), nothing written",
-            summary.bundle.display(),
-            summary.scans,
-            summary.views
-        )?;
     } else {
+        out.write_all(text().as_bytes())?;
+    }
+    writeln!(out)?;
+    print_failures(failures);
+    Ok(())
+}
+
+/// Prints what `vlloc index --bundle` did.
+fn print_bundle(summary: &index::shard::BundleSummary, json: bool) -> Result<()> {
+    print_summary(summary, &summary.warnings, &summary.failures, json, || {
+        if summary.already_complete {
+            return format!(
+                "bundle {}: already complete ({} scans, {} views; images unchanged), nothing written",
+                summary.bundle.display(),
+                summary.scans,
+                summary.views
+            );
+        }
         let shard = summary
             .shard
             .map_or(String::new(), |s| format!(" (shard {s})"));
-        writeln!(
-            out,
+        format!(
             "bundle {}{shard}: {} scans ({} resumed), {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
             summary.bundle.display(),
             summary.scans,
@@ -200,10 +211,8 @@ fn print_bundle(summary: &index::shard::BundleSummary, json: bool) -> Result<()>
             summary.failed,
             summary.seconds,
             summary.views_per_second
-        )?;
-    }
-    print_failures(&summary.failures);
-    Ok(())
+        )
+    })
 }
 
 /// Lists the views without a vector on stderr and marks the run partial (exit status 1).

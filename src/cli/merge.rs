@@ -1,5 +1,4 @@
 //! `vlloc merge`: commit the bundles of `vlloc index --bundle` as one new index generation.
-use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -23,29 +22,25 @@ pub struct MergeArgs {
 /// Runs `vlloc merge`.
 pub fn run(args: MergeArgs) -> Result<()> {
     let summary = merge::merge(&args.index.dir, &args.bundles)?;
-    for warning in &summary.warnings {
-        eprintln!("vlloc: warning: {warning}");
-    }
-    let mut out = std::io::stdout().lock();
-    if args.output.json {
-        serde_json::to_writer(&mut out, &summary)?;
-        writeln!(out)?;
-    } else {
-        writeln!(
-            out,
-            "generation {}: {} bundles, {} scans ({} deduplicated): {} segments written, {} kept from the live generation; {} views, {} failed in {:.1} s (then {:.1} s for the HNSW graph)",
-            summary.generation,
-            summary.bundles,
-            summary.scans,
-            summary.deduplicated,
-            summary.written,
-            summary.reused,
-            summary.views,
-            summary.failed,
-            summary.seconds,
-            summary.hnsw_seconds
-        )?;
-    }
-    super::index::print_failures(&summary.failures);
-    Ok(())
+    super::index::print_summary(
+        &summary,
+        &summary.warnings,
+        &summary.failures,
+        args.output.json,
+        || {
+            format!(
+                "generation {}: {} bundles, {} scans ({} deduplicated): {} segments written, {} kept from the live generation; {} views, {} failed in {:.1} s (then {:.1} s for the HNSW graph)",
+                summary.generation,
+                summary.bundles,
+                summary.scans,
+                summary.deduplicated,
+                summary.written,
+                summary.reused,
+                summary.views,
+                summary.failed,
+                summary.seconds,
+                summary.hnsw_seconds
+            )
+        },
+    )
 }
