@@ -10,19 +10,26 @@
 //! `{"probe", "value", "unit", "runs"}` or `{"probe", "error"}`. The first request of a probe
 //! builds what it needs (encoders, stores) and is a warm-up like any other call. The sizes
 //! are [`PROBE_SIZES`]'s, which `tools/bench_python.py --serve` repeats.
+//!
+//! The command-line probes (`locate/cold`, `locate/warm-cli`, `locate/server`) time whole
+//! `vlloc locate` processes from spawn to exit, over the locate probes' index: one-shot, through
+//! the warm process of `locate --warm` (started by the probe's first call, in a runtime
+//! directory of the probe's own, and stopped when the probes end), and through a `vlloc serve`
+//! child on a free loopback port. Only `locate/cold` has a Python counterpart (a fresh
+//! interpreter per query); the other two are compared with it, and with each other, by
+//! `tools/bench_paired.py`.
 use std::collections::HashMap;
 use std::io::{BufRead, Write};
-#[cfg(test)]
-use std::path::Path;
-use std::path::PathBuf;
-use std::time::Instant;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 use super::{
-    BenchOptions, all_scans_times, bench_locator, bench_queries, build_index_of_random_vectors,
-    fake_model, index_data, index_pipeline_rate, locate_request, median, ms, random_pixels,
-    text_times, top_k_times, vision_rate_of, write_random_store,
+    BenchOptions, DESCRIPTIONS, all_scans_times, bench_index, bench_queries,
+    build_index_of_random_vectors, fake_model, index_data, index_pipeline_rate, locate_request,
+    median, ms, random_pixels, text_times, top_k_times, vision_rate_of, write_random_store,
 };
 use vlloc::locate::Locator;
 use vlloc::model::{EncoderOptions, ModelDir, TextEncoder, VisionEncoder};
@@ -32,7 +39,7 @@ use vlloc::store::vectors::{Dtype, VectorFile};
 
 /// Every probe, with what one call measures. `tools/bench_python.py` uses the same names
 /// and sizes.
-pub const PROBE_SIZES: [(&str, &str); 9] = [
+pub const PROBE_SIZES: [(&str, &str); 12] = [
     (
         "text/p50",
         "median ms of 64 encodes, the 8 DESCRIPTIONS 8 times",
@@ -60,7 +67,22 @@ pub const PROBE_SIZES: [(&str, &str); 9] = [
         "locate/warm-all",
         "median ms of 12 warm locates across all scans",
     ),
+    (
+        "locate/cold",
+        "median ms of 3 one-shot `vlloc locate --scan` processes in the largest scan, spawn to exit",
+    ),
+    (
+        "locate/warm-cli",
+        "median ms of 8 `vlloc locate --warm --scan` processes, its warm process running",
+    ),
+    (
+        "locate/server",
+        "median ms of 8 `vlloc locate --server URL --scan` processes, a `vlloc serve` running",
+    ),
 ];
+
+/// Seconds the probes' warm process may idle (more than a round of every probe takes).
+const WARM_IDLE_S: &str = "900";
 
 /// One answer.
 #[derive(Debug, Serialize)]
@@ -88,7 +110,13 @@ struct Probes<'a> {
     small: Option<(Snapshot, Vec<Vec<f32>>)>,
     big: Option<(VectorFile, Vec<Vec<f32>>)>,
     index_data: Option<PathBuf>,
-    locator: Option<(Locator, String)>,
+    /// The locate probes' index and its largest scan.
+    index: Option<(PathBuf, String)>,
+    locator: Option<Locator>,
+    /// `locate --warm`'s runtime directory, once its warm process has been asked for.
+    warm_runtime: Option<PathBuf>,
+    /// The `vlloc serve` child of `locate/server` and its URL.
+    server: Option<(Child, String)>,
 }
 
 /// Answers probes read from `input` until it ends.
@@ -110,7 +138,10 @@ pub fn serve(
         small: None,
         big: None,
         index_data: None,
+        index: None,
         locator: None,
+        warm_runtime: None,
+        server: None,
     };
     for line in input.lines() {
         let line = line?;
@@ -233,12 +264,13 @@ impl Probes<'_> {
                 ))
             }
             "locate/warm-scan" | "locate/warm-all" => {
+                let (dir, largest) = self.index()?;
                 if self.locator.is_none() {
-                    let (_, locator, largest) =
-                        bench_locator(self.tmp.path(), self.model()?, self.opts)?;
-                    self.locator = Some((locator, largest));
+                    let model = self.model()?.path();
+                    let locator = Locator::open(&dir, None, Some(model), self.opts.threads)?;
+                    self.locator = Some(locator);
                 }
-                let (locator, largest) = self.locator.as_ref().expect("built above");
+                let locator = self.locator.as_ref().expect("built above");
                 let (scan, rerank) = if probe == "locate/warm-scan" {
                     (Some(largest.clone()), RerankMode::ExpectedDistance)
                 } else {
@@ -253,10 +285,171 @@ impl Probes<'_> {
                 }
                 Ok((median(times), "ms", 12))
             }
+            "locate/cold" | "locate/warm-cli" | "locate/server" => {
+                let runs = if probe == "locate/cold" { 3 } else { 8 };
+                Ok((median(self.cli_locates(probe, runs)?), "ms", runs))
+            }
             other => anyhow::bail!(
                 "unknown probe {other:?}: expected one of {}",
                 PROBE_SIZES.map(|p| p.0).join(", ")
             ),
+        }
+    }
+    /// The locate probes' index (built on first use) and its largest scan.
+    fn index(&mut self) -> anyhow::Result<(PathBuf, String)> {
+        if self.index.is_none() {
+            let built = bench_index(self.tmp.path(), self.model()?, self.opts)?;
+            self.index = Some(built);
+        }
+        Ok(self.index.clone().expect("built above"))
+    }
+
+    /// Spawn-to-exit ms of `runs` `vlloc locate --scan` processes of `probe`'s kind.
+    fn cli_locates(&mut self, probe: &str, runs: usize) -> anyhow::Result<Vec<f64>> {
+        let (dir, largest) = self.index()?;
+        let model = self.model()?.path().to_path_buf();
+        let threads = self.opts.threads.to_string();
+        let answered_before = match probe {
+            "locate/warm-cli" => Some(self.warm_answered(&dir, &model)?),
+            _ => None,
+        };
+        let url = match probe {
+            "locate/server" => Some(self.server_url(&dir, &model)?),
+            _ => None,
+        };
+        let mut times = Vec::with_capacity(runs);
+        for i in 0..runs {
+            let mut cmd = Command::new(&self.opts.exe);
+            cmd.arg("locate").env_remove(crate::serve::warm::WARM_ENV);
+            match &url {
+                Some(url) => cmd.args(["--server", url]),
+                None => cmd
+                    .arg("--index")
+                    .arg(&dir)
+                    .arg("--model")
+                    .arg(&model)
+                    .args(["--threads", &threads]),
+            };
+            if answered_before.is_some() {
+                self.warm_env(&mut cmd).arg("--warm");
+            }
+            cmd.args(["--scan", &largest, DESCRIPTIONS[i % DESCRIPTIONS.len()]])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null());
+            let t = Instant::now();
+            let status = cmd.status()?;
+            times.push(ms(t));
+            anyhow::ensure!(status.success(), "{probe}: vlloc locate failed ({status})");
+        }
+        if let Some(before) = answered_before {
+            // A warm call that fell back to in-process says nothing: count the warm answers.
+            let answered = self.warm_answered(&dir, &model)?;
+            anyhow::ensure!(
+                answered >= before + runs as u64,
+                "{probe}: the warm process answered {} of {runs} calls (the rest fell back to \
+                 in-process)",
+                answered.saturating_sub(before)
+            );
+        }
+        Ok(times)
+    }
+
+    /// The environment of the probes' `locate --warm` and `serve --status/--stop` calls.
+    fn warm_env<'c>(&mut self, cmd: &'c mut Command) -> &'c mut Command {
+        let dir = self
+            .warm_runtime
+            .get_or_insert_with(|| self.tmp.path().join("run"));
+        cmd.env(crate::serve::warm::runtime::RUNTIME_ENV, dir)
+            .env(crate::serve::warm::IDLE_ENV, WARM_IDLE_S)
+    }
+
+    /// How many requests the warm process for `dir` has answered (0 with none running).
+    fn warm_answered(&mut self, dir: &Path, model: &Path) -> anyhow::Result<u64> {
+        let mut cmd = Command::new(&self.opts.exe);
+        self.warm_env(&mut cmd)
+            .args(["serve", "--status", "--index"])
+            .arg(dir)
+            .arg("--model")
+            .arg(model)
+            .stdin(Stdio::null());
+        let out = cmd.output()?;
+        anyhow::ensure!(
+            out.status.success(),
+            "vlloc serve --status failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        if text.starts_with("no warm process") {
+            return Ok(0);
+        }
+        text.split(", ")
+            .find_map(|part| part.strip_suffix(" answered"))
+            .and_then(|n| n.parse().ok())
+            .ok_or_else(|| anyhow::anyhow!("vlloc serve --status: no answered count in {text:?}"))
+    }
+
+    /// The URL of the probes' `vlloc serve` child, started on first use on a free port.
+    fn server_url(&mut self, dir: &Path, model: &Path) -> anyhow::Result<String> {
+        if let Some((_, url)) = &self.server {
+            return Ok(url.clone());
+        }
+        let mut child = Command::new(&self.opts.exe)
+            .args(["serve", "--listen", "127.0.0.1:0", "--index"])
+            .arg(dir)
+            .arg("--model")
+            .arg(model)
+            .args(["--threads", &self.opts.threads.to_string()])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()?;
+        let mut lines = std::io::BufReader::new(child.stderr.take().expect("piped")).lines();
+        let mut url = None;
+        for line in lines.by_ref() {
+            let line = line?;
+            if let Some(rest) = line.split("listening on ").nth(1) {
+                url = rest.split_whitespace().next().map(str::to_string);
+                break;
+            }
+            eprintln!("{line}");
+        }
+        let Some(url) = url else {
+            let status = child.wait()?;
+            anyhow::bail!("vlloc serve exited ({status}) without saying where it listens");
+        };
+        // Its stderr from here on, passed through so that the pipe never fills.
+        std::thread::spawn(move || {
+            for line in lines.map_while(Result::ok) {
+                eprintln!("{line}");
+            }
+        });
+        self.server = Some((child, url.clone()));
+        Ok(url)
+    }
+}
+
+impl Drop for Probes<'_> {
+    /// Stops what the command-line probes started: the `vlloc serve` child and the warm process.
+    fn drop(&mut self) {
+        if let Some((mut child, _)) = self.server.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+        if self.warm_runtime.is_some()
+            && let Some((dir, _)) = self.index.clone()
+            && let Some(model) = self.model.as_ref().map(|m| m.path().to_path_buf())
+        {
+            let mut cmd = Command::new(&self.opts.exe);
+            self.warm_env(&mut cmd)
+                .args(["serve", "--stop", "--index"])
+                .arg(&dir)
+                .arg("--model")
+                .arg(&model)
+                .stdin(Stdio::null())
+                .stdout(Stdio::null());
+            let _ = cmd.status();
+            // Leave the temporary directory to a process that has exited.
+            std::thread::sleep(Duration::from_millis(50));
         }
     }
 }
