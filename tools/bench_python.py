@@ -24,7 +24,8 @@ Sections (rows mirror vlloc bench's: section, name, value, unit, detail, plus ba
           rows as vlloc bench's index: the buildings of --data DIR, else generated ones) and a 1,000,000-row store
           (200,000 with --quick, as vlloc bench).
   locate  warm end to end (encode + score + softmax [+ expected-distance rerank over the largest
-          scan]) and cold one-shot (a fresh interpreter per query: imports, model load, answer).
+          scan]) and cold one-shot (a fresh interpreter per query: imports, model load, answer;
+          with --serve, probe locate/cold, ort only).
 
 The torch model is rebuilt from the ONNX weights themselves (tools/finetune.py
 model_from_vlloc_dir), so both backends run the same weights; its outputs are checked against
@@ -590,11 +591,25 @@ def one_shot(args) -> int:
     return 0
 
 
+def one_shot_times(model_dir: Path, threads: int, texts: list[str], store: Path, backend: str, runs: int) -> list[float]:
+    """ms of `runs` one-shot locate scripts (texts in turn), each a fresh interpreter, from the
+    spawn to its exit with the answer printed; `store` holds the scan's scan.npy and dist.npy."""
+    times = []
+    for i in range(runs):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, __file__, str(model_dir), "--threads", str(threads),
+                        "--one-shot", texts[i % len(texts)], "--one-shot-store", str(store),
+                        "--one-shot-backend", backend], check=True, stdin=subprocess.DEVNULL,
+                       stdout=subprocess.DEVNULL)
+        times.append((time.perf_counter() - t) * 1e3)
+    return times
+
+
 # ---------------------------------------------------------------------------------------------
 # --serve: one probe at a time, as `vlloc bench --serve` (src/bench/probes.rs; same names and sizes)
 
 PROBES = ["text/p50", "vision/batch1", "vision/batch8", "vision/batch32", "index/pipeline", "search/10k",
-          "search/1M", "locate/warm-scan", "locate/warm-all"]
+          "search/1M", "locate/warm-scan", "locate/warm-all", "locate/cold"]
 
 
 class Probes:
@@ -684,7 +699,22 @@ class Probes:
                 locate_once(enc, self.scale, self.texts[i % len(self.texts)], **kw)
                 times.append((time.perf_counter() - t) * 1e3)
             return median(times), "ms", 12
+        if probe == "locate/cold":
+            if self.backend != "ort":
+                raise ValueError("locate/cold: the ort backend's only here (make bench times torch's one-shot)")
+            store = self.once("one-shot-store", self.one_shot_store)
+            return median(one_shot_times(self.model_dir, self.args.threads, self.texts, store, "ort", 3)), "ms", 3
         raise ValueError(f"unknown probe {probe!r}: expected one of {', '.join(PROBES)}")
+
+    def one_shot_store(self) -> Path:
+        """The largest scan's vectors and pose distances as the one-shot script reads them."""
+        np = self.np
+        kw = self.once("locate", self.locate_data)["locate/warm-scan"]
+        store = self.tmp / "one-shot"
+        store.mkdir(exist_ok=True)
+        np.save(store / "scan.npy", kw["scan_vecs"])
+        np.save(store / "dist.npy", kw["dist"])
+        return store
 
     def locate_data(self):
         """locate_once's arguments per locate probe, as the locate section builds them."""
@@ -861,14 +891,7 @@ def main() -> int:
                 text_t.save_pretrained(str(tmp / "text-tower"))
                 tok_torch.save_pretrained(str(tmp / "text-tower"))
             for b in encoders:
-                colds = []
-                for i in range(3 if quick else 7):
-                    t = time.perf_counter()
-                    subprocess.run([sys.executable, __file__, str(model_dir), "--threads", str(args.threads),
-                                    "--one-shot", texts[i % len(texts)], "--one-shot-store", str(tmp),
-                                    "--one-shot-backend", b], check=True, stdout=subprocess.DEVNULL)
-                    colds.append((time.perf_counter() - t) * 1e3)
-                lat = percentiles(colds)
+                lat = percentiles(one_shot_times(model_dir, args.threads, texts, tmp, b, 3 if quick else 7))
                 what = ("tokenizers + onnxruntime + numpy, text_model.onnx" if b == "ort" else
                         "transformers + torch, CLIPTextModelWithProjection.from_pretrained (safetensors)")
                 out.row("locate", b, "locate/cold", "cold one-shot locate script --scan (p50)", lat["p50"], "ms",
