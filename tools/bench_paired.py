@@ -22,6 +22,15 @@ that median (order statistics of the ratios, the binomial sign-test interval, --
 many rounds vlloc won, and a verdict: "ahead" (the interval is above 1), "behind" (below 1),
 "even" (it holds 1), or "too few rounds" (fewer than 5 rounds for a 90 % interval). The first
 round of every probe is a warm-up, left out. Standard library only.
+
+The command-line probes time whole processes, spawn to exit: `locate/cold` is a one-shot `vlloc
+locate --scan` against the one-shot onnxruntime script (a fresh interpreter: tokenizers +
+onnxruntime + numpy); `locate/warm-cli` (`vlloc locate --warm`, its warm process running) and
+`locate/server` (`vlloc locate --server URL`, a `vlloc serve` running) are vlloc's alone, so each
+is paired with the baseline's `locate/cold` of the same round (AGAINST), and warm-cli with server
+as the median of the rounds' differences in ms, with its sign-test interval (DIFFERENCES).
+Asking for either asks for `locate/cold` too. Then the issue's goals (GOALS): met when the whole
+interval meets the goal, "not met" when none of it does, else "unclear".
 """
 
 from __future__ import annotations
@@ -37,8 +46,23 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
 from bench_python import PROBES  # noqa: E402 (the probe names both servers answer; stdlib-only import)
-# Which probes each baseline answers (faiss: search only).
-BACKEND_PROBES = {"ort": set(PROBES), "torch": set(PROBES), "faiss": {"search/10k", "search/1M"}}
+# Probes only vlloc answers (src/bench/probes.rs), each paired with a baseline's figure of another
+# probe in the same round: the warm paths of the command line against the one-shot script.
+AGAINST = {"locate/warm-cli": "locate/cold", "locate/server": "locate/cold"}
+ALL_PROBES = PROBES + [p for p in AGAINST if p not in PROBES]
+# Pairs of vlloc's own probes compared as the median of the rounds' differences (first - second).
+DIFFERENCES = [("locate/warm-cli", "locate/server")]
+# The goals of issue 17, checked on the intervals: (kind, probe, backend or second probe, bound,
+# what). "fraction": vlloc's time at most `bound` times the baseline's; "difference": vlloc's
+# first probe at most `bound` ms slower than its second.
+GOALS = [
+    ("fraction", "locate/cold", "ort", 0.35, "one-shot `vlloc locate --scan` at most 0.35x the one-shot script's time"),
+    ("fraction", "locate/warm-cli", "ort", 0.06, "`vlloc locate --warm` at most 0.06x the one-shot script's time"),
+    ("difference", "locate/warm-cli", "locate/server", 10.0, "`vlloc locate --warm` within 10 ms of `vlloc serve`'s "
+     "answer (`locate --server`)"),
+]
+# Which probes each baseline answers (faiss: search only; torch's one-shot, about 7 s a run, is make bench's).
+BACKEND_PROBES = {"ort": set(PROBES), "torch": set(PROBES) - {"locate/cold"}, "faiss": {"search/10k", "search/1M"}}
 BACKEND_LABEL = {"ort": "onnxruntime+numpy", "torch": "transformers-torch", "faiss": "faiss IndexFlatIP"}
 
 
@@ -124,19 +148,26 @@ def verdict(lo: float, hi: float, achieved: float, confidence: float) -> str:
 
 
 def summarise(results: dict, backends: list[str], confidence: float) -> list[dict]:
-    """Per (probe, backend): medians of both sides, the ratio's median and interval, wins, verdict."""
+    """Per (probe, backend): medians of both sides, the ratio's median and interval, wins, verdict.
+    A probe of AGAINST is paired with the backend's figures of its AGAINST probe, round by round."""
     rows = []
     for probe, per_party in results.items():
+        if "vlloc" not in per_party:
+            continue
         v = per_party["vlloc"]["values"]
         unit = per_party["vlloc"]["unit"]
+        against = AGAINST.get(probe, probe)
         for b in backends:
-            if b not in per_party:
+            theirs = results.get(against, {}).get(b)
+            if theirs is None:
                 continue
-            o = per_party[b]["values"]
+            if theirs["unit"] != unit:
+                raise ValueError(f"{probe} in {unit} against {b}'s {against} in {theirs['unit']}")
+            o = theirs["values"]
             ratios = [ratio(unit, a, c) for a, c in zip(v, o)]
             lo, hi, achieved = median_interval(ratios, confidence)
             rows.append({
-                "probe": probe, "unit": unit, "backend": b, "rounds": len(ratios),
+                "probe": probe, "against": against, "unit": unit, "backend": b, "rounds": len(ratios),
                 "vlloc": median(v), "other": median(o),
                 "vlloc_spread": max(v) / min(v) if min(v) > 0 else float("inf"),
                 "ratio": median(ratios), "low": lo, "high": hi, "confidence": achieved,
@@ -145,13 +176,85 @@ def summarise(results: dict, backends: list[str], confidence: float) -> list[dic
     return rows
 
 
+def differences(results: dict, confidence: float) -> list[dict]:
+    """Per pair of DIFFERENCES that both ran: vlloc's medians of each, and the median of the rounds'
+    differences (first - second, in the probes' unit) with its sign-test interval."""
+    rows = []
+    for first, second in DIFFERENCES:
+        a, b = (results.get(p, {}).get("vlloc") for p in (first, second))
+        if a is None or b is None:
+            continue
+        if a["unit"] != b["unit"]:
+            raise ValueError(f"{first} in {a['unit']} against {second} in {b['unit']}")
+        diffs = [x - y for x, y in zip(a["values"], b["values"])]
+        lo, hi, achieved = median_interval(diffs, confidence)
+        rows.append({"probe": first, "minus": second, "unit": a["unit"], "rounds": len(diffs),
+                     "first": median(a["values"]), "second": median(b["values"]),
+                     "difference": median(diffs), "low": lo, "high": hi, "confidence": achieved})
+    return rows
+
+
+def goals(summary: list[dict], diffs: list[dict], confidence: float) -> list[dict]:
+    """The GOALS that were measured: the figure, its interval, and "met" (all of the interval meets
+    the goal), "not met" (none of it does), "unclear" or "too few rounds"."""
+    out = []
+    for kind, probe, other, bound, what in GOALS:
+        if kind == "fraction":
+            row = next((r for r in summary if r["probe"] == probe and r["backend"] == other), None)
+            if row is None:
+                continue
+            # vlloc's time over theirs: the inverse of the table's ratio (theirs over vlloc's).
+            value, lo, hi = 1 / row["ratio"], 1 / row["high"], 1 / row["low"]
+            unit = "x"
+        else:
+            row = next((r for r in diffs if r["probe"] == probe and r["minus"] == other), None)
+            if row is None:
+                continue
+            value, lo, hi, unit = row["difference"], row["low"], row["high"], " " + row["unit"]
+        status = ("too few rounds" if row["confidence"] < confidence else
+                  "met" if hi <= bound else "not met" if lo > bound else "unclear")
+        out.append({"goal": what, "kind": kind, "probe": probe, "other": other, "bound": bound, "unit": unit,
+                    "value": value, "low": lo, "high": hi, "rounds": row["rounds"], "status": status})
+    return out
+
+
+def goals_table(rows: list[dict], diffs: list[dict]) -> str:
+    out = []
+    for d in diffs:
+        out.append(f"{d['probe']} - {d['minus']}: {d['difference']:+.2f} {d['unit']} "
+                   f"[{d['low']:+.2f}, {d['high']:+.2f}] over {d['rounds']} rounds "
+                   f"(medians {d['first']:.2f} and {d['second']:.2f} {d['unit']})")
+    for g in rows:
+        fmt = (lambda x: f"{x:.3f}") if g["kind"] == "fraction" else (lambda x: f"{x:+.2f}")
+        how_far = ""
+        if g["status"] == "not met" and g["kind"] == "fraction":
+            how_far = f"; {g['value'] / g['bound']:.2f}x the goal"
+        elif g["status"] == "not met":
+            how_far = f"; {g['value'] - g['bound']:+.2f}{g['unit']} beyond it"
+        out.append(f"goal: {g['goal']}: {fmt(g['value'])}{g['unit']} [{fmt(g['low'])}, {fmt(g['high'])}] "
+                   f"(bound {g['bound']:g}{g['unit']}): {g['status']}{how_far}")
+    return "\n".join(out)
+
+
+def with_baseline_probes(probes: list[str]) -> list[str]:
+    """`probes` with each AGAINST probe's baseline probe asked too (just before it, if missing)."""
+    out: list[str] = []
+    for p in probes:
+        if p in AGAINST and AGAINST[p] not in probes and AGAINST[p] not in out:
+            out.append(AGAINST[p])
+        if p not in out:
+            out.append(p)
+    return out
+
+
 def table(rows: list[dict], header: str) -> str:
     out = [header,
-           f"{'probe':<17} {'unit':<10} {'vlloc':>9} {'baseline':<19} {'theirs':>9} {'ratio':>7} "
+           f"{'probe':<17} {'unit':<10} {'vlloc':>9} {'baseline':<31} {'theirs':>9} {'ratio':>7} "
            f"{'interval':<15} {'wins':>6}  verdict   (vlloc's own spread over the rounds)"]
     for r in rows:
         fmt = (lambda x: f"{x:,.1f}") if r["unit"] != "ms" else (lambda x: f"{x:.2f}")
-        out.append(f"{r['probe']:<17} {r['unit']:<10} {fmt(r['vlloc']):>9} {BACKEND_LABEL[r['backend']]:<19} "
+        label = BACKEND_LABEL[r["backend"]] + ("" if r.get("against", r["probe"]) == r["probe"] else f" {r['against']}")
+        out.append(f"{r['probe']:<17} {r['unit']:<10} {fmt(r['vlloc']):>9} {label:<31} "
                    f"{fmt(r['other']):>9} {r['ratio']:>6.2f}x [{r['low']:.2f}, {r['high']:.2f}]  "
                    f"{r['wins']:>2}/{r['rounds']:<3}  {r['verdict']:<8}  ({r['vlloc_spread']:.2f}x)")
     return "\n".join(out)
@@ -187,7 +290,7 @@ def main() -> int:
     ap.add_argument("model", type=Path)
     ap.add_argument("--rounds", type=int, default=12, help="timed rounds (after one warm-up round)")
     ap.add_argument("--backends", default="ort,torch,faiss")
-    ap.add_argument("--probes", default=",".join(PROBES))
+    ap.add_argument("--probes", default=",".join(ALL_PROBES))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="the smaller stores of --quick (200,000-row big store)")
     ap.add_argument("--data", type=Path, help="dataset whose buildings both sides' stores take (vlloc bench --data)")
@@ -198,13 +301,13 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="also write every round's figures and the summary here")
     args = ap.parse_args()
     backends = [b for b in args.backends.split(",") if b]
-    probes = [p for p in args.probes.split(",") if p]
+    probes = with_baseline_probes([p for p in args.probes.split(",") if p])
     for b in backends:
         if b not in BACKEND_PROBES:
             ap.error(f"unknown backend {b!r}: expected some of {', '.join(BACKEND_PROBES)}")
     for p in probes:
-        if p not in PROBES:
-            ap.error(f"unknown probe {p!r}: expected some of {', '.join(PROBES)}")
+        if p not in ALL_PROBES:
+            ap.error(f"unknown probe {p!r}: expected some of {', '.join(ALL_PROBES)}")
     if args.rounds < 1:
         ap.error("--rounds must be at least 1")
     if not args.vlloc.is_file():
@@ -220,7 +323,7 @@ def main() -> int:
         started = time.time()
         for r in range(args.rounds + 1):
             for p in probes:
-                names = ["vlloc"] + [b for b in backends if p in BACKEND_PROBES[b]]
+                names = ["vlloc"] + [b for b in backends if p in PROBES and p in BACKEND_PROBES[b]]
                 for name in call_order(names, r):
                     answer = parties[name].ask(p)
                     if r > 0:  # round 0 builds and warms up
@@ -234,14 +337,19 @@ def main() -> int:
         for party in parties.values():
             party.close()
     summary = summarise(results, backends, args.confidence)
+    diffs = differences(results, args.confidence)
+    met = goals(summary, diffs, args.confidence)
     header = (f"vlloc vs Python baselines, paired ({args.model}, {args.threads} threads, {args.rounds} rounds after a "
               f"warm-up; ratio > 1: vlloc faster; interval: {args.confidence:.0%} sign-test interval of the median "
               f"ratio)")
     print(table(summary, header))
+    if diffs or met:
+        print(goals_table(met, diffs))
     if args.json:
         args.json.write_text(json.dumps({"model": str(args.model), "threads": args.threads, "quick": args.quick,
                                          "rounds": args.rounds, "gap_s": args.gap, "results": results,
-                                         "summary": summary}, indent=1) + "\n")
+                                         "summary": summary, "differences": diffs, "goals": met},
+                                        indent=1) + "\n")
     return 0
 
 

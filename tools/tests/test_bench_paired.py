@@ -52,6 +52,66 @@ def test_verdicts_follow_the_interval_and_refuse_too_few_rounds():
     assert bench_paired.summarise(short, ["ort"], 0.9)[0]["verdict"] == "too few rounds"
 
 
+def test_a_vlloc_only_probe_is_paired_with_the_baselines_cold_figure_of_the_same_round():
+    results = {"locate/cold": {"vlloc": {"unit": "ms", "values": [400.0, 500.0, 450.0, 420.0, 480.0, 410.0]},
+                               "ort": {"unit": "ms", "values": [1000.0, 1100.0, 900.0, 1200.0, 1000.0, 1000.0]}},
+               "locate/warm-cli": {"vlloc": {"unit": "ms", "values": [10.0, 11.0, 9.0, 12.0, 10.0, 20.0]}},
+               "locate/server": {"vlloc": {"unit": "ms", "values": [15.0, 14.0, 16.0, 13.0, 15.0, 15.0]}}}
+    rows = {r["probe"]: r for r in bench_paired.summarise(results, ["ort", "torch"], 0.9)}
+    assert set(rows) == {"locate/cold", "locate/warm-cli", "locate/server"}
+    warm = rows["locate/warm-cli"]
+    assert warm["against"] == "locate/cold" and warm["backend"] == "ort" and warm["other"] == 1000.0
+    # Round by round: 1000/10, 1100/11, 900/9, 1200/12, 1000/10, 1000/20.
+    assert warm["ratio"] == pytest.approx(100.0) and warm["low"] == pytest.approx(50.0)
+    assert rows["locate/cold"]["against"] == "locate/cold"
+    text = bench_paired.table(list(rows.values()), "h")
+    assert "onnxruntime+numpy locate/cold" in text
+
+
+def test_differences_are_the_median_of_the_rounds_differences_with_their_interval():
+    results = {"locate/warm-cli": {"vlloc": {"unit": "ms", "values": [10.0, 11.0, 9.0, 12.0, 10.0, 20.0]}},
+               "locate/server": {"vlloc": {"unit": "ms", "values": [15.0, 14.0, 16.0, 13.0, 15.0, 15.0]}}}
+    (d,) = bench_paired.differences(results, 0.9)
+    # Differences -5, -3, -7, -1, -5, +5: sorted -7 -5 -5 -3 -1 5; at n = 6 only the whole range
+    # reaches 90 % (96.9 %).
+    assert (d["probe"], d["minus"], d["rounds"]) == ("locate/warm-cli", "locate/server", 6)
+    assert d["difference"] == pytest.approx(-4.0)
+    assert (d["low"], d["high"]) == (-7.0, 5.0) and d["confidence"] == pytest.approx(1 - 2 / 64)
+    assert bench_paired.differences({"locate/warm-cli": results["locate/warm-cli"]}, 0.9) == []
+
+
+def test_goals_are_met_only_when_the_whole_interval_meets_them():
+    def row(probe, ratio, lo, hi, confidence=0.96):
+        return {"probe": probe, "backend": "ort", "ratio": ratio, "low": lo, "high": hi, "rounds": 12,
+                "confidence": confidence}
+
+    def diff(value, lo, hi):
+        return {"probe": "locate/warm-cli", "minus": "locate/server", "unit": "ms", "difference": value,
+                "low": lo, "high": hi, "rounds": 12, "confidence": 0.96}
+
+    # Ratios are theirs over vlloc's: 1 / 0.35 = 2.86 and 1 / 0.06 = 16.7.
+    got = bench_paired.goals([row("locate/cold", 3.2, 3.0, 3.4), row("locate/warm-cli", 12.0, 10.0, 14.0)],
+                             [diff(-3.0, -5.0, 1.0)], 0.9)
+    assert [g["status"] for g in got] == ["met", "not met", "met"]
+    assert got[0]["value"] == pytest.approx(1 / 3.2) and got[0]["high"] == pytest.approx(1 / 3.0)
+    assert "0.083x [0.071, 0.100] (bound 0.06x): not met; 1.39x the goal" in bench_paired.goals_table(got, [])
+    got = bench_paired.goals([row("locate/cold", 3.0, 2.5, 3.4)], [diff(9.0, 7.0, 12.0)], 0.9)
+    assert [g["status"] for g in got] == ["unclear", "unclear"]
+    got = bench_paired.goals([row("locate/cold", 1.5, 1.4, 1.6, confidence=0.75)], [diff(15.0, 11.0, 20.0)], 0.9)
+    assert [g["status"] for g in got] == ["too few rounds", "not met"]
+    text = bench_paired.goals_table(got, [])
+    assert "not met; +5.00 ms beyond it" in text and "(bound 0.35x): too few rounds\n" in text
+    assert bench_paired.goals([], [], 0.9) == []
+
+
+def test_asking_for_a_warm_probe_asks_for_the_cold_one_it_is_paired_with():
+    assert bench_paired.with_baseline_probes(["text/p50", "locate/warm-cli", "locate/server"]) == \
+        ["text/p50", "locate/cold", "locate/warm-cli", "locate/server"]
+    assert bench_paired.with_baseline_probes(["locate/warm-cli", "locate/cold"]) == ["locate/warm-cli", "locate/cold"]
+    assert "locate/cold" not in bench_paired.BACKEND_PROBES["torch"]
+    assert set(bench_paired.AGAINST) <= set(bench_paired.ALL_PROBES)
+
+
 def vlloc_binary() -> Path | None:
     for profile in ("release", "debug"):
         exe = ROOT / "target" / profile / "vlloc"
@@ -94,6 +154,27 @@ def test_one_paired_round_against_onnxruntime_on_the_tiny_model(tmp_path):
     assert "text/p50" in run.stdout
 
 
+@pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
+def test_one_paired_round_of_the_command_line_probes_on_the_tiny_model(tmp_path):
+    out = tmp_path / "paired.json"
+    run = subprocess.run(
+        [sys.executable, str(TOOLS / "bench_paired.py"), str(TINY), "--vlloc", str(vlloc_binary()),
+         "--python", sys.executable, "--backends", "ort", "--probes", "locate/warm-cli,locate/server",
+         "--rounds", "1", "--threads", "1", "--gap", "0", "--json", str(out)],
+        capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(out.read_text())
+    assert set(report["results"]["locate/cold"]) == {"vlloc", "ort"}
+    for probe in ("locate/cold", "locate/warm-cli", "locate/server"):
+        cell = report["results"][probe]["vlloc"]
+        assert cell["unit"] == "ms" and len(cell["values"]) == 1 and cell["values"][0] > 0
+    assert {(r["probe"], r["against"]) for r in report["summary"]} == {
+        ("locate/cold", "locate/cold"), ("locate/warm-cli", "locate/cold"), ("locate/server", "locate/cold")}
+    assert [(d["probe"], d["minus"]) for d in report["differences"]] == [("locate/warm-cli", "locate/server")]
+    assert [g["status"] for g in report["goals"]] == ["too few rounds"] * 3
+    assert "goal: " in run.stdout
+
+
 def test_a_party_that_dies_stops_the_run_with_the_party_and_probe_named():
     # /bin/false as the vlloc binary: it starts, and exits without answering.
     run = subprocess.run(
@@ -117,4 +198,4 @@ def test_the_python_side_times_the_descriptions_of_vlloc_bench():
 
 def test_vlloc_answers_every_probe_the_python_side_names():
     src = (ROOT / "src" / "bench" / "probes.rs").read_text()
-    assert all(f'"{p}"' in src for p in bench_paired.PROBES)
+    assert all(f'"{p}"' in src for p in bench_paired.ALL_PROBES)
