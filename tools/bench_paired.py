@@ -28,7 +28,8 @@ locate --scan` against the one-shot onnxruntime script (a fresh interpreter: tok
 onnxruntime + numpy); `locate/warm-cli` (`vlloc locate --warm`, its warm process running) and
 `locate/server` (`vlloc locate --server URL`, a `vlloc serve` running) are vlloc's alone, so each
 is paired with the baseline's `locate/cold` of the same round (AGAINST), and warm-cli with server
-as the median of the rounds' differences in ms, with its sign-test interval (DIFFERENCES).
+(and with the in-process `locate/warm-scan`, when asked) as the median of the rounds' differences
+in ms, with its sign-test interval (DIFFERENCES).
 Asking for either asks for `locate/cold` too. Then the issue's goals (GOALS): met when the whole
 interval meets the goal, "not met" when none of it does, else "unclear".
 """
@@ -50,8 +51,9 @@ from bench_python import PROBES  # noqa: E402 (the probe names both servers answ
 # probe in the same round: the warm paths of the command line against the one-shot script.
 AGAINST = {"locate/warm-cli": "locate/cold", "locate/server": "locate/cold"}
 ALL_PROBES = PROBES + [p for p in AGAINST if p not in PROBES]
-# Pairs of vlloc's own probes compared as the median of the rounds' differences (first - second).
-DIFFERENCES = [("locate/warm-cli", "locate/server")]
+# Pairs of vlloc's own probes compared as the median of the rounds' differences (first - second):
+# the warm process against serve, and what the process start and the socket add to a warm locate.
+DIFFERENCES = [("locate/warm-cli", "locate/server"), ("locate/warm-cli", "locate/warm-scan")]
 # The goals of issue 17, checked on the intervals: (kind, probe, backend or second probe, bound,
 # what). "fraction": vlloc's time at most `bound` times the baseline's; "difference": vlloc's
 # first probe at most `bound` ms slower than its second.

@@ -78,6 +78,10 @@ def test_differences_are_the_median_of_the_rounds_differences_with_their_interva
     assert d["difference"] == pytest.approx(-4.0)
     assert (d["low"], d["high"]) == (-7.0, 5.0) and d["confidence"] == pytest.approx(1 - 2 / 64)
     assert bench_paired.differences({"locate/warm-cli": results["locate/warm-cli"]}, 0.9) == []
+    results["locate/warm-scan"] = {"vlloc": {"unit": "ms", "values": [8.0] * 6},
+                                   "ort": {"unit": "ms", "values": [1.0] * 6}}
+    rows = bench_paired.differences(results, 0.9)
+    assert [(r["minus"], r["difference"]) for r in rows] == [("locate/server", -4.0), ("locate/warm-scan", 2.5)]
 
 
 def test_goals_are_met_only_when_the_whole_interval_meets_them():
