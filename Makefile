@@ -210,6 +210,9 @@ bench: build ort bench-model
 # BENCH_PAIRED_ROUNDS rounds (orders balanced for who comes after whom): per probe and baseline, the median ratio with a sign-test
 # interval and a verdict, robust to this machine's drift (tools/bench_paired.py):
 # target/bench-paired/paired.txt and paired.json. BENCH_FLAGS=--quick for the smaller stores.
+# The command-line probes (one-shot, --warm and --server locate, process start to answer, against
+# the one-shot onnxruntime script, with issue 17's goals) alone:
+# BENCH_FLAGS="--backends ort --probes locate/warm-scan,locate/cold,locate/warm-cli,locate/server".
 BENCH_PAIRED_ROUNDS ?= 12
 BENCH_PAIRED_OUT := target/bench-paired
 bench-paired: build ort bench-model
