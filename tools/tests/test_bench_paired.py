@@ -117,7 +117,9 @@ def test_asking_for_a_warm_probe_asks_for_the_cold_one_it_is_paired_with():
 
 
 def vlloc_binary() -> Path | None:
-    for profile in ("release", "debug"):
+    # The debug build first: `make test` has just built it, so it has every probe; a release
+    # build may be older than the probes asked for.
+    for profile in ("debug", "release"):
         exe = ROOT / "target" / profile / "vlloc"
         if exe.is_file():
             return exe
