@@ -37,7 +37,13 @@ demo: build ort
 	text=$$(echo "$$query" | sed 's/.*"text": *"\([^"]*\)".*/\1/'); \
 	view=$$(echo "$$query" | sed 's/.*"view": *"\([^"]*\)".*/\1/'); \
 	echo "== a description with a negation: \"$$text\""; \
-	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --top 3 "$$text"; \
+	$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --top 3 --suggest 2 "$$text"; \
+	asked=$$($(VLLOC) locate --index $(DEMO)/index --scan $$scan --suggest 1 --json "$$text" | $(PYTHON) -c 'import json, sys; s = json.load(sys.stdin)["suggestions"]; print(s[0]["category"] if s else "")'); \
+	if [ -n "$$asked" ]; then \
+		reply=$$($(PYTHON) -c 'import json, sys; f = next(f for f in map(json.loads, open(sys.argv[1])) if f["view"] == sys.argv[2]); shown = {n.replace("_", " ") for n in f["visible"] + f["objects"]} | {f["room_type"]}; print("yes" if sys.argv[3] in shown else "no")' $(DEMO)/data/facts.jsonl $$view "$$asked"); \
+		echo "== vlloc asked about $$asked first; the person answers \"$$reply\" (what facts.jsonl says their view shows):"; \
+		$(VLLOC) locate --index $(DEMO)/index --scan $$scan --target $$view --top 3 --asked "$$asked" "$$text" "$$reply"; \
+	fi; \
 	echo "== map written to $(DEMO)/map.svg"
 	$(VLLOC) eval --index $(DEMO)/index --queries $(DEMO)/data/queries.jsonl --per-query $(DEMO)/per-query.jsonl
 
