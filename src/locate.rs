@@ -136,6 +136,20 @@ pub struct LocateRequest {
     pub asked: Vec<Option<String>>,
 }
 
+/// The longest category a question may be asked about, characters (a category is a name:
+/// "chest of drawers").
+pub const MAX_CATEGORY_CHARS: usize = 256;
+
+/// [`LocateRequest::asked`] for `turns` turns whose last replies to the question about
+/// `category` (`locate --asked`, serve's `"asked"`); empty when there are no turns.
+pub fn asked_before_last(turns: usize, category: &str) -> Vec<Option<String>> {
+    let mut asked = vec![None; turns];
+    if let Some(last) = asked.last_mut() {
+        *last = Some(category.trim().to_string());
+    }
+    asked
+}
+
 /// A structured answer: whether the person sees a thing (a category as suggestions name it).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Answer {
@@ -450,6 +464,16 @@ impl Locator {
         answers: &[Answer],
     ) -> Result<ReadQuery, LocateError> {
         let tokenizer = self.encoder.tokenizer();
+        if let Some(long) = asked
+            .iter()
+            .flatten()
+            .find(|c| c.chars().count() > MAX_CATEGORY_CHARS)
+        {
+            return Err(LocateError::Invalid(format!(
+                "an asked category of {} characters: at most {MAX_CATEGORY_CHARS}",
+                long.chars().count()
+            )));
+        }
         if asked.len() > turns.len() {
             return Err(LocateError::Invalid(format!(
                 "{} asked questions for {} turns: each reply is a turn",

@@ -36,6 +36,10 @@ pub struct LocateBody {
     /// How many yes/no questions to suggest (`locate --suggest`; default 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub suggest: Option<usize>,
+    /// The category the last turn replies to ("mirror": "no" is then about a mirror;
+    /// `locate --asked`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub asked: Option<String>,
 }
 
 /// A `POST /sessions` body: the building and the settings of every answer of the session

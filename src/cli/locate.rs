@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 
 use super::args::{IndexDir, IndexModel, Output, Threads, read_at_most};
 use vlloc::conversation::evidence::NegationMode;
-use vlloc::locate::{Answer, LocateRequest, LocateResult, Locator, MAX_TURNS};
+use vlloc::locate::{Answer, LocateRequest, LocateResult, Locator, MAX_TURNS, asked_before_last};
 use vlloc::model::tokenize::MAX_TEXT_CHARS;
 use vlloc::output::svg::{MapSpec, write_map};
 use vlloc::rerank::RerankMode;
@@ -301,9 +301,9 @@ pub(crate) fn write_scan_map(
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
-    if !args.answers.is_empty() || args.asked.is_some() {
+    if !args.answers.is_empty() {
         bail!(
-            "--answer and --asked are not sent to a server yet: say the answer as a turn (\"no table\")"
+            "--answer is not sent to a server yet: say the answer as a turn (\"no table\"), with --asked TABLE for a bare \"no\""
         );
     }
     let mut turns = turns_of(args)?;
@@ -326,6 +326,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         temperature: Some(args.temperature.unwrap_or(1.0)),
         approx: args.approx.then_some(true),
         suggest: args.suggest.filter(|&n| n > 0),
+        asked: args.asked.clone(),
     };
     let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();
@@ -340,14 +341,9 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
 
 /// `--asked`: the question the last of `turns` turns replies to.
 fn asked_of(args: &LocateArgs, turns: usize) -> Vec<Option<String>> {
-    match &args.asked {
-        Some(category) if turns > 0 => {
-            let mut asked = vec![None; turns];
-            asked[turns - 1] = Some(category.trim().to_string());
-            asked
-        }
-        _ => Vec::new(),
-    }
+    args.asked
+        .as_deref()
+        .map_or_else(Vec::new, |category| asked_before_last(turns, category))
 }
 
 /// `--server URL --session ID|new`: the turns said in a session of the server, the answer

@@ -5,7 +5,8 @@
 //! every 250 ms), so a robot gets warm answers while `vlloc index` keeps adding buildings.
 //!
 //! Endpoints (JSON in and out):
-//! - `POST /locate` `{"text", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?}` → the document
+//! - `POST /locate` `{"text" or "turns", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?,
+//!   "suggest"?, "asked"?}` (`asked`: the category the last turn replies to) → the document
 //!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
 //! - `GET /health` → `{"status": "ok", "generation", "scans", "sessions"}`.
 //! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
@@ -62,7 +63,7 @@ use thumbs::{Size, Thumbnails};
 use vlloc::conversation::evidence::NegationMode;
 use vlloc::locate::{
     LocateError, LocateRequest, Locator, MAX_SUGGESTIONS, MAX_TEMPERATURE, MAX_TURNS,
-    MIN_TEMPERATURE, check_turns,
+    MIN_TEMPERATURE, asked_before_last, check_turns,
 };
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
@@ -163,6 +164,7 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
     {
         return Err(Failure(404, format!("scan {scan} is not in the index")));
     }
+    let turns_len = turns.len();
     let req = LocateRequest {
         turns,
         scan: body.scan,
@@ -173,7 +175,10 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         negation: NegationMode::Read,
         suggest: body.suggest.unwrap_or(0),
         answers: Vec::new(),
-        asked: Vec::new(),
+        asked: body
+            .asked
+            .as_deref()
+            .map_or_else(Vec::new, |category| asked_before_last(turns_len, category)),
     };
     let result = state
         .computing(|| locator.locate(&req))

@@ -216,3 +216,52 @@ fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
         "{missing}"
     );
 }
+
+#[test]
+fn a_server_reads_a_reply_to_an_asked_question_as_locate_does() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan = scan_of(&data);
+    let (local, _) = locate_json(&index, &scan, &["A room.", "no", "--asked", "sofa"]);
+    let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
+    let remote: Value = serde_json::from_str(&run_ok(&[
+        "locate",
+        "--server",
+        &server.url,
+        "--scan",
+        &scan,
+        "--top",
+        "0",
+        "--json",
+        "--asked",
+        "sofa",
+        "A room.",
+        "no",
+    ]))
+    .unwrap();
+    assert_eq!(remote["turns"][1]["text"], "a sofa", "{remote}");
+    assert_eq!(remote["turns"][1]["evidence"], "against", "{remote}");
+    let (want, got) = (by_view(&local), by_view(&remote));
+    assert_eq!(want.len(), got.len());
+    for (view, (_, p)) in &want {
+        assert!(
+            (got[view].1 - p).abs() < 1e-6,
+            "{view}: {} vs {p}",
+            got[view].1
+        );
+    }
+    let long = "x".repeat(300);
+    let refused = run_err(&[
+        "locate",
+        "--server",
+        &server.url,
+        "--scan",
+        &scan,
+        "--asked",
+        &long,
+        "A room.",
+        "no",
+    ]);
+    assert!(refused.contains("at most 256"), "{refused}");
+}
