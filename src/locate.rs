@@ -35,7 +35,7 @@ use crate::rerank::{RerankError, RerankMode, rerank};
 use crate::search::hnsw::{HnswIndex, open_for, search_all_scans_approx};
 use crate::search::{Pooling, probabilities, ranked, score_views, search_all_scans};
 use crate::store::StoreError;
-use crate::store::index_dir::{IndexReader, Snapshot};
+use crate::store::index_dir::{IndexReader, ScanSlice, Snapshot};
 
 /// Why a query failed.
 #[derive(Debug, thiserror::Error)]
@@ -693,29 +693,26 @@ impl Locator {
         calibration: &Calibration,
         pooling: Pooling,
     ) -> Result<Arc<Vec<Question>>, LocateError> {
-        let cached = |known: &std::collections::HashMap<(String, Pooling), Arc<Vec<Question>>>| {
-            known.get(&(scan.to_string(), pooling)).cloned()
-        };
-        if let Some(q) = cached(&self.questions.lock().unwrap_or_else(|e| e.into_inner())) {
-            return Ok(q);
+        let key = (scan.to_string(), pooling);
+        if let Some(q) = self
+            .questions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&key)
+        {
+            return Ok(Arc::clone(q));
         }
-        let slice = &self.snapshot.scans[scan];
-        let names = asking::vocabulary(&slice.scan, calibration);
-        let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
-        let (_, embeddings) = self.encoder.encode_texts(&phrases)?;
-        let questions: Vec<Question> = names
-            .iter()
-            .zip(embeddings.rows())
-            .filter_map(|(name, vector)| {
-                let cosines = score_views(slice, vector, pooling);
-                Question::new(name, cosines, calibration, &slice.scan)
-            })
-            .collect();
+        let questions = building_questions(
+            &self.encoder,
+            &self.snapshot.scans[scan],
+            calibration,
+            pooling,
+        )?;
         let questions = Arc::new(questions);
         self.questions
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .insert((scan.to_string(), pooling), Arc::clone(&questions));
+            .insert(key, Arc::clone(&questions));
         Ok(questions)
     }
 
@@ -1336,6 +1333,27 @@ pub fn calibration_for(
         )),
         None => Ok((None, None)),
     }
+}
+
+/// The questions that can be asked about `slice`'s building ([`asking::vocabulary`]), each
+/// with its q over the views ([`Question::new`]), the phrases encoded in batches.
+pub fn building_questions(
+    encoder: &TextEncoder,
+    slice: &ScanSlice,
+    calibration: &Calibration,
+    pooling: Pooling,
+) -> Result<Vec<Question>, ModelError> {
+    let names = asking::vocabulary(&slice.scan, calibration);
+    let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
+    let (_, embeddings) = encoder.encode_texts(&phrases)?;
+    Ok(names
+        .iter()
+        .zip(embeddings.rows())
+        .filter_map(|(name, vector)| {
+            let cosines = score_views(slice, vector, pooling);
+            Question::new(name, cosines, calibration, &slice.scan)
+        })
+        .collect())
 }
 
 /// Each view's room for the gain over rooms: its region, or a room of its own.

@@ -24,13 +24,13 @@ use serde::Serialize;
 
 use super::run::{EvalRunError, query_logits};
 use super::{Breakdown, EvalOptions, QueryOutcome, ScanData, Scores, evaluate_one};
-use crate::conversation::asking::{Question, rank, vocabulary};
+use crate::conversation::asking::{Question, rank};
 use crate::conversation::calibration::Calibration;
-use crate::conversation::evidence::{NegationMode, Polarity, phrase_of};
+use crate::conversation::evidence::{NegationMode, Polarity};
 use crate::conversation::fusion;
 use crate::dataset::facts::ViewFacts;
 use crate::dataset::queries::Query;
-use crate::locate::{LocateError, read_turns, room_of_each_view};
+use crate::locate::{LocateError, building_questions, read_turns, room_of_each_view};
 use crate::model::TextEncoder;
 use crate::rerank::RerankMode;
 use crate::search::{Pooling, score_views};
@@ -281,17 +281,7 @@ impl<'a> Simulation<'a> {
         if self.questions.contains_key(scan) {
             return Ok(());
         }
-        let names = vocabulary(&slice.scan, self.calibration);
-        let phrases: Vec<String> = names.iter().map(|n| phrase_of(n)).collect();
-        let (_, embeddings) = self.encoder.encode_texts(&phrases)?;
-        let questions = names
-            .iter()
-            .zip(embeddings.rows())
-            .filter_map(|(name, vector)| {
-                let cosines = score_views(slice, vector, Pooling::Max);
-                Question::new(name, cosines, self.calibration, &slice.scan)
-            })
-            .collect();
+        let questions = building_questions(self.encoder, slice, self.calibration, Pooling::Max)?;
         self.questions.insert(scan.to_string(), questions);
         Ok(())
     }
@@ -311,7 +301,8 @@ impl<'a> Simulation<'a> {
     }
 
     /// Runs every asker's conversation for one query whose own turns gave `pieces` (with
-    /// their `cosines` at the scan's views) and the outcome `first` under the report's mode.
+    /// their `cosines` at the scan's views), and `first`: their logits over the candidates
+    /// and the outcome under the report's mode.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn converse(
         &mut self,
@@ -323,27 +314,28 @@ impl<'a> Simulation<'a> {
         pieces: &[(Polarity, String)],
         cosines: &[Vec<Option<f32>>],
         scale: f32,
-        first: &QueryOutcome,
+        first: (&[f32], &QueryOutcome),
     ) -> Result<(), EvalRunError> {
         self.questions_of(&q.scan, slice)?;
         let said_text = q.turns.join("\n").to_lowercase();
+        let named: Vec<bool> = self.questions[&q.scan]
+            .iter()
+            .map(|question| said_text.contains(&question.category.to_lowercase()))
+            .collect();
+        let rooms = room_of_each_view(&slice.scan);
         let mode = self.report.mode;
         for (a, asker) in Asker::ALL.into_iter().enumerate() {
-            self.record(q, slice, a, 0, first, None, None);
-            let excluded_at_start: Vec<bool> = self.questions[&q.scan]
-                .iter()
-                .map(|question| said_text.contains(&question.category.to_lowercase()))
-                .collect();
-            let mut excluded = excluded_at_start;
+            self.record(q, slice, a, 0, first.1, None, None);
+            let mut excluded = named.clone();
             let mut said = Said {
                 pieces: pieces.to_vec(),
                 cosines: cosines.to_vec(),
             };
-            let mut outcome = first.clone();
+            // What was said so far, scored: the query's own, then after each reply.
+            let mut logits = first.0.to_vec();
+            let mut outcome = first.1.clone();
             for turn in 1..=self.report.follow_ups {
-                let logits = self.logits(&said, candidates, scale, slice)?;
                 let p = over_views(&logits, candidates, slice.scan.views.len());
-                let rooms = room_of_each_view(&slice.scan);
                 let ambiguous = fusion::ambiguous(sorted_masses(&p, &rooms).into_iter());
                 let mut rng = super::protocol::seeded_rng(
                     b"vlloc/eval/ask/v1\0",
@@ -368,7 +360,7 @@ impl<'a> Simulation<'a> {
                         .reply(&q.scan, &q.view, &question, rng.next_u64())
                         .expect("the person knows the target: checked before");
                     self.hear(&mut said, &reply, &question.category, slice)?;
-                    let logits = self.logits(&said, candidates, scale, slice)?;
+                    logits = self.logits(&said, candidates, scale, slice)?;
                     outcome = evaluate_one(
                         data,
                         candidates,

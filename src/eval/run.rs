@@ -487,7 +487,7 @@ pub fn run(config: &EvalRun, progress: OnProgress) -> Result<EvalReport, EvalRun
                     pieces,
                     &part_cosines,
                     scale,
-                    first,
+                    (&logits, first),
                 )?;
             }
         }
