@@ -650,7 +650,7 @@ impl Locator {
             ));
         };
         let slice = &self.snapshot.scans[scan];
-        let said = request.description().to_lowercase();
+        let said = request.description();
         let questions = self.questions(scan, calibration, request.pooling)?;
         // Nor what a piece of its own already said is or is not there (a reply to a question
         // asked before, a structured answer): its phrase is the question's.
@@ -670,7 +670,7 @@ impl Locator {
         let mut out: Vec<Suggestion> =
             crate::conversation::asking::rank(&questions, &p, rooms.as_deref())
                 .into_iter()
-                .filter(|&(i, _, _)| !said.contains(&questions[i].category.to_lowercase()))
+                .filter(|&(i, _, _)| !questions[i].is_named_in(&said))
                 .filter(|&(i, _, _)| !answered.contains(&questions[i].phrase.as_str()))
                 .map(|(i, gain_bits, p_yes)| Suggestion {
                     question: questions[i].text(),

@@ -58,6 +58,11 @@ impl Question {
         })
     }
 
+    /// Whether a query whose text is `said` already names the thing (then it is not asked).
+    pub fn is_named_in(&self, said: &str) -> bool {
+        said.to_lowercase().contains(&self.category.to_lowercase())
+    }
+
     /// How it is asked: "Do you see a piano?", "Are you in a kitchen?".
     pub fn text(&self) -> String {
         if self.is_room {

@@ -317,10 +317,10 @@ impl<'a> Simulation<'a> {
         first: (&[f32], &QueryOutcome),
     ) -> Result<(), EvalRunError> {
         self.questions_of(&q.scan, slice)?;
-        let said_text = q.turns.join("\n").to_lowercase();
+        let said = q.turns.join("\n");
         let named: Vec<bool> = self.questions[&q.scan]
             .iter()
-            .map(|question| said_text.contains(&question.category.to_lowercase()))
+            .map(|question| question.is_named_in(&said))
             .collect();
         let rooms = room_of_each_view(&slice.scan);
         let mode = self.report.mode;
