@@ -29,6 +29,7 @@ use crate::conversation::evidence::{self, Evidence, NegationMode, Polarity, Term
 use crate::conversation::fusion;
 use crate::conversation::split::PartKind;
 use crate::dataset::Scan;
+use crate::model::text_cache::{TextCache, TextCacheStats};
 use crate::model::tokenize::Tokens;
 use crate::model::{EncoderOptions, ModelDir, ModelError, TextEncoder};
 use crate::rerank::{RerankError, RerankMode, rerank};
@@ -339,6 +340,9 @@ pub struct Locator {
     /// The questions suggestions choose among, per scan and pooling, computed once per
     /// snapshot ([`Locator::questions`]).
     questions: QuestionCache,
+    /// Text embeddings kept across queries by a long-lived process
+    /// ([`Locator::with_text_cache`]); none for a one-shot query.
+    text_cache: Option<Arc<TextCache>>,
 }
 
 impl Locator {
@@ -366,7 +370,22 @@ impl Locator {
             calibration: calibration.map(Arc::new),
             calibration_unused,
             questions: Arc::default(),
+            text_cache: None,
         })
+    }
+
+    /// The same locator keeping its text embeddings in `cache` (shared with its clones and
+    /// with the locators of later snapshots: the vectors depend on the model, not the index).
+    pub fn with_text_cache(&self, cache: Arc<TextCache>) -> Locator {
+        Locator {
+            text_cache: Some(cache),
+            ..self.clone()
+        }
+    }
+
+    /// The text cache's figures, when it keeps one.
+    pub fn text_cache_stats(&self) -> Option<TextCacheStats> {
+        self.text_cache.as_ref().map(|c| c.stats())
     }
 
     /// The same encoder over another snapshot (the server's reload on commit).
@@ -380,6 +399,7 @@ impl Locator {
             calibration: self.calibration.clone(),
             calibration_unused: self.calibration_unused.clone(),
             questions: Arc::default(),
+            text_cache: self.text_cache.clone(),
         }
     }
 
@@ -527,17 +547,42 @@ impl Locator {
     pub fn encode_read(&self, mut read: ReadQuery) -> Result<EncodedQuery, LocateError> {
         let unweighed = read.keep_weighable(self.calibration.is_some());
         let tokens: Vec<Tokens> = read.parts.iter().map(|(_, t)| t.clone()).collect();
-        let vectors = if tokens.is_empty() {
-            Vec::new()
-        } else {
-            self.encoder.encode_tokens(&tokens)?.into_rows()
-        };
+        let vectors = self.encode_cached(&tokens)?;
         Ok(EncodedQuery {
             parts: read.parts,
             vectors,
             unasked_answers: read.unasked_answers,
             unweighed,
         })
+    }
+
+    /// The vectors of `tokens`, in order: those the text cache keeps taken from it, the
+    /// others encoded in one batch (and kept).
+    fn encode_cached(&self, tokens: &[Tokens]) -> Result<Vec<Vec<f32>>, LocateError> {
+        let Some(cache) = &self.text_cache else {
+            return Ok(if tokens.is_empty() {
+                Vec::new()
+            } else {
+                self.encoder.encode_tokens(tokens)?.into_rows()
+            });
+        };
+        let fingerprint = &self.snapshot.config.model.fingerprint;
+        let mut vectors: Vec<Option<Vec<f32>>> = tokens
+            .iter()
+            .map(|t| cache.get(fingerprint, &t.ids))
+            .collect();
+        let missing: Vec<usize> = (0..tokens.len())
+            .filter(|&i| vectors[i].is_none())
+            .collect();
+        if !missing.is_empty() {
+            let batch: Vec<Tokens> = missing.iter().map(|&i| tokens[i].clone()).collect();
+            let encoded = self.encoder.encode_tokens(&batch)?.into_rows();
+            for (&i, vector) in missing.iter().zip(encoded) {
+                cache.insert(fingerprint, &tokens[i].ids, vector.clone());
+                vectors[i] = Some(vector);
+            }
+        }
+        Ok(vectors.into_iter().flatten().collect())
     }
 
     /// Answers `request` from its pieces already encoded (`query`, of `request.turns`):

@@ -386,6 +386,8 @@ pub struct TextEncoder {
     tokenizer: ClipTokenizer,
     dim: usize,
     pad_id: i64,
+    /// The most texts a run takes: 1 for a batch-dependent (int8) model, so that a text's
+    /// vector is the same whatever it is asked with.
     max_batch: usize,
 }
 
@@ -425,7 +427,11 @@ impl TextEncoder {
             tokenizer,
             dim: model.dim(),
             pad_id,
-            max_batch: options.max_batch.max(1),
+            max_batch: if model.config().batch_dependent() {
+                1
+            } else {
+                options.max_batch.max(1)
+            },
         })
     }
 

@@ -36,6 +36,7 @@ mod error;
 mod ftfy;
 pub mod identity;
 pub mod ort_cache;
+pub mod text_cache;
 #[rustfmt::skip]
 mod ftfy_tables;
 pub mod preprocess;
@@ -98,6 +99,17 @@ pub struct ModelConfig {
     /// Padding id used when a batch pads shorter descriptions (HF pads CLIP with EOS).
     #[serde(default)]
     pub pad_token_id: Option<u32>,
+    /// `"int8"` for a model quantised by `tools/quantize_model.py`, absent (fp32) otherwise.
+    #[serde(default)]
+    pub precision: Option<String>,
+}
+
+impl ModelConfig {
+    /// Whether a text's vector depends on the texts batched with it: int8 towers quantise
+    /// their activations with one range over the whole batch; fp32 ones mask the padding.
+    pub fn batch_dependent(&self) -> bool {
+        self.precision.as_deref().is_some_and(|p| p != "fp32")
+    }
 }
 
 fn default_bos() -> u32 {

@@ -1,11 +1,13 @@
 //! A [`Locator`] kept warm over an index that may be re-committed underneath: the encoder is
-//! loaded once, and a newer committed generation is picked up between requests. `vlloc serve`
-//! and the warm process of `locate --warm` ([`crate::serve::warm`]) share it.
+//! loaded once, its text vectors are kept ([`TextCache`]), and a newer committed generation is
+//! picked up between requests. `vlloc serve` and the warm process of `locate --warm`
+//! ([`crate::serve::warm`]) share it.
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use vlloc::locate::Locator;
+use vlloc::model::text_cache::{DEFAULT_TEXT_CACHE_ENTRIES, TextCache};
 use vlloc::store::index_dir::IndexReader;
 
 /// The current locator of an index, reloaded when a new generation is committed.
@@ -31,7 +33,10 @@ impl Live {
         every: Duration,
         name: &'static str,
     ) -> anyhow::Result<Live> {
-        let locator = Locator::open(index, None, model, threads)?;
+        // A process answering many queries keeps their text vectors: a description asked
+        // again, or a session's earlier turns, cost no encode.
+        let cache = Arc::new(TextCache::new(DEFAULT_TEXT_CACHE_ENTRIES));
+        let locator = Locator::open(index, None, model, threads)?.with_text_cache(cache);
         let reader = IndexReader::open(index)?;
         Ok(Live {
             index: index.to_path_buf(),

@@ -688,3 +688,38 @@ fn view_position(view: &str) -> usize {
     .unwrap();
     conn.iter().position(|r| r.image_id == view).unwrap()
 }
+
+/// A locator keeping a text cache (serve's, the warm process's) answers exactly as one that
+/// encodes every time, and a turn it has seen costs no encode.
+#[test]
+fn a_text_cache_changes_no_answer_and_encodes_each_text_once() {
+    use std::sync::Arc;
+    use vlloc::locate::{LocateRequest, Locator};
+    use vlloc::model::text_cache::TextCache;
+
+    let dir = tempdir();
+    let (_, idx) = build(dir.path());
+    let scan = SMALL_SCANS[0].to_string();
+    let plain = Locator::open(Path::new(&idx), None, Some(&tiny_model()), 1).unwrap();
+    let cached = plain.with_text_cache(Arc::new(TextCache::new(16)));
+    let ask = |locator: &Locator, turns: &[&str]| {
+        let mut request = LocateRequest::new(turns[0]);
+        request.turns = turns.iter().map(|t| t.to_string()).collect();
+        request.scan = Some(scan.clone());
+        request.top = 0;
+        locator.locate(&request).unwrap().probabilities
+    };
+    let first = [
+        "a kitchen with a red kettle",
+        "there is a window on my left",
+    ];
+    let later = ["a kitchen with a red kettle", "a wooden table by the wall"];
+    let expected = [ask(&plain, &first), ask(&plain, &later)];
+    assert_eq!(ask(&cached, &first), expected[0]);
+    assert_eq!(ask(&cached, &first), expected[0]);
+    assert_eq!(ask(&cached, &later), expected[1]);
+    let stats = cached.text_cache_stats().unwrap();
+    // Three distinct texts encoded once each; the repeated query and the shared turn hit.
+    assert_eq!((stats.entries, stats.misses, stats.hits), (3, 3, 3));
+    assert!(plain.text_cache_stats().is_none());
+}

@@ -133,3 +133,29 @@ fn int8_image_embeds_stay_close_to_fp32() {
         g.images.len()
     );
 }
+
+/// A text's vector is the same, bit for bit, whatever it is encoded with: fp32 towers mask
+/// the padding, and an int8 tower (whose activation ranges span its whole batch) is run one
+/// text at a time. Cached vectors (`vlloc::model::text_cache`) rely on it.
+#[test]
+fn a_text_vector_does_not_depend_on_its_batch() {
+    let texts = [
+        "a kitchen with a red kettle",
+        "i am in a small bathroom with white tiles, there is a mirror above the sink",
+        "hallway",
+    ];
+    for dir in [tiny_clip(), tiny_clip_int8()] {
+        let m = ModelDir::open(&dir).unwrap();
+        let enc = TextEncoder::load(&m, &EncoderOptions::default()).unwrap();
+        let (_, batch) = enc.encode_texts(&texts).unwrap();
+        for (i, text) in texts.iter().enumerate() {
+            let (_, alone) = enc.encode(text).unwrap();
+            assert_eq!(
+                batch.row(i),
+                alone.as_slice(),
+                "{}: {text:?} batched differs from alone",
+                dir.display()
+            );
+        }
+    }
+}
