@@ -4,7 +4,7 @@ CARGO ?= cargo
 VLLOC := target/release/vlloc
 DEMO := demo-out
 
-.PHONY: demo test test-rust lint build ort ort-gpu venv venv-ray browser fixtures bench-model bench bench-paired demo-model demo-calibration demo-conversation demo-asking bench-criterion fuzz
+.PHONY: demo test test-rust lint build ort ort-gpu venv venv-ray browser fixtures bench-model bench-model-int8 bench bench-paired demo-model demo-calibration demo-conversation demo-asking demo-int8 bench-criterion fuzz
 PYTHON ?= python3
 VENV := .venv
 ORT_LIB := .deps/onnxruntime/lib/libonnxruntime.so.1.31.1
@@ -186,10 +186,38 @@ demo-asking: build ort
 	$(PYTHON) tools/asking_eval.py --vlloc $(VLLOC) --index $(DEMO_CALIB)/ask-index \
 		--queries $(DEMO_CALIB)/ask/queries.jsonl --k 3
 
+# The int8 table of docs/models.md: the demo model quantised (INT8_FLAGS: quantize_model.py's
+# options), its calibration refitted on the validation buildings (seed 1000), then hits@1 of
+# fp32 and int8 query by query on two held-out sets (seeds 2000 and 3000) with paired bootstrap
+# intervals. About 5 minutes.
+DEMO_INT8 := target/demo-int8
+INT8_FLAGS ?=
+demo-int8: build ort venv
+	rm -rf $(DEMO_INT8) && mkdir -p $(DEMO_INT8)
+	$(VENV)/bin/python tools/quantize_model.py $(DEMO_MODEL_OUT) $(DEMO_INT8)/model $(INT8_FLAGS)
+	$(VLLOC) synth --out $(DEMO_INT8)/val --scans 8 --seed 1000 --dialogues-per-view 1 --negations-per-view 1
+	$(VLLOC) index --data $(DEMO_INT8)/val --all --model $(DEMO_INT8)/model --index $(DEMO_INT8)/val-int8 -q
+	$(VLLOC) calibrate --index $(DEMO_INT8)/val-int8 --facts $(DEMO_INT8)/val/facts.jsonl \
+		--queries $(DEMO_INT8)/val/queries.jsonl --model $(DEMO_INT8)/model
+	for seed in 2000 3000; do \
+	  $(VLLOC) synth --out $(DEMO_INT8)/held-$$seed --scans 12 --seed $$seed --dialogues-per-view 1 --negations-per-view 1 && \
+	  $(VLLOC) index --data $(DEMO_INT8)/held-$$seed --all --model $(DEMO_MODEL_OUT) --index $(DEMO_INT8)/held-$$seed-fp32 -q && \
+	  $(VLLOC) index --data $(DEMO_INT8)/held-$$seed --all --model $(DEMO_INT8)/model --index $(DEMO_INT8)/held-$$seed-int8 -q || exit 1; \
+	done
+	$(PYTHON) tools/int8_eval.py --vlloc $(VLLOC) $$(for seed in 2000 3000; do \
+	  echo "seed-$$seed=$(DEMO_INT8)/held-$$seed/queries.jsonl:$(DEMO_INT8)/held-$$seed-fp32:$(DEMO_INT8)/held-$$seed-int8"; done)
+
 # A random-weight model of exactly the ViT-B/32 shape, for speed measurements.
 bench-model: $(BENCH_MODEL)/config.json
 $(BENCH_MODEL)/config.json: | venv
 	$(VENV)/bin/python tools/export_clip.py --random-init vit-b-32 $(BENCH_MODEL)
+
+# Its int8 copy (tools/quantize_model.py's defaults), which bench-paired times beside it.
+BENCH_MODEL_INT8 := $(BENCH_MODEL)-int8
+bench-model-int8: $(BENCH_MODEL_INT8)/config.json
+$(BENCH_MODEL_INT8)/config.json: $(BENCH_MODEL)/config.json | venv
+	rm -rf $(BENCH_MODEL_INT8)
+	$(VENV)/bin/python tools/quantize_model.py $(BENCH_MODEL) $(BENCH_MODEL_INT8)
 
 # vlloc bench beside its Python baselines (onnxruntime + numpy, transformers-torch, FAISS), same
 # model, inputs and thread count (2), in BENCH_ROUNDS alternating rounds (vlloc, python, vlloc,
@@ -221,10 +249,10 @@ bench: build ort bench-model
 # BENCH_FLAGS="--backends ort --probes locate/warm-scan,locate/cold,locate/warm-cli,locate/server".
 BENCH_PAIRED_ROUNDS ?= 12
 BENCH_PAIRED_OUT := target/bench-paired
-bench-paired: build ort bench-model
+bench-paired: build ort bench-model bench-model-int8
 	mkdir -p $(BENCH_PAIRED_OUT)
 	$(PYTHON) tools/bench_paired.py $(BENCH_MODEL) --rounds $(BENCH_PAIRED_ROUNDS) $(BENCH_DATA_FLAG) $(BENCH_FLAGS) \
-		--python $(VENV)/bin/python --json $(BENCH_PAIRED_OUT)/paired.json | tee $(BENCH_PAIRED_OUT)/paired.txt
+		--int8 $(BENCH_MODEL_INT8) --python $(VENV)/bin/python --json $(BENCH_PAIRED_OUT)/paired.json | tee $(BENCH_PAIRED_OUT)/paired.txt
 
 # The criterion micro-benchmarks (benches/), on the same model.
 bench-criterion: ort bench-model

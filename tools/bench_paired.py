@@ -3,7 +3,7 @@
 
     python3 tools/bench_paired.py MODEL_DIR [--rounds 12] [--backends ort,torch,faiss]
         [--probes text/p50,vision/batch8,...] [--threads 2] [--quick] [--data DIR] [--json OUT]
-        [--vlloc target/release/vlloc] [--python .venv/bin/python]
+        [--vlloc target/release/vlloc] [--python .venv/bin/python] [--int8 INT8_MODEL_DIR]
 
 Why: on a shared VM the speed drifts by 20-40 % over minutes. `make bench` runs whole sections
 minutes apart, so its ratios move with the machine as much as with the programs. Here every party
@@ -66,6 +66,10 @@ GOALS = [
 # Which probes each baseline answers (faiss: search only; torch's one-shot, about 7 s a run, is make bench's).
 BACKEND_PROBES = {"ort": set(PROBES), "torch": set(PROBES) - {"locate/cold"}, "faiss": {"search/10k", "search/1M"}}
 BACKEND_LABEL = {"ort": "onnxruntime+numpy", "torch": "transformers-torch", "faiss": "faiss IndexFlatIP"}
+# With --int8 DIR: a second `vlloc bench --serve` on the int8 model answers the encoder probes, and
+# each round gives int8's speed-up over vlloc's fp32 figure of the same round (> 1: int8 faster).
+INT8_PROBES = ["text/p50", "vision/batch1", "vision/batch8", "vision/batch32", "index/pipeline"]
+INT8_TEXT_GOAL = 2.5  # issue 17: int8 text encode at least 2.5x fp32's
 
 
 class Party:
@@ -220,6 +224,37 @@ def goals(summary: list[dict], diffs: list[dict], confidence: float) -> list[dic
     return out
 
 
+def int8_rows(results: dict, confidence: float) -> list[dict]:
+    """Per encoder probe both models ran: fp32's and int8's medians, int8's speed-up over fp32 round
+    by round (its median and sign-test interval), and for text/p50 whether the goal is met."""
+    rows = []
+    for probe in INT8_PROBES:
+        fp32, int8 = (results.get(probe, {}).get(k) for k in ("vlloc", "int8"))
+        if fp32 is None or int8 is None:
+            continue
+        speedups = [ratio(fp32["unit"], q, f) for f, q in zip(fp32["values"], int8["values"])]
+        lo, hi, achieved = median_interval(speedups, confidence)
+        goal = ""
+        if probe == "text/p50":
+            goal = ("too few rounds" if achieved < confidence else "met" if lo >= INT8_TEXT_GOAL else
+                    "not met" if hi < INT8_TEXT_GOAL else "unclear")
+        rows.append({"probe": probe, "unit": fp32["unit"], "fp32": median(fp32["values"]),
+                     "int8": median(int8["values"]), "speedup": median(speedups), "low": lo, "high": hi,
+                     "rounds": len(speedups), "goal": goal})
+    return rows
+
+
+def int8_table(rows: list[dict], model: Path) -> str:
+    out = [f"int8 against fp32, both vlloc, paired ({model}; speed-up > 1: int8 faster)",
+           f"{'probe':<17} {'unit':<10} {'fp32':>9} {'int8':>9} {'speed-up':>9} interval"]
+    for r in rows:
+        fmt = (lambda x: f"{x:,.1f}") if r["unit"] != "ms" else (lambda x: f"{x:.2f}")
+        goal = f"  goal >= {INT8_TEXT_GOAL}x: {r['goal']}" if r["goal"] else ""
+        out.append(f"{r['probe']:<17} {r['unit']:<10} {fmt(r['fp32']):>9} {fmt(r['int8']):>9} "
+                   f"{r['speedup']:>8.2f}x [{r['low']:.2f}, {r['high']:.2f}] over {r['rounds']} rounds{goal}")
+    return "\n".join(out)
+
+
 def goals_table(rows: list[dict], diffs: list[dict]) -> str:
     out = []
     for d in diffs:
@@ -301,6 +336,8 @@ def main() -> int:
     ap.add_argument("--vlloc", type=Path, default=ROOT / "target" / "release" / "vlloc")
     ap.add_argument("--python", type=Path, default=ROOT / ".venv" / "bin" / "python")
     ap.add_argument("--json", type=Path, help="also write every round's figures and the summary here")
+    ap.add_argument("--int8", type=Path, help="an int8 copy of MODEL (tools/quantize_model.py): its encoder "
+                    "probes beside fp32's")
     args = ap.parse_args()
     backends = [b for b in args.backends.split(",") if b]
     probes = with_baseline_probes([p for p in args.probes.split(",") if p])
@@ -318,6 +355,8 @@ def main() -> int:
               + (["--data", str(args.data)] if args.data else []))
     parties = {"vlloc": Party("vlloc", [str(args.vlloc), "bench", "--serve", "--model", str(args.model)] + common)}
     try:
+        if args.int8:
+            parties["int8"] = Party("int8", [str(args.vlloc), "bench", "--serve", "--model", str(args.int8)] + common)
         for b in backends:
             parties[b] = Party(b, [str(args.python), str(ROOT / "tools" / "bench_python.py"), str(args.model),
                                    "--serve", "--backends", b] + common)
@@ -326,6 +365,8 @@ def main() -> int:
         for r in range(args.rounds + 1):
             for p in probes:
                 names = ["vlloc"] + [b for b in backends if p in PROBES and p in BACKEND_PROBES[b]]
+                if args.int8 and p in INT8_PROBES:
+                    names.append("int8")
                 for name in call_order(names, r):
                     answer = parties[name].ask(p)
                     if r > 0:  # round 0 builds and warms up
@@ -347,10 +388,14 @@ def main() -> int:
     print(table(summary, header))
     if diffs or met:
         print(goals_table(met, diffs))
+    quantised = int8_rows(results, args.confidence)
+    if quantised:
+        print(int8_table(quantised, args.int8))
     if args.json:
         args.json.write_text(json.dumps({"model": str(args.model), "threads": args.threads, "quick": args.quick,
                                          "rounds": args.rounds, "gap_s": args.gap, "results": results,
-                                         "summary": summary, "differences": diffs, "goals": met},
+                                         "summary": summary, "differences": diffs, "goals": met,
+                                         "int8": quantised},
                                         indent=1) + "\n")
     return 0
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -42,6 +43,7 @@ TEXT_MODEL = "text_model.onnx"
 VISION_MODEL = "vision_model.onnx"
 COPIED = ("tokenizer.json", "preprocessor_config.json")
 CONFIG = "config.json"
+CALIBRATION = "calibration.json"
 PRECISIONS = ("int8",)
 
 DEFAULT_OP_TYPES = ("MatMul", "Gather")
@@ -55,6 +57,46 @@ CHECK_TEXTS = [
 ]
 
 
+def group_of(node_name: str) -> str:
+    """The layer a node belongs to: 'embeddings', 'layers.NN', 'projection' (or 'other')."""
+    m = re.search(r"layers\.(\d+)/", node_name)
+    if m:
+        return f"layers.{int(m.group(1)):02d}"
+    if "embeddings" in node_name:
+        return "embeddings"
+    if "projection" in node_name:
+        return "projection"
+    return "other"
+
+
+def quantisable_nodes(path: Path, op_types=DEFAULT_OP_TYPES) -> dict[str, list[str]]:
+    """The nodes quantize_dynamic quantises (the op types, with a weight), by layer group."""
+    import onnx
+
+    model = onnx.load(str(path))
+    weights = {i.name for i in model.graph.initializer}
+    # The weight is MatMul's second input and Gather's first (its table): a Gather of a shape
+    # by a constant index is not quantised.
+    weight_input = {"MatMul": 1, "Gather": 0}
+    groups: dict[str, list[str]] = {}
+    for node in model.graph.node:
+        k = weight_input.get(node.op_type)
+        if node.op_type in op_types and k is not None and len(node.input) > k and node.input[k] in weights:
+            groups.setdefault(group_of(node.name), []).append(node.name)
+    return dict(sorted(groups.items()))
+
+
+def groups_for(tower: str, keep_fp32) -> set[str]:
+    """The groups of `tower` ('text' or 'vision') that --keep-fp32 names: 'layers.00' for both
+    towers, 'text:layers.00' for one, 'vision:all' for a whole tower."""
+    chosen = set()
+    for item in keep_fp32 or ():
+        where, _, group = item.rpartition(":")
+        if where in ("", tower):
+            chosen.add(group)
+    return chosen
+
+
 def _signature(model) -> tuple:
     def io(values):
         return [(v.name, v.type.tensor_type.elem_type, len(v.type.tensor_type.shape.dim)) for v in values]
@@ -65,8 +107,12 @@ def _signature(model) -> tuple:
 
 def quantize_tower(src: Path, out: Path, op_types=DEFAULT_OP_TYPES, per_channel: bool = True,
                    weight_type: str = "QInt8", reduce_range: bool = True, preprocess: bool = True,
-                   nodes_to_exclude=None) -> None:
-    """One ONNX file -> its dynamically quantised version, signature checked unchanged."""
+                   nodes_to_exclude=None, keep_groups=()) -> None:
+    """One ONNX file -> its dynamically quantised version, signature checked unchanged.
+    `keep_groups`: layer groups (group_of) left fp32; 'all' copies the tower as it is."""
+    if "all" in keep_groups:
+        shutil.copyfile(src, out)
+        return
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -80,6 +126,12 @@ def quantize_tower(src: Path, out: Path, op_types=DEFAULT_OP_TYPES, per_channel:
             model_in = Path(tmp) / "pre.onnx"
             # auto_merge: the text tower's causal mask leaves symbolic shape inference incomplete without it.
             quant_pre_process(str(src), str(model_in), auto_merge=True)
+        groups = quantisable_nodes(model_in, op_types)
+        unknown = set(keep_groups) - set(groups)
+        if unknown:
+            raise SystemExit(f"quantize_model: {src.name} has no layer group {', '.join(sorted(unknown))} "
+                             f"(it has: {', '.join(groups)})")
+        nodes_to_exclude = list(nodes_to_exclude or []) + [n for g in keep_groups for n in groups[g]]
         quantize_dynamic(str(model_in), str(out), op_types_to_quantize=list(op_types), per_channel=per_channel,
                          reduce_range=reduce_range, weight_type=QuantType[weight_type],
                          nodes_to_exclude=list(nodes_to_exclude or []))
@@ -149,7 +201,7 @@ def compare(src_dir: Path, out_dir: Path, texts=CHECK_TEXTS, threads: int = 2) -
 def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=DEFAULT_OP_TYPES,
                        per_channel: bool = True, weight_type: str = "QInt8", reduce_range: bool = True,
                        preprocess: bool = True, min_cosine: float | None = DEFAULT_MIN_COSINE,
-                       check: bool = True) -> dict:
+                       check: bool = True, keep_fp32=()) -> dict:
     """SRC (a vlloc model directory) -> OUT, the same layout with int8 towers. Returns config.json."""
     import onnxruntime
 
@@ -167,11 +219,21 @@ def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=D
     out.mkdir(parents=True, exist_ok=True)
     settings = {"method": "onnxruntime.quantization.quantize_dynamic", "weight_type": weight_type,
                 "activation_type": "QUInt8", "per_channel": per_channel, "reduce_range": reduce_range,
-                "op_types": list(op_types), "pre_process": preprocess, "onnxruntime": onnxruntime.__version__}
-    for name in (TEXT_MODEL, VISION_MODEL):
-        quantize_tower(src / name, out / name, op_types, per_channel, weight_type, reduce_range, preprocess)
+                "op_types": list(op_types), "pre_process": preprocess, "keep_fp32": list(keep_fp32),
+                "onnxruntime": onnxruntime.__version__}
+    for tower, name in (("text", TEXT_MODEL), ("vision", VISION_MODEL)):
+        quantize_tower(src / name, out / name, op_types, per_channel, weight_type, reduce_range, preprocess,
+                       keep_groups=sorted(groups_for(tower, keep_fp32)))
     for name in COPIED:
         shutil.copyfile(src / name, out / name)
+    # The rest of the directory (the demo model's view_mode, clip_config.json) goes along; not
+    # a calibration, fitted to the source's scores and fingerprint: refit it on the int8 model.
+    for f in sorted(src.iterdir()):
+        if f.is_file() and f.name not in (CONFIG, TEXT_MODEL, VISION_MODEL, CALIBRATION, "README.md", *COPIED):
+            shutil.copyfile(f, out / f.name)
+    if (src / CALIBRATION).is_file():
+        print(f"quantize_model: {CALIBRATION} not copied (fitted for the fp32 model): refit it with "
+              "vlloc calibrate on validation buildings indexed with the int8 model")
     config["precision"] = precision
     config["quantization"] = dict(settings, source_model=config.get("name") or config.get("source") or src.name)
     if config.get("name"):
@@ -203,6 +265,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--full-range", dest="reduce_range", action="store_false",
                     help="8-bit weights (default 7-bit: u8s8 products saturate on x86 CPUs without VNNI)")
     ap.add_argument("--no-pre-process", action="store_true", help="skip quant_pre_process")
+    ap.add_argument("--keep-fp32", default="",
+                    help="layer groups left fp32, comma-separated: embeddings, layers.NN, projection, all; "
+                         "'text:' or 'vision:' before one names a tower (default: none; "
+                         "tools/quantize_layers.py measures each group)")
     ap.add_argument("--min-cosine", type=float, default=DEFAULT_MIN_COSINE,
                     help="fail if an int8 embedding's cosine to the source's is below this (default %(default)s)")
 
@@ -210,7 +276,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def settings_from(args) -> dict:
     return dict(op_types=tuple(t for t in args.op_types.split(",") if t), per_channel=args.per_channel,
                 weight_type=args.weight_type, reduce_range=args.reduce_range, preprocess=not args.no_pre_process,
-                min_cosine=args.min_cosine)
+                min_cosine=args.min_cosine, keep_fp32=tuple(g for g in args.keep_fp32.split(",") if g))
 
 
 def main() -> int:

@@ -160,6 +160,41 @@ def test_one_paired_round_against_onnxruntime_on_the_tiny_model(tmp_path):
     assert "text/p50" in run.stdout
 
 
+def test_int8_speed_ups_are_paired_round_by_round_and_judged_against_the_goal():
+    results = {
+        "text/p50": {"vlloc": {"unit": "ms", "values": [20.0] * 12},
+                     "int8": {"unit": "ms", "values": [8.0] * 6 + [7.9] * 6}},
+        "vision/batch8": {"vlloc": {"unit": "images/s", "values": [20.0] * 12},
+                          "int8": {"unit": "images/s", "values": [30.0] * 12}},
+        "search/10k": {"vlloc": {"unit": "queries/s", "values": [1.0] * 12}},
+    }
+    rows = {r["probe"]: r for r in bench_paired.int8_rows(results, 0.9)}
+    assert set(rows) == {"text/p50", "vision/batch8"}
+    assert rows["text/p50"]["speedup"] == pytest.approx((20.0 / 8.0 + 20.0 / 7.9) / 2)  # median of 12
+    assert rows["text/p50"]["goal"] == "met"
+    assert rows["vision/batch8"]["speedup"] == pytest.approx(1.5) and rows["vision/batch8"]["goal"] == ""
+    results["text/p50"]["int8"]["values"] = [12.5] * 12  # 1.6x: the whole interval below 2.5x
+    assert bench_paired.int8_rows(results, 0.9)[0]["goal"] == "not met"
+
+
+TINY_INT8 = ROOT / "tests" / "fixtures" / "tiny-clip-int8"
+
+
+@pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
+def test_one_paired_round_of_int8_beside_fp32_on_the_tiny_models(tmp_path):
+    out = tmp_path / "paired.json"
+    run = subprocess.run(
+        [sys.executable, str(TOOLS / "bench_paired.py"), str(TINY), "--vlloc", str(vlloc_binary()),
+         "--python", sys.executable, "--backends", "", "--probes", "text/p50",
+         "--int8", str(TINY_INT8), "--rounds", "1", "--threads", "1", "--gap", "0", "--json", str(out)],
+        capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(out.read_text())
+    assert [r["probe"] for r in report["int8"]] == ["text/p50"]
+    assert report["int8"][0]["fp32"] > 0 and report["int8"][0]["int8"] > 0
+    assert "int8 against fp32" in run.stdout
+
+
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
 def test_one_paired_round_of_the_command_line_probes_on_the_tiny_model(tmp_path):
     out = tmp_path / "paired.json"
