@@ -8,7 +8,8 @@
 //! for each answer, so a conversation continues over a newer snapshot of the index.
 //!
 //! A reply to a question: when the last answer suggested questions, the next turn is read
-//! as the reply to the first of them (`LocateRequest::asked`, [`crate::conversation::reply`]):
+//! as the reply to the first of them (`LocateRequest::asked`, [`crate::conversation::reply`]),
+//! or to the one the caller names (the person answered the second suggestion):
 //! "no" or "I don't see one" is evidence against the asked thing, "yes" evidence that it is
 //! in view, and a turn that is no reply is read as any turn is.
 use std::time::Instant;
@@ -79,8 +80,14 @@ impl Conversation {
     }
 
     /// Says `text` as the next turn, encoding only it, and answers the whole conversation
-    /// with `locator`. On an error the conversation is left as it was.
-    pub fn say(&mut self, locator: &Locator, text: &str) -> Result<LocateResult, LocateError> {
+    /// with `locator`. The turn replies to the question about `asked` where given, else to
+    /// [`Conversation::asked_next`]. On an error the conversation is left as it was.
+    pub fn say(
+        &mut self,
+        locator: &Locator,
+        text: &str,
+        asked: Option<&str>,
+    ) -> Result<LocateResult, LocateError> {
         if self.encoded.len() >= MAX_TURNS {
             return Err(LocateError::Invalid(format!(
                 "the conversation has {MAX_TURNS} turns, the limit: start a new one"
@@ -91,7 +98,9 @@ impl Conversation {
             .map_err(|_| LocateError::Invalid("the turn is empty: say what you see".into()))?;
         let t0 = Instant::now();
         let k = self.encoded.len();
-        let asked = [self.asked_next.clone()];
+        let asked = [asked
+            .map(|category| category.trim().to_string())
+            .or_else(|| self.asked_next.clone())];
         let mut read = locator.read_query(&said, &asked, self.request.negation, &[])?;
         for (evidence, _) in &mut read.parts {
             evidence.turn = k;

@@ -69,6 +69,50 @@ pub struct SessionBody {
 pub struct TurnBody {
     /// The turn.
     pub text: String,
+    /// The category of the question the turn replies to (the page's click on the second
+    /// suggestion's Yes); absent or null: the question the last answer put first.
+    #[serde(
+        default,
+        deserialize_with = "asked_field",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub asked: Option<String>,
+    /// Answer with `POST /map`'s document (the SVG of `locate --map` beside the answer)
+    /// instead of `/locate`'s; default false.
+    #[serde(
+        default,
+        deserialize_with = "map_field",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub map: Option<bool>,
+}
+
+/// A field of a body read as JSON first, so that a value of the wrong type is refused with
+/// the field's name (serde's own message names only the type); null is absent.
+fn named_field<'de, D, T>(
+    deserializer: D,
+    field: &str,
+    expected: &str,
+) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::de::DeserializeOwned,
+{
+    let value = serde_json::Value::deserialize(deserializer)?;
+    if value.is_null() {
+        return Ok(None);
+    }
+    serde_json::from_value(value)
+        .map(Some)
+        .map_err(|_| serde::de::Error::custom(format!("\"{field}\" must be {expected}")))
+}
+
+fn asked_field<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    named_field(d, "asked", "a category (a string)")
+}
+
+fn map_field<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+    named_field(d, "map", "true or false")
 }
 
 /// A session as `POST /sessions` and `GET /sessions/{id}` give it.
@@ -531,6 +575,8 @@ pub fn post_turn(server: &str, id: &str, text: &str) -> Result<Answer, WireError
     }
     let body = TurnBody {
         text: text.to_string(),
+        asked: None,
+        map: None,
     };
     exchange(&url, &body)
 }

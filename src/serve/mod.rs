@@ -13,15 +13,18 @@
 //! - `GET /scans` → the index's scans, for the page's picker.
 //! - `POST /map` (the body of `/locate`, with a scan) → `{"scan", "svg", "distances",
 //!   "order", "answer"}`: `locate --map`'s drawing, each result's graph distance to the best
-//!   guess, the whole ranking, and `/locate`'s own answer (so the page locates once a turn).
+//!   guess, the whole ranking, and `/locate`'s own answer (so a client locates once a turn).
 //! - `GET /thumbnail/<scan>/<view>`, `GET /panorama/<scan>/<view>` → a JPEG of the view's
 //!   panorama from `--data`, cached in the index directory ([`thumbs`]).
 //! - `POST /sessions` `{"scan", "top"?, "rerank"?, "temperature"?, "suggest"?}` → 201 and the
 //!   session's document `{"id", "scan", "top", "rerank", "temperature", "suggest", "turns",
 //!   "asked", "asked_next", "idle_timeout_s", "answer"}`: a conversation the server keeps
 //!   ([`vlloc::session::Conversation`]; `suggest` defaults to 3). `POST /sessions/{id}/turns`
-//!   `{"text"}` → `/locate`'s document for every turn so far, encoding only the new one and
-//!   reading it as the reply to the question the last answer put first ("no", "yes");
+//!   `{"text", "asked"?, "map"?}` → `/locate`'s document for every turn so far, encoding only
+//!   the new one and reading it as the reply ("no", "yes") to the question about `asked` (a
+//!   suggestion's category, at most [`MAX_CATEGORY_CHARS`] characters: the person answered
+//!   the second suggestion) or, without it, to the one the last answer put first; with
+//!   `"map": true`, `/map`'s document instead (the page's one request a turn);
 //!   `GET /sessions/{id}` → the document, with the last answer; `DELETE /sessions/{id}` → 204.
 //!   An unknown, deleted, evicted or expired id is 404; a 33rd turn 409; a session whose
 //!   scan left the index 410. The table ([`sessions`]) forgets a session unused for
@@ -62,8 +65,8 @@ use thumbs::{Size, Thumbnails};
 
 use vlloc::conversation::evidence::NegationMode;
 use vlloc::locate::{
-    LocateError, LocateRequest, Locator, MAX_SUGGESTIONS, MAX_TEMPERATURE, MAX_TURNS,
-    MIN_TEMPERATURE, asked_before_last, check_turns,
+    LocateError, LocateRequest, Locator, MAX_CATEGORY_CHARS, MAX_SUGGESTIONS, MAX_TEMPERATURE,
+    MAX_TURNS, MIN_TEMPERATURE, asked_before_last, check_turns,
 };
 use vlloc::rerank::RerankMode;
 use vlloc::search::Pooling;
@@ -241,6 +244,30 @@ fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
         result,
         locator,
     } = locate_body(state, body)?;
+    let answer = map_document(state, &locator, &req, &result, started)?;
+    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
+}
+
+/// `/map`'s document (`POST /map`, and a session's turn posted with `"map": true`). A struct,
+/// not a json! value: its f32s print as /locate prints them.
+#[derive(serde::Serialize)]
+struct MapAnswer<'a> {
+    scan: &'a str,
+    svg: String,
+    distances: Vec<Option<f32>>,
+    order: Vec<&'a str>,
+    answer: Answer,
+}
+
+/// Draws the map of `result` (the answer to `req`, whose scan `locator` holds) and puts it
+/// beside the answer document.
+fn map_document<'a>(
+    state: &State,
+    locator: &'a Locator,
+    req: &'a LocateRequest,
+    result: &vlloc::locate::LocateResult,
+    started: Instant,
+) -> Result<MapAnswer<'a>, Failure> {
     let Some(scan) = &req.scan else {
         return Err(Failure(400, "a map needs \"scan\"".into()));
     };
@@ -262,23 +289,13 @@ fn handle_map(state: &State, body: &[u8]) -> Result<String, Failure> {
         .iter()
         .map(|&v| slice.scan.views[v].id.as_str())
         .collect();
-    // A struct, not a json! value: its f32s print as /locate prints them.
-    #[derive(serde::Serialize)]
-    struct MapAnswer<'a> {
-        scan: &'a str,
-        svg: std::borrow::Cow<'a, str>,
-        distances: Vec<Option<f32>>,
-        order: Vec<&'a str>,
-        answer: Answer,
-    }
-    let answer = MapAnswer {
+    Ok(MapAnswer {
         scan,
-        svg: String::from_utf8_lossy(&svg),
+        svg: String::from_utf8_lossy(&svg).into_owned(),
         distances,
         order,
-        answer: answer_document(state, &req, &result, started),
-    };
-    serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))
+        answer: answer_document(state, req, result, started),
+    })
 }
 
 /// `POST /sessions`: a new conversation about one scan, with the settings of its answers.
@@ -388,13 +405,18 @@ fn session_document(state: &State, session: &Session) -> SessionJson {
 }
 
 /// `POST /sessions/{id}/turns`: the next turn, answered with `/locate`'s document for every
-/// turn so far. The session's lock is held throughout: its turns land one at a time.
+/// turn so far (`/map`'s with `"map": true`). The turn replies to the question about
+/// `"asked"` where given, else to the first one the last answer suggested. The session's
+/// lock is held throughout: its turns land one at a time.
 fn handle_turn(state: &State, id: &str, body: &[u8]) -> Result<String, Failure> {
     let started = Instant::now();
-    let TurnBody { text } =
+    let TurnBody { text, asked, map } =
         serde_json::from_slice(body).map_err(|e| Failure(400, format!("invalid request: {e}")))?;
     if text.chars().count() > MAX_TEXT {
         return Err(Failure(413, format!("text over {MAX_TEXT} characters")));
+    }
+    if let Some(category) = &asked {
+        check_asked(category)?;
     }
     let session = session_of(state, id)?;
     let mut session = lock(&session);
@@ -417,12 +439,43 @@ fn handle_turn(state: &State, id: &str, body: &[u8]) -> Result<String, Failure> 
         ));
     }
     let result = state
-        .computing(|| session.conversation.say(&locator, &text))
+        .computing(|| session.conversation.say(&locator, &text, asked.as_deref()))
         .map_err(locate_failure)?;
-    let answer = answer_document(state, session.conversation.request(), &result, started);
-    let text = serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))?;
+    let request = session.conversation.request();
+    let (text, answer) = if map == Some(true) {
+        let drawn = map_document(state, &locator, request, &result, started)?;
+        let text = serde_json::to_string(&drawn).map_err(|e| Failure(500, e.to_string()))?;
+        (text, drawn.answer)
+    } else {
+        let answer = answer_document(state, request, &result, started);
+        let text = serde_json::to_string(&answer).map_err(|e| Failure(500, e.to_string()))?;
+        (text, answer)
+    };
     session.answer = Some(answer);
     Ok(text)
+}
+
+/// A turn's `"asked"`: a category, as a suggestion names it ("mirror"), of at most
+/// [`MAX_CATEGORY_CHARS`] characters.
+fn check_asked(category: &str) -> Result<(), Failure> {
+    if category.trim().is_empty() {
+        return Err(Failure(
+            400,
+            "\"asked\" is empty: give the category of the question the turn replies to \
+             (a suggestion's \"category\"), or leave it out"
+                .into(),
+        ));
+    }
+    let chars = category.chars().count();
+    if chars > MAX_CATEGORY_CHARS {
+        return Err(Failure(
+            400,
+            format!(
+                "\"asked\" is {chars} characters long: a category is at most {MAX_CATEGORY_CHARS}"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// `/sessions/{id}` and `/sessions/{id}/turns`.
