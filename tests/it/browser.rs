@@ -1,8 +1,11 @@
 //! `vlloc serve`'s page in a real headless Chromium, driven over the WebDriver protocol
 //! (plain HTTP to Debian's /usr/bin/chromedriver; nothing is downloaded): a description
-//! typed, the answer checked against `vlloc locate --json`, a second turn, a suggested
-//! question answered with its Yes button, a click on the map, the console read for errors, screenshots at a desktop and a phone width under
-//! `target/screenshots/`.
+//! typed, the answer checked against `vlloc locate --json`, a second turn, a typed "no" and
+//! a click on the second suggested question's Yes each read by the page's server session as
+//! the reply to its question (as `locate --asked` reads it), a click on the map, the console
+//! read for errors, screenshots at a desktop and a phone width under `target/screenshots/`,
+//! a session the server evicted started again with the turns so far, and start over deleting
+//! the session.
 //!
 //! A missing browser fails the test with the command that installs it (`make browser`);
 //! `VLLOC_SKIP_BROWSER=1` turns that into a loud skip.
@@ -243,8 +246,40 @@ fn base64_decode(text: &str) -> Vec<u8> {
     out
 }
 
+/// The page's server, keeping one session at a time: a session the test starts beside the
+/// page's evicts it, as a busy server would.
 fn start_server(index: &str, data: &str) -> crate::util::Served {
-    crate::util::serve(&["--index", index, "--data", data])
+    crate::util::serve(&["--index", index, "--data", data, "--max-sessions", "1"])
+}
+
+/// `GET url/path`: the status and the JSON answer.
+fn get(url: &str, path: &str) -> (u16, Value) {
+    crate::sessions::call(url, "GET", path, None)
+}
+
+/// The category of the first question the page shows.
+fn asked_first(driver: &Driver) -> String {
+    let v = driver.wait_for(
+        "the suggested questions",
+        "const l = document.querySelector('#ask .questions li'); return l && l.dataset.category",
+    );
+    v.as_str().unwrap().to_string()
+}
+
+/// The pieces of a locate document's `turns` from turn `k`: (evidence, text).
+fn pieces(doc: &Value, k: u64) -> Vec<(String, String)> {
+    doc["turns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["part_of"] == k)
+        .map(|t| {
+            (
+                t["evidence"].as_str().unwrap().to_string(),
+                t["text"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
 }
 
 fn screenshots() -> PathBuf {
@@ -320,7 +355,6 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         serde_json::from_str(&run_ok(&args)).unwrap()
     };
     let locate = |turns: &[&str]| locate_with(&[], turns);
-    let locate_suggesting = |turns: &[&str]| locate_with(&["--suggest", "3"], turns);
     let views = |doc: &Value| -> Vec<String> {
         doc["results"]
             .as_array()
@@ -371,14 +405,17 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         "return [...document.querySelectorAll('#guesses img')].every(i => i.complete && i.naturalWidth > 0)",
     );
 
-    // A second turn, with a negation: the conversation, the answer and the map follow.
+    // A second turn, with a negation: the conversation, the answer and the map follow. It is
+    // typed while questions are shown, so it goes as the reply to the first, which it is not
+    // ("there is no bed" names its own thing): locate --asked reads it the same.
+    let first_question = asked_first(&driver);
     let second = "there is no bed";
     driver.type_into("#text", &format!("{second}\u{E007}"));
     driver.wait_for(
         "the second answer",
         "return document.body.dataset.answered === '2'",
     );
-    let cli = locate(&[first, second]);
+    let cli = locate_with(&["--asked", &first_question], &[first, second]);
     assert_eq!(shown(&driver), views(&cli), "after two turns");
     assert_eq!(
         driver.js(
@@ -408,17 +445,15 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     assert_ne!(map_before, map_after, "the map is redrawn");
     assert!(map_after.as_str().unwrap().contains(second));
 
-    // Suggested questions, as the engine ranks them; a click on the first one's Yes sends
-    // the answer as a turn, and the conversation and the map follow.
-    driver.wait_for(
-        "the suggested questions",
-        "return document.querySelectorAll('#ask .questions li').length > 0",
-    );
+    // Suggested questions, as the engine ranks them.
     let asked = driver.js(
         "return [...document.querySelectorAll('#ask .questions li')].map(l => l.dataset.category)",
         json!([]),
     );
-    let cli_suggested = locate_suggesting(&[first, second]);
+    let cli_suggested = locate_with(
+        &["--suggest", "3", "--asked", &first_question],
+        &[first, second],
+    );
     let expected: Vec<&str> = cli_suggested["suggestions"]
         .as_array()
         .unwrap()
@@ -426,26 +461,91 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         .map(|s| s["category"].as_str().unwrap())
         .collect();
     assert_eq!(asked, json!(expected), "the page asks what locate suggests");
+    assert!(expected.len() >= 2, "two questions to answer: {expected:?}");
+
+    // A typed "no" replies to the first question: evidence against its thing, as `locate
+    // --asked` reads it. Without the question it would be no evidence at all.
+    let denied = expected[0].to_string();
+    let no = "no, I don't see one";
+    driver.type_into("#text", &format!("{no}\u{E007}"));
+    driver.wait_for(
+        "the answer to the typed no",
+        "return document.body.dataset.answered === '3'",
+    );
+    let cli = locate_with(&["--asked", &denied], &[first, second, no]);
+    assert_eq!(shown(&driver), views(&cli), "after the typed no");
+    assert_eq!(pieces(&cli, 2)[0].0, "against", "{}", cli["turns"]);
+    assert_eq!(
+        driver.js(
+            "return [...document.querySelectorAll('#turns > li:nth-child(3) .tag')].map(t => t.className)",
+            json!([])
+        ),
+        json!(["tag against"]),
+        "the page shows the no read against {denied}"
+    );
+    let unasked = locate(&[first, second, no]);
+    assert!(
+        pieces(&unasked, 2).is_empty(),
+        "without its question a bare no is no evidence: {}",
+        unasked["turns"]
+    );
+
+    // A click on the second question's Yes: the turn says it replies to that question, so it
+    // is a yes to it (evidence "present"), not a description, and not a reply to the first.
+    let second_question = driver.js(
+        "return document.querySelectorAll('#ask .questions li')[1].dataset.category",
+        json!([]),
+    );
+    let second_question = second_question.as_str().unwrap().to_string();
     let yes = driver.js(
-        "return document.querySelector('#ask .questions li .answer').dataset.turn",
+        "return document.querySelectorAll('#ask .questions li')[1].querySelector('.answer').dataset.turn",
         json!([]),
     );
     let yes = yes.as_str().unwrap().to_string();
     assert!(yes.starts_with("Yes, "), "{yes}");
-    driver.click("#ask .questions li .answer");
+    driver.click("#ask .questions li:nth-child(2) .answer");
     driver.wait_for(
         "the answer to the question",
-        "return document.body.dataset.answered === '3'",
+        "return document.body.dataset.answered === '4'",
     );
     assert_eq!(
         driver.js(
             "return document.querySelectorAll('#turns > li').length",
             json!([])
         ),
-        3
+        4
     );
-    let cli = locate(&[first, second, &yes]);
-    assert_eq!(shown(&driver), views(&cli), "after the answer");
+    // `locate --asked` names the question of the last turn only: the no before is spelled out
+    // as what it was read as (tests/it/sessions.rs checks the two agree).
+    let spelled_out = format!("there is no {denied}");
+    let cli = locate_with(
+        &["--asked", &second_question],
+        &[first, second, &spelled_out, &yes],
+    );
+    assert_eq!(shown(&driver), views(&cli), "after the yes");
+    assert_eq!(pieces(&cli, 3)[0].0, "present", "{}", cli["turns"]);
+    let as_description = locate(&[first, second, no, &yes]);
+    assert!(
+        pieces(&as_description, 3).iter().all(|(e, _)| e == "for"),
+        "read as a description, the yes would be evidence for: {}",
+        as_description["turns"]
+    );
+    assert_eq!(
+        driver.js(
+            "return document.querySelectorAll('#turns > li:nth-child(4) .tag.present').length",
+            json!([])
+        ),
+        1,
+        "the page shows the yes"
+    );
+    // The server's session holds the conversation as the page said it.
+    let page_session = driver.js("return document.body.dataset.session", json!([]));
+    let page_session = page_session.as_str().expect("a session").to_string();
+    let (status, session) = get(&url, &format!("/sessions/{page_session}"));
+    assert_eq!(status, 200, "{session}");
+    assert_eq!(session["turns"], json!([first, second, no, yes]));
+    let asked_so_far = json!([null, first_question, denied, second_question]);
+    assert_eq!(session["asked"], asked_so_far);
     let map_answered = driver.js(
         "return document.querySelector('#map svg').outerHTML",
         json!([]),
@@ -486,19 +586,87 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         "the page fits a phone's width ({width} px)"
     );
 
-    // Start over empties the conversation.
-    driver.click("#restart");
-    driver.wait_for(
-        "an empty conversation",
-        "return document.querySelectorAll('#turns > li').length === 0 && !document.body.dataset.answered",
-    );
-
     let errors: Vec<Value> = driver
         .console()
         .into_iter()
         .filter(|e| e["level"] == "SEVERE" || e["level"] == "WARNING")
         .collect();
     assert!(errors.is_empty(), "the browser's console: {errors:?}");
+
+    // A session the server dropped: another client's session evicts the page's (the server
+    // keeps one), so the next turn's 404 makes the page say so, start a new session with the
+    // four turns so far (each with its question) and say the new turn there.
+    driver.resize(1280, 1000);
+    let (status, other) =
+        crate::sessions::call(&url, "POST", "/sessions", Some(&json!({ "scan": scan })));
+    assert_eq!(status, 201, "{other}");
+    assert_eq!(get(&url, &format!("/sessions/{page_session}")).0, 404);
+    let next_question = asked_first(&driver);
+    let fifth = "a lamp by the door";
+    driver.type_into("#text", &format!("{fifth}\u{E007}"));
+    driver.wait_for(
+        "the answer after the new session",
+        "return document.body.dataset.answered === '5'",
+    );
+    let said = driver.js(
+        "return document.querySelector('#status').textContent",
+        json!([]),
+    );
+    let said = said.as_str().unwrap();
+    assert!(
+        said.contains("no longer had this conversation")
+            && said.contains("started again with the 4 earlier turns"),
+        "{said}"
+    );
+    let renewed = driver.js("return document.body.dataset.session", json!([]));
+    let renewed = renewed.as_str().expect("a new session").to_string();
+    assert_ne!(renewed, page_session);
+    let (status, session) = get(&url, &format!("/sessions/{renewed}"));
+    assert_eq!(status, 200, "{session}");
+    assert_eq!(session["turns"], json!([first, second, no, yes, fifth]));
+    let mut asked_now = asked_so_far.as_array().unwrap().clone();
+    asked_now.push(json!(next_question));
+    assert_eq!(
+        session["asked"],
+        json!(asked_now),
+        "every turn with its question"
+    );
+    assert_eq!(
+        shown(&driver),
+        views(&session["answer"]),
+        "the page shows the new session's answer"
+    );
+    assert_eq!(
+        driver.js(
+            "return document.querySelectorAll('#turns > li').length",
+            json!([])
+        ),
+        5
+    );
+    // The one console error is the browser's note of that 404.
+    let errors: Vec<Value> = driver
+        .console()
+        .into_iter()
+        .filter(|e| e["level"] == "SEVERE" || e["level"] == "WARNING")
+        .filter(|e| {
+            let m = e["message"].as_str().unwrap_or_default();
+            !(m.contains(&format!("/sessions/{page_session}/turns")) && m.contains("404"))
+        })
+        .collect();
+    assert!(errors.is_empty(), "the browser's console: {errors:?}");
+
+    // Start over empties the conversation and deletes the session.
+    driver.click("#restart");
+    driver.wait_for(
+        "an empty conversation",
+        "return document.querySelectorAll('#turns > li').length === 0 && !document.body.dataset.answered && !document.body.dataset.session",
+    );
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while get(&url, &format!("/sessions/{renewed}")).0 != 404 {
+        assert!(Instant::now() < deadline, "start over deletes the session");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(get(&url, "/health").1["sessions"], 0);
     eprintln!(
         "browser test: {:.1} s in all, {:.1} s in the browser; screenshots in {}",
         started.elapsed().as_secs_f64(),

@@ -20,7 +20,7 @@ fn agent() -> ureq::Agent {
 
 /// `METHOD url/path` with a JSON body (POST) or none; the status and the JSON answer (null
 /// when there is no body).
-fn call(url: &str, method: &str, path: &str, body: Option<&Value>) -> (u16, Value) {
+pub(crate) fn call(url: &str, method: &str, path: &str, body: Option<&Value>) -> (u16, Value) {
     let url = format!("{url}{path}");
     let agent = agent();
     let mut r = match (method, body) {

@@ -1,12 +1,24 @@
-// vlloc serve's page: a conversation about where a person is, answered and drawn by one
-// POST /map (/locate's answer and the SVG of `vlloc locate --map`). No framework, nothing from
-// elsewhere; every text from a request or an answer goes in as text, never as markup.
+// vlloc serve's page: a conversation about where a person is, kept by the server as a session
+// (POST /sessions, then one POST /sessions/{id}/turns a turn, with "map": true so that the
+// answer comes with the SVG of `vlloc locate --map`). Each turn says which suggested question
+// it replies to ("asked"), so "No, I can't see a mirror." or a typed "no" is read as the reply
+// to that question, not as a description. No framework, nothing from elsewhere; every text
+// from a request or an answer goes in as text, never as markup.
 "use strict";
 
 const TOP = 5;
 const SUGGESTIONS = 3;
 const $ = (id) => document.getElementById(id);
-const state = { turns: [], scan: null, panoramas: false, asked: 0 };
+// turns: what was said, each { text, asked, question } (asked: the category of the question
+// it replies to, or null), kept so that a session the server dropped can be told them again.
+// session: the server's id of the conversation (null until the first turn). suggestions: the
+// questions shown. epoch: bumped by start over, so that a late answer to an earlier
+// conversation is dropped. busy: a turn is on its way (one at a time, so the page's turns
+// and the session's stay the same).
+const state = {
+  turns: [], scan: null, panoramas: false, session: null, suggestions: [], order: null,
+  epoch: 0, busy: false,
+};
 
 function el(tag, attrs, ...children) {
   const node = document.createElement(tag);
@@ -36,13 +48,68 @@ async function call(method, path, body) {
     init.body = JSON.stringify(body);
   }
   const response = await fetch(path, init);
+  if (response.status === 204) return null;
   const text = await response.text();
   let json = null;
   try { json = JSON.parse(text); } catch (e) { /* reported below */ }
   if (!response.ok || json === null) {
-    throw new Error(json && json.error ? json.error : `${path}: HTTP ${response.status}`);
+    const error = new Error(json && json.error ? json.error : `${path}: HTTP ${response.status}`);
+    error.status = response.status;
+    throw error;
   }
   return json;
+}
+
+const sessionPath = (id) => `/sessions/${encodeURIComponent(id)}`;
+const turnBody = (turn) => (turn.asked ? { text: turn.text, asked: turn.asked } : { text: turn.text });
+
+// Deletes a session the page has left; a failure is harmless (the server forgets it when idle).
+function forget(id) {
+  call("DELETE", sessionPath(id)).catch(() => {});
+}
+
+// A new session about the scan, told the turns said so far (none when the conversation
+// starts; all of them when the server had dropped the last one). It becomes the page's only
+// once it holds them all, so a failure halfway leaves no half-told session behind.
+async function openSession(epoch) {
+  const { id } = await call("POST", "/sessions", { scan: state.scan, top: TOP, suggest: SUGGESTIONS });
+  try {
+    for (const turn of state.turns) await call("POST", `${sessionPath(id)}/turns`, turnBody(turn));
+  } catch (e) {
+    forget(id);
+    throw e;
+  }
+  if (epoch !== state.epoch) {
+    forget(id);
+    throw new Error("the conversation was started over");
+  }
+  state.session = id;
+  document.body.dataset.session = id;
+}
+
+function dropSession() {
+  state.session = null;
+  delete document.body.dataset.session;
+}
+
+// Says `turn` in the conversation's session; returns /map's document for all turns so far. A
+// session the server no longer has (404: unused for too long, or the oldest of too many) is
+// started again with the turns so far, and `notes` gets the sentence that says so.
+async function sendTurn(turn, epoch, notes) {
+  const post = () => call("POST", `${sessionPath(state.session)}/turns`, { ...turnBody(turn), map: true });
+  if (!state.session) await openSession(epoch);
+  try {
+    return await post();
+  } catch (e) {
+    if (e.status !== 404 || epoch !== state.epoch) throw e;
+    const n = state.turns.length;
+    notes.push(`The server no longer had this conversation (it drops one unused for a while, ` +
+      `or the oldest when it holds too many), so it was started again with the ${n} earlier ` +
+      `turn${n === 1 ? "" : "s"}.`);
+    dropSession();
+    await openSession(epoch);
+    return post();
+  }
 }
 
 async function loadScans() {
@@ -83,19 +150,28 @@ function showRoom(answer) {
   box.append(el("span", { class: "also", text: list }));
 }
 
+// How the engine read each part of a turn: a description ("for"), something said not to be
+// there ("against"), or a yes to the question asked ("present").
+const READINGS = {
+  for: { tag: "for", what: (text) => `“${text}”` },
+  against: { tag: "against", what: (text) => `said not to be there: “${text}”` },
+  present: { tag: "yes", what: (text) => `said to be in view: “${text}”` },
+};
+
 function showTurns(answer) {
   const list = $("turns");
   list.replaceChildren();
-  state.turns.forEach((said, i) => {
+  state.turns.forEach((turn, i) => {
     const parts = el("ul", { class: "parts" });
     for (const part of answer.turns.filter((t) => t.part_of === i)) {
-      const against = part.evidence === "against";
-      const tag = el("span", { class: against ? "tag against" : "tag", text: against ? "against" : "for" });
-      const what = against ? `said not to be there: “${part.text}”` : `“${part.text}”`;
+      const reading = READINGS[part.evidence] || READINGS.for;
+      const tag = el("span", { class: `tag ${part.evidence}`, text: reading.tag });
       const alone = part.top_view ? ` → alone, best view ${part.top_view}` : "";
-      parts.append(el("li", {}, tag, what + alone));
+      parts.append(el("li", {}, tag, reading.what(part.text) + alone));
     }
-    list.append(el("li", {}, el("span", { class: "said", text: said }), parts));
+    const said = el("span", { class: "said", text: turn.text });
+    const replying = turn.question ? el("span", { class: "replying", text: `to “${turn.question}”` }) : "";
+    list.append(el("li", { "data-asked": turn.asked || "" }, said, replying, parts));
   });
 }
 
@@ -164,22 +240,24 @@ function choose(view) {
   figure.hidden = false;
 }
 
-// The questions vlloc suggests, each with Yes and No: an answer is a turn in words, read by
-// the same engine as anything typed ("No, I can't see a table." is a negation).
+// The questions vlloc suggests, each with Yes and No: an answer is a turn in words that
+// names its question ("asked"), so the server reads it as the reply to that one. A typed turn
+// replies to the first question, as the server would read it too ("no, I don't see one").
 function showSuggestions(answer) {
   const box = $("ask");
   box.replaceChildren();
   const suggestions = answer.suggestions || [];
+  state.suggestions = suggestions;
   if (!suggestions.length) return;
-  box.append(el("h3", {}, "Ask next"));
+  box.append(el("h3", {}, "Ask next ", el("span", { class: "hint", text: "(a typed yes or no answers the first)" })));
   const list = el("ul", { class: "questions" });
   for (const s of suggestions) {
     const room = s.question.startsWith("Are you in");
     const yes = room ? `Yes, I'm in ${s.phrase}.` : `Yes, I can see ${s.phrase}.`;
     const no = room ? `No, I'm not in ${s.phrase}.` : `No, I can't see ${s.phrase}.`;
-    const button = (label, turn) => {
-      const b = el("button", { type: "button", class: "answer", "data-turn": turn }, label);
-      b.addEventListener("click", () => ask(turn));
+    const button = (label, text) => {
+      const b = el("button", { type: "button", class: "answer", "data-turn": text }, label);
+      b.addEventListener("click", () => ask({ text, asked: s.category, question: s.question }));
       return b;
     };
     list.append(
@@ -192,22 +270,33 @@ function showSuggestions(answer) {
   box.append(list);
 }
 
-async function ask(said) {
+function setBusy(busy) {
+  state.busy = busy;
+  $("text").disabled = busy;
+  $("send").disabled = busy;
+  for (const b of document.querySelectorAll("#ask .answer")) b.disabled = busy;
+}
+
+// Says a turn: a click's { text, asked, question }, or what is typed (replying to the first
+// question shown, if any).
+async function ask(clicked) {
+  if (state.busy || !state.scan) return;
   const input = $("text");
-  const text = (typeof said === "string" ? said : input.value).trim();
-  if (!text || !state.scan) return;
-  state.turns.push(text);
-  const asked = ++state.asked;
-  const body = { turns: state.turns.slice(), scan: state.scan, top: TOP };
-  input.disabled = true;
-  $("send").disabled = true;
-  status(`Locating (${state.turns.length} turn${state.turns.length > 1 ? "s" : ""})…`);
+  const first = state.suggestions[0];
+  const turn = clicked || { text: input.value.trim(), asked: first ? first.category : null, question: null };
+  if (!turn.text) return;
+  const epoch = state.epoch;
+  const n = state.turns.length + 1;
+  setBusy(true);
+  status(`Locating (${n} turn${n > 1 ? "s" : ""})…`);
+  const notes = [];
   try {
-    // One request: /map answers with the drawing and /locate's own document.
-    const map = await call("POST", "/map", { ...body, suggest: SUGGESTIONS });
+    // One request a turn: the session answers with the drawing and /locate's own document.
+    const map = await sendTurn(turn, epoch, notes);
+    if (epoch !== state.epoch) return;
+    state.turns.push(turn);
     const answer = map.answer;
-    if (asked !== state.asked) return;
-    input.value = "";
+    if (!clicked) input.value = "";
     showTurns(answer);
     showRoom(answer);
     showSuggestions(answer);
@@ -215,32 +304,35 @@ async function ask(said) {
     showMap(map);
     $("pano").hidden = true;
     const ms = answer.timings ? ` in ${Math.round(answer.timings.total_ms)} ms` : "";
-    status(`Answered${ms}. Say more to narrow it down, or start over.`);
+    status([...notes, `Answered${ms}. Say more to narrow it down, or start over.`].join(" "));
     document.body.dataset.answered = String(state.turns.length);
   } catch (e) {
-    if (asked !== state.asked) return;
-    state.turns.pop();
-    status(e.message, true);
+    if (epoch !== state.epoch) return;
+    // 410: the building left the index; this conversation cannot go on (the message says so).
+    if (e.status === 410) dropSession();
+    status([...notes, e.message].join(" "), true);
   } finally {
-    if (asked === state.asked) {
-      input.disabled = false;
-      $("send").disabled = false;
+    if (epoch === state.epoch) {
+      setBusy(false);
       input.focus();
     }
   }
 }
 
+// Start over (or another building): the server forgets the session, the page its turns.
 function restart() {
+  if (state.session) forget(state.session);
+  dropSession();
   state.turns = [];
+  state.suggestions = [];
   state.order = null;
-  state.asked++;
+  state.epoch++;
   for (const id of ["turns", "room", "ask", "guesses", "map"]) $(id).replaceChildren();
   $("guesses-title").hidden = true;
   $("map-hint").hidden = false;
   $("pano").hidden = true;
   $("text").value = "";
-  $("text").disabled = false;
-  $("send").disabled = false;
+  setBusy(false);
   delete document.body.dataset.answered;
   status("");
   $("text").focus();
@@ -253,6 +345,11 @@ document.addEventListener("DOMContentLoaded", async () => {
   $("send").addEventListener("click", () => ask());
   $("restart").addEventListener("click", restart);
   $("scan").addEventListener("change", (e) => { state.scan = e.target.value; restart(); });
+  // Leaving the page ends its session; coming back to it (the back button) starts a new one
+  // with the turns shown, as after any session the server dropped.
+  window.addEventListener("pagehide", () => {
+    if (state.session) fetch(sessionPath(state.session), { method: "DELETE", keepalive: true });
+  });
   try {
     await loadScans();
     document.body.dataset.ready = "1";
