@@ -273,7 +273,7 @@ fn map_document<'a>(
     };
     let slice = &locator.snapshot.scans[scan];
     let mut svg = Vec::new();
-    crate::cli::locate::write_scan_map(&slice.scan, &req, &result, None, None, &mut svg)
+    crate::cli::locate::write_scan_map(&slice.scan, req, result, None, None, &mut svg)
         .map_err(|e| Failure(500, format!("cannot draw the map: {e}")))?;
     let best = result.order.first().copied();
     let distances: Vec<Option<f32>> = result

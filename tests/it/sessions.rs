@@ -1,6 +1,7 @@
 //! `vlloc serve`'s sessions over a real socket: a conversation kept by the server answers as
 //! `POST /locate` with all its turns, reads a bare "yes"/"no" as the answer to the question it
-//! suggested, expires, is bounded, serialises its turns, follows a new generation, and
+//! suggested (or to the one a turn names), answers with `/map`'s document when asked,
+//! expires, is bounded, serialises its turns, follows a new generation, and
 //! `locate --server --session` drives one from the command line.
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -324,6 +325,129 @@ fn a_session_answers_as_locate_with_all_its_turns_and_reads_bare_answers() {
     assert_eq!(status, 404);
 
     cli_sessions(url, &scan, &locate);
+}
+
+/// A turn may say which suggested question it replies to (`"asked"`: the person answered the
+/// second one), and may ask for `/map`'s document (`"map": true`, the page's one request a
+/// turn); bad values of either are 400s that name the field.
+#[test]
+fn a_turn_names_the_question_it_replies_to_and_brings_the_map() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan = scan_of(&data);
+    let i = index.to_str().unwrap();
+    let server = crate::util::serve(&["--index", i]);
+    let url = server.url.as_str();
+    let settings = json!({"scan": scan, "top": 0, "suggest": 3});
+    let turn =
+        |id: &str, body: Value| call(url, "POST", &format!("/sessions/{id}/turns"), Some(&body));
+
+    // With "map": true the first turn answers as POST /map with that turn: the same drawing,
+    // distances and ranking, and /locate's document beside them.
+    let first = "A room with a sofa.";
+    let id = start(url, settings.clone());
+    let (status, drawn) = turn(&id, json!({"text": first, "map": true}));
+    assert_eq!(status, 200, "{drawn}");
+    let body = json!({"turns": [first], "scan": scan, "top": 0, "suggest": 3});
+    let (status, mapped) = call(url, "POST", "/map", Some(&body));
+    assert_eq!(status, 200, "{mapped}");
+    assert!(drawn["svg"].as_str().unwrap().contains("<svg"), "{drawn}");
+    for field in ["scan", "svg", "distances", "order"] {
+        assert_eq!(drawn[field], mapped[field], "{field}");
+    }
+    assert_same_answer(&drawn["answer"], &mapped["answer"], "the map's answer");
+    let (_, session) = call(url, "GET", &format!("/sessions/{id}"), None);
+    assert_eq!(
+        session["answer"]["results"], drawn["answer"]["results"],
+        "the session keeps the answer"
+    );
+
+    // "asked" names the second suggestion: a bare yes replies to it, as `locate --asked`
+    // reads it, and not to the first (the session's rule without "asked").
+    let suggested = categories(&drawn["answer"]);
+    assert!(suggested.len() >= 2, "two questions: {suggested:?}");
+    let yes = "Yes, I do.";
+    let (status, answer) = turn(&id, json!({"text": yes, "asked": suggested[1]}));
+    assert_eq!(status, 200, "{answer}");
+    let cli: Value = serde_json::from_str(&run_ok(&[
+        "locate",
+        "--index",
+        i,
+        "--scan",
+        &scan,
+        "--top",
+        "0",
+        "--suggest",
+        "3",
+        "--json",
+        first,
+        yes,
+        "--asked",
+        &suggested[1],
+    ]))
+    .unwrap();
+    assert_same_answer(&answer, &cli, "a yes to the second question");
+    assert_eq!(answer["turns"], cli["turns"]);
+    assert_eq!(pieces_of(&answer, 1)[0].0, "present");
+    let (_, session) = call(url, "GET", &format!("/sessions/{id}"), None);
+    assert_eq!(session["asked"], json!([null, suggested[1]]));
+    // The same yes without "asked" (or with null) replies to the first question instead.
+    for asked in [None, Some(Value::Null)] {
+        let other = start(url, settings.clone());
+        say(url, &other, first);
+        let mut body = json!({ "text": yes });
+        if let Some(asked) = asked {
+            body["asked"] = asked;
+        }
+        let (status, to_first) = turn(&other, body);
+        assert_eq!(status, 200, "{to_first}");
+        assert_ne!(
+            pieces_of(&to_first, 1),
+            pieces_of(&answer, 1),
+            "another thing"
+        );
+        let (_, session) = call(url, "GET", &format!("/sessions/{other}"), None);
+        assert_eq!(session["asked"], json!([null, suggested[0]]));
+    }
+
+    // Bad values: a 400 whose message names the field; the session is left as it was.
+    let long = "x".repeat(257);
+    for (body, names) in [
+        (json!({"text": "no", "asked": ""}), "\"asked\" is empty"),
+        (json!({"text": "no", "asked": "  "}), "\"asked\" is empty"),
+        (
+            json!({"text": "no", "asked": long}),
+            "\"asked\" is 257 characters",
+        ),
+        (
+            json!({"text": "no", "asked": 5}),
+            "\"asked\" must be a category",
+        ),
+        (
+            json!({"text": "no", "asked": ["mirror"]}),
+            "\"asked\" must be a category",
+        ),
+        (
+            json!({"text": "a bed", "map": "yes"}),
+            "\"map\" must be true or false",
+        ),
+        (
+            json!({"text": "a bed", "map": 1}),
+            "\"map\" must be true or false",
+        ),
+    ] {
+        let (status, refused) = turn(&id, body.clone());
+        assert_eq!(status, 400, "{body}: {refused}");
+        let message = refused["error"].as_str().unwrap();
+        assert!(message.contains(names), "{body}: {message}");
+    }
+    let (_, session) = call(url, "GET", &format!("/sessions/{id}"), None);
+    assert_eq!(
+        session["turns"],
+        json!([first, yes]),
+        "refusals add no turn"
+    );
 }
 
 /// `vlloc locate --server URL --session new|ID`.
