@@ -179,6 +179,8 @@ fn start_server(dir: &Path, model: &Path, threads: usize) -> anyhow::Result<Sock
                 workers: 4,
                 session_idle: Duration::from_secs(crate::serve::SESSION_IDLE_S),
                 max_sessions: crate::serve::MAX_SESSIONS,
+                // The probes ask the same descriptions again: each must cost its encode.
+                text_cache: 0,
             };
             let result = crate::serve::serve(options, |addr| {
                 let _ = sent.send(Ok(addr));

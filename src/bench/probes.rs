@@ -359,8 +359,11 @@ impl Probes<'_> {
         let dir = self
             .warm_runtime
             .get_or_insert_with(|| self.tmp.path().join("run"));
+        // No text cache: the probes ask the same descriptions again, and each must cost its
+        // encode, as the one-shot script's does.
         cmd.env(crate::serve::warm::runtime::RUNTIME_ENV, dir)
             .env(crate::serve::warm::IDLE_ENV, WARM_IDLE_S)
+            .env(crate::serve::TEXT_CACHE_ENV, "0")
     }
 
     /// How many requests the warm process for `dir` has answered (0 with none running).
@@ -399,6 +402,7 @@ impl Probes<'_> {
             .arg("--model")
             .arg(model)
             .args(["--threads", &self.opts.threads.to_string()])
+            .args(["--text-cache", "0"])
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())

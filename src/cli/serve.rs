@@ -43,6 +43,12 @@ pub struct ServeArgs {
     #[arg(long, value_name = "N", default_value_t = crate::serve::MAX_SESSIONS as u64,
           value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub max_sessions: u64,
+    /// The most text vectors kept between requests (by serve, or by the warm process with
+    /// --warm, which `locate --warm` starts with this environment), so that a description
+    /// asked again costs no encode (0 keeps none; at most 1048576; a 512-d vector is 2 KiB).
+    #[arg(long, value_name = "ENTRIES", env = crate::serve::TEXT_CACHE_ENV, default_value_t = vlloc::model::text_cache::DEFAULT_TEXT_CACHE_ENTRIES as u64,
+          value_parser = clap::value_parser!(u64).range(0..=vlloc::model::text_cache::MAX_TEXT_CACHE_ENTRIES as u64))]
+    pub text_cache: u64,
     /// Be the warm process of `vlloc locate --warm` for --index (and --model): answer on a
     /// per-user Unix socket (mode 0600, in $VLLOC_RUNTIME_DIR, else $XDG_RUNTIME_DIR/vlloc,
     /// else /tmp/vlloc-UID) instead of HTTP, in the foreground, until --idle seconds pass
@@ -71,6 +77,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
                 model: args.model.dir.as_deref(),
                 threads: args.threads.get(),
                 idle: std::time::Duration::from_secs(args.idle),
+                text_cache: args.text_cache as usize,
             },
             |_| {},
         );
@@ -90,6 +97,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
             workers: args.workers,
             session_idle: std::time::Duration::from_secs(args.session_idle),
             max_sessions: args.max_sessions as usize,
+            text_cache: args.text_cache as usize,
         },
         |addr| {
             if remote {

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use vlloc::locate::Locator;
-use vlloc::model::text_cache::{DEFAULT_TEXT_CACHE_ENTRIES, TextCache};
+use vlloc::model::text_cache::TextCache;
 use vlloc::store::index_dir::IndexReader;
 
 /// The current locator of an index, reloaded when a new generation is committed.
@@ -25,17 +25,19 @@ pub struct Live {
 }
 
 impl Live {
-    /// Opens the index and its text model (`model`: None, the index's).
+    /// Opens the index and its text model (`model`: None, the index's), keeping at most
+    /// `text_cache` text vectors.
     pub fn open(
         index: &Path,
         model: Option<&Path>,
         threads: usize,
+        text_cache: usize,
         every: Duration,
         name: &'static str,
     ) -> anyhow::Result<Live> {
-        // A process answering many queries keeps their text vectors: a description asked
-        // again, or a session's earlier turns, cost no encode.
-        let cache = Arc::new(TextCache::new(DEFAULT_TEXT_CACHE_ENTRIES));
+        // A process answering many queries keeps their text vectors (at most `text_cache`):
+        // a description asked again costs no encode.
+        let cache = Arc::new(TextCache::new(text_cache));
         let locator = Locator::open(index, None, model, threads)?.with_text_cache(cache);
         let reader = IndexReader::open(index)?;
         Ok(Live {

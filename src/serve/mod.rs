@@ -8,7 +8,8 @@
 //! - `POST /locate` `{"text" or "turns", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?,
 //!   "suggest"?, "asked"?}` (`asked`: the category the last turn replies to) → the document
 //!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
-//! - `GET /health` → `{"status": "ok", "generation", "scans", "sessions"}`.
+//! - `GET /health` → `{"status": "ok", "generation", "scans", "sessions", "text_cache":
+//!   {"entries", "capacity", "hits", "misses"}}` (the text vectors kept, `--text-cache`).
 //! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
 //! - `GET /scans` → the index's scans, for the page's picker.
 //! - `POST /map` (the body of `/locate`, with a scan) → `{"scan", "svg", "distances",
@@ -77,6 +78,9 @@ use vlloc::wire::{
 
 /// How long a session may stay unused by default (`--session-idle`), seconds.
 pub const SESSION_IDLE_S: u64 = 1800;
+/// The environment variable of `serve --text-cache` (and so of the warm process that `locate
+/// --warm` starts).
+pub const TEXT_CACHE_ENV: &str = "VLLOC_TEXT_CACHE";
 /// The most sessions kept by default (`--max-sessions`).
 pub const MAX_SESSIONS: usize = 1000;
 
@@ -592,7 +596,8 @@ fn route(state: &State, request: &Request) -> Result<Answered, Failure> {
         ("GET", "/health") => {
             let l = state.locator();
             let sessions = state.sessions.len(Instant::now());
-            Ok(Answered::Json(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len(), "sessions": sessions }).to_string()))
+            let text_cache = l.text_cache_stats();
+            Ok(Answered::Json(serde_json::json!({ "status": "ok", "generation": l.snapshot.generation, "scans": l.snapshot.scans.len(), "sessions": sessions, "text_cache": text_cache }).to_string()))
         }
         ("GET", "/scans") => Ok(Answered::Json(handle_scans(state))),
         ("GET", _) if path.starts_with("/thumbnail/") || path.starts_with("/panorama/") => {
@@ -710,6 +715,8 @@ pub struct Options<'a> {
     pub session_idle: Duration,
     /// The most sessions kept at once.
     pub max_sessions: usize,
+    /// The most text vectors kept ([`vlloc::model::text_cache`]; 0 keeps none).
+    pub text_cache: usize,
 }
 
 /// Serves until the process is stopped. `ready` is called with the bound address once the
@@ -725,6 +732,7 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
         workers,
         session_idle,
         max_sessions,
+        text_cache,
     } = options;
     if !listen.ip().is_loopback() && !allow_remote {
         anyhow::bail!(
@@ -741,6 +749,7 @@ pub fn serve(options: Options, ready: impl FnOnce(SocketAddr)) -> anyhow::Result
         index,
         model,
         threads,
+        text_cache,
         Duration::from_millis(250),
         "vlloc serve",
     )?;

@@ -512,3 +512,43 @@ fn kept_alive_requests_do_not_wait_for_a_delayed_ack() {
         "{stalled} of {requests} kept-alive requests waited 38 ms or more beyond the server's work"
     );
 }
+
+/// serve keeps the text vectors of what it was asked (`--text-cache`): a description asked
+/// again is a hit and answers the same; `--text-cache 0` keeps none.
+#[test]
+fn serve_keeps_text_vectors_and_says_so_in_health() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..1], 4);
+    let idx = dir.path().join("index");
+    index_tiny(data.to_str().unwrap(), idx.to_str().unwrap());
+    let i = idx.to_str().unwrap();
+    let body = r#"{"text": "a kitchen with a red kettle", "scan": "gZ6f7yhEvPG", "top": 0}"#;
+    let cached = crate::util::serve(&["--index", i, "--text-cache", "2"]);
+    let (status, first) = post(&cached.url, body);
+    assert_eq!(status, 200, "{first}");
+    let (_, again) = post(&cached.url, body);
+    assert_eq!(first["results"], again["results"]);
+    let stats = &health(&cached.url)["text_cache"];
+    assert_eq!(
+        (
+            &stats["entries"],
+            &stats["capacity"],
+            &stats["hits"],
+            &stats["misses"]
+        ),
+        (&1.into(), &2.into(), &1.into(), &1.into()),
+        "{stats}"
+    );
+    drop(cached);
+    let uncached = crate::util::serve(&["--index", i, "--text-cache", "0"]);
+    post(&uncached.url, body);
+    post(&uncached.url, body);
+    let stats = &health(&uncached.url)["text_cache"];
+    assert_eq!(
+        (&stats["entries"], &stats["hits"]),
+        (&0.into(), &0.into()),
+        "{stats}"
+    );
+    let refused = crate::util::run_err(&["serve", "--index", i, "--text-cache", "99999999"]);
+    assert!(refused.contains("--text-cache"), "{refused}");
+}

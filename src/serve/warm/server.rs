@@ -57,6 +57,8 @@ pub struct Options<'a> {
     pub threads: usize,
     /// Exit after this long without a locate request.
     pub idle: Duration,
+    /// The most text vectors kept ([`vlloc::model::text_cache`]).
+    pub text_cache: usize,
 }
 
 /// What must not change under a warm process for its answers to stay a one-shot `locate`'s.
@@ -310,6 +312,7 @@ pub fn run(options: Options, ready: impl FnOnce(&Path)) -> Result<()> {
         &index,
         model.as_deref(),
         options.threads,
+        options.text_cache,
         Duration::ZERO,
         "vlloc warm",
     )?;
