@@ -43,6 +43,7 @@ pub mod preprocess;
 pub mod resample;
 pub mod runtime;
 pub mod tokenize;
+mod tokenizer_file;
 
 pub use clip::{Embeddings, EncoderOptions, TextEncoder, VisionEncoder};
 pub use device::Device;

@@ -52,7 +52,7 @@ impl ClipTokenizer {
             reason,
         };
         let bytes = super::read_model_json_bytes(path)?;
-        let mut tokenizer = Tokenizer::from_bytes(&bytes)
+        let mut tokenizer = super::tokenizer_file::read(&bytes)
             .map_err(|e| bad(format!("not a tokenizers file: {e}")))?;
         tokenizer.with_padding(None);
         tokenizer
