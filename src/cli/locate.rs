@@ -273,6 +273,9 @@ pub fn run(args: LocateArgs) -> Result<()> {
             .with_context(|| format!("cannot write {}", path.display()))?;
         file.flush()?;
     }
+    // The process ends with this answer and its memory goes back with it: tearing the session
+    // down first (freeing the packed weights, unmapping the model) only makes the caller wait.
+    std::mem::forget(locator);
     Ok(())
 }
 

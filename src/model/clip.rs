@@ -200,16 +200,27 @@ fn open_session(path: &Path, options: &EncoderOptions) -> Result<Opened> {
         let file = dir.join(&key.file_name);
         let problem = match Entry::open(&file, &key.key) {
             Ok(None) => continue,
-            Ok(Some(entry)) => match session_from_entry(path, options, &entry) {
-                Ok(session) => {
-                    return Ok(Opened {
-                        session,
-                        entry: Some(entry),
-                        cache: CacheStatus::Hit(file),
-                    });
+            Ok(Some(entry)) => {
+                // The checksum is computed on a second thread while ONNX Runtime builds the
+                // session from the same bytes (it checks their structure itself); a session
+                // made from a damaged entry is dropped unused.
+                let (intact, session) = std::thread::scope(|s| {
+                    let intact = s.spawn(|| entry.is_intact());
+                    let session = session_from_entry(path, options, &entry);
+                    (intact.join().unwrap_or(false), session)
+                });
+                match (intact, session) {
+                    (true, Ok(session)) => {
+                        return Ok(Opened {
+                            session,
+                            entry: Some(entry),
+                            cache: CacheStatus::Hit(file),
+                        });
+                    }
+                    (false, _) => ort_cache::DAMAGED.to_string(),
+                    (true, Err(e)) => format!("ONNX Runtime refused it: {e}"),
                 }
-                Err(e) => format!("ONNX Runtime refused it: {e}"),
-            },
+            }
             Err(e) => e,
         };
         let _ = std::fs::remove_file(&file);
@@ -394,13 +405,23 @@ pub struct TextEncoder {
 impl TextEncoder {
     /// Load `text_model.onnx` and `tokenizer.json` of a model directory and check them.
     pub fn load(model: &ModelDir, options: &EncoderOptions) -> Result<Self> {
-        let tokenizer = model.tokenizer()?;
         let path = model.file(TEXT_MODEL);
+        // The tokenizer is read on a second thread while ONNX Runtime builds the session, which
+        // keeps one core busy: a one-shot locate waits for the longer of the two, not the sum.
+        let (tokenizer, opened) = std::thread::scope(|s| {
+            let tokenizer = s.spawn(|| model.tokenizer());
+            let opened = open_session(&path, options);
+            let tokenizer = tokenizer
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (tokenizer, opened)
+        });
+        let tokenizer = tokenizer?;
         let Opened {
             session,
             entry,
             cache,
-        } = open_session(&path, options)?;
+        } = opened?;
         let ids = tensor(session.inputs(), "input_ids", TensorElementType::Int64, 2);
         let mask = tensor(
             session.inputs(),

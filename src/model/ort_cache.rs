@@ -27,7 +27,9 @@
 //! length of the ONNX Runtime bytes, their CRC-32 and the key. A file whose trailer, length, key
 //! or checksum does not match, or that ONNX Runtime refuses, is damaged: it is removed and
 //! rebuilt from the `.onnx` file. The checksum is verified on every load (about 25 ms for the
-//! 250 MB ViT-B/32 text tower), so a flipped weight is caught too.
+//! 250 MB ViT-B/32 text tower), so a flipped weight is caught too; it runs on a second thread
+//! while ONNX Runtime builds the session from the same bytes, and a session made from an entry
+//! whose checksum fails is dropped before it is used.
 //!
 //! **Writing** goes to a temporary file in the same directory, then a rename: a reader sees the
 //! old entry, no entry or the whole new one. Failing to write (read-only, disk full) never fails
@@ -221,6 +223,19 @@ pub fn is_ort_format(bytes: &[u8]) -> bool {
 
 /// The ONNX Runtime bytes of a whole entry, if its trailer, length, key and checksum match.
 pub fn check_entry<'a>(bytes: &'a [u8], key: &[u8; 32]) -> Result<&'a [u8], String> {
+    let (ort, crc) = check_trailer(bytes, key)?;
+    if crc32fast::hash(ort) != crc {
+        return Err(DAMAGED.into());
+    }
+    Ok(ort)
+}
+
+/// What a checksum that does not match says.
+pub const DAMAGED: &str = "checksum mismatch (damaged)";
+
+/// The ONNX Runtime bytes of a whole entry and the checksum they must have, if its trailer,
+/// length and key match (the checksum itself not yet computed).
+fn check_trailer<'a>(bytes: &'a [u8], key: &[u8; 32]) -> Result<(&'a [u8], u32), String> {
     if bytes.len() < TRAILER_LEN {
         return Err(format!(
             "{} bytes, shorter than its trailer (truncated)",
@@ -248,21 +263,21 @@ pub fn check_entry<'a>(bytes: &'a [u8], key: &[u8; 32]) -> Result<&'a [u8], Stri
     if !is_ort_format(ort) {
         return Err("not in ONNX Runtime's format".into());
     }
-    if crc32fast::hash(ort) != u32_at(24) {
-        return Err("checksum mismatch (damaged)".into());
-    }
-    Ok(ort)
+    Ok((ort, u32_at(24)))
 }
 
-/// A valid entry, mapped: the bytes to give ONNX Runtime are [`Entry::ort_bytes`].
+/// An entry, mapped, whose trailer, length and key match: the bytes to give ONNX Runtime are
+/// [`Entry::ort_bytes`], once [`Entry::is_intact`] (the checksum, left for the caller to
+/// compute beside the session's creation: it reads all 254 MB of a ViT-B/32 text tower).
 #[derive(Debug)]
 pub struct Entry {
     map: Mmap,
     ort_len: usize,
+    crc: u32,
 }
 
 impl Entry {
-    /// Map and check the entry at `path` (`Ok(None)` when there is none).
+    /// Map the entry at `path` and check its trailer (`Ok(None)` when there is none).
     pub fn open(path: &Path, key: &[u8; 32]) -> Result<Option<Entry>, String> {
         let file = match File::open(path) {
             Ok(f) => f,
@@ -275,8 +290,14 @@ impl Entry {
         // SAFETY: entries are only ever replaced by rename, never written in place, so the
         // mapped bytes do not change while mapped (see the module docs).
         let map = unsafe { Mmap::map(&file) }.map_err(|e| e.to_string())?;
-        let ort_len = check_entry(&map, key)?.len();
-        Ok(Some(Entry { map, ort_len }))
+        let (ort, crc) = check_trailer(&map, key)?;
+        let ort_len = ort.len();
+        Ok(Some(Entry { map, ort_len, crc }))
+    }
+
+    /// Whether the ONNX Runtime bytes have the checksum the trailer recorded.
+    pub fn is_intact(&self) -> bool {
+        crc32fast::hash(self.ort_bytes()) == self.crc
     }
 
     /// The ONNX Runtime bytes.
