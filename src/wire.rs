@@ -509,6 +509,9 @@ pub struct WarmStatus {
     pub idle_left_s: f64,
     /// Locate and embed requests answered.
     pub answered: u64,
+    /// Its text cache (`serve --text-cache`): entries, capacity, hits and misses.
+    #[serde(default)]
+    pub text_cache: Option<crate::model::text_cache::TextCacheStats>,
 }
 
 /// The body of every error answer of `vlloc serve`.

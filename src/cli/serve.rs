@@ -137,9 +137,15 @@ fn status_or_stop(args: &ServeArgs) -> Result<()> {
             } else {
                 ""
             };
+            let cache = s.text_cache.map_or(String::new(), |c| {
+                format!(
+                    ", text cache {} of {} ({} hits, {} misses)",
+                    c.entries, c.capacity, c.hits, c.misses
+                )
+            });
             println!(
                 "warm process for {index}: running, pid {}, generation {}, idle {:.0} s left of \
-                 {} s, {} answered, up {:.0} s{other}\nsocket {socket}",
+                 {} s, {} answered{cache}, up {:.0} s{other}\nsocket {socket}",
                 s.pid, s.generation, s.idle_left_s, s.idle_timeout_s, s.answered, s.uptime_s
             );
         }

@@ -19,7 +19,7 @@ pub const MAX_TEXT_CACHE_ENTRIES: usize = 1 << 20;
 pub const DEFAULT_TEXT_CACHE_ENTRIES: usize = 4096;
 
 /// How a cache has done since it was made.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct TextCacheStats {
     /// Entries kept now.
     pub entries: usize,

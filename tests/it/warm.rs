@@ -220,6 +220,15 @@ fn warm_answers_are_byte_identical_and_status_and_stop_report_it() {
         status.contains(&format!("{} answered", cases.len() + 1)),
         "{status}"
     );
+    // Every request said the same description: encoded once, then answered from the text
+    // cache, and the answers above were still byte for byte the one-shot ones.
+    assert!(
+        status.contains(&format!(
+            "text cache 1 of 4096 ({} hits, 1 misses)",
+            cases.len()
+        )),
+        "{status}"
+    );
 
     let (stopped, _) = warm.ok(&["serve", "--stop", "--index", &idx], &[]);
     assert!(

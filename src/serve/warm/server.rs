@@ -143,10 +143,12 @@ impl Warm {
     }
 
     fn status(&self) -> WarmStatus {
+        let locator = self.live.current();
         WarmStatus {
             identity: self.identity.clone(),
             pid: std::process::id(),
-            generation: self.live.current().snapshot.generation,
+            generation: locator.snapshot.generation,
+            text_cache: locator.text_cache_stats(),
             uptime_s: self.started.elapsed().as_secs_f64(),
             idle_timeout_s: self.idle.as_secs(),
             idle_left_s: self.idle_left().as_secs_f64(),
