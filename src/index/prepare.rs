@@ -10,7 +10,9 @@ use sha2::{Digest, Sha256};
 
 use super::view_mode::ViewMode;
 use crate::dataset::panorama::Panorama;
-use crate::model::preprocess::{Filter, into_rgb8, read_image_file, resize_rgb8};
+use crate::model::preprocess::{
+    Filter, decode_jpeg_columns, into_rgb8, read_image_file, resize_rgb8,
+};
 use crate::model::{ModelError, Preprocessor};
 use crate::projection::{equirect_from_skybox, perspective_from_equirect, split_skybox_strip};
 
@@ -156,8 +158,18 @@ pub fn prepare(
     pre: &Preprocessor,
     out: &mut [f32],
 ) -> Result<(), PrepareError> {
-    let decoded = decode(pano, read)?;
     let per = pre.output_len();
+    if let (ViewMode::Pano, Panorama::Equirect(_)) = (mode, pano) {
+        // Only the columns that the centre crop reads are decoded (the same bytes as decoding
+        // all of them); anything that band decode declines goes the whole way below.
+        let bytes = &read.files[0].1;
+        if let Some(band) = decode_jpeg_columns(bytes, |w, h| pre.source_columns(w, h)) {
+            let rgb = pre.resize_and_crop_columns(&band);
+            pre.normalize_into(&rgb, &mut out[..per]);
+            return Ok(());
+        }
+    }
+    let decoded = decode(pano, read)?;
     let (h, w) = pre.output_size();
     let filter = Filter::from_pil(pre.config().resample).unwrap_or(Filter::Bicubic);
     let equirect = |d: Decoded| match d {
@@ -214,6 +226,65 @@ mod tests {
         let mut out = Cursor::new(Vec::new());
         img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
         out.into_inner()
+    }
+
+    /// A panorama-like JPEG: smooth colour, edges and noise.
+    fn scene_jpeg(w: u32, h: u32, seed: u32) -> Vec<u8> {
+        let mut state = seed;
+        let img = RgbImage::from_fn(w, h, |x, y| {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            let n = state >> 27;
+            let stripe = if (x / 37 + y / 23) % 2 == 0 { 60 } else { 0 };
+            image::Rgb([
+                ((x * 255 / w.max(1)) + n) as u8,
+                ((y * 255 / h.max(1)) as u8).wrapping_add(stripe),
+                ((x ^ y) as u8) / 2 + n as u8,
+            ])
+        });
+        let mut out = Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn pano_inputs_from_a_band_decode_equal_the_whole_decodes() {
+        let pre = crate::model::ModelDir::open(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip"),
+        )
+        .unwrap()
+        .preprocessor();
+        let dir = tempfile::tempdir().unwrap();
+        // 2:1 panoramas, odd widths, portrait (the crop takes rows, not columns), smaller than
+        // the crop (upscaled), and a golden fixture with an EXIF rotation (decoded whole).
+        let mut files = Vec::new();
+        for (i, (w, h)) in [
+            (1024, 512),
+            (2048, 1024),
+            (1001, 499),
+            (300, 640),
+            (120, 60),
+            (224, 224),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let path = dir.path().join(format!("p{i}.jpg"));
+            std::fs::write(&path, scene_jpeg(w, h, i as u32)).unwrap();
+            files.push(path);
+        }
+        let golden =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip-golden/images");
+        for name in ["exif_rotated.jpg", "panorama_2to1.jpg", "rgb_portrait.jpg"] {
+            files.push(golden.join(name));
+        }
+        for path in files {
+            let pano = Panorama::Equirect(path.clone());
+            let read = read_panorama(&pano).unwrap();
+            let mut got = vec![0f32; pre.output_len()];
+            prepare(&pano, &read, ViewMode::Pano, &pre, &mut got).unwrap();
+            let whole = crate::model::preprocess::load_image(&path).unwrap();
+            assert!(got == pre.pixel_values(&whole), "{}", path.display());
+        }
     }
 
     #[test]

@@ -26,6 +26,7 @@
 //! `transformers.image_utils.load_image` does (a photo taken sideways is encoded upright);
 //! `CLIPImageProcessor` itself, given an already opened image, does not rotate.
 
+use std::ops::Range;
 use std::path::Path;
 
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
@@ -33,7 +34,10 @@ use serde::Deserialize;
 
 use crate::dataset::bounded::{BoundedReadError, read_bounded};
 
-pub use super::resample::{Filter, Region, crop_rgb8, resize_region_rgb8, resize_rgb8};
+pub use super::resample::{
+    Filter, Region, crop_rgb8, resize_region_of_band, resize_region_rgb8, resize_rgb8,
+    source_columns,
+};
 use super::{ModelError, Result};
 
 /// `size` / `crop_size` of a preprocessor config: `{"shortest_edge": n}`, `{"height", "width"}`
@@ -424,6 +428,118 @@ fn decode_jpeg(bytes: &[u8]) -> std::result::Result<DynamicImage, JpegError> {
     }
 }
 
+/// A band of whole columns of a decoded JPEG: columns `x0..x0 + pixels.width()` of an image
+/// `full_width` wide, every row.
+pub struct Columns {
+    /// The band's pixels.
+    pub pixels: RgbImage,
+    /// Its first column in the whole image.
+    pub x0: u32,
+    /// The whole image's width.
+    pub full_width: u32,
+}
+
+/// The columns `want(width, height)` of a JPEG (clamped to the image), decoded by libjpeg-turbo with the
+/// settings of [`decode_image`] and bit-identical to those columns of its output, or None
+/// where only the whole decode will do: not a JPEG that libjpeg turns into RGB, an EXIF
+/// orientation other than none, over [`MAX_PIXELS`], or any error or warning (the whole
+/// decode then says what is wrong, as before).
+///
+/// Why: CLIP's centre crop of a 2:1 panorama reads about half of its columns, and inverse DCT,
+/// chroma upsampling and colour conversion are most of a decode (the entropy decoding of the
+/// other columns still runs). libjpeg-turbo's `jpeg_crop_scanline` starts a band on an iMCU
+/// boundary and upsamples chroma at the band's edges as at the image's edges, and block
+/// smoothing (progressive files) reads two blocks to each side; so the band is widened by three
+/// iMCUs each side, whose pixels may differ from a whole decode's, and only `want` is used.
+pub fn decode_jpeg_columns(
+    bytes: &[u8],
+    want: impl FnOnce(u32, u32) -> Range<u32>,
+) -> Option<Columns> {
+    if image::guess_format(bytes).ok()? != image::ImageFormat::Jpeg {
+        return None;
+    }
+    let orientation = jpeg_decoder(bytes).ok()?.orientation().ok()?;
+    if orientation != image::metadata::Orientation::NoTransforms {
+        return None;
+    }
+    // `want` only computes a range: nothing of it is seen half-updated after an unwind.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        decode_jpeg_band(bytes, want)
+    }))
+    .ok()
+    .flatten()
+}
+
+/// libjpeg's decompressor and its error manager, destroyed on drop (also when libjpeg's error
+/// unwinds through it). Boxed: `cinfo` points at `err`.
+struct JpegReader {
+    cinfo: mozjpeg_sys::jpeg_decompress_struct,
+    err: mozjpeg_sys::jpeg_error_mgr,
+}
+
+impl Drop for JpegReader {
+    fn drop(&mut self) {
+        // SAFETY: created by jpeg_create_decompress in decode_jpeg_band.
+        unsafe { mozjpeg_sys::jpeg_destroy_decompress(&mut self.cinfo) };
+    }
+}
+
+fn decode_jpeg_band(bytes: &[u8], want: impl FnOnce(u32, u32) -> Range<u32>) -> Option<Columns> {
+    use mozjpeg_sys as j;
+    // SAFETY: zeroed structs are what jpeg_std_error and jpeg_create_decompress fill in; the
+    // box keeps `err` where `cinfo.common.err` points; `bytes` outlives the reader.
+    let mut r: Box<JpegReader> = Box::new(unsafe { std::mem::zeroed() });
+    unsafe { j::jpeg_std_error(&mut r.err) };
+    r.err.error_exit = Some(jpeg_error_exit);
+    r.err.emit_message = Some(jpeg_emit_message);
+    r.cinfo.common.err = &mut r.err;
+    unsafe {
+        j::jpeg_create_decompress(&mut r.cinfo);
+        j::jpeg_mem_src(
+            &mut r.cinfo,
+            bytes.as_ptr(),
+            bytes.len() as std::os::raw::c_ulong,
+        );
+        if j::jpeg_read_header(&mut r.cinfo, 1) != 1 {
+            return None;
+        }
+    }
+    let (width, height) = (r.cinfo.image_width, r.cinfo.image_height);
+    check_pixels(width, height).ok()?;
+    let want = want(width, height);
+    let (start, end) = (want.start.min(width), want.end.min(width));
+    if start >= end {
+        return None;
+    }
+    r.cinfo.out_color_space = j::J_COLOR_SPACE::JCS_RGB;
+    // SAFETY: a header was read; the error manager unwinds on failure.
+    if unsafe { j::jpeg_start_decompress(&mut r.cinfo) } == 0 || r.cinfo.output_components != 3 {
+        return None;
+    }
+    let imcu = 8 * r.cinfo.max_h_samp_factor.max(1) as u32;
+    let first = start.saturating_sub(3 * imcu);
+    let (mut x0, mut band) = (first, (end + 3 * imcu).min(width) - first);
+    // SAFETY: decompression started and no scanline read; libjpeg moves x0 down to an iMCU
+    // boundary and widens `band` to keep its right edge.
+    unsafe { j::jpeg_crop_scanline(&mut r.cinfo, &mut x0, &mut band) };
+    let stride = band as usize * 3;
+    let mut pixels = vec![0u8; stride * height as usize];
+    for row in pixels.chunks_exact_mut(stride) {
+        let mut ptr = row.as_mut_ptr();
+        // SAFETY: `row` holds one scanline of the cropped output width.
+        if unsafe { j::jpeg_read_scanlines(&mut r.cinfo, &mut ptr, 1) } != 1 {
+            return None;
+        }
+    }
+    // SAFETY: every scanline was read; finishing checks the rest of the data, as decode_jpeg does.
+    unsafe { j::jpeg_finish_decompress(&mut r.cinfo) };
+    Some(Columns {
+        pixels: RgbImage::from_raw(band, height, pixels)?,
+        x0,
+        full_width: width,
+    })
+}
+
 /// CLIPImageProcessor as a function from an image to `pixel_values` (CHW, f32).
 #[derive(Debug, Clone)]
 pub struct Preprocessor {
@@ -497,10 +613,55 @@ impl Preprocessor {
     /// resized: the same bytes as resizing all and cropping, at about half the work for a 2:1
     /// panorama.
     pub fn resize_and_crop_rgb8(&self, rgb: &RgbImage) -> RgbImage {
-        let (w, h) = if self.config.do_resize {
-            self.resized_size(rgb.width(), rgb.height())
+        let (size, window) = self.plan(rgb.width(), rgb.height());
+        let inside = if self.config.do_resize {
+            resize_region_rgb8(rgb, size.0, size.1, self.filter, window.inside)
         } else {
-            rgb.dimensions()
+            crop_rgb8(rgb, window.inside)
+        };
+        window.pad(inside)
+    }
+
+    /// The columns of a `width` x `height` image that [`Self::resize_and_crop_rgb8`] reads:
+    /// what [`decode_jpeg_columns`] needs to decode.
+    pub fn source_columns(&self, width: u32, height: u32) -> Range<u32> {
+        let ((w, _), window) = self.plan(width, height);
+        let cols = window.inside.x..window.inside.x + window.inside.width;
+        if self.config.do_resize {
+            source_columns(width, w, self.filter, cols)
+        } else {
+            cols
+        }
+    }
+
+    /// [`Self::resize_and_crop_rgb8`] of the image that `band` is a band of: the same bytes,
+    /// provided it holds the columns of [`Self::source_columns`] (panics otherwise).
+    pub fn resize_and_crop_columns(&self, band: &Columns) -> RgbImage {
+        let height = band.pixels.height();
+        let (size, window) = self.plan(band.full_width, height);
+        let size = if self.config.do_resize {
+            size
+        } else {
+            (band.full_width, height)
+        };
+        let inside = resize_region_of_band(
+            &band.pixels,
+            band.x0,
+            band.full_width,
+            size,
+            self.filter,
+            window.inside,
+        );
+        window.pad(inside)
+    }
+
+    /// The resized size of a `width` x `height` image (its own size without `do_resize`) and
+    /// where the centre crop falls on it.
+    fn plan(&self, width: u32, height: u32) -> ((u32, u32), CropWindow) {
+        let (w, h) = if self.config.do_resize {
+            self.resized_size(width, height)
+        } else {
+            (width, height)
         };
         let (crop_w, crop_h) = if self.config.do_center_crop {
             let (ch, cw) = self.output_size();
@@ -508,13 +669,7 @@ impl Preprocessor {
         } else {
             (w, h)
         };
-        let window = CropWindow::centred(w, h, crop_w, crop_h);
-        let inside = if self.config.do_resize {
-            resize_region_rgb8(rgb, w, h, self.filter, window.inside)
-        } else {
-            crop_rgb8(rgb, window.inside)
-        };
-        window.pad(inside)
+        ((w, h), CropWindow::centred(w, h, crop_w, crop_h))
     }
 
     /// `pixel_values` of one image: `[3, H, W]` row-major.
@@ -647,6 +802,171 @@ mod tests {
         bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
         bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
         bytes
+    }
+
+    /// A JPEG of `w x h` pixels of noise over gradients (chroma that changes from pixel to
+    /// pixel, so that upsampling at a band's edge shows), `sampling` its chroma's pixel sizes
+    /// (None: grey), baseline or progressive.
+    fn test_jpeg(
+        w: u32,
+        h: u32,
+        sampling: Option<(u8, u8)>,
+        progressive: bool,
+        seed: u32,
+    ) -> Vec<u8> {
+        let mut state = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        let mut noise = move || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 24) as i32 - 128
+        };
+        let space = match sampling {
+            Some(_) => mozjpeg::ColorSpace::JCS_RGB,
+            None => mozjpeg::ColorSpace::JCS_GRAYSCALE,
+        };
+        let mut pixels = Vec::new();
+        for y in 0..h as i32 {
+            for x in 0..w as i32 {
+                let channels = if sampling.is_some() { 3 } else { 1 };
+                for c in 0..channels {
+                    let v = (x * (3 + c) + y * (5 - c)) % 256 + noise() / 2;
+                    pixels.push(v.clamp(0, 255) as u8);
+                }
+            }
+        }
+        let mut c = mozjpeg::Compress::new(space);
+        c.set_fastest_defaults();
+        c.set_size(w as usize, h as usize);
+        c.set_quality(85.0);
+        if let Some(px) = sampling {
+            c.set_chroma_sampling_pixel_sizes(px, px);
+        }
+        if progressive {
+            c.set_progressive_mode();
+        }
+        let mut started = c.start_compress(Vec::new()).unwrap();
+        started.write_scanlines(&pixels).unwrap();
+        started.finish().unwrap()
+    }
+
+    #[test]
+    fn band_decodes_are_the_columns_of_the_whole_decode() {
+        let mut seed = 7u32;
+        let mut next = move |n: u32| {
+            seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (seed >> 8) % n
+        };
+        let samplings = [None, Some((1, 1)), Some((2, 1)), Some((2, 2)), Some((1, 2))];
+        let mut banded = 0;
+        for case in 0..120u32 {
+            let (w, h) = (1 + next(400), 1 + next(120));
+            let sampling = samplings[case as usize % samplings.len()];
+            let progressive = case % 3 == 0;
+            let bytes = test_jpeg(w, h, sampling, progressive, case);
+            let what = format!("case {case}: {w}x{h} {sampling:?} progressive {progressive}");
+            let whole = into_rgb8(decode_image(Path::new("t.jpg"), &bytes).unwrap());
+            let start = next(w);
+            let end = start + 1 + next(w - start);
+            let band = decode_jpeg_columns(&bytes, |bw, bh| {
+                assert_eq!((bw, bh), (w, h), "{what}");
+                start..end
+            })
+            .unwrap_or_else(|| panic!("{what}: no band"));
+            assert_eq!((band.full_width, band.pixels.height()), (w, h), "{what}");
+            assert!(
+                band.x0 <= start && end <= band.x0 + band.pixels.width(),
+                "{what}"
+            );
+            banded += usize::from(band.pixels.width() < w);
+            for y in 0..h {
+                for x in start..end {
+                    assert_eq!(
+                        band.pixels.get_pixel(x - band.x0, y),
+                        whole.get_pixel(x, y),
+                        "{what}: pixel ({x}, {y}) of columns {start}..{end}"
+                    );
+                }
+            }
+        }
+        assert!(banded > 60, "only {banded} cases decoded fewer columns");
+    }
+
+    #[test]
+    fn band_decodes_decline_what_the_whole_decode_must_report() {
+        let good = test_jpeg(64, 32, Some((2, 2)), false, 1);
+        let all = |w: u32, _: u32| 0..w;
+        assert!(decode_jpeg_columns(&good, all).is_some());
+        assert!(
+            decode_jpeg_columns(&good[..good.len() / 2], all).is_none(),
+            "truncated"
+        );
+        assert!(decode_jpeg_columns(b"not a jpeg", all).is_none());
+        assert!(
+            decode_jpeg_columns(&jpeg_declaring(65500, 65500), all).is_none(),
+            "a bomb"
+        );
+        let rotated = std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/fixtures/tiny-clip-golden/images/exif_rotated.jpg"),
+        )
+        .unwrap();
+        assert!(
+            decode_jpeg_columns(&rotated, all).is_none(),
+            "EXIF orientation 6"
+        );
+    }
+
+    #[test]
+    fn resizing_a_band_matches_resizing_the_whole_image() {
+        let mut seed = 5u32;
+        let img = RgbImage::from_fn(301, 97, |_, _| {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            image::Rgb([(seed >> 24) as u8, (seed >> 16) as u8, (seed >> 8) as u8])
+        });
+        let hw = |height, width| SizeSpec::HeightWidth { height, width };
+        let cases = [
+            (
+                SizeSpec::ShortestEdge { shortest_edge: 24 },
+                hw(24, 24),
+                true,
+            ),
+            (
+                SizeSpec::ShortestEdge { shortest_edge: 150 },
+                hw(40, 60),
+                true,
+            ),
+            (hw(20, 30), hw(24, 16), true),
+            (hw(97, 301), hw(30, 100), false),
+        ];
+        for (size, crop_size, do_resize) in cases {
+            let config = PreprocessorConfig {
+                size,
+                crop_size,
+                do_resize,
+                ..PreprocessorConfig::default()
+            };
+            let p = Preprocessor::from_config(&config);
+            let cols = p.source_columns(img.width(), img.height());
+            let x0 = cols.start.saturating_sub(3);
+            let x1 = (cols.end + 5).min(img.width());
+            let band = Columns {
+                pixels: crop_rgb8(
+                    &img,
+                    Region {
+                        x: x0,
+                        y: 0,
+                        width: x1 - x0,
+                        height: img.height(),
+                    },
+                ),
+                x0,
+                full_width: img.width(),
+            };
+            assert_eq!(
+                p.resize_and_crop_columns(&band),
+                p.resize_and_crop_rgb8(&img),
+                "{config:?}"
+            );
+        }
     }
 
     #[test]

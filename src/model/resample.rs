@@ -187,6 +187,10 @@ impl Region {
         }
     }
 
+    fn columns32(&self) -> Range<u32> {
+        self.x..self.x + self.width
+    }
+
     fn columns(&self) -> Range<usize> {
         self.x as usize..(self.x + self.width) as usize
     }
@@ -223,14 +227,81 @@ pub fn resize_region_rgb8(
     filter: Filter,
     region: Region,
 ) -> RgbImage {
+    resize_plane(
+        &Plane::of(src),
+        src.dimensions(),
+        (width, height),
+        filter,
+        region,
+    )
+}
+
+/// The columns of a `in_width`-wide image that the columns `cols` of its resize to `out_width`
+/// (the whole resize, or [`resize_region_rgb8`]) read.
+pub fn source_columns(
+    in_width: u32,
+    out_width: u32,
+    filter: Filter,
+    cols: Range<u32>,
+) -> Range<u32> {
+    if in_width == out_width || cols.is_empty() {
+        return cols;
+    }
+    let c = precompute_coeffs(in_width as usize, out_width as usize, filter);
+    let span = c.input_span(&(cols.start as usize..cols.end as usize));
+    span.start as u32..span.end as u32
+}
+
+/// [`resize_region_rgb8`] of an image `full_width` wide of which only the columns
+/// `x0..x0 + band.width()` are given (every row): the same pixels, since every column that
+/// `region` reads ([`source_columns`]) must be in the band.
+///
+/// Panics if `region` is not inside `width` x `height`, or reads a column outside the band.
+pub fn resize_region_of_band(
+    band: &RgbImage,
+    x0: u32,
+    full_width: u32,
+    (width, height): (u32, u32),
+    filter: Filter,
+    region: Region,
+) -> RgbImage {
+    let needed = source_columns(full_width, width, filter, region.columns32());
+    assert!(
+        region.width == 0 || (x0 <= needed.start && needed.end <= x0 + band.width()),
+        "columns {needed:?} outside the band {x0}..{}",
+        x0 + band.width()
+    );
+    let plane = Plane {
+        pixels: Cow::Borrowed(band.as_raw()),
+        x0: x0 as usize,
+        y0: 0,
+        width: band.width() as usize,
+    };
+    resize_plane(
+        &plane,
+        (full_width, band.height()),
+        (width, height),
+        filter,
+        region,
+    )
+}
+
+/// [`resize_region_rgb8`] of an image of `(w0, h0)` pixels to `(width, height)`, from a plane
+/// holding (at least) the input pixels that the region reads.
+fn resize_plane(
+    whole: &Plane,
+    (w0, h0): (u32, u32),
+    (width, height): (u32, u32),
+    filter: Filter,
+    region: Region,
+) -> RgbImage {
     region.check_inside(width, height);
-    let (w0, h0) = (src.width() as usize, src.height() as usize);
+    let (w0, h0) = (w0 as usize, h0 as usize);
     let (w1, h1) = (width as usize, height as usize);
     let (cols, rows) = (region.columns(), region.rows());
     let out = if region.width == 0 || region.height == 0 {
         Plane::empty(cols.start, rows.start, cols.len(), rows.len())
     } else {
-        let whole = Plane::of(src);
         // Skip a pass whose axis keeps its size, as PIL does.
         let horizontal = (w1 != w0).then(|| precompute_coeffs(w0, w1, filter));
         let vertical = (h1 != h0).then(|| precompute_coeffs(h0, h1, filter));
@@ -238,15 +309,15 @@ pub fn resize_region_rgb8(
         let vertical_first = dh > 0 && dh > dw * 2;
         match (&horizontal, &vertical) {
             (Some(hc), Some(vc)) if vertical_first => {
-                let first = resample_vertical(&whole, vc, rows.clone(), hc.input_span(&cols));
+                let first = resample_vertical(whole, vc, rows.clone(), hc.input_span(&cols));
                 resample_horizontal(&first, hc, cols, rows)
             }
             (Some(hc), Some(vc)) => {
-                let first = resample_horizontal(&whole, hc, cols.clone(), vc.input_span(&rows));
+                let first = resample_horizontal(whole, hc, cols.clone(), vc.input_span(&rows));
                 resample_vertical(&first, vc, rows, cols)
             }
-            (Some(hc), None) => resample_horizontal(&whole, hc, cols, rows),
-            (None, Some(vc)) => resample_vertical(&whole, vc, rows, cols),
+            (Some(hc), None) => resample_horizontal(whole, hc, cols, rows),
+            (None, Some(vc)) => resample_vertical(whole, vc, rows, cols),
             (None, None) => whole.crop(cols, rows),
         }
     };
