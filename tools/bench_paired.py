@@ -54,14 +54,20 @@ ALL_PROBES = PROBES + [p for p in AGAINST if p not in PROBES]
 # Pairs of vlloc's own probes compared as the median of the rounds' differences (first - second):
 # the warm process against serve, and what the process start and the socket add to a warm locate.
 DIFFERENCES = [("locate/warm-cli", "locate/server"), ("locate/warm-cli", "locate/warm-scan")]
+# Pairs of vlloc's own rate probes compared as the median of the rounds' ratios (first / second):
+# the index pipeline (decoding and preprocessing included) as a share of the encoder alone.
+SHARES = [("index/pipeline", "vision/batch8")]
 # The goals of issue 17, checked on the intervals: (kind, probe, backend or second probe, bound,
 # what). "fraction": vlloc's time at most `bound` times the baseline's; "difference": vlloc's
-# first probe at most `bound` ms slower than its second.
+# first probe at most `bound` ms slower than its second; "share": vlloc's first rate at least
+# `bound` times its second.
 GOALS = [
     ("fraction", "locate/cold", "ort", 0.35, "one-shot `vlloc locate --scan` at most 0.35x the one-shot script's time"),
     ("fraction", "locate/warm-cli", "ort", 0.06, "`vlloc locate --warm` at most 0.06x the one-shot script's time"),
     ("difference", "locate/warm-cli", "locate/server", 10.0, "`vlloc locate --warm` within 10 ms of `vlloc serve`'s "
      "answer (`locate --server`)"),
+    ("share", "index/pipeline", "vision/batch8", 0.95, "the index pipeline at least 0.95x the encoder alone at "
+     "batch 8"),
 ]
 # Which probes each baseline answers (faiss: search only; torch's one-shot, about 7 s a run, is make bench's).
 BACKEND_PROBES = {"ort": set(PROBES), "torch": set(PROBES) - {"locate/cold"}, "faiss": {"search/10k", "search/1M"}}
@@ -196,11 +202,38 @@ def differences(results: dict, confidence: float) -> list[dict]:
     return rows
 
 
-def goals(summary: list[dict], diffs: list[dict], confidence: float) -> list[dict]:
+def shares(results: dict, confidence: float) -> list[dict]:
+    """Per pair of SHARES that both ran: vlloc's medians of each, and the median of the rounds'
+    ratios (first / second) with its sign-test interval."""
+    rows = []
+    for first, second in SHARES:
+        a, b = (results.get(p, {}).get("vlloc") for p in (first, second))
+        if a is None or b is None:
+            continue
+        ratios = [x / y for x, y in zip(a["values"], b["values"])]
+        lo, hi, achieved = median_interval(ratios, confidence)
+        rows.append({"probe": first, "over": second, "units": [a["unit"], b["unit"]], "rounds": len(ratios),
+                     "first": median(a["values"]), "second": median(b["values"]),
+                     "ratio": median(ratios), "low": lo, "high": hi, "confidence": achieved})
+    return rows
+
+
+def goals(summary: list[dict], diffs: list[dict], confidence: float, shared: list[dict] = ()) -> list[dict]:
     """The GOALS that were measured: the figure, its interval, and "met" (all of the interval meets
     the goal), "not met" (none of it does), "unclear" or "too few rounds"."""
     out = []
     for kind, probe, other, bound, what in GOALS:
+        if kind == "share":
+            row = next((r for r in shared if r["probe"] == probe and r["over"] == other), None)
+            if row is None:
+                continue
+            value, lo, hi = row["ratio"], row["low"], row["high"]
+            # An "at least" goal: met when the whole interval is at or above the bound.
+            status = ("too few rounds" if row["confidence"] < confidence else
+                      "met" if lo >= bound else "not met" if hi < bound else "unclear")
+            out.append({"goal": what, "kind": kind, "probe": probe, "other": other, "bound": bound, "unit": "x",
+                        "value": value, "low": lo, "high": hi, "rounds": row["rounds"], "status": status})
+            continue
         if kind == "fraction":
             row = next((r for r in summary if r["probe"] == probe and r["backend"] == other), None)
             if row is None:
@@ -220,16 +253,20 @@ def goals(summary: list[dict], diffs: list[dict], confidence: float) -> list[dic
     return out
 
 
-def goals_table(rows: list[dict], diffs: list[dict]) -> str:
+def goals_table(rows: list[dict], diffs: list[dict], shared: list[dict] = ()) -> str:
     out = []
+    for r in shared:
+        out.append(f"{r['probe']} / {r['over']}: {r['ratio']:.3f}x [{r['low']:.3f}, {r['high']:.3f}] over "
+                   f"{r['rounds']} rounds (medians {r['first']:.2f} {r['units'][0]} and {r['second']:.2f} "
+                   f"{r['units'][1]})")
     for d in diffs:
         out.append(f"{d['probe']} - {d['minus']}: {d['difference']:+.2f} {d['unit']} "
                    f"[{d['low']:+.2f}, {d['high']:+.2f}] over {d['rounds']} rounds "
                    f"(medians {d['first']:.2f} and {d['second']:.2f} {d['unit']})")
     for g in rows:
-        fmt = (lambda x: f"{x:.3f}") if g["kind"] == "fraction" else (lambda x: f"{x:+.2f}")
+        fmt = (lambda x: f"{x:.3f}") if g["kind"] in ("fraction", "share") else (lambda x: f"{x:+.2f}")
         how_far = ""
-        if g["status"] == "not met" and g["kind"] == "fraction":
+        if g["status"] == "not met" and g["kind"] in ("fraction", "share"):
             how_far = f"; {g['value'] / g['bound']:.2f}x the goal"
         elif g["status"] == "not met":
             how_far = f"; {g['value'] - g['bound']:+.2f}{g['unit']} beyond it"
@@ -340,17 +377,19 @@ def main() -> int:
             party.close()
     summary = summarise(results, backends, args.confidence)
     diffs = differences(results, args.confidence)
-    met = goals(summary, diffs, args.confidence)
+    shared = shares(results, args.confidence)
+    met = goals(summary, diffs, args.confidence, shared)
     header = (f"vlloc vs Python baselines, paired ({args.model}, {args.threads} threads, {args.rounds} rounds after a "
               f"warm-up; ratio > 1: vlloc faster; interval: {args.confidence:.0%} sign-test interval of the median "
               f"ratio)")
     print(table(summary, header))
-    if diffs or met:
-        print(goals_table(met, diffs))
+    if diffs or met or shared:
+        print(goals_table(met, diffs, shared))
     if args.json:
         args.json.write_text(json.dumps({"model": str(args.model), "threads": args.threads, "quick": args.quick,
                                          "rounds": args.rounds, "gap_s": args.gap, "results": results,
-                                         "summary": summary, "differences": diffs, "goals": met},
+                                         "summary": summary, "differences": diffs, "shares": shared,
+                                         "goals": met},
                                         indent=1) + "\n")
     return 0
 

@@ -108,6 +108,24 @@ def test_goals_are_met_only_when_the_whole_interval_meets_them():
     assert bench_paired.goals([], [], 0.9) == []
 
 
+def test_the_pipeline_share_is_the_median_of_the_rounds_ratios_and_an_at_least_goal():
+    results = {"vision/batch8": {"vlloc": {"unit": "images/s", "values": [20.0, 10.0, 21.0, 20.0, 19.0, 20.0]}},
+               "index/pipeline": {"vlloc": {"unit": "views/s", "values": [19.0, 9.6, 19.0, 19.6, 18.0, 19.8]}}}
+    (r,) = bench_paired.shares(results, 0.9)
+    # Ratios 0.95, 0.96, 0.905, 0.98, 0.947, 0.99: a slow round moves both sides, not the ratio.
+    assert (r["probe"], r["over"], r["rounds"]) == ("index/pipeline", "vision/batch8", 6)
+    assert r["ratio"] == pytest.approx((0.95 + 0.96) / 2)
+    assert (r["low"], r["high"]) == (pytest.approx(19.0 / 21.0), pytest.approx(0.99))
+    (g,) = bench_paired.goals([], [], 0.9, [r])
+    assert (g["kind"], g["status"]) == ("share", "unclear")
+    assert bench_paired.goals([], [], 0.9, [dict(r, low=0.95, high=0.99)])[0]["status"] == "met"
+    assert bench_paired.goals([], [], 0.9, [dict(r, low=0.85, high=0.93)])[0]["status"] == "not met"
+    text = bench_paired.goals_table(bench_paired.goals([], [], 0.9, [dict(r, low=0.85, high=0.93, ratio=0.9)]), [],
+                                    [r])
+    assert "index/pipeline / vision/batch8: 0.955x" in text and "0.900x [0.850, 0.930] (bound 0.95x): not met" in text
+    assert bench_paired.shares({"index/pipeline": results["index/pipeline"]}, 0.9) == []
+
+
 def test_asking_for_a_warm_probe_asks_for_the_cold_one_it_is_paired_with():
     assert bench_paired.with_baseline_probes(["text/p50", "locate/warm-cli", "locate/server"]) == \
         ["text/p50", "locate/cold", "locate/warm-cli", "locate/server"]
