@@ -917,11 +917,7 @@ mod tests {
 
     #[test]
     fn resizing_a_band_matches_resizing_the_whole_image() {
-        let mut seed = 5u32;
-        let img = RgbImage::from_fn(301, 97, |_, _| {
-            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            image::Rgb([(seed >> 24) as u8, (seed >> 16) as u8, (seed >> 8) as u8])
-        });
+        let img = noise_image(301, 97, 5);
         let hw = |height, width| SizeSpec::HeightWidth { height, width };
         let cases = [
             (
@@ -1029,13 +1025,17 @@ mod tests {
         assert_eq!(p.get_pixel(7, 5).0, [0, 0, 0]);
     }
 
-    #[test]
-    fn resizing_only_the_crop_matches_resizing_all_then_cropping() {
-        let mut seed = 11u32;
-        let img = RgbImage::from_fn(90, 41, |_, _| {
+    /// A `width` x `height` image of pseudo-random pixels (an LCG from `seed`).
+    fn noise_image(width: u32, height: u32, mut seed: u32) -> RgbImage {
+        RgbImage::from_fn(width, height, |_, _| {
             seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
             image::Rgb([(seed >> 24) as u8, (seed >> 16) as u8, (seed >> 8) as u8])
-        });
+        })
+    }
+
+    #[test]
+    fn resizing_only_the_crop_matches_resizing_all_then_cropping() {
+        let img = noise_image(90, 41, 11);
         let hw = |height, width| SizeSpec::HeightWidth { height, width };
         // (size, crop_size): crop inside the resized image, crop larger on one side and on
         // both (zero padding), no resize, no crop.

@@ -137,18 +137,23 @@ fn categories(answer: &Value) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// A calibrated synthetic building's index, its scan, and `vlloc serve` over it.
+fn calibrated_server(dir: &Path) -> (String, String, Served) {
+    let (data, index, _) = calibrated_setup(dir);
+    calibrate(&data, &index, &[]);
+    let i = index.to_str().unwrap().to_string();
+    let server = crate::util::serve(&["--index", &i]);
+    (i, scan_of(&data), server)
+}
+
 /// A calibrated synthetic building: each turn of a session answers as `/locate` with every
 /// turn so far, a bare "no" and a bare "yes" answer the question suggested first, and the
 /// session can be read back, deleted, and refused when unknown.
 #[test]
 fn a_session_answers_as_locate_with_all_its_turns_and_reads_bare_answers() {
     let dir = tempdir();
-    let (data, index, _) = calibrated_setup(dir.path());
-    calibrate(&data, &index, &[]);
-    let scan = scan_of(&data);
-    let i = index.to_str().unwrap();
-    let server = crate::util::serve(&["--index", i]);
-    let url = server.url.as_str();
+    let (index, scan, server) = calibrated_server(dir.path());
+    let (i, url) = (index.as_str(), server.url.as_str());
 
     // Every question the building allows, so that one answered would show if asked again.
     let (status, created) = call(
@@ -333,12 +338,8 @@ fn a_session_answers_as_locate_with_all_its_turns_and_reads_bare_answers() {
 #[test]
 fn a_turn_names_the_question_it_replies_to_and_brings_the_map() {
     let dir = tempdir();
-    let (data, index, _) = calibrated_setup(dir.path());
-    calibrate(&data, &index, &[]);
-    let scan = scan_of(&data);
-    let i = index.to_str().unwrap();
-    let server = crate::util::serve(&["--index", i]);
-    let url = server.url.as_str();
+    let (index, scan, server) = calibrated_server(dir.path());
+    let (i, url) = (index.as_str(), server.url.as_str());
     let settings = json!({"scan": scan, "top": 0, "suggest": 3});
     let turn =
         |id: &str, body: Value| call(url, "POST", &format!("/sessions/{id}/turns"), Some(&body));
