@@ -1216,13 +1216,7 @@ fn bench_calibration(locator: &Locator) -> vlloc::conversation::calibration::Cal
         annotated: None,
         fitted_on: FittedOn {
             data: "vlloc bench (not fitted)".into(),
-            views: 0,
-            dialogues: 0,
-            dialogue_log_likelihood: [0.0; 2],
-            pairs: 0,
-            visibility_log_loss: 0.0,
-            visibility_base_log_loss: 0.0,
-            annotated_log_loss: None,
+            ..FittedOn::default()
         },
     }
 }

@@ -101,8 +101,8 @@ impl Calibration {
     }
 }
 
-/// The data a calibration was fitted on.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The data a calibration was fitted on (the default: nothing, for a calibration made by hand).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FittedOn {
     /// The index and the facts file, as given.

@@ -515,16 +515,7 @@ mod tests {
                 },
                 categories: Default::default(),
             }),
-            fitted_on: FittedOn {
-                data: String::new(),
-                views: 0,
-                dialogues: 0,
-                dialogue_log_likelihood: [0.0; 2],
-                pairs: 0,
-                visibility_log_loss: 0.0,
-                visibility_base_log_loss: 0.0,
-                annotated_log_loss: None,
-            },
+            fitted_on: FittedOn::default(),
         };
         let r = read_turns(
             &["A hall. No window here.".to_string()],

@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
+use crate::sessions::pieces_of;
 use crate::util::{copy_of_tiny_model, run_ok, tempdir};
 
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
@@ -266,22 +267,6 @@ fn asked_first(driver: &Driver) -> String {
     v.as_str().unwrap().to_string()
 }
 
-/// The pieces of a locate document's `turns` from turn `k`: (evidence, text).
-fn pieces(doc: &Value, k: u64) -> Vec<(String, String)> {
-    doc["turns"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|t| t["part_of"] == k)
-        .map(|t| {
-            (
-                t["evidence"].as_str().unwrap().to_string(),
-                t["text"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect()
-}
-
 fn screenshots() -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/screenshots");
     std::fs::create_dir_all(&dir).unwrap();
@@ -474,7 +459,7 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     );
     let cli = locate_with(&["--asked", &denied], &[first, second, no]);
     assert_eq!(shown(&driver), views(&cli), "after the typed no");
-    assert_eq!(pieces(&cli, 2)[0].0, "against", "{}", cli["turns"]);
+    assert_eq!(pieces_of(&cli, 2)[0].0, "against", "{}", cli["turns"]);
     assert_eq!(
         driver.js(
             "return [...document.querySelectorAll('#turns > li:nth-child(3) .tag')].map(t => t.className)",
@@ -485,7 +470,7 @@ fn the_page_answers_like_locate_in_a_real_browser() {
     );
     let unasked = locate(&[first, second, no]);
     assert!(
-        pieces(&unasked, 2).is_empty(),
+        pieces_of(&unasked, 2).is_empty(),
         "without its question a bare no is no evidence: {}",
         unasked["turns"]
     );
@@ -523,10 +508,12 @@ fn the_page_answers_like_locate_in_a_real_browser() {
         &[first, second, &spelled_out, &yes],
     );
     assert_eq!(shown(&driver), views(&cli), "after the yes");
-    assert_eq!(pieces(&cli, 3)[0].0, "present", "{}", cli["turns"]);
+    assert_eq!(pieces_of(&cli, 3)[0].0, "present", "{}", cli["turns"]);
     let as_description = locate(&[first, second, no, &yes]);
     assert!(
-        pieces(&as_description, 3).iter().all(|(e, _)| e == "for"),
+        pieces_of(&as_description, 3)
+            .iter()
+            .all(|(e, _)| e == "for"),
         "read as a description, the yes would be evidence for: {}",
         as_description["turns"]
     );

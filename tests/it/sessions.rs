@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use crate::negation::{calibrate, calibrated_setup, scan_of};
+use crate::negation::{calibrate, calibrated_setup, locate_json, scan_of};
 use crate::util::{SMALL_SCANS, Served, image_dataset, run, run_err, run_ok, tempdir};
 
 fn agent() -> ureq::Agent {
@@ -111,7 +111,7 @@ fn assert_same_answer(a: &Value, b: &Value, what: &str) {
 }
 
 /// The pieces of an answer's `turns` that came from turn `k`: (evidence, text).
-fn pieces_of(answer: &Value, k: u64) -> Vec<(String, String)> {
+pub(crate) fn pieces_of(answer: &Value, k: u64) -> Vec<(String, String)> {
     answer["turns"]
         .as_array()
         .unwrap()
@@ -234,25 +234,20 @@ fn a_session_answers_as_locate_with_all_its_turns_and_reads_bare_answers() {
         .next()
         .expect("more questions");
     let answer = say(url, &id, "Yes, I do.");
-    let cli: Value = serde_json::from_str(&run_ok(&[
-        "locate",
-        "--index",
-        i,
-        "--scan",
+    let (cli, _) = locate_json(
+        Path::new(i),
         &scan,
-        "--top",
-        "0",
-        "--suggest",
-        "20",
-        "--json",
-        said[0],
-        said[1],
-        &denied,
-        "Yes, I do.",
-        "--asked",
-        &asked_next,
-    ]))
-    .unwrap();
+        &[
+            "--suggest",
+            "20",
+            said[0],
+            said[1],
+            &denied,
+            "Yes, I do.",
+            "--asked",
+            &asked_next,
+        ],
+    );
     assert_same_answer(&answer, &cli, "a bare yes");
     assert_eq!(answer["turns"], cli["turns"]);
     assert_eq!(pieces_of(&answer, 3)[0].0, "present");
@@ -371,23 +366,11 @@ fn a_turn_names_the_question_it_replies_to_and_brings_the_map() {
     let yes = "Yes, I do.";
     let (status, answer) = turn(&id, json!({"text": yes, "asked": suggested[1]}));
     assert_eq!(status, 200, "{answer}");
-    let cli: Value = serde_json::from_str(&run_ok(&[
-        "locate",
-        "--index",
-        i,
-        "--scan",
+    let (cli, _) = locate_json(
+        Path::new(i),
         &scan,
-        "--top",
-        "0",
-        "--suggest",
-        "3",
-        "--json",
-        first,
-        yes,
-        "--asked",
-        &suggested[1],
-    ]))
-    .unwrap();
+        &["--suggest", "3", first, yes, "--asked", &suggested[1]],
+    );
     assert_same_answer(&answer, &cli, "a yes to the second question");
     assert_eq!(answer["turns"], cli["turns"]);
     assert_eq!(pieces_of(&answer, 1)[0].0, "present");
