@@ -76,12 +76,12 @@ def embed_texts(path: Path, texts) -> "np.ndarray":
 
 
 def embed_images(path: Path, pixels) -> dict:
+    import numpy as np
+
     session = quantize_model._sessions(path)
     out = {}
     for scan, batch in pixels.items():
         rows = [session.run(["image_embeds"], {"pixel_values": batch[i:i + 8]})[0] for i in range(0, len(batch), 8)]
-        import numpy as np
-
         out[scan] = quantize_model._normalized(np.concatenate(rows))
     return out
 

@@ -126,15 +126,18 @@ def quantize_tower(src: Path, out: Path, op_types=DEFAULT_OP_TYPES, per_channel:
             model_in = Path(tmp) / "pre.onnx"
             # auto_merge: the text tower's causal mask leaves symbolic shape inference incomplete without it.
             quant_pre_process(str(src), str(model_in), auto_merge=True)
-        groups = quantisable_nodes(model_in, op_types)
-        unknown = set(keep_groups) - set(groups)
-        if unknown:
-            raise SystemExit(f"quantize_model: {src.name} has no layer group {', '.join(sorted(unknown))} "
-                             f"(it has: {', '.join(groups)})")
-        nodes_to_exclude = list(nodes_to_exclude or []) + [n for g in keep_groups for n in groups[g]]
+        nodes_to_exclude = list(nodes_to_exclude or [])
+        if keep_groups:
+            # Reading the graph's nodes loads the whole model once more: only when asked.
+            groups = quantisable_nodes(model_in, op_types)
+            unknown = set(keep_groups) - set(groups)
+            if unknown:
+                raise SystemExit(f"quantize_model: {src.name} has no layer group {', '.join(sorted(unknown))} "
+                                 f"(it has: {', '.join(groups)})")
+            nodes_to_exclude += [n for g in keep_groups for n in groups[g]]
         quantize_dynamic(str(model_in), str(out), op_types_to_quantize=list(op_types), per_channel=per_channel,
                          reduce_range=reduce_range, weight_type=QuantType[weight_type],
-                         nodes_to_exclude=list(nodes_to_exclude or []))
+                         nodes_to_exclude=nodes_to_exclude)
     before = _signature(onnx.load(str(src), load_external_data=False))
     after = _signature(onnx.load(str(out), load_external_data=False))
     if before != after:

@@ -18,6 +18,7 @@ TOOLS = Path(__file__).resolve().parents[1]
 ROOT = TOOLS.parent
 sys.path.insert(0, str(TOOLS))
 import bench_paired  # noqa: E402
+from vlloc_build import vlloc_binary  # noqa: E402 (tools/tests, on pytest's path)
 
 TINY = ROOT / "tests" / "fixtures" / "tiny-clip"
 
@@ -134,14 +135,6 @@ def test_asking_for_a_warm_probe_asks_for_the_cold_one_it_is_paired_with():
     assert set(bench_paired.AGAINST) <= set(bench_paired.ALL_PROBES)
 
 
-def vlloc_binary() -> Path | None:
-    # The debug build first: `make test` has just built it, so it has every probe; a release
-    # build may be older than the probes asked for.
-    for profile in ("debug", "release"):
-        exe = ROOT / "target" / profile / "vlloc"
-        if exe.is_file():
-            return exe
-    return None
 
 
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
@@ -161,15 +154,21 @@ def test_every_party_comes_right_after_every_other_equally_often():
         assert len(places) == len(names) ** 2 and len(set(places.values())) == 1, places
 
 
-def test_one_paired_round_against_onnxruntime_on_the_tiny_model(tmp_path):
+def one_round(tmp_path, backends: str, probes: str, *extra: str, timeout: int = 300):
+    """One round of bench_paired.py on the tiny model with `vlloc_binary()`: the finished process
+    (exit status checked) and the report it wrote."""
     out = tmp_path / "paired.json"
     run = subprocess.run(
         [sys.executable, str(TOOLS / "bench_paired.py"), str(TINY), "--vlloc", str(vlloc_binary()),
-         "--python", sys.executable, "--backends", "ort", "--probes", "text/p50,vision/batch1",
+         "--python", sys.executable, "--backends", backends, "--probes", probes, *extra,
          "--rounds", "1", "--threads", "1", "--gap", "0", "--json", str(out)],
-        capture_output=True, text=True, timeout=300)
+        capture_output=True, text=True, timeout=timeout)
     assert run.returncode == 0, run.stderr
-    report = json.loads(out.read_text())
+    return run, json.loads(out.read_text())
+
+
+def test_one_paired_round_against_onnxruntime_on_the_tiny_model(tmp_path):
+    run, report = one_round(tmp_path, "ort", "text/p50,vision/batch1")
     for probe, unit in (("text/p50", "ms"), ("vision/batch1", "images/s")):
         for party in ("vlloc", "ort"):
             cell = report["results"][probe][party]
@@ -200,14 +199,7 @@ TINY_INT8 = ROOT / "tests" / "fixtures" / "tiny-clip-int8"
 
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
 def test_one_paired_round_of_int8_beside_fp32_on_the_tiny_models(tmp_path):
-    out = tmp_path / "paired.json"
-    run = subprocess.run(
-        [sys.executable, str(TOOLS / "bench_paired.py"), str(TINY), "--vlloc", str(vlloc_binary()),
-         "--python", sys.executable, "--backends", "", "--probes", "text/p50",
-         "--int8", str(TINY_INT8), "--rounds", "1", "--threads", "1", "--gap", "0", "--json", str(out)],
-        capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr
-    report = json.loads(out.read_text())
+    run, report = one_round(tmp_path, "", "text/p50", "--int8", str(TINY_INT8))
     assert [r["probe"] for r in report["int8"]] == ["text/p50"]
     assert report["int8"][0]["fp32"] > 0 and report["int8"][0]["int8"] > 0
     assert "int8 against fp32" in run.stdout
@@ -215,14 +207,7 @@ def test_one_paired_round_of_int8_beside_fp32_on_the_tiny_models(tmp_path):
 
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
 def test_one_paired_round_of_the_command_line_probes_on_the_tiny_model(tmp_path):
-    out = tmp_path / "paired.json"
-    run = subprocess.run(
-        [sys.executable, str(TOOLS / "bench_paired.py"), str(TINY), "--vlloc", str(vlloc_binary()),
-         "--python", sys.executable, "--backends", "ort", "--probes", "locate/warm-cli,locate/server",
-         "--rounds", "1", "--threads", "1", "--gap", "0", "--json", str(out)],
-        capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, run.stderr
-    report = json.loads(out.read_text())
+    run, report = one_round(tmp_path, "ort", "locate/warm-cli,locate/server", timeout=600)
     assert set(report["results"]["locate/cold"]) == {"vlloc", "ort"}
     for probe in ("locate/cold", "locate/warm-cli", "locate/server"):
         cell = report["results"][probe]["vlloc"]

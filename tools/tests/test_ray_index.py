@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from vlloc_build import vlloc_binary  # tools/tests is on pytest's path
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "tools" / "ray_index.py"
@@ -28,13 +29,6 @@ VOLATILE = {"ingested_at", "created_at", "started_at", "committed_at", "summary"
 ray = pytest.importorskip("ray", reason="Ray is not installed (make venv-ray)")
 
 
-def vlloc_binary() -> Path | None:
-    # The debug build first: the one `cargo test` builds has the failpoints the kill test uses.
-    for profile in ("debug", "release"):
-        exe = ROOT / "target" / profile / "vlloc"
-        if exe.is_file():
-            return exe
-    return None
 
 
 VLLOC = vlloc_binary()
