@@ -154,3 +154,17 @@ CREATE TABLE objects (
     x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
     PRIMARY KEY (scan, ord)
 ) STRICT;
+
+-- migration 4
+-- The text vectors of the phrases vlloc's questions ask about ("a mirror", "a kitchen"):
+-- the vocabulary of each indexed building, encoded once by `vlloc index` (or `vlloc merge
+-- --model`) with the index's model, so that a suggestion scores stored vectors instead of
+-- running the text tower. A vector is a function of the model and the phrase alone, so
+-- rows are keyed by both, shared between scans, and never change. A phrase without a row
+-- is encoded when it is first asked about.
+CREATE TABLE phrase_vectors (
+    model TEXT NOT NULL REFERENCES models(fingerprint),
+    phrase TEXT NOT NULL,
+    vector BLOB NOT NULL,           -- dim little-endian f32, L2-normalised
+    PRIMARY KEY (model, phrase)
+) STRICT;

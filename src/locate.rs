@@ -17,6 +17,7 @@
 //! softmax), then ranked across scans by fused log-probability; it is always exact (the HNSW
 //! graph answers one query vector). Rooms across scans are summed over the views returned
 //! (every view with `top` 0), so with a smaller `top` a room's mass is a lower bound.
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
@@ -320,8 +321,7 @@ pub struct LocateResult {
 }
 
 /// Questions per (scan, pooling), shared by a locator's clones of one snapshot.
-type QuestionCache =
-    Arc<std::sync::Mutex<std::collections::HashMap<(String, Pooling), Arc<Vec<Question>>>>>;
+type QuestionCache = Arc<std::sync::Mutex<HashMap<(String, Pooling), Arc<Vec<Question>>>>>;
 
 /// A loaded text encoder and index snapshot (both shared: a server swaps snapshots).
 #[derive(Clone)]
@@ -730,8 +730,8 @@ impl Locator {
     }
 
     /// The questions that can be asked about `scan` ([`asking::vocabulary`]) with their q
-    /// over its views: encoded and computed on the first suggestion for the scan, then kept
-    /// for this snapshot.
+    /// over its views: computed on the first suggestion for the scan from the index's phrase
+    /// vectors (encoding only the phrases it has none for), then kept for this snapshot.
     fn questions(
         &self,
         scan: &str,
@@ -747,12 +747,9 @@ impl Locator {
         {
             return Ok(Arc::clone(q));
         }
-        let questions = building_questions(
-            &self.encoder,
-            &self.snapshot.scans[scan],
-            calibration,
-            pooling,
-        )?;
+        let slice = &self.snapshot.scans[scan];
+        let stored = stored_phrase_vectors(&self.index, &self.snapshot, slice, calibration)?;
+        let questions = building_questions(&self.encoder, slice, calibration, pooling, &stored)?;
         let questions = Arc::new(questions);
         self.questions
             .lock()
@@ -1381,24 +1378,61 @@ pub fn calibration_for(
 }
 
 /// The questions that can be asked about `slice`'s building ([`asking::vocabulary`]), each
-/// with its q over the views ([`Question::new`]), the phrases encoded in batches.
+/// with its q over the views ([`Question::new`]). A phrase's vector comes from `stored` (the
+/// index's phrase vectors, [`stored_phrase_vectors`]) when it is there; the others are
+/// encoded, in batches.
 pub fn building_questions(
     encoder: &TextEncoder,
     slice: &ScanSlice,
     calibration: &Calibration,
     pooling: Pooling,
+    stored: &HashMap<String, Vec<f32>>,
 ) -> Result<Vec<Question>, ModelError> {
-    let names = asking::vocabulary(&slice.scan, calibration);
-    let phrases: Vec<String> = names.iter().map(|n| evidence::phrase_of(n)).collect();
-    let (_, embeddings) = encoder.encode_texts(&phrases)?;
-    Ok(names
+    let phrases = asking::phrases(&slice.scan, Some(calibration));
+    let missing: Vec<String> = phrases
         .iter()
-        .zip(embeddings.rows())
-        .filter_map(|(name, vector)| {
+        .map(|(_, phrase)| phrase)
+        .filter(|phrase| !stored.contains_key(*phrase))
+        .cloned()
+        .collect();
+    let mut encoded = HashMap::new();
+    if !missing.is_empty() {
+        let (_, embeddings) = encoder.encode_texts(&missing)?;
+        encoded.extend(
+            missing
+                .into_iter()
+                .zip(embeddings.rows().map(<[f32]>::to_vec)),
+        );
+    }
+    Ok(phrases
+        .iter()
+        .filter_map(|(name, phrase)| {
+            let vector = stored.get(phrase).or_else(|| encoded.get(phrase))?;
             let cosines = score_views(slice, vector, pooling);
             Question::new(name, cosines, calibration, &slice.scan)
         })
         .collect())
+}
+
+/// The index's stored vectors of the phrases `slice`'s questions ask about, for the
+/// snapshot's model (empty where `vlloc index` stored none: an index from before them, or
+/// a merge given no model).
+pub fn stored_phrase_vectors(
+    index: &Path,
+    snapshot: &Snapshot,
+    slice: &ScanSlice,
+    calibration: &Calibration,
+) -> Result<HashMap<String, Vec<f32>>, StoreError> {
+    let phrases: Vec<String> = asking::phrases(&slice.scan, Some(calibration))
+        .into_iter()
+        .map(|(_, phrase)| phrase)
+        .collect();
+    let model = &snapshot.config.model;
+    Ok(IndexReader::open(index)?.catalog().phrase_vectors(
+        &model.fingerprint,
+        model.dim,
+        &phrases,
+    )?)
 }
 
 /// Each view's room for the gain over rooms: its region, or a room of its own.

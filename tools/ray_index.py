@@ -6,7 +6,8 @@ paths (shared storage). Task I runs `vlloc index --shard I/N --bundle BUNDLES/sh
 subprocess, holding --cpus-per-shard CPUs (or one GPU and `--device cuda` with --gpu); Ray
 retries a task whose worker or vlloc process died (--retries), and vlloc resumes the
 unfinished bundle it left. When every shard has its bundle, the driver runs `vlloc merge
---index INDEX BUNDLES/shard-*`: one new generation, the same bytes as one `vlloc index` run.
+--index INDEX --model MODEL BUNDLES/shard-*`: one new generation, the same bytes as one
+`vlloc index` run, with the buildings' question phrases encoded as `vlloc index` encodes them.
 A shard that still fails after its retries is reported with its stderr's tail, and nothing
 is merged; rerunning the same command redoes only the shards without a finished bundle.
 
@@ -200,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ray_index: {len(failed)} shard(s) failed; nothing merged. Rerun the same command "
               "to redo only them.", file=sys.stderr)
         return 2
-    merge = [args.vlloc, "merge", "--index", str(args.index), "--json", *map(str, bundles)]
+    merge = [args.vlloc, "merge", "--index", str(args.index), "--model", str(args.model),
+             "--json", *map(str, bundles)]
     print(f"ray_index: merging {len(bundles)} bundle(s) into {args.index}", flush=True)
     proc = subprocess.run(merge, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     sys.stderr.write(proc.stderr.decode("utf-8", "replace")[-TAIL_CHARS:])

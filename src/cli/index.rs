@@ -149,13 +149,14 @@ pub fn run(args: IndexArgs) -> Result<()> {
         args.output.json,
         || {
             format!(
-                "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
+                "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed; {} question phrases encoded; in {:.1} s ({:.1} views/s)",
                 summary.generation,
                 summary.scans,
                 summary.views,
                 summary.indexed,
                 summary.skipped,
                 summary.failed,
+                summary.phrases,
                 summary.seconds,
                 summary.views_per_second
             )

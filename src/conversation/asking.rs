@@ -17,7 +17,8 @@
 //!
 //! What can be asked about a building ([`vocabulary`]) and each question's q over its views
 //! ([`Question::new`], from the phrase's CLIP scores through the same curve a "yes" is
-//! weighed by) are computed once per scan; [`rank`] then orders them for a posterior.
+//! weighed by) are computed once per scan, the phrases' text vectors stored by `vlloc index`
+//! ([`phrases`] is what it encodes); [`rank`] then orders them for a posterior.
 use super::calibration::Calibration;
 use super::evidence::{self, Polarity, Term};
 use crate::dataset::Scan;
@@ -82,8 +83,8 @@ pub fn is_room_type(name: &str) -> bool {
 
 /// What can be asked about in `scan`: its annotated objects' categories (raw and mpcat40
 /// names, without the catch-alls) and its room types when it has objects, else the
-/// categories the calibration has curves for; sorted, without repeats.
-pub fn vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
+/// categories the calibration has curves for (none without one); sorted, without repeats.
+pub fn vocabulary(scan: &Scan, calibration: Option<&Calibration>) -> Vec<String> {
     const CATCH_ALLS: [&str; 7] = [
         "misc",
         "objects",
@@ -94,7 +95,9 @@ pub fn vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
         "unlabeled",
     ];
     let mut names: Vec<String> = if scan.objects.is_empty() {
-        calibration.visibility.categories.keys().cloned().collect()
+        calibration
+            .map(|c| c.visibility.categories.keys().cloned().collect())
+            .unwrap_or_default()
     } else {
         scan.objects
             .iter()
@@ -108,6 +111,18 @@ pub fn vocabulary(scan: &Scan, calibration: &Calibration) -> Vec<String> {
     names.sort();
     names.dedup();
     names
+}
+
+/// Each of `scan`'s [`vocabulary`] with the phrase a question about it says (and whose
+/// text vector it is scored by): (category, phrase).
+pub fn phrases(scan: &Scan, calibration: Option<&Calibration>) -> Vec<(String, String)> {
+    vocabulary(scan, calibration)
+        .into_iter()
+        .map(|name| {
+            let phrase = evidence::phrase_of(&name);
+            (name, phrase)
+        })
+        .collect()
 }
 
 /// The questions worth asking over the posterior `p` (over the scan's views; `rooms` as in

@@ -281,7 +281,16 @@ impl<'a> Simulation<'a> {
         if self.questions.contains_key(scan) {
             return Ok(());
         }
-        let questions = building_questions(self.encoder, slice, self.calibration, Pooling::Max)?;
+        // Encoded here rather than read from the index: once per building over all its
+        // queries, and the same vectors (the tests hold stored and encoded ones equal).
+        let none_stored = HashMap::new();
+        let questions = building_questions(
+            self.encoder,
+            slice,
+            self.calibration,
+            Pooling::Max,
+            &none_stored,
+        )?;
         self.questions.insert(scan.to_string(), questions);
         Ok(())
     }

@@ -18,6 +18,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{IndexError, build_hnsw};
+use crate::model::ModelDir;
 use crate::store::bundle::Bundle;
 use crate::store::index_dir::{Failure, SegmentWrite, ViewVectors, Writer};
 
@@ -43,6 +44,8 @@ pub struct MergeSummary {
     pub views: usize,
     /// Views without a vector.
     pub failed: usize,
+    /// Question phrases encoded and stored (with a model; see [`merge`]).
+    pub phrases: usize,
     /// Wall time until the generation was committed, seconds.
     pub seconds: f64,
     /// Wall time of the HNSW graph's build after the commit (the same build `vlloc index`
@@ -59,8 +62,16 @@ pub struct MergeSummary {
     pub warnings: Vec<String>,
 }
 
-/// Merges `bundles` into a new generation of the index at `index` (created if new).
-pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexError> {
+/// Merges `bundles` into a new generation of the index at `index` (created if new). With
+/// `model` (the bundles' model, checked by fingerprint) the merged buildings' question
+/// phrases are encoded with it, on `threads` threads, and stored as `vlloc index` stores
+/// them; without, suggestions encode them when first asked.
+pub fn merge(
+    index: &Path,
+    bundles: &[PathBuf],
+    model: Option<&Path>,
+    threads: usize,
+) -> Result<MergeSummary, IndexError> {
     let started = Instant::now();
     if bundles.is_empty() || bundles.len() > MAX_BUNDLES {
         return Err(IndexError::Options(format!(
@@ -73,6 +84,7 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
         .map(|b| Bundle::open(b))
         .collect::<Result<Vec<_>, _>>()?;
     check_same_config(&opened)?;
+    let model = model.map(|dir| phrase_model(dir, &opened[0])).transpose()?;
     let (chosen, deduplicated) = choose_scans(&opened)?;
     // Every file of every bundle, taken or deduplicated: a damaged bundle is refused whole.
     for bundle in &opened {
@@ -94,12 +106,14 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
         reused: 0,
         views: 0,
         failed: 0,
+        phrases: 0,
         seconds: 0.0,
         hnsw_seconds: 0.0,
         failures: Vec::new(),
         hnsw: None,
         warnings: shard_warnings(&opened),
     };
+    let mut merged_scans = Vec::new();
     // Scan order by id, as `vlloc index --all` takes them, so the catalog's rows come out the same.
     for &(b, i) in chosen.values() {
         let written = opened[b].load_scan(i).and_then(|loaded| {
@@ -114,7 +128,11 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
                 }
             }
             summary.views += loaded.views.len();
-            writer.write_scan(&loaded.scan, loaded.distances, loaded.views)
+            let written = writer.write_scan(&loaded.scan, loaded.distances, loaded.views);
+            if model.is_some() {
+                merged_scans.push(loaded.scan);
+            }
+            written
         });
         match written {
             Ok(SegmentWrite::Written) => summary.written += 1,
@@ -126,6 +144,22 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
         }
     }
     summary.failed = summary.failures.len();
+    if let Some(model) = &model {
+        let added = super::phrases::add_missing(
+            &mut writer,
+            model,
+            &merged_scans,
+            threads,
+            &mut summary.warnings,
+        );
+        match added {
+            Ok(n) => summary.phrases = n,
+            Err(e) => {
+                writer.abort()?;
+                return Err(e);
+            }
+        }
+    }
     summary.seconds = started.elapsed().as_secs_f64();
     crate::store::failpoint::hit("merge-before-commit");
     let record = serde_json::json!({ "merge": &summary, "from": bundles });
@@ -139,6 +173,22 @@ pub fn merge(index: &Path, bundles: &[PathBuf]) -> Result<MergeSummary, IndexErr
 }
 
 /// Refuses bundles that disagree on the model, the view mode or the dtype, naming both.
+/// The model at `dir`, if it is the one `bundle` was encoded with.
+fn phrase_model(dir: &Path, bundle: &Bundle) -> Result<ModelDir, IndexError> {
+    let model = ModelDir::open(dir)?;
+    let theirs = &bundle.config().model.fingerprint;
+    if model.fingerprint()? != theirs.as_str() {
+        return Err(IndexError::Merge(format!(
+            "--model {}: model {} is not the one the bundles were encoded with ({}, \
+             fingerprint {theirs}); give that model, or no --model",
+            dir.display(),
+            model.fingerprint()?,
+            bundle.config().model.name,
+        )));
+    }
+    Ok(model)
+}
+
 fn check_same_config(bundles: &[Bundle]) -> Result<(), IndexError> {
     let first = &bundles[0];
     let a = first.config();

@@ -20,6 +20,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 pub mod merge;
+mod phrases;
 pub mod prepare;
 pub mod shard;
 pub mod verify;
@@ -121,9 +122,13 @@ pub struct IndexSummary {
     pub skipped: usize,
     /// Views without a vector.
     pub failed: usize,
+    /// Question phrases encoded and stored (those the index did not hold yet; see
+    /// [`crate::store::catalog::Catalog::phrase_vectors`]).
+    pub phrases: usize,
     /// Wall time, seconds.
     pub seconds: f64,
-    /// Encoded views per second.
+    /// Encoded views per second, over the run until its views were done (without the
+    /// phrases).
     pub views_per_second: f64,
     /// The views without a vector, with why.
     pub failures: Vec<Failure>,
@@ -189,6 +194,7 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         indexed: 0,
         skipped: 0,
         failed: 0,
+        phrases: 0,
         seconds: 0.0,
         views_per_second: 0.0,
         failures: Vec::new(),
@@ -208,8 +214,16 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     summary.failed = counts.failures.len();
     summary.skipped = counts.views - counts.indexed - summary.failed;
     summary.failures = counts.failures;
+    let encoding = started.elapsed().as_secs_f64();
+    summary.views_per_second = summary.indexed as f64 / encoding.max(1e-9);
+    summary.phrases = phrases::add_missing(
+        &mut writer,
+        &model,
+        &scans,
+        options.threads,
+        &mut summary.warnings,
+    )?;
     summary.seconds = started.elapsed().as_secs_f64();
-    summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
     crate::store::failpoint::hit("before-commit");
     let commit = writer.commit(&serde_json::to_value(&summary).unwrap_or_default())?;
     summary.generation = commit.generation;

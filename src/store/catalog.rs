@@ -9,7 +9,7 @@
 //! Every SQL statement of the store is in this file: [`super::index_dir`] keeps its
 //! generations, segments and configuration through the methods of the second `impl Catalog`
 //! block, which name what they do and say which transaction they run in.
-use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -130,6 +130,15 @@ pub fn schema_version() -> i64 {
     migrations().last().map_or(0, |m| m.0)
 }
 
+/// The oldest schema a reader reads as it is. The migrations after it only add tables of
+/// derived data a reader does without (migration 4's phrase vectors: suggestions then
+/// encode their phrases), so an index built by the previous release stays readable on
+/// read-only storage; an older one needs a writer to upgrade it.
+pub(crate) const OLDEST_READABLE: i64 = 3;
+
+/// The first schema with the `phrase_vectors` table.
+pub(crate) const PHRASE_VECTORS_SINCE: i64 = 4;
+
 impl Catalog {
     /// Opens (creating if needed) a catalog file and brings its schema up to date.
     pub fn open(path: &Path) -> Result<Catalog, CatalogError> {
@@ -143,8 +152,8 @@ impl Catalog {
     /// its shared-memory index, through which a reader sees a writer's commits) if no
     /// connection has; a reader that must leave even those alone is `vlloc verify`'s
     /// [`Catalog::open_to_verify`], which cannot follow later commits.
-    /// An empty file, a file of an older schema (which only a writer upgrades) and a newer
-    /// one are refused with what to do.
+    /// An empty file, a file of a schema older than [`OLDEST_READABLE`] (which only a
+    /// writer upgrades) and a newer one are refused with what to do.
     pub fn open_read_only(path: &Path) -> Result<Catalog, CatalogError> {
         use rusqlite::OpenFlags;
         let flags = OpenFlags::SQLITE_OPEN_READ_ONLY
@@ -190,7 +199,7 @@ impl Catalog {
                 supported,
             });
         }
-        if found < supported {
+        if found < OLDEST_READABLE {
             return Err(CatalogError::Corrupt {
                 path: path.to_path_buf(),
                 reason: if found == 0 {
@@ -486,11 +495,7 @@ impl Catalog {
             return Ok(None);
         };
         let n = n as usize;
-        let values: Vec<f32> = bytes
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        DistMatrix::from_raw(n, values)
+        DistMatrix::from_raw(n, le_floats(&bytes))
             .map(Some)
             .ok_or_else(|| CatalogError::Corrupt {
                 path: self.path.clone(),
@@ -907,6 +912,68 @@ impl Catalog {
             .map_err(|e| sqlite(&self.path, e))
     }
 
+    /// The stored vectors of those of `phrases` that have one for `model` (see
+    /// `phrase_vectors` in schema.sql), by phrase; none from a catalog older than the table.
+    /// A row whose length is not `dim` floats is refused as corrupt.
+    pub fn phrase_vectors(
+        &self,
+        model: &str,
+        dim: usize,
+        phrases: &[String],
+    ) -> Result<HashMap<String, Vec<f32>>, CatalogError> {
+        if self.user_version()? < PHRASE_VECTORS_SINCE {
+            return Ok(HashMap::new());
+        }
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare_cached("SELECT vector FROM phrase_vectors WHERE model = ?1 AND phrase = ?2")
+            .map_err(s)?;
+        let mut out = HashMap::new();
+        for phrase in phrases {
+            let Some(blob) = stmt
+                .query_row(params![model, phrase], |r| r.get::<_, Vec<u8>>(0))
+                .optional()
+                .map_err(s)?
+            else {
+                continue;
+            };
+            if blob.len() != dim * 4 {
+                return Err(CatalogError::Corrupt {
+                    path: self.path.clone(),
+                    reason: format!(
+                        "the phrase vector of {phrase:?} is {} bytes, not {dim} floats",
+                        blob.len()
+                    ),
+                });
+            }
+            out.insert(phrase.clone(), le_floats(&blob));
+        }
+        Ok(out)
+    }
+
+    /// Stores `vectors` (phrase, L2-normalised vector) for `model`, keeping any row already
+    /// there (the same phrase and model give the same vector). Runs in the caller's
+    /// transaction.
+    pub fn store_phrase_vectors(
+        &self,
+        model: &str,
+        vectors: &[(String, Vec<f32>)],
+    ) -> Result<(), CatalogError> {
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare_cached(
+                "INSERT OR IGNORE INTO phrase_vectors (model, phrase, vector) VALUES (?1, ?2, ?3)",
+            )
+            .map_err(s)?;
+        for (phrase, vector) in vectors {
+            let blob: Vec<u8> = vector.iter().flat_map(|x| x.to_le_bytes()).collect();
+            stmt.execute(params![model, phrase, blob]).map_err(s)?;
+        }
+        Ok(())
+    }
+
     /// Marks `generation` committed now, with the run's summary.
     pub fn mark_committed(&self, generation: i64, summary: &str) -> Result<(), CatalogError> {
         self.conn
@@ -1191,6 +1258,14 @@ pub(crate) fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
     ))
 }
 
+/// `bytes` as little-endian f32s (a trailing partial float is dropped).
+fn le_floats(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
 fn sqlite(path: &Path, source: rusqlite::Error) -> CatalogError {
     CatalogError::Sqlite {
         path: path.to_path_buf(),
@@ -1287,6 +1362,51 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
     fn the_immutable_uri_escapes_what_sqlite_would_read_as_syntax() {
         let uri = immutable_uri(Path::new("/a b/c?d#e%f.sqlite")).unwrap();
         assert_eq!(uri, "file:/a%20b/c%3Fd%23e%25f.sqlite?immutable=1");
+    }
+
+    #[test]
+    fn phrase_vectors_round_trip_keep_the_first_row_and_refuse_a_wrong_length() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let mut c = Catalog::open(&path).unwrap();
+        let model = ModelInfo {
+            name: "m".into(),
+            fingerprint: "f".repeat(64),
+            dim: 2,
+            logit_scale: 100.0,
+        };
+        c.begin_generation(&model).unwrap();
+        let fp = &model.fingerprint;
+        let v = vec![("a mirror".to_string(), vec![0.6, 0.8])];
+        c.store_phrase_vectors(fp, &v).unwrap();
+        c.store_phrase_vectors(fp, &[("a mirror".to_string(), vec![1.0, 0.0])])
+            .unwrap();
+        let asked = ["a mirror".to_string(), "a sofa".to_string()];
+        let got = c.phrase_vectors(fp, 2, &asked).unwrap();
+        assert_eq!(got.len(), 1, "only what is stored");
+        assert_eq!(got["a mirror"], vec![0.6, 0.8], "the first row stays");
+        assert!(
+            c.phrase_vectors(&"0".repeat(64), 2, &asked)
+                .unwrap()
+                .is_empty()
+        );
+        let e = c.phrase_vectors(fp, 3, &asked).unwrap_err().to_string();
+        assert!(e.contains("\"a mirror\" is 8 bytes, not 3 floats"), "{e}");
+        // A reader reads a catalog of the schema before the table, which has none.
+        drop(c);
+        let c = Catalog::open(&path).unwrap();
+        c.conn.execute_batch("DROP TABLE phrase_vectors").unwrap();
+        c.conn.pragma_update(None, "user_version", 3).unwrap();
+        drop(c);
+        let r = Catalog::open_read_only(&path).unwrap();
+        assert!(r.phrase_vectors(fp, 2, &asked).unwrap().is_empty());
+        assert!(r.all_phrase_vectors().unwrap().is_empty());
+        drop(r);
+        // And a writer upgrades it.
+        let c = Catalog::open(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        c.store_phrase_vectors(fp, &v).unwrap();
+        assert_eq!(c.phrase_vectors(fp, 2, &asked).unwrap().len(), 1);
     }
 
     #[test]

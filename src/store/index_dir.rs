@@ -91,6 +91,7 @@ pub struct Writer {
     failures: Vec<Failure>,
     open_files: HashMap<String, Option<Arc<VectorFile>>>,
     model_location: Option<ModelLocation>,
+    phrase_vectors: Vec<(String, Vec<f32>)>,
 }
 
 /// Decodes a hex sha256 fingerprint.
@@ -183,12 +184,45 @@ impl Writer {
             failures: Vec::new(),
             open_files: HashMap::new(),
             model_location: None,
+            phrase_vectors: Vec::new(),
         })
     }
 
     /// Records where the model lives (stored at commit).
     pub fn set_model_location(&mut self, location: ModelLocation) {
         self.model_location = Some(location);
+    }
+
+    /// Those of `phrases` the index holds no vector of for its model yet.
+    pub fn phrases_without_vectors(&self, phrases: &[String]) -> Result<Vec<String>, StoreError> {
+        let model = &self.config.model;
+        let stored = self
+            .catalog
+            .phrase_vectors(&model.fingerprint, model.dim, phrases)?;
+        Ok(phrases
+            .iter()
+            .filter(|p| !stored.contains_key(*p))
+            .cloned()
+            .collect())
+    }
+
+    /// Adds question phrases' vectors (phrase, L2-normalised vector from this index's
+    /// model), stored by the commit in its transaction.
+    pub fn add_phrase_vectors(
+        &mut self,
+        vectors: impl IntoIterator<Item = (String, Vec<f32>)>,
+    ) -> Result<(), StoreError> {
+        let dim = self.config.model.dim;
+        for (phrase, vector) in vectors {
+            if vector.len() != dim {
+                return Err(StoreError::Invalid(format!(
+                    "the vector of the phrase {phrase:?} has {} values; the index's model has {dim}",
+                    vector.len()
+                )));
+            }
+            self.phrase_vectors.push((phrase, vector));
+        }
+        Ok(())
     }
 
     /// The generation this run writes.
@@ -342,6 +376,7 @@ impl Writer {
         for f in &self.failures {
             catalog.record_failure(generation, f)?;
         }
+        catalog.store_phrase_vectors(&self.config.model.fingerprint, &self.phrase_vectors)?;
         let c = &self.config;
         for (key, value) in [
             ("model", c.model.fingerprint.clone()),

@@ -7,7 +7,8 @@
 //! - the catalog: SQLite's `integrity_check` and `foreign_key_check`, the schema version,
 //!   `index_config`, the generations' states, and vlloc's own rules: each scan of the live
 //!   generation has its metadata, views and distance matrix, and its segment lists exactly
-//!   those views; each segment's rows are laid out view after view;
+//!   those views; each segment's rows are laid out view after view; each question phrase
+//!   vector of the index's model has its dimension, finite values and norm 1;
 //! - every segment the catalog records (those of the live generation, of the previous one
 //!   kept for readers still using it, and those a killed run left for the next to reuse):
 //!   the file exists, its header parses and agrees with the catalog (rows, dim, dtype, model
@@ -24,8 +25,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::catalog::inspect::{GenerationRow, GenerationScanRow, SegmentRow, SegmentViewRow};
-use super::catalog::{Catalog, CatalogError, schema_version};
+use super::catalog::inspect::{
+    GenerationRow, GenerationScanRow, PhraseVectorRow, SegmentRow, SegmentViewRow,
+};
+use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, schema_version};
 use super::error::StoreError;
 use super::index_dir::{CATALOG_FILE, VECTORS_DIR};
 use super::vectors::{Dtype, Header, VectorFile};
@@ -335,6 +338,10 @@ impl Verifier<'_> {
         )?;
         let committed = generations.iter().any(|g| g.state == "committed");
         let config = self.check_config(committed)?;
+        if let Some(c) = &config {
+            let rows = self.read("read table phrase_vectors", catalog.all_phrase_vectors())?;
+            self.check_phrase_vectors(&rows, c);
+        }
         let live_generation = self.check_generations(&generations, config.as_ref());
         let mut views: BTreeMap<i64, Vec<SegmentViewRow>> = BTreeMap::new();
         for v in segment_views {
@@ -388,7 +395,17 @@ impl Verifier<'_> {
             }
         };
         let supported = schema_version();
-        if version != supported {
+        if (OLDEST_READABLE..supported).contains(&version) {
+            let path = self.catalog.path().to_path_buf();
+            self.report.findings.warning(
+                Check::CatalogSchema,
+                &path,
+                format!(
+                    "schema version {version}, older than this vlloc's ({supported}): readers \
+                     read it as it is; a `vlloc index` run upgrades it"
+                ),
+            );
+        } else if version != supported {
             let what = if version == 0 {
                 "no vlloc schema: not a vlloc catalog".to_string()
             } else if version > supported {
@@ -584,6 +601,42 @@ impl Verifier<'_> {
             dtype,
             vectors_per_view,
         }))
+    }
+
+    /// The question phrases' vectors of the index's model: `dim` finite floats of norm 1
+    /// each (a damaged one would skew every suggestion about its phrase). Rows of another
+    /// model are never read.
+    fn check_phrase_vectors(&mut self, rows: &[PhraseVectorRow], config: &Config) {
+        const SHOWN: usize = 5;
+        let bad: Vec<String> = rows
+            .iter()
+            .filter(|r| r.model == config.model)
+            .filter_map(|r| {
+                let why = if r.vector.len() != config.dim {
+                    format!("{} values, not {}", r.vector.len(), config.dim)
+                } else if r.vector.iter().any(|x| !x.is_finite()) {
+                    "a value that is not finite".to_string()
+                } else {
+                    let norm = r.vector.iter().map(|x| x * x).sum::<f32>().sqrt();
+                    if (norm - 1.0).abs() <= 1e-3 {
+                        return None;
+                    }
+                    format!("norm {norm:.4}, not 1")
+                };
+                Some(format!("{:?}: {why}", r.phrase))
+            })
+            .collect();
+        if !bad.is_empty() {
+            let mut shown = bad[..bad.len().min(SHOWN)].join("; ");
+            if bad.len() > SHOWN {
+                shown.push_str(&format!("; and {} more", bad.len() - SHOWN));
+            }
+            self.consistency(format!(
+                "{} phrase vector(s) of the index's model are damaged ({shown}); `locate \
+                 --suggest` would weigh those questions wrongly",
+                bad.len()
+            ));
+        }
     }
 
     /// The generations' states and models; returns the live (last committed) one.

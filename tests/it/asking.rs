@@ -265,3 +265,107 @@ fn a_server_reads_a_reply_to_an_asked_question_as_locate_does() {
     ]);
     assert!(refused.contains("at most 256"), "{refused}");
 }
+
+/// The index's phrase vectors, by phrase, read straight from its catalog.
+fn phrase_rows(index: &Path) -> BTreeMap<String, Vec<u8>> {
+    let conn = rusqlite::Connection::open(index.join("catalog.sqlite")).unwrap();
+    let mut stmt = conn
+        .prepare("SELECT phrase, vector FROM phrase_vectors ORDER BY phrase")
+        .unwrap();
+    stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap()
+}
+
+fn set_phrase_vector(index: &Path, phrase: &str, vector: &[u8]) {
+    let conn = rusqlite::Connection::open(index.join("catalog.sqlite")).unwrap();
+    conn.execute(
+        "UPDATE phrase_vectors SET vector = ?2 WHERE phrase = ?1",
+        rusqlite::params![phrase, vector],
+    )
+    .unwrap();
+}
+
+#[test]
+fn suggestions_score_the_phrase_vectors_the_index_stored() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan = scan_of(&data);
+    let stored = phrase_rows(&index);
+    // The building's vocabulary (its annotated categories and room types), once each.
+    for phrase in ["a sofa", "a living room", "a mirror"] {
+        assert!(stored.contains_key(phrase), "{phrase}: {:?}", stored.keys());
+    }
+    let suggest = ["A room.", "--suggest", "20"];
+    let (from_index, _) = locate_json(&index, &scan, &suggest);
+    let asked = from_index["suggestions"].as_array().unwrap();
+    assert!(asked.len() >= 2, "{from_index}");
+
+    // Encoded at query time instead, the vectors and so the suggestions are the same.
+    let conn = rusqlite::Connection::open(index.join("catalog.sqlite")).unwrap();
+    conn.execute("DELETE FROM phrase_vectors", []).unwrap();
+    drop(conn);
+    let (encoded, _) = locate_json(&index, &scan, &suggest);
+    assert_eq!(encoded["suggestions"], from_index["suggestions"]);
+
+    // And the stored vectors are what is scored: given the first question's phrase the
+    // second one's vector, the first question is weighed otherwise.
+    let (first, second) = (
+        asked[0]["phrase"].as_str().unwrap(),
+        asked[1]["phrase"].as_str().unwrap(),
+    );
+    let rerun = crate::util::run_ok(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        dir.path().join("model").to_str().unwrap(),
+        "--index",
+        index.to_str().unwrap(),
+        "-q",
+        "--json",
+    ]);
+    let rerun: Value = serde_json::from_str(&rerun).unwrap();
+    assert_eq!(rerun["phrases"], stored.len(), "encoded again: {rerun}");
+    assert_eq!(phrase_rows(&index), stored);
+    set_phrase_vector(&index, first, &stored[second]);
+    let (swapped, _) = locate_json(&index, &scan, &suggest);
+    let gain_of = |answer: &Value, phrase: &str| {
+        answer["suggestions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["phrase"] == phrase)
+            .map(|s| {
+                (
+                    s["gain_bits"].as_f64().unwrap(),
+                    s["p_yes"].as_f64().unwrap(),
+                )
+            })
+    };
+    let before = gain_of(&from_index, first).unwrap();
+    let after = gain_of(&swapped, first);
+    assert!(
+        after.is_some_and(|a| a != before),
+        "{before:?} -> {after:?}: {swapped}"
+    );
+    assert_eq!(gain_of(&swapped, second), gain_of(&from_index, second));
+    // A run that finds every phrase stored encodes none.
+    let again: Value = serde_json::from_str(&crate::util::run_ok(&[
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        dir.path().join("model").to_str().unwrap(),
+        "--index",
+        index.to_str().unwrap(),
+        "-q",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(again["phrases"], 0, "{again}");
+}

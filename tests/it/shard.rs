@@ -83,7 +83,16 @@ fn bundles(data: &Path, dir: &Path, name: &str, n: u32) -> Vec<PathBuf> {
         .collect()
 }
 
+/// `vlloc merge` as `tools/ray_index.py` runs it: with the bundles' model, so that it also
+/// stores the question phrases `vlloc index` stores.
 fn merge_args(idx: &Path, bundles: &[PathBuf]) -> Vec<String> {
+    let mut a = vec!["merge".to_string(), "--model".into(), model()];
+    a.extend(bare_merge_args(idx, bundles).into_iter().skip(1));
+    a
+}
+
+/// `vlloc merge` without a model: for the refusals, which are about the bundles.
+fn bare_merge_args(idx: &Path, bundles: &[PathBuf]) -> Vec<String> {
     let mut a = vec![
         "merge".to_string(),
         "--index".into(),
@@ -103,7 +112,7 @@ fn merge(idx: &Path, bundles: &[PathBuf]) -> serde_json::Value {
 }
 
 fn merge_err(idx: &Path, bundles: &[PathBuf]) -> String {
-    let args = merge_args(idx, bundles);
+    let args = bare_merge_args(idx, bundles);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     run_err(&args)
 }
@@ -847,4 +856,66 @@ fn readers_never_see_a_torn_merge() {
         snapshots > 10 && generations.len() >= 2,
         "{snapshots} snapshots, generations {generations:?}"
     );
+}
+
+#[test]
+fn merge_with_the_model_stores_the_phrase_vectors_one_run_would() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    run_ok(&[
+        "synth",
+        "--out",
+        s(&data),
+        "--scans",
+        "2",
+        "--seed",
+        "5",
+        "--rooms",
+        "3",
+        "--width",
+        "64",
+    ]);
+    let reference = dir.path().join("reference");
+    index_all(&data, &reference);
+    let phrases = |i: &Path| {
+        rows(
+            i,
+            "SELECT model, phrase, vector FROM phrase_vectors ORDER BY phrase",
+        )
+    };
+    let want = phrases(&reference);
+    assert!(
+        want.len() > 3,
+        "a synthetic building's vocabulary: {want:?}"
+    );
+    let b = bundles(&data, dir.path(), "of2", 2);
+    let merged = dir.path().join("merged");
+    let summary = merge(&merged, &b);
+    assert_eq!(summary["phrases"], want.len(), "{summary}");
+    assert_eq!(phrases(&merged), want);
+    assert_eq!(catalog_dump(&merged), catalog_dump(&reference));
+
+    // Without a model nothing is encoded (suggestions encode the phrases when asked) ...
+    let bare = dir.path().join("bare");
+    let args = bare_merge_args(&bare, &b);
+    let out = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["phrases"], 0, "{summary}");
+    assert!(phrases(&bare).is_empty());
+    // ... and another model than the bundles' is refused before the index is touched.
+    let other = tiny_model().with_file_name("tiny-clip-int8");
+    let e = run_err(&[
+        "merge",
+        "--index",
+        s(&bare),
+        "--model",
+        s(&other),
+        s(&b[0]),
+        s(&b[1]),
+    ]);
+    assert!(
+        e.contains("tiny-clip-int8") && e.contains("not the one the bundles were encoded with"),
+        "{e}"
+    );
+    assert_eq!(generation(&bare), 1, "nothing committed");
 }

@@ -183,6 +183,38 @@ fn a_clean_index_verifies_and_nothing_is_written() {
 }
 
 #[test]
+fn a_damaged_phrase_vector_is_reported_and_the_previous_schema_is_a_warning() {
+    let (_dir, idx) = index_copy();
+    let model = "(SELECT value FROM index_config WHERE key = 'model')";
+    sql(
+        &idx,
+        &format!(
+            "INSERT INTO phrase_vectors VALUES ({model}, 'a mirror', zeroblob(48 * 4));
+             INSERT INTO phrase_vectors VALUES ({model}, 'a sofa', zeroblob(12));"
+        ),
+    );
+    let r = expect(
+        &idx,
+        1,
+        "catalog-consistency",
+        "catalog.sqlite",
+        "2 phrase vector(s) of the index's model are damaged (\"a mirror\": norm 0.0000, not 1; \"a sofa\": 3 values, not 48)",
+    );
+    assert_eq!(r.problems, 1, "{:#?}", r.findings);
+
+    // A catalog of the schema before phrase vectors is read as it is: a warning.
+    sql(&idx, "DROP TABLE phrase_vectors; PRAGMA user_version = 3;");
+    let r = expect(
+        &idx,
+        0,
+        "catalog-schema",
+        "catalog.sqlite",
+        "schema version 3, older than this vlloc's (4): readers read it as it is",
+    );
+    assert_eq!((r.problems, r.warnings), (0, 1), "{:#?}", r.findings);
+}
+
+#[test]
 fn flipped_bytes_in_a_segment_fail_its_checksum() {
     let (_dir, idx) = index_copy();
     let seg = live_segment(&idx);

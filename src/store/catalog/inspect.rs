@@ -7,7 +7,9 @@ use std::path::Path;
 
 use rusqlite::{Connection, OpenFlags};
 
-use super::{Catalog, CatalogError, immutable_uri, sqlite, wal_files_exist};
+use super::{
+    Catalog, CatalogError, PHRASE_VECTORS_SINCE, immutable_uri, le_floats, sqlite, wal_files_exist,
+};
 
 /// A row of `generations`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -47,6 +49,14 @@ pub(crate) struct GenerationScanRow {
     pub generation: i64,
     pub scan: String,
     pub segment: i64,
+}
+
+/// A row of `phrase_vectors`, its vector as stored (a trailing partial float dropped).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct PhraseVectorRow {
+    pub model: String,
+    pub phrase: String,
+    pub vector: Vec<f32>,
 }
 
 /// A row of `PRAGMA foreign_key_check`: `rowid` of `table` refers to a missing `parent` row.
@@ -168,6 +178,28 @@ impl Catalog {
                 view: r.get(2)?,
                 row_start: r.get(3)?,
                 row_count: r.get(4)?,
+            })
+        })
+        .map_err(s)?
+        .collect::<Result<_, _>>()
+        .map_err(s)
+    }
+
+    /// Every phrase vector, by model and phrase; none in a catalog older than the table.
+    pub(crate) fn all_phrase_vectors(&self) -> Result<Vec<PhraseVectorRow>, CatalogError> {
+        if self.user_version()? < PHRASE_VECTORS_SINCE {
+            return Ok(Vec::new());
+        }
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT model, phrase, vector FROM phrase_vectors ORDER BY model, phrase")
+            .map_err(s)?;
+        stmt.query_map([], |r| {
+            Ok(PhraseVectorRow {
+                model: r.get(0)?,
+                phrase: r.get(1)?,
+                vector: le_floats(&r.get::<_, Vec<u8>>(2)?),
             })
         })
         .map_err(s)?
