@@ -1125,9 +1125,9 @@ fn locate_bench(tmp: &Path, model: &ModelDir, opts: &BenchOptions) -> anyhow::Re
         .min_by_key(|(_, s)| s.scan.views.len().abs_diff(350))
         .map(|(id, _)| id.clone())
         .unwrap_or_else(|| largest.clone());
-    for scan in [&house, &largest] {
-        out.push(suggest_bench(&locator, scan, opts)?);
-    }
+    let mut asked = vec![house.as_str(), largest.as_str()];
+    asked.dedup();
+    out.extend(suggest_bench(&locator, &dir, &asked, opts)?);
     // Cold: the one-shot CLI, process start to answer.
     let mut times = Vec::new();
     for i in 0..if opts.quick { 3 } else { 7 } {
@@ -1221,36 +1221,90 @@ fn bench_calibration(locator: &Locator) -> vlloc::conversation::calibration::Cal
     }
 }
 
-/// What `--suggest 3` adds to a warm locate on `scan`: the first suggestion for the scan
-/// encodes its questions' phrases, every later one only computes their gains.
-fn suggest_bench(locator: &Locator, scan: &str, opts: &BenchOptions) -> anyhow::Result<Row> {
-    let asking = locator.with_calibration(bench_calibration(locator))?;
-    let request = |i: usize| LocateRequest {
+/// What `--suggest 3` adds to a warm locate on each of `scans`: the first suggestion for a
+/// scan computes its questions (encoding their phrases, or reading the vectors `vlloc index`
+/// stores: both timed, stored second, on a fresh locator), every later one only their gains.
+fn suggest_bench(
+    locator: &Locator,
+    index: &Path,
+    scans: &[&str],
+    opts: &BenchOptions,
+) -> anyhow::Result<Vec<Row>> {
+    let calibration = bench_calibration(locator);
+    let request = |scan: &str, i: usize| LocateRequest {
         suggest: 3,
         ..locate_request(i, Some(scan.to_string()), RerankMode::None)
     };
-    let first = asking.locate(&request(0))?;
-    anyhow::ensure!(
-        !first.suggestions.is_empty(),
-        "the bench calibration suggested nothing on {scan}: {:?}",
-        first.warnings
-    );
-    let runs = warm_locates(&asking, if opts.quick { 12 } else { 40 }, request)?;
-    let l = Latency::of(runs.iter().map(|r| r.1.suggest_ms).collect());
-    let views = locator.snapshot.scans[scan].scan.views.len();
-    Ok(Row {
-        section: "locate",
-        name: format!("suggest 3 questions, warm locate --scan {scan} ({views} views) (p50)"),
-        value: l.p50_ms,
-        unit: "ms",
-        detail: format!(
-            "the gains of {} questions over the posterior; p90 {:.3} ms; the scan's first \
-             suggestion, which encodes the questions, {:.1} ms",
-            MPCAT40.len(),
-            l.p90_ms,
-            first.timings.suggest_ms
-        ),
-    })
+    // The bench index is of random vectors: no `vlloc index` run stored its phrases.
+    let encoding = locator.with_calibration(calibration.clone())?;
+    let mut firsts = Vec::new();
+    for &scan in scans {
+        let first = encoding.locate(&request(scan, 0))?;
+        anyhow::ensure!(
+            !first.suggestions.is_empty(),
+            "the bench calibration suggested nothing on {scan}: {:?}",
+            first.warnings
+        );
+        firsts.push(first);
+    }
+    store_phrase_vectors(locator, index, scans, &calibration)?;
+    let stored = locator.with_calibration(calibration)?;
+    let mut out = Vec::new();
+    for (&scan, first) in scans.iter().zip(firsts) {
+        let from_index = stored.locate(&request(scan, 0))?;
+        anyhow::ensure!(
+            from_index.suggestions == first.suggestions,
+            "stored phrase vectors suggested otherwise than encoded ones on {scan}"
+        );
+        let runs = warm_locates(&stored, if opts.quick { 12 } else { 40 }, |i| {
+            request(scan, i)
+        })?;
+        let l = Latency::of(runs.iter().map(|r| r.1.suggest_ms).collect());
+        let views = locator.snapshot.scans[scan].scan.views.len();
+        out.push(Row {
+            section: "locate",
+            name: format!("suggest 3 questions, warm locate --scan {scan} ({views} views) (p50)"),
+            value: l.p50_ms,
+            unit: "ms",
+            detail: format!(
+                "the gains of {} questions over the posterior; p90 {:.3} ms; the scan's first \
+                 suggestion {:.1} ms from the index's phrase vectors, {:.1} ms encoding them",
+                MPCAT40.len(),
+                l.p90_ms,
+                from_index.timings.suggest_ms,
+                first.timings.suggest_ms
+            ),
+        });
+    }
+    Ok(out)
+}
+
+/// Stores the text vectors of `scans`' question phrases in the bench index, as `vlloc
+/// index` does for the buildings it indexes.
+fn store_phrase_vectors(
+    locator: &Locator,
+    index: &Path,
+    scans: &[&str],
+    calibration: &vlloc::conversation::calibration::Calibration,
+) -> anyhow::Result<()> {
+    let mut phrases: Vec<String> = scans
+        .iter()
+        .flat_map(|&scan| {
+            let scan = &locator.snapshot.scans[scan].scan;
+            vlloc::conversation::asking::phrases(scan, Some(calibration))
+        })
+        .map(|(_, phrase)| phrase)
+        .collect();
+    phrases.sort();
+    phrases.dedup();
+    let (_, vectors) = locator.encoder().encode_texts(&phrases)?;
+    let rows: Vec<(String, Vec<f32>)> = phrases
+        .into_iter()
+        .zip(vectors.rows().map(<[f32]>::to_vec))
+        .collect();
+    let catalog = vlloc::store::Catalog::open(&index.join("catalog.sqlite"))?;
+    catalog.store_phrase_vectors(&locator.snapshot.config.model.fingerprint, &rows)?;
+    Ok(())
 }
 
 /// What the one-shot locate above pays for verifying its segment the first time the process
