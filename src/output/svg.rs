@@ -103,6 +103,17 @@ fn escape(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
+/// `text` cut with an ellipsis to about what `width` pixels hold at `font_size`: Helvetica's
+/// characters average a little over half an em, so this errs towards cutting.
+fn fit(text: &str, width: f64, font_size: f64) -> String {
+    let most = (width / (0.56 * font_size)).max(1.0) as usize;
+    if text.chars().count() <= most {
+        return text.to_string();
+    }
+    let kept: String = text.chars().take(most.saturating_sub(1)).collect();
+    format!("{}…", kept.trim_end())
+}
+
 fn star(cx: f64, cy: f64, r: f64) -> String {
     (0..10)
         .map(|i| {
@@ -148,15 +159,15 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0}" height="{height:.0}" viewBox="0 0 {width:.0} {height:.0}" font-family="Helvetica, Arial, sans-serif">"#
     );
     let _ = writeln!(s, r##"<rect width="100%" height="100%" fill="#ffffff"/>"##);
-    let title = if spec.title.chars().count() > 110 {
-        format!("{}…", spec.title.chars().take(110).collect::<String>())
-    } else {
-        spec.title.to_string()
-    };
+    // Cut to what the map's width holds (a conversation's title joins all its turns); the
+    // whole text stays in a tooltip.
+    let line = width - 2.0 * MARGIN;
+    let title = format!("“{}”", spec.title);
     let _ = writeln!(
         s,
-        r##"<text x="{MARGIN}" y="24" font-size="15" fill="#222">“{}”</text>"##,
-        escape(&title)
+        r##"<text x="{MARGIN}" y="24" font-size="15" fill="#222"><title>{}</title>{}</text>"##,
+        escape(&title),
+        escape(&fit(&title, line, 15.0))
     );
     let mut subtitle = format!("scan {} · {} views", scan.id, scan.views.len());
     if let Some(note) = &spec.note {
@@ -164,8 +175,9 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
     }
     let _ = writeln!(
         s,
-        r##"<text x="{MARGIN}" y="44" font-size="12" fill="#555">{}</text>"##,
-        escape(&subtitle)
+        r##"<text x="{MARGIN}" y="44" font-size="12" fill="#555"><title>{}</title>{}</text>"##,
+        escape(&subtitle),
+        escape(&fit(&subtitle, line, 12.0))
     );
 
     for level in 0..n_levels {
@@ -352,11 +364,17 @@ pub fn write_map(spec: &MapSpec, out: &mut impl Write) -> std::io::Result<()> {
         ly + 9.0,
         p_max
     );
+    // Two lines: one would run past a one-level map's width.
     let _ = writeln!(
         s,
-        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">red numbers: the top {} guesses · star: the target · grey lines: navigable edges · dashed: no vector · shaded boxes: rooms, by probability mass</text>"##,
+        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">red numbers: the top {} guesses · star: the target · grey lines: navigable edges</text>"##,
         ly + 24.0,
         spec.numbered
+    );
+    let _ = writeln!(
+        s,
+        r##"<text x="{MARGIN:.1}" y="{:.1}" font-size="11" fill="#333">dashed: no vector · shaded boxes: rooms, by probability mass</text>"##,
+        ly + 38.0,
     );
     let _ = writeln!(s, "</svg>");
     out.write_all(s.as_bytes())
@@ -408,6 +426,32 @@ mod tests {
         assert_eq!(svg.matches("<polygon").count(), 1);
         assert!(svg.contains("a &lt;bed&gt;"));
         assert_eq!(svg.matches("data-view=").count(), 3);
+        // A title longer than the map is wide is cut, and kept whole in its tooltip.
+        let long = "there is a sofa by the window and a lamp ".repeat(4);
+        let mut out = Vec::new();
+        write_map(
+            &MapSpec {
+                title: &long,
+                ..spec
+            },
+            &mut out,
+        )
+        .unwrap();
+        let svg = String::from_utf8(out).unwrap();
+        let line = svg.lines().find(|l| l.contains(r#"y="24""#)).unwrap();
+        let shown = line
+            .rsplit("</title>")
+            .next()
+            .unwrap()
+            .trim_end_matches("</text>");
+        assert!(shown.ends_with('…'), "{shown}");
+        let holds = ((MARGIN + PANEL + MARGIN - 2.0 * MARGIN) / (0.56 * 15.0)) as usize;
+        assert!(
+            shown.chars().count() <= holds,
+            "{} > {holds}",
+            shown.chars().count()
+        );
+        assert!(line.contains(&format!("<title>“{long}”</title>")), "{line}");
         assert!(svg.contains(r#"data-view="v0" data-p="0.700000" data-rank="1""#));
     }
 
