@@ -81,9 +81,19 @@ pub fn is_room_type(name: &str) -> bool {
         .any(|(_, label)| label.eq_ignore_ascii_case(name))
 }
 
+/// The most things a building's questions are about: far more distinct categories than a
+/// Matterport3D house annotates, so that a `.house` file naming millions of them costs
+/// bounded time to index and to ask about.
+pub const MAX_VOCABULARY: usize = 2048;
+
+/// The longest name asked about (as facts.jsonl's); a longer one is left out.
+pub const MAX_NAME_CHARS: usize = crate::dataset::facts::MAX_NAME_CHARS;
+
 /// What can be asked about in `scan`: its annotated objects' categories (raw and mpcat40
 /// names, without the catch-alls) and its room types when it has objects, else the
 /// categories the calibration has curves for (none without one); sorted, without repeats.
+/// Past [`MAX_VOCABULARY`] names, the most often annotated are kept (ties by name); names
+/// over [`MAX_NAME_CHARS`] are left out.
 pub fn vocabulary(scan: &Scan, calibration: Option<&Calibration>) -> Vec<String> {
     const CATCH_ALLS: [&str; 7] = [
         "misc",
@@ -107,10 +117,25 @@ pub fn vocabulary(scan: &Scan, calibration: Option<&Calibration>) -> Vec<String>
             .chain(scan.regions.iter().map(|r| r.name().to_string()))
             .collect()
     };
-    names.retain(|n| !CATCH_ALLS.contains(&n.to_lowercase().as_str()) && !n.trim().is_empty());
+    names.retain(|n| {
+        !CATCH_ALLS.contains(&n.to_lowercase().as_str())
+            && !n.trim().is_empty()
+            && n.chars().count() <= MAX_NAME_CHARS
+    });
     names.sort();
-    names.dedup();
-    names
+    let mut counted: Vec<(usize, String)> = Vec::new();
+    for name in names {
+        match counted.last_mut() {
+            Some((count, last)) if *last == name => *count += 1,
+            _ => counted.push((1, name)),
+        }
+    }
+    if counted.len() > MAX_VOCABULARY {
+        counted.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| a.1.cmp(&b.1)));
+        counted.truncate(MAX_VOCABULARY);
+        counted.sort_by(|a, b| a.1.cmp(&b.1));
+    }
+    counted.into_iter().map(|(_, name)| name).collect()
 }
 
 /// Each of `scan`'s [`vocabulary`] with the phrase a question about it says (and whose
@@ -187,6 +212,46 @@ fn binary_entropy_mass(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_vocabulary_is_bounded_keeping_the_most_annotated_things() {
+        let object = |name: &str| crate::dataset::ScanObject {
+            region: None,
+            name: Some(name.to_string()),
+            mpcat40: Some("misc".into()),
+            position: [0.0; 3],
+        };
+        let mut scan = Scan {
+            id: "S".into(),
+            records: 0,
+            views: Vec::new(),
+            edges: Vec::new(),
+            levels: Vec::new(),
+            regions: Vec::new(),
+            objects: (0..MAX_VOCABULARY + 10)
+                .map(|i| object(&format!("thing {i:05}")))
+                .collect(),
+            region_source: None,
+        };
+        scan.objects.extend((0..3).map(|_| object("zither")));
+        scan.objects.push(object("Misc"));
+        scan.objects
+            .extend((0..5).map(|_| object(&"x".repeat(MAX_NAME_CHARS + 1))));
+        let names = vocabulary(&scan, None);
+        assert_eq!(names.len(), MAX_VOCABULARY);
+        assert!(names.windows(2).all(|w| w[0] < w[1]), "sorted, once each");
+        assert_eq!(
+            names.last().unwrap(),
+            "zither",
+            "the most annotated is kept"
+        );
+        assert_eq!(names[0], "thing 00000", "then by name");
+        assert!(!names.iter().any(|n| n.eq_ignore_ascii_case("misc")));
+        assert!(names.iter().all(|n| n.len() <= MAX_NAME_CHARS));
+        // Under the bound, every name once.
+        scan.objects.truncate(5);
+        assert_eq!(vocabulary(&scan, None).len(), 5);
+    }
 
     /// The gain by its definition: the entropies of the normalised posteriors.
     fn by_definition(p: &[f64], q: &[f64]) -> f64 {
