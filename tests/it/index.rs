@@ -21,6 +21,7 @@ struct Summary {
     indexed: usize,
     skipped: usize,
     failed: usize,
+    phrases: usize,
     seconds: f64,
     views_per_second: f64,
     failures: Vec<FailureJson>,
@@ -117,9 +118,11 @@ fn index_info_and_a_rerun_that_skips_everything() {
             first.views,
             first.indexed,
             first.skipped,
-            first.failed
+            first.failed,
+            first.phrases
         ),
-        (1, 3, 31, 31, 0, 0)
+        // No question phrases: these scans have no annotation and the model no calibration.
+        (1, 3, 31, 31, 0, 0, 0)
     );
     assert!(first.seconds > 0.0 && first.views_per_second > 0.0);
     let i = info(&idx);
