@@ -316,19 +316,24 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
         asked[0]["phrase"].as_str().unwrap(),
         asked[1]["phrase"].as_str().unwrap(),
     );
-    let rerun = crate::util::run_ok(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        dir.path().join("model").to_str().unwrap(),
-        "--index",
-        index.to_str().unwrap(),
-        "-q",
-        "--json",
-    ]);
-    let rerun: Value = serde_json::from_str(&rerun).unwrap();
+    let model = dir.path().join("model");
+    let reindex = || -> Value {
+        let out = crate::util::run_ok(&[
+            "index",
+            "--data",
+            data.to_str().unwrap(),
+            "--all",
+            "--model",
+            model.to_str().unwrap(),
+            "--index",
+            index.to_str().unwrap(),
+            "-q",
+            "--json",
+        ]);
+        serde_json::from_str(&out).unwrap()
+    };
+    // Indexed again with the rows gone, every phrase is encoded again, to the same bytes.
+    let rerun = reindex();
     assert_eq!(rerun["phrases"], stored.len(), "encoded again: {rerun}");
     assert_eq!(phrase_rows(&index), stored);
     set_phrase_vector(&index, first, &stored[second]);
@@ -354,18 +359,6 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
     );
     assert_eq!(gain_of(&swapped, second), gain_of(&from_index, second));
     // A run that finds every phrase stored encodes none.
-    let again: Value = serde_json::from_str(&crate::util::run_ok(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        dir.path().join("model").to_str().unwrap(),
-        "--index",
-        index.to_str().unwrap(),
-        "-q",
-        "--json",
-    ]))
-    .unwrap();
+    let again = reindex();
     assert_eq!(again["phrases"], 0, "{again}");
 }
