@@ -145,17 +145,14 @@ pub fn run(args: IndexArgs) -> Result<()> {
     print_summary(
         &summary,
         &summary.warnings,
-        &summary.failures,
+        &summary.counts.failures,
         args.output.json,
         || {
             format!(
-                "generation {}: {} scans, {} views: {} indexed, {} skipped (already stored), {} failed; {} question phrases encoded; in {:.1} s ({:.1} views/s)",
+                "generation {}: {} scans, {}; {} question phrases encoded; in {:.1} s ({:.1} views/s)",
                 summary.generation,
                 summary.scans,
-                summary.views,
-                summary.indexed,
-                summary.skipped,
-                summary.failed,
+                summary.counts.describe(),
                 summary.phrases,
                 summary.seconds,
                 summary.views_per_second
@@ -189,27 +186,25 @@ pub(super) fn print_summary<S: serde::Serialize>(
 
 /// Prints what `vlloc index --bundle` did.
 fn print_bundle(summary: &index::shard::BundleSummary, json: bool) -> Result<()> {
-    print_summary(summary, &summary.warnings, &summary.failures, json, || {
+    let counts = &summary.counts;
+    print_summary(summary, &summary.warnings, &counts.failures, json, || {
         if summary.already_complete {
             return format!(
                 "bundle {}: already complete ({} scans, {} views; images unchanged), nothing written",
                 summary.bundle.display(),
                 summary.scans,
-                summary.views
+                counts.views
             );
         }
         let shard = summary
             .shard
             .map_or(String::new(), |s| format!(" (shard {s})"));
         format!(
-            "bundle {}{shard}: {} scans ({} resumed), {} views: {} indexed, {} skipped (already stored), {} failed in {:.1} s ({:.1} views/s)",
+            "bundle {}{shard}: {} scans ({} resumed), {} in {:.1} s ({:.1} views/s)",
             summary.bundle.display(),
             summary.scans,
             summary.resumed,
-            summary.views,
-            summary.indexed,
-            summary.skipped,
-            summary.failed,
+            counts.describe(),
             summary.seconds,
             summary.views_per_second
         )

@@ -114,14 +114,9 @@ pub struct IndexSummary {
     pub generation: i64,
     /// Scans indexed in this run.
     pub scans: usize,
-    /// Views looked at.
-    pub views: usize,
-    /// Views encoded by the model.
-    pub indexed: usize,
-    /// Views whose vectors were already stored (same content, model and view mode).
-    pub skipped: usize,
-    /// Views without a vector.
-    pub failed: usize,
+    /// What became of their views.
+    #[serde(flatten)]
+    pub counts: ViewCounts,
     /// Question phrases encoded and stored (those the index did not hold yet; see
     /// [`crate::store::catalog::Catalog::phrase_vectors`]).
     pub phrases: usize,
@@ -130,8 +125,6 @@ pub struct IndexSummary {
     /// Encoded views per second, over the run until its views were done (without the
     /// phrases).
     pub views_per_second: f64,
-    /// The views without a vector, with why.
-    pub failures: Vec<Failure>,
     /// The HNSW graph built for `locate --approx` after the commit (None: its build failed,
     /// with a warning; `--approx` then searches exactly until the next run). Not in the
     /// JSON summary.
@@ -141,6 +134,43 @@ pub struct IndexSummary {
     /// graph), for the caller to report. Not in the JSON summary.
     #[serde(skip)]
     pub warnings: Vec<String>,
+}
+
+/// What an indexing run (into an index or a bundle) did with its views.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ViewCounts {
+    /// Views looked at.
+    pub views: usize,
+    /// Views encoded by the model.
+    pub indexed: usize,
+    /// Views whose vectors were already stored (same content, model and view mode).
+    pub skipped: usize,
+    /// Views without a vector.
+    pub failed: usize,
+    /// The views without a vector, with why.
+    pub failures: Vec<Failure>,
+}
+
+impl ViewCounts {
+    /// `views` views of which `indexed` were encoded and `failures` got no vector: the
+    /// others were stored already.
+    pub(crate) fn new(views: usize, indexed: usize, failures: Vec<Failure>) -> ViewCounts {
+        ViewCounts {
+            views,
+            indexed,
+            skipped: views - indexed - failures.len(),
+            failed: failures.len(),
+            failures,
+        }
+    }
+
+    /// "31 views: 29 indexed, 0 skipped (already stored), 2 failed".
+    pub fn describe(&self) -> String {
+        format!(
+            "{} views: {} indexed, {} skipped (already stored), {} failed",
+            self.views, self.indexed, self.skipped, self.failed
+        )
+    }
 }
 
 /// Why a run failed.
@@ -190,18 +220,14 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     let mut summary = IndexSummary {
         generation: writer.generation(),
         scans: scans.len(),
-        views: 0,
-        indexed: 0,
-        skipped: 0,
-        failed: 0,
+        counts: ViewCounts::default(),
         phrases: 0,
         seconds: 0.0,
         views_per_second: 0.0,
-        failures: Vec::new(),
         hnsw: None,
         warnings: Vec::new(),
     };
-    let counts = match encode_scans(&mut writer, &dataset, &model, &scans, options, progress) {
+    summary.counts = match encode_scans(&mut writer, &dataset, &model, &scans, options, progress) {
         Ok(counts) => counts,
         Err(e @ IndexError::Strict { .. }) => {
             writer.abort()?;
@@ -209,13 +235,8 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
         }
         Err(e) => return Err(e),
     };
-    summary.views = counts.views;
-    summary.indexed = counts.indexed;
-    summary.failed = counts.failures.len();
-    summary.skipped = counts.views - counts.indexed - summary.failed;
-    summary.failures = counts.failures;
     let encoding = started.elapsed().as_secs_f64();
-    summary.views_per_second = summary.indexed as f64 / encoding.max(1e-9);
+    summary.views_per_second = summary.counts.indexed as f64 / encoding.max(1e-9);
     summary.phrases = phrases::add_missing(
         &mut writer,
         &model,
@@ -283,16 +304,6 @@ pub(crate) fn index_config(
     })
 }
 
-/// What [`encode_scans`] did, over every scan.
-pub(crate) struct Encoded {
-    /// Views looked at.
-    pub views: usize,
-    /// Views that went through the model.
-    pub indexed: usize,
-    /// Views without a vector.
-    pub failures: Vec<Failure>,
-}
-
 /// Encodes `scans` in order into `sink`, one durable scan at a time; the caller commits (an
 /// index) or finishes (a bundle). With `options.strict`, the first scan with a failed view
 /// stops the run with [`IndexError::Strict`] before that scan is written.
@@ -303,14 +314,10 @@ pub(crate) fn encode_scans(
     scans: &[crate::dataset::Scan],
     options: &IndexOptions,
     progress: &dyn Progress,
-) -> Result<Encoded, IndexError> {
+) -> Result<ViewCounts, IndexError> {
     let mut encoder: Option<VisionEncoder> = None;
     progress.start(scans.iter().map(|s| s.views.len()).sum());
-    let mut done = Encoded {
-        views: 0,
-        indexed: 0,
-        failures: Vec::new(),
-    };
+    let (mut views, mut indexed, mut failures) = (0, 0, Vec::new());
     for scan in scans {
         progress.scan(&scan.id);
         let distances = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
@@ -350,15 +357,15 @@ pub(crate) fn encode_scans(
                 failures: scan_failures,
             });
         }
-        done.views += entries.len();
-        done.indexed += entries
+        views += entries.len();
+        indexed += entries
             .iter()
             .filter(|e| matches!(e.vectors, ViewVectors::Encoded(_)))
             .count();
-        done.failures.extend(scan_failures);
+        failures.extend(scan_failures);
         sink.write_scan(scan, distances, entries)?;
     }
-    Ok(done)
+    Ok(ViewCounts::new(views, indexed, failures))
 }
 
 fn failed(hash: Option<String>, e: PrepareError) -> ViewEntry {

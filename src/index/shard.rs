@@ -20,7 +20,9 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 
 use super::prepare::read_panorama;
-use super::{IndexError, IndexOptions, Progress, check_batch, encode_scans, index_config};
+use super::{
+    IndexError, IndexOptions, Progress, ViewCounts, check_batch, encode_scans, index_config,
+};
 use crate::dataset::Dataset;
 use crate::dataset::panorama::Lookup;
 use crate::model::ModelDir;
@@ -87,20 +89,13 @@ pub struct BundleSummary {
     pub scans: usize,
     /// Scans reused from an earlier, killed run into the same directory.
     pub resumed: usize,
-    /// Views looked at.
-    pub views: usize,
-    /// Views encoded by the model.
-    pub indexed: usize,
-    /// Views whose vectors were already in the directory.
-    pub skipped: usize,
-    /// Views without a vector.
-    pub failed: usize,
+    /// What became of their views (skipped: their vectors were in the directory already).
+    #[serde(flatten)]
+    pub counts: ViewCounts,
     /// Wall time, seconds.
     pub seconds: f64,
     /// Encoded views per second.
     pub views_per_second: f64,
-    /// The views without a vector, with why.
-    pub failures: Vec<Failure>,
     /// Problems that did not stop the run. Not in the JSON summary.
     #[serde(skip)]
     pub warnings: Vec<String>,
@@ -131,23 +126,17 @@ pub fn run(
         already_complete: false,
         scans: scans.len(),
         resumed: 0,
-        views: 0,
-        indexed: 0,
-        skipped: 0,
-        failed: 0,
+        counts: ViewCounts::default(),
         seconds: 0.0,
         views_per_second: 0.0,
-        failures: Vec::new(),
         warnings: Vec::new(),
     };
     if bundle.join(crate::store::bundle::MANIFEST_FILE).exists() {
         let finished = Bundle::open(bundle)?;
         check_same_job(&finished, &config, shard, &dataset, &scans)?;
         summary.already_complete = true;
-        summary.views = scans.iter().map(|s| s.views.len()).sum();
-        summary.failures = bundle_failures(&finished);
-        summary.failed = summary.failures.len();
-        summary.skipped = summary.views - summary.failed;
+        let views = scans.iter().map(|s| s.views.len()).sum();
+        summary.counts = ViewCounts::new(views, 0, bundle_failures(&finished));
         // What a run killed after its manifest left: no part of the bundle.
         if let Err(e) = crate::store::bundle::remove_journal(bundle) {
             summary.warnings.push(e);
@@ -178,13 +167,9 @@ pub fn run(
     };
     summary.resumed = writer.resumed();
     summary.warnings = writer.finish()?;
-    summary.views = done.views;
-    summary.indexed = done.indexed;
-    summary.failed = done.failures.len();
-    summary.skipped = done.views - done.indexed - summary.failed;
-    summary.failures = done.failures;
+    summary.counts = done;
     summary.seconds = started.elapsed().as_secs_f64();
-    summary.views_per_second = summary.indexed as f64 / summary.seconds.max(1e-9);
+    summary.views_per_second = summary.counts.indexed as f64 / summary.seconds.max(1e-9);
     Ok(summary)
 }
 

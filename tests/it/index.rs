@@ -522,6 +522,7 @@ fn indexing_reads_each_panorama_once() {
     let before = bytes_read();
     let rerun = vlloc::index::run(&options, &vlloc::index::Quiet).unwrap();
     let rerun_read = bytes_read() - before;
+    let (first, rerun) = (&first.counts, &rerun.counts);
     assert!(first.indexed > 0 && rerun.indexed == 0 && rerun.skipped == first.indexed);
     assert!(
         first_read >= panorama_bytes && rerun_read >= panorama_bytes,
