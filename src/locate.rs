@@ -509,6 +509,13 @@ impl Locator {
             )));
         }
         for (k, answer) in answers.iter().enumerate() {
+            let chars = answer.category.trim().chars().count();
+            if chars == 0 || chars > MAX_CATEGORY_CHARS {
+                return Err(LocateError::Invalid(format!(
+                    "answer {}: a category is 1 to {MAX_CATEGORY_CHARS} characters, not {chars}",
+                    k + 1
+                )));
+            }
             read.parts
                 .push(self.answer_piece(turns.len() + k, &answer.category, answer.yes)?);
         }

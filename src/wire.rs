@@ -40,6 +40,40 @@ pub struct LocateBody {
     /// `locate --asked`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub asked: Option<String>,
+    /// Structured answers to questions, fused after the turns (`locate --answer`; at most
+    /// [`crate::locate::MAX_TURNS`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub answers: Option<Vec<AnswerBody>>,
+}
+
+/// A structured answer in a body: `{"category": "table", "yes": false}` is `locate --answer
+/// table=no` (the category as suggestions name it).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnswerBody {
+    /// The category ("table", "kitchen"), at most [`crate::locate::MAX_CATEGORY_CHARS`]
+    /// characters.
+    pub category: String,
+    /// Yes, it is in view (or: yes, I am in that room).
+    pub yes: bool,
+}
+
+impl From<&crate::locate::Answer> for AnswerBody {
+    fn from(a: &crate::locate::Answer) -> AnswerBody {
+        AnswerBody {
+            category: a.category.clone(),
+            yes: a.yes,
+        }
+    }
+}
+
+impl From<AnswerBody> for crate::locate::Answer {
+    fn from(a: AnswerBody) -> crate::locate::Answer {
+        crate::locate::Answer {
+            category: a.category,
+            yes: a.yes,
+        }
+    }
 }
 
 /// A `POST /sessions` body: the building and the settings of every answer of the session

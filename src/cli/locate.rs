@@ -304,11 +304,6 @@ pub(crate) fn write_scan_map(
 
 /// `--server`: the same output, answered by a running `vlloc serve`.
 fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
-    if !args.answers.is_empty() {
-        bail!(
-            "--answer is not sent to a server yet: say the answer as a turn (\"no table\"), with --asked TABLE for a bare \"no\""
-        );
-    }
     let mut turns = turns_of(args)?;
     let (text, turns) = if turns.len() == 1 {
         (turns.pop(), None)
@@ -330,6 +325,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         approx: args.approx.then_some(true),
         suggest: args.suggest.filter(|&n| n > 0),
         asked: args.asked.clone(),
+        answers: (!args.answers.is_empty()).then(|| args.answers.iter().map(Into::into).collect()),
     };
     let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();

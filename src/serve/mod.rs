@@ -6,8 +6,10 @@
 //!
 //! Endpoints (JSON in and out):
 //! - `POST /locate` `{"text" or "turns", "scan"?, "top"?, "rerank"?, "temperature"?, "approx"?,
-//!   "suggest"?, "asked"?}` (`asked`: the category the last turn replies to) → the document
-//!   of `vlloc locate --json`, plus `"generation"` and `"timings"` (milliseconds per stage).
+//!   "suggest"?, "asked"?, "answers"?}` (`asked`: the category the last turn replies to;
+//!   `answers`: `[{"category": "table", "yes": false}, ...]`, `locate --answer`'s structured
+//!   answers) → the document of `vlloc locate --json`, plus `"generation"` and `"timings"`
+//!   (milliseconds per stage).
 //! - `GET /health` → `{"status": "ok", "generation", "scans", "sessions", "text_cache":
 //!   {"entries", "capacity", "hits", "misses"}}` (the text vectors kept, `--text-cache`).
 //! - `GET /` (and `/app.js`, `/app.css`, `/favicon.svg`): the page for people ([`page`]).
@@ -164,7 +166,7 @@ struct Located {
 }
 
 fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
-    let (body, turns, rerank) = parse_locate_body(body)?;
+    let (mut body, turns, rerank) = parse_locate_body(body)?;
     let locator = state.locator().with_approx(body.approx.unwrap_or(false));
     if let Some(scan) = &body.scan
         && !locator.snapshot.scans.contains_key(scan)
@@ -181,7 +183,13 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         pooling: Pooling::Max,
         negation: NegationMode::Read,
         suggest: body.suggest.unwrap_or(0),
-        answers: Vec::new(),
+        answers: body
+            .answers
+            .take()
+            .into_iter()
+            .flatten()
+            .map(Into::into)
+            .collect(),
         asked: body
             .asked
             .as_deref()

@@ -362,3 +362,81 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
     let again = reindex();
     assert_eq!(again["phrases"], 0, "{again}");
 }
+
+#[test]
+fn a_server_weighs_structured_answers_as_locate_does_and_refuses_bad_ones() {
+    let dir = tempdir();
+    let (data, index, _) = calibrated_setup(dir.path());
+    calibrate(&data, &index, &[]);
+    let scan = scan_of(&data);
+    let answers = ["--answer", "sofa=no", "--answer", "living room=yes"];
+    let mut local_args = vec!["A room."];
+    local_args.extend(answers);
+    let (local, _) = locate_json(&index, &scan, &local_args);
+    let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
+    let mut remote_args = vec![
+        "locate",
+        "--server",
+        &server.url,
+        "--scan",
+        &scan,
+        "--top",
+        "0",
+        "--json",
+        "A room.",
+    ];
+    remote_args.extend(answers);
+    let remote: Value = serde_json::from_str(&run_ok(&remote_args)).unwrap();
+    assert_eq!(remote["turns"], local["turns"], "{remote}");
+    let (want, got) = (by_view(&local), by_view(&remote));
+    assert_eq!(want.len(), got.len());
+    for (view, (_, p)) in &want {
+        assert!(
+            (got[view].1 - p).abs() < 1e-6,
+            "{view}: {} vs {p}",
+            got[view].1
+        );
+    }
+    // The answers count: without them the answer is another.
+    let (alone, _) = locate_json(&index, &scan, &["A room."]);
+    assert_ne!(by_view(&alone), want);
+
+    let post = |body: Value| -> (u16, String) {
+        let mut r = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .build()
+            .new_agent()
+            .post(&format!("{}/locate", server.url))
+            .header("Content-Type", "application/json")
+            .send(body.to_string())
+            .unwrap();
+        (r.status().as_u16(), r.body_mut().read_to_string().unwrap())
+    };
+    let many: Vec<Value> = (0..33)
+        .map(|_| serde_json::json!({"category": "sofa", "yes": true}))
+        .collect();
+    for (answers, says) in [
+        (
+            serde_json::json!([{"category": " ", "yes": true}]),
+            "answer 1: a category is 1 to 256 characters, not 0",
+        ),
+        (
+            serde_json::json!([{"category": "x".repeat(300), "yes": true}]),
+            "not 300",
+        ),
+        (
+            serde_json::json!([{"category": "sofa", "yes": "no"}]),
+            "invalid request",
+        ),
+        (
+            serde_json::json!([{"category": "sofa", "yes": true, "why": 1}]),
+            "unknown field",
+        ),
+        (Value::Array(many), "33 answers are over the limit of 32"),
+    ] {
+        let (status, text) =
+            post(serde_json::json!({"text": "A room.", "scan": scan, "answers": answers}));
+        assert_eq!(status, 400, "{text}");
+        assert!(text.contains(says), "{says:?}: {text}");
+    }
+}
