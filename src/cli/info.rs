@@ -177,6 +177,8 @@ struct IndexInfo<'a> {
     view_mode: &'a str,
     dtype: &'a str,
     model: IndexModel<'a>,
+    /// Question phrase vectors stored for the model (see `phrase_vectors` in schema.sql).
+    phrases: usize,
     scans: Vec<IndexScan<'a>>,
     failed: &'a [Failure],
 }
@@ -220,6 +222,7 @@ fn index_info(args: InfoArgs) -> Result<()> {
         })
         .collect::<Vec<_>>();
     let c = &snap.config;
+    let phrases = reader.catalog().phrase_vector_count(&c.model.fingerprint)?;
     let info = IndexInfo {
         generation: snap.generation,
         view_mode: &c.view_mode,
@@ -229,6 +232,7 @@ fn index_info(args: InfoArgs) -> Result<()> {
             fingerprint: &c.model.fingerprint,
             dim: c.model.dim,
         },
+        phrases,
         scans,
         failed: &failed,
     };
@@ -253,6 +257,10 @@ fn index_info(args: InfoArgs) -> Result<()> {
         c.view_mode,
         c.vectors_per_view,
         c.dtype.name()
+    )?;
+    writeln!(
+        out,
+        "phrases    {phrases} question phrase vector(s) stored (suggestions encode any other)"
     )?;
     writeln!(out)?;
     writeln!(

@@ -952,6 +952,21 @@ impl Catalog {
         Ok(out)
     }
 
+    /// How many phrase vectors the catalog holds for `model` (0 before the table).
+    pub fn phrase_vector_count(&self, model: &str) -> Result<usize, CatalogError> {
+        if self.user_version()? < PHRASE_VECTORS_SINCE {
+            return Ok(0);
+        }
+        self.conn
+            .query_row(
+                "SELECT count(*) FROM phrase_vectors WHERE model = ?1",
+                [model],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n as usize)
+            .map_err(|e| sqlite(&self.path, e))
+    }
+
     /// Stores `vectors` (phrase, L2-normalised vector) for `model`, keeping any row already
     /// there (the same phrase and model give the same vector). Runs in the caller's
     /// transaction.

@@ -298,6 +298,14 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
     for phrase in ["a sofa", "a living room", "a mirror"] {
         assert!(stored.contains_key(phrase), "{phrase}: {:?}", stored.keys());
     }
+    let info: Value = serde_json::from_str(&run_ok(&[
+        "info",
+        "--index",
+        index.to_str().unwrap(),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(info["phrases"], stored.len(), "{info}");
     let suggest = ["A room.", "--suggest", "20"];
     let (from_index, _) = locate_json(&index, &scan, &suggest);
     let asked = from_index["suggestions"].as_array().unwrap();

@@ -43,6 +43,7 @@ struct Info {
     view_mode: String,
     dtype: String,
     model: InfoModel,
+    phrases: usize,
     scans: Vec<InfoScan>,
     failed: Vec<FailureJson>,
 }
@@ -136,6 +137,7 @@ fn index_info_and_a_rerun_that_skips_everything() {
         (1, "pano", "f32", 48)
     );
     assert_eq!(i.model.name, "tiny-clip-random");
+    assert_eq!(i.phrases, 0);
     assert_eq!(i.model.fingerprint.len(), 64);
     let per_scan: Vec<_> = i
         .scans
