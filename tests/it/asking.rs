@@ -26,20 +26,25 @@ fn a_reply_in_words_to_an_asked_question_weighs_as_the_structured_answer() {
         let turns = said["turns"].as_array().unwrap();
         assert_eq!(turns.len(), 2, "{said}");
         assert_eq!(turns[1]["text"], "a sofa", "{reply:?}: {said}");
-        let (got, want) = (by_view(&said), by_view(&structured));
-        assert_eq!(got.len(), want.len());
-        for (view, (_, p)) in &want {
-            assert!(
-                (got[view].1 - p).abs() < 1e-6,
-                "{reply:?} at {view}: {} vs {p}",
-                got[view].1
-            );
-        }
+        assert_same_probabilities(&said, &structured, &format!("{reply:?}"));
     }
     // Unasked, a bare "no" is no evidence: the answer is the first turn's alone.
     let (alone, _) = locate_json(&index, &scan, &["A room."]);
     let (unasked, _) = locate_json(&index, &scan, &["A room.", "no"]);
     assert_eq!(by_view(&alone), by_view(&unasked));
+}
+
+/// Asserts that two answers give every view the same probability, to 1e-6.
+fn assert_same_probabilities(got: &Value, want: &Value, what: &str) {
+    let (got, want) = (by_view(got), by_view(want));
+    assert_eq!(got.len(), want.len(), "{what}");
+    for (view, (_, p)) in &want {
+        assert!(
+            (got[view].1 - p).abs() < 1e-6,
+            "{what} at {view}: {} vs {p}",
+            got[view].1
+        );
+    }
 }
 
 /// Every line of a `--per-query` file.
@@ -242,15 +247,7 @@ fn a_server_reads_a_reply_to_an_asked_question_as_locate_does() {
     .unwrap();
     assert_eq!(remote["turns"][1]["text"], "a sofa", "{remote}");
     assert_eq!(remote["turns"][1]["evidence"], "against", "{remote}");
-    let (want, got) = (by_view(&local), by_view(&remote));
-    assert_eq!(want.len(), got.len());
-    for (view, (_, p)) in &want {
-        assert!(
-            (got[view].1 - p).abs() < 1e-6,
-            "{view}: {} vs {p}",
-            got[view].1
-        );
-    }
+    assert_same_probabilities(&remote, &local, "served");
     let long = "x".repeat(300);
     let refused = run_err(&[
         "locate",
@@ -396,18 +393,10 @@ fn a_server_weighs_structured_answers_as_locate_does_and_refuses_bad_ones() {
     remote_args.extend(answers);
     let remote: Value = serde_json::from_str(&run_ok(&remote_args)).unwrap();
     assert_eq!(remote["turns"], local["turns"], "{remote}");
-    let (want, got) = (by_view(&local), by_view(&remote));
-    assert_eq!(want.len(), got.len());
-    for (view, (_, p)) in &want {
-        assert!(
-            (got[view].1 - p).abs() < 1e-6,
-            "{view}: {} vs {p}",
-            got[view].1
-        );
-    }
+    assert_same_probabilities(&remote, &local, "served");
     // The answers count: without them the answer is another.
     let (alone, _) = locate_json(&index, &scan, &["A room."]);
-    assert_ne!(by_view(&alone), want);
+    assert_ne!(by_view(&alone), by_view(&local));
 
     let post = |body: Value| -> (u16, String) {
         let mut r = ureq::Agent::config_builder()
