@@ -47,6 +47,15 @@ fn assert_same_probabilities(got: &Value, want: &Value, what: &str) {
     }
 }
 
+/// `locate --server URL --scan SCAN --top 0 --json ARGS...`'s document.
+fn served_locate_json(url: &str, scan: &str, args: &[&str]) -> Value {
+    let mut all = vec![
+        "locate", "--server", url, "--scan", scan, "--top", "0", "--json",
+    ];
+    all.extend_from_slice(args);
+    serde_json::from_str(&run_ok(&all)).unwrap()
+}
+
 /// Every line of a `--per-query` file.
 fn records(path: &Path) -> Vec<Value> {
     std::fs::read_to_string(path)
@@ -230,21 +239,7 @@ fn a_server_reads_a_reply_to_an_asked_question_as_locate_does() {
     let scan = scan_of(&data);
     let (local, _) = locate_json(&index, &scan, &["A room.", "no", "--asked", "sofa"]);
     let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
-    let remote: Value = serde_json::from_str(&run_ok(&[
-        "locate",
-        "--server",
-        &server.url,
-        "--scan",
-        &scan,
-        "--top",
-        "0",
-        "--json",
-        "--asked",
-        "sofa",
-        "A room.",
-        "no",
-    ]))
-    .unwrap();
+    let remote = served_locate_json(&server.url, &scan, &["--asked", "sofa", "A room.", "no"]);
     assert_eq!(remote["turns"][1]["text"], "a sofa", "{remote}");
     assert_eq!(remote["turns"][1]["evidence"], "against", "{remote}");
     assert_same_probabilities(&remote, &local, "served");
@@ -379,19 +374,9 @@ fn a_server_weighs_structured_answers_as_locate_does_and_refuses_bad_ones() {
     local_args.extend(answers);
     let (local, _) = locate_json(&index, &scan, &local_args);
     let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
-    let mut remote_args = vec![
-        "locate",
-        "--server",
-        &server.url,
-        "--scan",
-        &scan,
-        "--top",
-        "0",
-        "--json",
-        "A room.",
-    ];
+    let mut remote_args = vec!["A room."];
     remote_args.extend(answers);
-    let remote: Value = serde_json::from_str(&run_ok(&remote_args)).unwrap();
+    let remote = served_locate_json(&server.url, &scan, &remote_args);
     assert_eq!(remote["turns"], local["turns"], "{remote}");
     assert_same_probabilities(&remote, &local, "served");
     // The answers count: without them the answer is another.
