@@ -318,19 +318,8 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
     );
     let model = dir.path().join("model");
     let reindex = || -> Value {
-        let out = crate::util::run_ok(&[
-            "index",
-            "--data",
-            data.to_str().unwrap(),
-            "--all",
-            "--model",
-            model.to_str().unwrap(),
-            "--index",
-            index.to_str().unwrap(),
-            "-q",
-            "--json",
-        ]);
-        serde_json::from_str(&out).unwrap()
+        let args = crate::util::index_args(&data, &index, &model, &["--json"]);
+        serde_json::from_str(&run_ok(&args)).unwrap()
     };
     // Indexed again with the rows gone, every phrase is encoded again, to the same bytes.
     let rerun = reindex();

@@ -13,28 +13,9 @@ use vlloc::store::index_dir::IndexReader;
 use vlloc::store::synthetic;
 use vlloc::wire::LocateJson;
 
-use crate::util::{SMALL_SCANS, image_dataset, run, run_err, run_ok, tempdir, tiny_model, vlloc};
-
-fn index_args<'a>(
-    data: &'a Path,
-    idx: &'a Path,
-    model: &'a Path,
-    extra: &[&'a str],
-) -> Vec<&'a str> {
-    let mut args = vec![
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        model.to_str().unwrap(),
-        "--index",
-        idx.to_str().unwrap(),
-        "-q",
-    ];
-    args.extend_from_slice(extra);
-    args
-}
+use crate::util::{
+    SMALL_SCANS, image_dataset, index_args, run, run_err, run_ok, tempdir, tiny_model, vlloc,
+};
 
 fn index(data: &Path, idx: &Path, extra: &[&str]) {
     let m = tiny_model();

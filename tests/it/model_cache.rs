@@ -250,20 +250,7 @@ fn model_cache_locate_json_is_byte_identical_with_and_without_it() {
         );
         out.stdout
     };
-    run(
-        "off",
-        &[
-            "index",
-            "--data",
-            data.to_str().unwrap(),
-            "--all",
-            "--model",
-            model.to_str().unwrap(),
-            "--index",
-            idx.to_str().unwrap(),
-            "-q",
-        ],
-    );
+    run("off", &crate::util::index_args(&data, &idx, &model, &[]));
     for (scan, text) in [
         (Some(SMALL_SCANS[0]), "a kitchen with a red kettle"),
         (None, "I'm in a bedroom and there's a window on my left"),

@@ -135,6 +135,28 @@ pub fn index_tiny(data: &str, index: &str) {
 }
 
 /// `vlloc index --data DATA --all --model MODEL --index INDEX -q`, asserting success.
+/// `vlloc index --data DATA --all --model MODEL --index IDX -q EXTRA...`.
+pub fn index_args<'a>(
+    data: &'a Path,
+    idx: &'a Path,
+    model: &'a Path,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut args = vec![
+        "index",
+        "--data",
+        data.to_str().unwrap(),
+        "--all",
+        "--model",
+        model.to_str().unwrap(),
+        "--index",
+        idx.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
 pub fn index_with(data: &str, model: &str, index: &str) {
     run_ok(&[
         "index", "--data", data, "--all", "--model", model, "--index", index, "-q",
