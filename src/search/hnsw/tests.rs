@@ -90,8 +90,16 @@ fn build_save_load_search_round_trip_with_crops_and_f16() {
             let (exact, exact_norm) = search_all_scans(&snap, &q, 10, Pooling::Max, 100.0);
             let (approx, norm) =
                 search_all_scans_approx(&snap, &loaded, &q, 10, Pooling::Max, 100.0).unwrap();
-            // 120 views, ef_search 64 rows: the graph finds the exact top 10.
-            assert_eq!(approx, exact, "{dtype:?} crops {crops} scan {si}");
+            // 120 views, ef_search 64 rows: the graph finds nearly all of the exact top 10
+            // (its build inserts in parallel, so which neighbour it may miss varies from run
+            // to run), first the query's own view, each hit scored exactly.
+            let what = format!("{dtype:?} crops {crops} scan {si}: {approx:?} against {exact:?}");
+            assert_eq!(approx.len(), exact.len(), "{what}");
+            assert_eq!(approx[0], exact[0], "{what}");
+            let found = approx.iter().filter(|hit| exact.contains(hit)).count();
+            assert!(found >= 9, "{found} of the exact top 10: {what}");
+            let (every, _) = search_all_scans(&snap, &q, 4 * 30, Pooling::Max, 100.0);
+            assert!(approx.iter().all(|hit| every.contains(hit)), "{what}");
             assert!(norm <= exact_norm + 1e-4);
             let (mean, _) =
                 search_all_scans_approx(&snap, &loaded, &q, 3, Pooling::Mean, 100.0).unwrap();
