@@ -79,6 +79,11 @@ pub struct Calibrated {
     pub calibration: Calibration,
     /// The model's directory (where `calibration.json` belongs by default).
     pub model_dir: PathBuf,
+    /// The log-loss of a shared curve of the annotation alone (the phrase's score left out)
+    /// over the annotated pairs: what the building's annotation tells without the model, to
+    /// read beside the curves that use the score. Not part of `calibration.json`; None
+    /// without annotated objects.
+    pub annotation_alone_log_loss: Option<f64>,
 }
 
 /// Fits a calibration (see the module docs).
@@ -131,7 +136,15 @@ pub fn calibrate(run: &CalibrateRun) -> Result<Calibrated, CalibrateError> {
     Ok(Calibrated {
         calibration,
         model_dir: model.path().to_path_buf(),
+        annotation_alone_log_loss: annotation_alone_log_loss(&all_annotated),
     })
+}
+
+/// The log-loss of the shared curve fitted to `pairs` with every score set to 0: the
+/// annotation's features alone ([`Calibrated::annotation_alone_log_loss`]).
+fn annotation_alone_log_loss(pairs: &[Pair]) -> Option<f64> {
+    let blind: Vec<Pair> = pairs.iter().map(|p| Pair { score: 0.0, ..*p }).collect();
+    fit_logistic(&blind, true).map(|curve| log_loss(&curve, &blind))
 }
 
 /// The shared curve over every category's pairs and one per category with enough of each

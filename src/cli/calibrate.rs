@@ -98,5 +98,12 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
             "no annotated objects in these buildings' .house files: no curves that use them"
         )?,
     }
+    if let Some(alone) = fitted.annotation_alone_log_loss {
+        writeln!(
+            out,
+            "the annotation alone (the score left out): log-loss {alone:.3}, for comparison \
+             (not used)"
+        )?;
+    }
     Ok(())
 }

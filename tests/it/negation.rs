@@ -135,6 +135,18 @@ fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
     let printed = calibrate(&data, &index, &[]);
     let path = model.join("calibration.json");
     assert!(printed.contains(path.to_str().unwrap()), "{printed}");
+    // Beside the curves, what the annotation alone tells (a log-loss, at most the base
+    // rate's, which is at most ln 2).
+    let alone: f64 = printed
+        .split("the annotation alone (the score left out): log-loss ")
+        .nth(1)
+        .and_then(|rest| rest.split(',').next())
+        .and_then(|x| x.parse().ok())
+        .unwrap_or_else(|| panic!("no annotation-alone line: {printed}"));
+    assert!(
+        alone > 0.0 && alone <= std::f64::consts::LN_2 + 1e-9,
+        "{printed}"
+    );
     let mut calibration: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
     assert!(
         calibration["annotated"]["shared"]["room"].as_f64().unwrap() > 0.0,
