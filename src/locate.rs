@@ -1423,7 +1423,7 @@ pub fn building_questions(
 
 /// The index's stored vectors of the phrases `slice`'s questions ask about, for the
 /// snapshot's model (empty where `vlloc index` stored none: an index from before them, or
-/// a merge given no model).
+/// a merge given no model; a damaged row counts as none, so its phrase is encoded).
 pub fn stored_phrase_vectors(
     index: &Path,
     snapshot: &Snapshot,

@@ -914,7 +914,9 @@ impl Catalog {
 
     /// The stored vectors of those of `phrases` that have one for `model` (see
     /// `phrase_vectors` in schema.sql), by phrase; none from a catalog older than the table.
-    /// A row whose length is not `dim` floats is refused as corrupt.
+    /// A damaged row (not `dim` finite floats of norm 1) is never trusted: it counts as
+    /// absent, so a suggestion encodes its phrase and the next `vlloc index` replaces it
+    /// (`vlloc verify` reports it).
     pub fn phrase_vectors(
         &self,
         model: &str,
@@ -938,16 +940,10 @@ impl Catalog {
             else {
                 continue;
             };
-            if blob.len() != dim * 4 {
-                return Err(CatalogError::Corrupt {
-                    path: self.path.clone(),
-                    reason: format!(
-                        "the phrase vector of {phrase:?} is {} bytes, not {dim} floats",
-                        blob.len()
-                    ),
-                });
+            let vector = le_floats(&blob);
+            if blob.len() == dim * 4 && is_unit(&vector) {
+                out.insert(phrase.clone(), vector);
             }
-            out.insert(phrase.clone(), le_floats(&blob));
         }
         Ok(out)
     }
@@ -967,9 +963,9 @@ impl Catalog {
             .map_err(|e| sqlite(&self.path, e))
     }
 
-    /// Stores `vectors` (phrase, L2-normalised vector) for `model`, keeping any row already
-    /// there (the same phrase and model give the same vector). Runs in the caller's
-    /// transaction.
+    /// Stores `vectors` (phrase, L2-normalised vector) for `model`, replacing a row already
+    /// there (the same phrase and model give the same vector, so this only mends a damaged
+    /// one). Runs in the caller's transaction.
     pub fn store_phrase_vectors(
         &self,
         model: &str,
@@ -979,7 +975,7 @@ impl Catalog {
         let mut stmt = self
             .conn
             .prepare_cached(
-                "INSERT OR IGNORE INTO phrase_vectors (model, phrase, vector) VALUES (?1, ?2, ?3)",
+                "INSERT OR REPLACE INTO phrase_vectors (model, phrase, vector) VALUES (?1, ?2, ?3)",
             )
             .map_err(s)?;
         for (phrase, vector) in vectors {
@@ -1273,6 +1269,13 @@ pub(crate) fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
     ))
 }
 
+/// Every value finite and the norm 1 (to 1e-3): an L2-normalised vector as the encoder
+/// gives it.
+pub(crate) fn is_unit(vector: &[f32]) -> bool {
+    let norm = vector.iter().map(|x| x * x).sum::<f32>().sqrt();
+    vector.iter().all(|x| x.is_finite()) && (norm - 1.0).abs() <= 1e-3
+}
+
 /// `bytes` as little-endian f32s (a trailing partial float is dropped).
 fn le_floats(bytes: &[u8]) -> Vec<f32> {
     bytes
@@ -1380,7 +1383,7 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
     }
 
     #[test]
-    fn phrase_vectors_round_trip_keep_the_first_row_and_refuse_a_wrong_length() {
+    fn phrase_vectors_round_trip_and_a_damaged_row_counts_as_absent_until_mended() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("catalog.sqlite");
         let mut c = Catalog::open(&path).unwrap();
@@ -1394,19 +1397,22 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         let fp = &model.fingerprint;
         let v = vec![("a mirror".to_string(), vec![0.6, 0.8])];
         c.store_phrase_vectors(fp, &v).unwrap();
-        c.store_phrase_vectors(fp, &[("a mirror".to_string(), vec![1.0, 0.0])])
-            .unwrap();
         let asked = ["a mirror".to_string(), "a sofa".to_string()];
         let got = c.phrase_vectors(fp, 2, &asked).unwrap();
         assert_eq!(got.len(), 1, "only what is stored");
-        assert_eq!(got["a mirror"], vec![0.6, 0.8], "the first row stays");
-        assert!(
-            c.phrase_vectors(&"0".repeat(64), 2, &asked)
-                .unwrap()
-                .is_empty()
-        );
-        let e = c.phrase_vectors(fp, 3, &asked).unwrap_err().to_string();
-        assert!(e.contains("\"a mirror\" is 8 bytes, not 3 floats"), "{e}");
+        assert_eq!(got["a mirror"], vec![0.6, 0.8]);
+        let other = c.phrase_vectors(&"0".repeat(64), 2, &asked).unwrap();
+        assert!(other.is_empty(), "another model's");
+        // A damaged row (another length, not finite, not of norm 1) counts as absent, and
+        // storing the phrase again mends it.
+        assert!(c.phrase_vectors(fp, 3, &asked).unwrap().is_empty());
+        for damaged in [vec![f32::NAN, 1.0], vec![0.6, 0.9]] {
+            let row = [("a mirror".to_string(), damaged)];
+            c.store_phrase_vectors(fp, &row).unwrap();
+            assert!(c.phrase_vectors(fp, 2, &asked).unwrap().is_empty());
+        }
+        c.store_phrase_vectors(fp, &v).unwrap();
+        assert_eq!(c.phrase_vectors(fp, 2, &asked).unwrap()["a mirror"], v[0].1);
         // A reader reads a catalog of the schema before the table, which has none.
         drop(c);
         let c = Catalog::open(&path).unwrap();

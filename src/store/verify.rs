@@ -28,7 +28,7 @@ use serde::Serialize;
 use super::catalog::inspect::{
     GenerationRow, GenerationScanRow, PhraseVectorRow, SegmentRow, SegmentViewRow,
 };
-use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, schema_version};
+use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, is_unit, schema_version};
 use super::error::StoreError;
 use super::index_dir::{CATALOG_FILE, VECTORS_DIR};
 use super::vectors::{Dtype, Header, VectorFile};
@@ -604,8 +604,8 @@ impl Verifier<'_> {
     }
 
     /// The question phrases' vectors of the index's model: `dim` finite floats of norm 1
-    /// each (a damaged one would skew every suggestion about its phrase). Rows of another
-    /// model are never read.
+    /// each (readers pass over a damaged one and encode its phrase). Rows of another model
+    /// are never read.
     fn check_phrase_vectors(&mut self, rows: &[PhraseVectorRow], config: &Config) {
         const SHOWN: usize = 5;
         let bad: Vec<String> = rows
@@ -616,11 +616,10 @@ impl Verifier<'_> {
                     format!("{} values, not {}", r.vector.len(), config.dim)
                 } else if r.vector.iter().any(|x| !x.is_finite()) {
                     "a value that is not finite".to_string()
+                } else if is_unit(&r.vector) {
+                    return None;
                 } else {
                     let norm = r.vector.iter().map(|x| x * x).sum::<f32>().sqrt();
-                    if (norm - 1.0).abs() <= 1e-3 {
-                        return None;
-                    }
                     format!("norm {norm:.4}, not 1")
                 };
                 Some(format!("{:?}: {why}", r.phrase))
@@ -632,8 +631,8 @@ impl Verifier<'_> {
                 shown.push_str(&format!("; and {} more", bad.len() - SHOWN));
             }
             self.consistency(format!(
-                "{} phrase vector(s) of the index's model are damaged ({shown}); `locate \
-                 --suggest` would weigh those questions wrongly",
+                "{} phrase vector(s) of the index's model are damaged ({shown}); suggestions \
+                 encode those phrases instead, and the next `vlloc index` replaces them",
                 bad.len()
             ));
         }

@@ -350,6 +350,16 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
     // A run that finds every phrase stored encodes none.
     let again = reindex();
     assert_eq!(again["phrases"], 0, "{again}");
+
+    // A damaged row (here all zeros: norm 0) is never trusted: its phrase is encoded
+    // instead, and the next run mends it.
+    set_phrase_vector(&index, first, &stored[first]);
+    set_phrase_vector(&index, second, &vec![0u8; stored[second].len()]);
+    let (damaged, _) = locate_json(&index, &scan, &suggest);
+    assert_eq!(damaged["suggestions"], from_index["suggestions"]);
+    let mended = reindex();
+    assert_eq!(mended["phrases"], 1, "{mended}");
+    assert_eq!(phrase_rows(&index), stored);
 }
 
 #[test]
