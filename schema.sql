@@ -160,8 +160,8 @@ CREATE TABLE objects (
 -- the vocabulary of each indexed building, encoded once by `vlloc index` (or `vlloc merge
 -- --model`) with the index's model, so that a suggestion scores stored vectors instead of
 -- running the text tower. A vector is a function of the model and the phrase alone, so
--- rows are keyed by both, shared between scans, and never change. A phrase without a row
--- is encoded when it is first asked about.
+-- rows are keyed by both and shared between scans; a run rewrites only a damaged one. A
+-- phrase without a usable row is encoded when it is first asked about.
 CREATE TABLE phrase_vectors (
     model TEXT NOT NULL REFERENCES models(fingerprint),
     phrase TEXT NOT NULL,

@@ -915,8 +915,8 @@ impl Catalog {
     /// The stored vectors of those of `phrases` that have one for `model` (see
     /// `phrase_vectors` in schema.sql), by phrase; none from a catalog older than the table.
     /// A damaged row (not `dim` finite floats of norm 1) is never trusted: it counts as
-    /// absent, so a suggestion encodes its phrase and the next `vlloc index` replaces it
-    /// (`vlloc verify` reports it).
+    /// absent, so a suggestion encodes its phrase, and the next `vlloc index` of a building
+    /// that asks about it replaces it (`vlloc verify` reports it).
     pub fn phrase_vectors(
         &self,
         model: &str,

@@ -632,7 +632,7 @@ impl Verifier<'_> {
             }
             self.consistency(format!(
                 "{} phrase vector(s) of the index's model are damaged ({shown}); suggestions \
-                 encode those phrases instead, and the next `vlloc index` replaces them",
+                 encode those phrases instead, and indexing a building that asks about them replaces them",
                 bad.len()
             ));
         }
