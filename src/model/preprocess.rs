@@ -627,23 +627,14 @@ impl Preprocessor {
     pub fn source_columns(&self, width: u32, height: u32) -> Range<u32> {
         let ((w, _), window) = self.plan(width, height);
         let cols = window.inside.x..window.inside.x + window.inside.width;
-        if self.config.do_resize {
-            source_columns(width, w, self.filter, cols)
-        } else {
-            cols
-        }
+        // Without `do_resize`, `w` is `width`: the columns read are the crop's own.
+        source_columns(width, w, self.filter, cols)
     }
 
     /// [`Self::resize_and_crop_rgb8`] of the image that `band` is a band of: the same bytes,
     /// provided it holds the columns of [`Self::source_columns`] (panics otherwise).
     pub fn resize_and_crop_columns(&self, band: &Columns) -> RgbImage {
-        let height = band.pixels.height();
-        let (size, window) = self.plan(band.full_width, height);
-        let size = if self.config.do_resize {
-            size
-        } else {
-            (band.full_width, height)
-        };
+        let (size, window) = self.plan(band.full_width, band.pixels.height());
         let inside = resize_region_of_band(
             &band.pixels,
             band.x0,
