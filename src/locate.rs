@@ -153,7 +153,9 @@ pub fn asked_before_last(turns: usize, category: &str) -> Vec<Option<String>> {
 }
 
 /// A structured answer: whether the person sees a thing (a category as suggestions name it).
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// On the wire (`/locate`'s `answers`, the warm process): `{"category": "table", "yes": false}`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Answer {
     /// The category ("table", "kitchen").
     pub category: String,

@@ -41,39 +41,9 @@ pub struct LocateBody {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub asked: Option<String>,
     /// Structured answers to questions, fused after the turns (`locate --answer`; at most
-    /// [`crate::locate::MAX_TURNS`]).
+    /// [`crate::locate::MAX_TURNS`]): `[{"category": "table", "yes": false}, ...]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub answers: Option<Vec<AnswerBody>>,
-}
-
-/// A structured answer in a body: `{"category": "table", "yes": false}` is `locate --answer
-/// table=no` (the category as suggestions name it).
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct AnswerBody {
-    /// The category ("table", "kitchen"), at most [`crate::locate::MAX_CATEGORY_CHARS`]
-    /// characters.
-    pub category: String,
-    /// Yes, it is in view (or: yes, I am in that room).
-    pub yes: bool,
-}
-
-impl From<&crate::locate::Answer> for AnswerBody {
-    fn from(a: &crate::locate::Answer) -> AnswerBody {
-        AnswerBody {
-            category: a.category.clone(),
-            yes: a.yes,
-        }
-    }
-}
-
-impl From<AnswerBody> for crate::locate::Answer {
-    fn from(a: AnswerBody) -> crate::locate::Answer {
-        crate::locate::Answer {
-            category: a.category,
-            yes: a.yes,
-        }
-    }
+    pub answers: Option<Vec<crate::locate::Answer>>,
 }
 
 /// A `POST /sessions` body: the building and the settings of every answer of the session
@@ -395,8 +365,9 @@ pub struct TimingsJson {
 }
 
 /// The version of the warm process's protocol ([`WarmRequest`], [`WarmReply`]): a process
-/// speaking another is not used (it is stopped and replaced).
-pub const WARM_PROTOCOL: u32 = 1;
+/// speaking another is not used (it is stopped and replaced). 2: answers are objects, as
+/// `/locate` takes them.
+pub const WARM_PROTOCOL: u32 = 2;
 
 /// Who a warm process is: what it was started for and by which build. A client uses a warm
 /// process only when every field is the one it would start itself.
@@ -459,8 +430,8 @@ pub struct WarmLocate {
     pub approx: bool,
     /// Questions to suggest.
     pub suggest: usize,
-    /// `--answer CATEGORY=yes|no`, in order: (category, yes).
-    pub answers: Vec<(String, bool)>,
+    /// `--answer CATEGORY=yes|no`, in order.
+    pub answers: Vec<crate::locate::Answer>,
     /// `--asked`: per turn, the category it replies to.
     pub asked: Vec<Option<String>>,
     /// Pooling over crops ("max" or "mean").

@@ -325,7 +325,7 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         approx: args.approx.then_some(true),
         suggest: args.suggest.filter(|&n| n > 0),
         asked: args.asked.clone(),
-        answers: (!args.answers.is_empty()).then(|| args.answers.iter().map(Into::into).collect()),
+        answers: (!args.answers.is_empty()).then(|| args.answers.clone()),
     };
     let answer = post_locate(server, &body)?;
     let mut out = std::io::stdout().lock();

@@ -183,13 +183,7 @@ fn locate_body(state: &State, body: &[u8]) -> Result<Located, Failure> {
         pooling: Pooling::Max,
         negation: NegationMode::Read,
         suggest: body.suggest.unwrap_or(0),
-        answers: body
-            .answers
-            .take()
-            .into_iter()
-            .flatten()
-            .map(Into::into)
-            .collect(),
+        answers: body.answers.take().unwrap_or_default(),
         asked: body
             .asked
             .as_deref()

@@ -26,7 +26,7 @@ pub mod server;
 use std::path::Path;
 
 use vlloc::conversation::evidence::NegationMode;
-use vlloc::locate::{Answer, LocateRequest};
+use vlloc::locate::LocateRequest;
 use vlloc::wire::{WARM_PROTOCOL, WarmIdentity, WarmLocate};
 
 /// Default idle timeout of a warm process, seconds.
@@ -76,11 +76,7 @@ pub fn to_wire(request: &LocateRequest, approx: bool) -> WarmLocate {
         temperature: request.temperature,
         approx,
         suggest: request.suggest,
-        answers: request
-            .answers
-            .iter()
-            .map(|a| (a.category.clone(), a.yes))
-            .collect(),
+        answers: request.answers.clone(),
         asked: request.asked.clone(),
         pooling: request.pooling.to_string(),
     }
@@ -97,11 +93,7 @@ pub fn from_wire(w: WarmLocate) -> Result<(LocateRequest, bool), String> {
         pooling: w.pooling.parse()?,
         negation: NegationMode::Read,
         suggest: w.suggest,
-        answers: w
-            .answers
-            .into_iter()
-            .map(|(category, yes)| Answer { category, yes })
-            .collect(),
+        answers: w.answers,
         asked: w.asked,
     };
     Ok((request, w.approx))
@@ -110,6 +102,7 @@ pub fn from_wire(w: WarmLocate) -> Result<(LocateRequest, bool), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vlloc::locate::Answer;
     use vlloc::rerank::RerankMode;
     use vlloc::search::Pooling;
 
