@@ -757,8 +757,17 @@ impl Locator {
             return Ok(Arc::clone(q));
         }
         let slice = &self.snapshot.scans[scan];
-        let stored = stored_phrase_vectors(&self.index, &self.snapshot, slice, calibration)?;
-        let questions = building_questions(&self.encoder, slice, calibration, pooling, &stored)?;
+        let phrases = asking::phrases(&slice.scan, Some(calibration));
+        let model = &self.snapshot.config.model;
+        let stored = stored_phrase_vectors(&self.index, model, &phrases)?;
+        let questions = building_questions(
+            &self.encoder,
+            slice,
+            &phrases,
+            calibration,
+            pooling,
+            &stored,
+        )?;
         let questions = Arc::new(questions);
         self.questions
             .lock()
@@ -1386,18 +1395,18 @@ pub fn calibration_for(
     }
 }
 
-/// The questions that can be asked about `slice`'s building ([`asking::vocabulary`]), each
-/// with its q over the views ([`Question::new`]). A phrase's vector comes from `stored` (the
-/// index's phrase vectors, [`stored_phrase_vectors`]) when it is there; the others are
-/// encoded, in batches.
+/// The questions about `slice`'s building, one per (category, phrase) of `phrases` (its
+/// [`asking::phrases`]), each with its q over the views ([`Question::new`]). A phrase's
+/// vector comes from `stored` (the index's phrase vectors, [`stored_phrase_vectors`]) when it
+/// is there; the others are encoded, in batches.
 pub fn building_questions(
     encoder: &TextEncoder,
     slice: &ScanSlice,
+    phrases: &[(String, String)],
     calibration: &Calibration,
     pooling: Pooling,
     stored: &HashMap<String, Vec<f32>>,
 ) -> Result<Vec<Question>, ModelError> {
-    let phrases = asking::phrases(&slice.scan, Some(calibration));
     let missing: Vec<String> = phrases
         .iter()
         .map(|(_, phrase)| phrase)
@@ -1423,20 +1432,16 @@ pub fn building_questions(
         .collect())
 }
 
-/// The index's stored vectors of the phrases `slice`'s questions ask about, for the
-/// snapshot's model (empty where `vlloc index` stored none: an index from before them, or
-/// a merge given no model; a damaged row counts as none, so its phrase is encoded).
+/// The index's stored vectors of the phrases of `phrases` ((category, phrase), as
+/// [`asking::phrases`] gives them), for the index's `model` (empty where `vlloc index` stored
+/// none: an index from before them, or a merge given no model; a damaged row counts as none,
+/// so its phrase is encoded).
 pub fn stored_phrase_vectors(
     index: &Path,
-    snapshot: &Snapshot,
-    slice: &ScanSlice,
-    calibration: &Calibration,
+    model: &crate::store::index_dir::ModelInfo,
+    phrases: &[(String, String)],
 ) -> Result<HashMap<String, Vec<f32>>, StoreError> {
-    let phrases: Vec<String> = asking::phrases(&slice.scan, Some(calibration))
-        .into_iter()
-        .map(|(_, phrase)| phrase)
-        .collect();
-    let model = &snapshot.config.model;
+    let phrases: Vec<String> = phrases.iter().map(|(_, phrase)| phrase.clone()).collect();
     Ok(IndexReader::open(index)?.catalog().phrase_vectors(
         &model.fingerprint,
         model.dim,

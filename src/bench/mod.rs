@@ -1287,16 +1287,10 @@ fn store_phrase_vectors(
     scans: &[&str],
     calibration: &vlloc::conversation::calibration::Calibration,
 ) -> anyhow::Result<()> {
-    let mut phrases: Vec<String> = scans
-        .iter()
-        .flat_map(|&scan| {
-            let scan = &locator.snapshot.scans[scan].scan;
-            vlloc::conversation::asking::phrases(scan, Some(calibration))
-        })
-        .map(|(_, phrase)| phrase)
-        .collect();
-    phrases.sort();
-    phrases.dedup();
+    let phrases = vlloc::conversation::asking::phrases_of_buildings(
+        scans.iter().map(|&scan| &locator.snapshot.scans[scan].scan),
+        Some(calibration),
+    );
     let (_, vectors) = locator.encoder().encode_texts(&phrases)?;
     let rows: Vec<(String, Vec<f32>)> = phrases
         .into_iter()

@@ -150,6 +150,22 @@ pub fn phrases(scan: &Scan, calibration: Option<&Calibration>) -> Vec<(String, S
         .collect()
 }
 
+/// The phrases of every question about `scans` ([`phrases`]), sorted, each once: what
+/// `vlloc index` encodes for the buildings it commits.
+pub fn phrases_of_buildings<'a>(
+    scans: impl IntoIterator<Item = &'a Scan>,
+    calibration: Option<&Calibration>,
+) -> Vec<String> {
+    let mut all: Vec<String> = scans
+        .into_iter()
+        .flat_map(|scan| phrases(scan, calibration))
+        .map(|(_, phrase)| phrase)
+        .collect();
+    all.sort();
+    all.dedup();
+    all
+}
+
 /// The questions worth asking over the posterior `p` (over the scan's views; `rooms` as in
 /// [`expected_gain`]), best first: (index into `questions`, gain in bits, p_yes), those that
 /// tell nothing left out, ties by category.

@@ -283,10 +283,12 @@ impl<'a> Simulation<'a> {
         }
         // Encoded here rather than read from the index: once per building over all its
         // queries, and the same vectors (the tests hold stored and encoded ones equal).
+        let phrases = crate::conversation::asking::phrases(&slice.scan, Some(self.calibration));
         let none_stored = HashMap::new();
         let questions = building_questions(
             self.encoder,
             slice,
+            &phrases,
             self.calibration,
             Pooling::Max,
             &none_stored,

@@ -113,7 +113,9 @@ pub fn merge(
         hnsw: None,
         warnings: shard_warnings(&opened),
     };
-    let mut merged_scans = Vec::new();
+    let mut asked = model
+        .as_ref()
+        .map(|m| super::phrases::Phrases::new(m, &opened[0].config().model.fingerprint));
     // Scan order by id, as `vlloc index --all` takes them, so the catalog's rows come out the same.
     for &(b, i) in chosen.values() {
         let written = opened[b].load_scan(i).and_then(|loaded| {
@@ -128,11 +130,10 @@ pub fn merge(
                 }
             }
             summary.views += loaded.views.len();
-            let written = writer.write_scan(&loaded.scan, loaded.distances, loaded.views);
-            if model.is_some() {
-                merged_scans.push(loaded.scan);
+            if let Some(asked) = &mut asked {
+                asked.add(&loaded.scan);
             }
-            written
+            writer.write_scan(&loaded.scan, loaded.distances, loaded.views)
         });
         match written {
             Ok(SegmentWrite::Written) => summary.written += 1,
@@ -144,14 +145,9 @@ pub fn merge(
         }
     }
     summary.failed = summary.failures.len();
-    if let Some(model) = &model {
-        let added = super::phrases::add_missing(
-            &mut writer,
-            model,
-            &merged_scans,
-            threads,
-            &mut summary.warnings,
-        );
+    if let (Some(model), Some(asked)) = (&model, &asked) {
+        let added =
+            super::phrases::add_missing(&mut writer, model, asked, threads, &mut summary.warnings);
         match added {
             Ok(n) => summary.phrases = n,
             Err(e) => {

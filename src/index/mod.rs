@@ -237,10 +237,12 @@ pub fn run(options: &IndexOptions, progress: &dyn Progress) -> Result<IndexSumma
     };
     let encoding = started.elapsed().as_secs_f64();
     summary.views_per_second = summary.counts.indexed as f64 / encoding.max(1e-9);
+    let mut asked = phrases::Phrases::new(&model, &writer.config().model.fingerprint);
+    scans.iter().for_each(|scan| asked.add(scan));
     summary.phrases = phrases::add_missing(
         &mut writer,
         &model,
-        &scans,
+        &asked,
         options.threads,
         &mut summary.warnings,
     )?;

@@ -7,7 +7,10 @@
 //! text tower cannot be used costs a warning, not the run (suggestions then encode the
 //! phrases when first asked). Always on the CPU, where `locate` encodes, so that a stored
 //! vector is the one a query would have computed.
+use std::collections::BTreeSet;
+
 use crate::conversation::asking;
+use crate::conversation::calibration::Calibration;
 use crate::dataset::Scan;
 use crate::model::{EncoderOptions, ModelDir};
 use crate::store::index_dir::Writer;
@@ -17,19 +20,48 @@ use super::IndexError;
 /// The most phrases encoded per model run.
 const PHRASE_BATCH: usize = 64;
 
-/// Encodes the phrases of `scans`' questions that `writer`'s index holds no vector of and
-/// adds them to the generation; returns how many. The vocabulary is [`asking::vocabulary`]:
-/// a building's annotated categories and room types, or, for one without annotation, the
-/// categories of the model's conversation calibration if it has one fitted for it. A text
-/// tower that cannot be used is a warning in `warnings`.
+/// The question phrases of the buildings of a run, gathered one building at a time (so a
+/// merge need not keep its buildings). The vocabulary is [`asking::vocabulary`]: a building's
+/// annotated categories and room types, or, for one without annotation, the categories of
+/// the model's conversation calibration if it has one fitted for it.
+pub(crate) struct Phrases {
+    calibration: Option<Calibration>,
+    phrases: BTreeSet<String>,
+}
+
+impl Phrases {
+    /// None yet, for buildings indexed with `model` (of `fingerprint`).
+    pub(crate) fn new(model: &ModelDir, fingerprint: &str) -> Phrases {
+        let calibration = match crate::locate::calibration_for(model, fingerprint) {
+            Ok((calibration, _)) => calibration,
+            // A calibration that cannot be read only narrows what is precomputed; `locate`
+            // reports it where it matters.
+            Err(_) => None,
+        };
+        Phrases {
+            calibration,
+            phrases: BTreeSet::new(),
+        }
+    }
+
+    /// Adds the phrases of `scan`'s questions.
+    pub(crate) fn add(&mut self, scan: &Scan) {
+        let of_scan = asking::phrases_of_buildings([scan], self.calibration.as_ref());
+        self.phrases.extend(of_scan);
+    }
+}
+
+/// Encodes those of `phrases` that `writer`'s index holds no vector of and adds them to the
+/// generation; returns how many. A text tower that cannot be used is a warning in
+/// `warnings`.
 pub(crate) fn add_missing(
     writer: &mut Writer,
     model: &ModelDir,
-    scans: &[Scan],
+    phrases: &Phrases,
     threads: usize,
     warnings: &mut Vec<String>,
 ) -> Result<usize, IndexError> {
-    match encode_missing(writer, model, scans, threads) {
+    match encode_missing(writer, model, phrases, threads) {
         Err(IndexError::Model(e)) => {
             warnings.push(format!(
                 "the question phrases were not encoded ({e}); `locate --suggest` encodes them \
@@ -44,24 +76,11 @@ pub(crate) fn add_missing(
 fn encode_missing(
     writer: &mut Writer,
     model: &ModelDir,
-    scans: &[Scan],
+    phrases: &Phrases,
     threads: usize,
 ) -> Result<usize, IndexError> {
-    let fingerprint = writer.config().model.fingerprint.clone();
-    let calibration = match crate::locate::calibration_for(model, &fingerprint) {
-        Ok((calibration, _)) => calibration,
-        // A calibration that cannot be read only narrows what is precomputed; `locate`
-        // reports it where it matters.
-        Err(_) => None,
-    };
-    let mut phrases: Vec<String> = scans
-        .iter()
-        .flat_map(|scan| asking::phrases(scan, calibration.as_ref()))
-        .map(|(_, phrase)| phrase)
-        .collect();
-    phrases.sort();
-    phrases.dedup();
-    let missing = writer.phrases_without_vectors(&phrases)?;
+    let all: Vec<String> = phrases.phrases.iter().cloned().collect();
+    let missing = writer.phrases_without_vectors(&all)?;
     if missing.is_empty() {
         return Ok(0);
     }
