@@ -427,13 +427,7 @@ impl Verifier<'_> {
         if let Some(lines) = self.read("run SQLite's integrity check", catalog.integrity_check())
             && lines != ["ok"]
         {
-            let mut message = format!(
-                "SQLite's integrity check: {}",
-                lines[..lines.len().min(SHOWN)].join("; ")
-            );
-            if lines.len() > SHOWN {
-                message.push_str(&format!("; and {} more", lines.len() - SHOWN));
-            }
+            let message = format!("SQLite's integrity check: {}", first_few(&lines, SHOWN));
             self.problem(Check::CatalogIntegrity, message);
         }
         let Some(violations) = self.read(
@@ -605,7 +599,7 @@ impl Verifier<'_> {
 
     /// The question phrases' vectors of the index's model: `dim` finite floats of norm 1
     /// each (readers pass over a damaged one and encode its phrase). Rows of another model
-    /// are never read.
+    /// are not checked: no reader of this index uses them.
     fn check_phrase_vectors(&mut self, rows: &[PhraseVectorRow], config: &Config) {
         const SHOWN: usize = 5;
         let bad: Vec<String> = rows
@@ -626,10 +620,7 @@ impl Verifier<'_> {
             })
             .collect();
         if !bad.is_empty() {
-            let mut shown = bad[..bad.len().min(SHOWN)].join("; ");
-            if bad.len() > SHOWN {
-                shown.push_str(&format!("; and {} more", bad.len() - SHOWN));
-            }
+            let shown = first_few(&bad, SHOWN);
             self.consistency(format!(
                 "{} phrase vector(s) of the index's model are damaged ({shown}); suggestions \
                  encode those phrases instead, and indexing a building that asks about them replaces them",
@@ -894,6 +885,15 @@ impl Verifier<'_> {
 }
 
 /// What a segment's header says that the catalog does not: rows, dim, dtype, model.
+/// The first `shown` of `items`, "; "-separated, then how many more there are.
+fn first_few(items: &[String], shown: usize) -> String {
+    let mut text = items[..items.len().min(shown)].join("; ");
+    if items.len() > shown {
+        text.push_str(&format!("; and {} more", items.len() - shown));
+    }
+    text
+}
+
 fn header_mismatches(header: &Header, seg: &SegmentRow, config: Option<&Config>) -> Vec<String> {
     let mut differ = Vec::new();
     if header.rows as i64 != seg.rows {
