@@ -23,17 +23,7 @@ fn setup(dir: &Path) -> (String, String, usize) {
     .unwrap();
     let idx = dir.join("index");
     let m = tiny_model();
-    let out = crate::util::run(&[
-        "index",
-        "--data",
-        data.to_str().unwrap(),
-        "--all",
-        "--model",
-        m.to_str().unwrap(),
-        "--index",
-        idx.to_str().unwrap(),
-        "-q",
-    ]);
+    let out = crate::util::run(&crate::util::index_args(&data, &idx, &m, &[]));
     assert_eq!(out.status.code(), Some(1), "one view failed");
     let queries = dir.join("queries.jsonl");
     let mut f = std::fs::File::create(&queries).unwrap();

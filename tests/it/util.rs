@@ -158,9 +158,12 @@ pub fn index_args<'a>(
 }
 
 pub fn index_with(data: &str, model: &str, index: &str) {
-    run_ok(&[
-        "index", "--data", data, "--all", "--model", model, "--index", index, "-q",
-    ]);
+    run_ok(&index_args(
+        Path::new(data),
+        Path::new(index),
+        Path::new(model),
+        &[],
+    ));
 }
 
 /// A `vlloc serve` child process, killed when dropped, and the URL it listens on.
