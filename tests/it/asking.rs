@@ -234,11 +234,9 @@ fn eval_ask_has_a_person_answer_from_the_facts_beside_two_controls() {
 #[test]
 fn a_server_reads_a_reply_to_an_asked_question_as_locate_does() {
     let dir = tempdir();
-    let (data, index, _) = calibrated_setup(dir.path());
-    calibrate(&data, &index, &[]);
-    let scan = scan_of(&data);
-    let (local, _) = locate_json(&index, &scan, &["A room.", "no", "--asked", "sofa"]);
-    let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
+    let (index, scan, server) = crate::sessions::calibrated_server(dir.path());
+    let index = Path::new(&index);
+    let (local, _) = locate_json(index, &scan, &["A room.", "no", "--asked", "sofa"]);
     let remote = served_locate_json(&server.url, &scan, &["--asked", "sofa", "A room.", "no"]);
     assert_eq!(remote["turns"][1]["text"], "a sofa", "{remote}");
     assert_eq!(remote["turns"][1]["evidence"], "against", "{remote}");
@@ -365,21 +363,19 @@ fn suggestions_score_the_phrase_vectors_the_index_stored() {
 #[test]
 fn a_server_weighs_structured_answers_as_locate_does_and_refuses_bad_ones() {
     let dir = tempdir();
-    let (data, index, _) = calibrated_setup(dir.path());
-    calibrate(&data, &index, &[]);
-    let scan = scan_of(&data);
+    let (index, scan, server) = crate::sessions::calibrated_server(dir.path());
+    let index = Path::new(&index);
     let answers = ["--answer", "sofa=no", "--answer", "living room=yes"];
     let mut local_args = vec!["A room."];
     local_args.extend(answers);
-    let (local, _) = locate_json(&index, &scan, &local_args);
-    let server = crate::util::serve(&["--index", index.to_str().unwrap()]);
+    let (local, _) = locate_json(index, &scan, &local_args);
     let mut remote_args = vec!["A room."];
     remote_args.extend(answers);
     let remote = served_locate_json(&server.url, &scan, &remote_args);
     assert_eq!(remote["turns"], local["turns"], "{remote}");
     assert_same_probabilities(&remote, &local, "served");
     // The answers count: without them the answer is another.
-    let (alone, _) = locate_json(&index, &scan, &["A room."]);
+    let (alone, _) = locate_json(index, &scan, &["A room."]);
     assert_ne!(by_view(&alone), by_view(&local));
 
     let post = |body: Value| -> (u16, String) {

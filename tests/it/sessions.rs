@@ -138,7 +138,7 @@ fn categories(answer: &Value) -> Vec<String> {
 }
 
 /// A calibrated synthetic building's index, its scan, and `vlloc serve` over it.
-fn calibrated_server(dir: &Path) -> (String, String, Served) {
+pub(crate) fn calibrated_server(dir: &Path) -> (String, String, Served) {
     let (data, index, _) = calibrated_setup(dir);
     calibrate(&data, &index, &[]);
     let i = index.to_str().unwrap().to_string();
