@@ -168,3 +168,19 @@ CREATE TABLE phrase_vectors (
     vector BLOB NOT NULL,           -- dim little-endian f32, L2-normalised
     PRIMARY KEY (model, phrase)
 ) STRICT;
+
+-- migration 5
+-- What tells whether a named thing is in view from a panorama, beyond its room: each
+-- object's size (its O record's box radii, metres; NULL where the record has none) and the
+-- connectivity file's lines of sight between panoramas (`visible`), which say through which
+-- doorways a view looks into another room. A catalog of an older schema has neither; its
+-- readers do without them.
+ALTER TABLE objects ADD COLUMN rx REAL;
+ALTER TABLE objects ADD COLUMN ry REAL;
+ALTER TABLE objects ADD COLUMN rz REAL;
+CREATE TABLE sight (
+    scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
+    a INTEGER NOT NULL,             -- view ords, a < b
+    b INTEGER NOT NULL,
+    PRIMARY KEY (scan, a, b)
+) STRICT, WITHOUT ROWID;

@@ -502,6 +502,7 @@ pub fn generated_layout(max_views: usize) -> Vec<Scan> {
                 levels: vec![],
                 regions: vec![],
                 objects: Vec::new(),
+                sight: Vec::new(),
                 region_source: None,
             }
         })

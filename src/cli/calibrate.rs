@@ -81,18 +81,29 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         c.visibility.categories.len()
     )?;
     match (&c.annotated, f.annotated_log_loss) {
-        (Some(a), Some(loss)) => writeln!(
-            out,
-            "with the buildings' annotated objects: shared curve q = sigmoid({:.2} s {:+.2} {:+.2} \
-             [in the view's room] {:+.2} [its metres from the view there, at most {}]), log-loss \
-             {loss:.3}; {} categories with curves of their own",
-            a.shared.a,
-            a.shared.b,
-            a.shared.room,
-            a.shared.distance,
-            vlloc::conversation::calibration::MAX_DISTANCE_M,
-            a.categories.len()
-        )?,
+        (Some(a), Some(loss)) => {
+            let w = &a.shared;
+            writeln!(
+                out,
+                "with the buildings' annotated objects: shared curve q = sigmoid({:.2} s {:+.2} \
+                 {:+.2} [in the view's room] {:+.2} [its metres from the view there, at most {}] \
+                 {:+.2} [its apparent size there] {:+.2} [elsewhere on the view's level] {:+.2} \
+                 [its apparent size there] {:+.2} [a panorama of its room in sight] {:+.2} [its \
+                 metres from that panorama]), log-loss {loss:.3}; {} categories with curves of \
+                 their own",
+                w.a,
+                w.b,
+                w.room,
+                w.distance,
+                vlloc::conversation::calibration::MAX_DISTANCE_M,
+                w.size,
+                w.on_level,
+                w.on_level_size,
+                w.in_sight,
+                w.sight_distance,
+                a.categories.len()
+            )?
+        }
         _ => writeln!(
             out,
             "no annotated objects in these buildings' .house files: no curves that use them"

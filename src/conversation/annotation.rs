@@ -1,17 +1,28 @@
-//! What a building's own annotation says is in each room: its `.house` objects (category
-//! names and region) and its regions' room types, read for a phrase ("a piano", "the
-//! kitchen"). The visibility curves of a calibration that has them weigh this beside the
+//! What a building's own annotation says about a named thing ("a piano", "the kitchen") at
+//! each of its views: its `.house` objects (category names, region, centre and box size), its
+//! regions' room types and levels, and the connectivity file's lines of sight between
+//! panoramas. The visibility curves of a calibration that has them weigh this beside the
 //! phrase's CLIP score ([`super::calibration`]); it is the building's knowledge, which real
 //! Matterport3D scans have too, not a guess of the model's.
-use crate::dataset::Scan;
+//!
+//! A thing in the view's room is seen more often the nearer and the larger it looks; one in
+//! another room mostly through a doorway, which the annotation has no record of, but the
+//! lines of sight do: a view that sees a panorama of the other room looks into it, and the
+//! nearer that panorama stands to the thing, the likelier the thing is in view too.
+use crate::dataset::{Scan, ScanObject, View};
 
-use super::calibration::{Placement, Visibility};
+use super::calibration::{Placement, Visibility, apparent_size};
 
-/// For each view of `scan`, where the annotation places what `phrase` names: in the view's
-/// room when an object of that category (its raw name or its mpcat40 category) is in the
-/// view's region, the nearest of them so many metres away (horizontally, centre to
-/// panorama), or when the region is of that room type (0 m: the person is in it). `None`
-/// when the scan has no annotated objects (its annotation cannot tell).
+/// The box assumed for an object whose record gives no size (half a metre across: a chair),
+/// and for every object of an index stored before sizes were (schema 4 and older).
+pub const UNKNOWN_HALF_EXTENTS: [f64; 3] = [0.25; 3];
+
+/// For each view of `scan`, where the annotation places what `phrase` names
+/// ([`Placement`]): in the view's room when an object of that category (its raw name or its
+/// mpcat40 category) is in the view's region, or when the region is of that room type (0 m:
+/// the person is in it); else on the view's level when one is in another room of it, and in
+/// sight when the view sees a panorama of such a room. `None` when the scan has no annotated
+/// objects (its annotation cannot tell).
 pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     if scan.objects.is_empty() {
         return None;
@@ -24,32 +35,106 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     let room_type: Vec<bool> = (0..scan.regions.len())
         .map(|r| matches(scan.regions[r].name()))
         .collect();
-    let named: Vec<&crate::dataset::ScanObject> = scan
+    let named: Vec<&ScanObject> = scan
         .objects
         .iter()
         .filter(|o| {
             o.name.as_deref().is_some_and(matches) || o.mpcat40.as_deref().is_some_and(matches)
         })
         .collect();
+    let in_sight = sight_lists(scan);
     Some(
         scan.views
             .iter()
-            .map(|v| {
-                let Some(r) = v.region else {
+            .enumerate()
+            .map(|(v, view)| {
+                let Some(r) = view.region else {
                     return Placement::OUTSIDE;
                 };
                 if room_type[r] {
                     return Placement::inside(0.0);
                 }
-                named
+                let here: Vec<&ScanObject> = named
                     .iter()
+                    .copied()
                     .filter(|o| o.region == Some(r))
-                    .map(|o| (o.position[0] - v.position[0]).hypot(o.position[1] - v.position[1]))
-                    .min_by(f64::total_cmp)
-                    .map_or(Placement::OUTSIDE, Placement::inside)
+                    .collect();
+                if !here.is_empty() {
+                    return Placement {
+                        in_room: true,
+                        distance_m: nearest(&here, view),
+                        apparent: largest_looking(&here, view),
+                        ..Placement::OUTSIDE
+                    };
+                }
+                let level = scan.regions[r].level;
+                let elsewhere: Vec<&ScanObject> = named
+                    .iter()
+                    .copied()
+                    .filter(|o| o.region.is_some_and(|or| scan.regions[or].level == level))
+                    .collect();
+                if elsewhere.is_empty() {
+                    return Placement::OUTSIDE;
+                }
+                let in_sight_m = elsewhere
+                    .iter()
+                    .flat_map(|o| {
+                        in_sight[v]
+                            .iter()
+                            .map(|&j| &scan.views[j])
+                            .filter(|seen| seen.region == o.region)
+                            .map(|seen| horizontal(o, seen))
+                    })
+                    .min_by(f64::total_cmp);
+                Placement {
+                    on_level: true,
+                    apparent: largest_looking(&elsewhere, view),
+                    in_sight_m,
+                    ..Placement::OUTSIDE
+                }
             })
             .collect(),
     )
+}
+
+/// Each view's views in sight ([`Scan::sight`], both ways).
+fn sight_lists(scan: &Scan) -> Vec<Vec<usize>> {
+    let mut lists = vec![Vec::new(); scan.views.len()];
+    for &(a, b) in &scan.sight {
+        if a < lists.len() && b < lists.len() {
+            lists[a].push(b);
+            lists[b].push(a);
+        }
+    }
+    lists
+}
+
+/// Metres from an object's centre to a panorama, horizontally.
+fn horizontal(o: &ScanObject, view: &View) -> f64 {
+    (o.position[0] - view.position[0]).hypot(o.position[1] - view.position[1])
+}
+
+/// The horizontal distance from `view` to the nearest of `objects` (not empty).
+fn nearest(objects: &[&ScanObject], view: &View) -> f64 {
+    objects
+        .iter()
+        .map(|o| horizontal(o, view))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The [`apparent_size`] of the largest-looking of `objects` (not empty) from `view`'s
+/// camera, in three dimensions.
+fn largest_looking(objects: &[&ScanObject], view: &View) -> f64 {
+    objects
+        .iter()
+        .map(|o| {
+            let metres = (0..3)
+                .map(|k| (o.position[k] - view.position[k]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            apparent_size(o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS), metres)
+        })
+        .fold(f64::NEG_INFINITY, f64::max)
 }
 
 #[cfg(test)]
@@ -82,12 +167,14 @@ mod tests {
                 name: Some("Piano".into()),
                 mpcat40: Some("furniture".into()),
                 position: [3.0, 4.0, 1.0],
+                half_extents: Some([0.8, 0.3, 0.5]),
             },
             ScanObject {
                 region: Some(1),
                 name: Some("coffee table".into()),
                 mpcat40: Some("chest_of_drawers".into()),
                 position: [0.0; 3],
+                half_extents: None,
             },
         ];
         let in_room = |p| -> Vec<bool> {
@@ -113,6 +200,45 @@ mod tests {
             placements(&scan, "a kitchen").unwrap()[2],
             Placement::inside(0.0)
         );
-        assert_eq!(at[2], Placement::OUTSIDE);
+        // View 2, in the kitchen on the piano's level, sees no panorama of the piano's room.
+        assert!(at[2].on_level && !at[2].in_room && at[2].in_sight_m.is_none());
+        assert_eq!(at[3], Placement::OUTSIDE, "a view in no room");
+    }
+
+    #[test]
+    fn a_thing_in_another_room_is_in_sight_through_the_panoramas_a_view_sees() {
+        let mut scan = chain_scan("s", 4, 1.5, |i| format!("v{i}"));
+        scan.regions = vec![region(10, 'l'), region(11, 'k'), region(12, 'b')];
+        scan.regions[2].level = Some(1);
+        for (v, r) in [(0, 0), (1, 0), (2, 1), (3, 2)] {
+            scan.views[v].region = Some(r);
+        }
+        let piano = ScanObject {
+            region: Some(0),
+            name: Some("piano".into()),
+            mpcat40: None,
+            position: [0.0, 2.0, 1.0],
+            half_extents: Some([0.8, 0.3, 0.5]),
+        };
+        scan.objects = vec![piano.clone()];
+        // View 2 (the kitchen) sees view 1 (the piano's room) and view 3 (upstairs).
+        scan.sight = vec![(1, 2), (2, 3)];
+        let at = placements(&scan, "a piano").unwrap();
+        let view1 = scan.views[1].position;
+        let expected = (0.0 - view1[0]).hypot(2.0 - view1[1]);
+        assert_eq!(at[2].in_sight_m, Some(expected));
+        assert!(at[2].on_level);
+        assert_eq!(at[3], Placement::OUTSIDE, "another level");
+        // Nearer things look larger, and so do larger ones.
+        assert!(at[0].apparent > at[2].apparent, "{at:?}");
+        scan.objects[0].half_extents = Some([1.6, 0.6, 1.0]);
+        let larger = placements(&scan, "a piano").unwrap();
+        assert!(larger[0].apparent > at[0].apparent);
+        assert_eq!(larger[2].in_sight_m, at[2].in_sight_m, "sight is not size");
+        // Without a size, the object counts as a box of UNKNOWN_HALF_EXTENTS.
+        scan.objects[0].half_extents = None;
+        let unknown = placements(&scan, "a piano").unwrap();
+        scan.objects[0].half_extents = Some(UNKNOWN_HALF_EXTENTS);
+        assert_eq!(unknown, placements(&scan, "a piano").unwrap());
     }
 }

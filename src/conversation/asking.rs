@@ -236,6 +236,7 @@ mod tests {
             name: Some(name.to_string()),
             mpcat40: Some("misc".into()),
             position: [0.0; 3],
+            half_extents: None,
         };
         let mut scan = Scan {
             id: "S".into(),
@@ -247,6 +248,7 @@ mod tests {
             objects: (0..MAX_VOCABULARY + 10)
                 .map(|i| object(&format!("thing {i:05}")))
                 .collect(),
+            sight: Vec::new(),
             region_source: None,
         };
         scan.objects.extend((0..3).map(|_| object("zither")));

@@ -21,8 +21,12 @@
 //! drew c in v) from `facts.jsonl`. A category with enough pairs of both kinds
 //! ([`MIN_PAIRS_PER_CLASS`]) gets a curve of its own; every other phrase uses the shared
 //! curve fitted on all pairs. Where the validation buildings annotate their objects, the same
-//! curves are also fitted with a second input, whether the building's `.house` objects put c
-//! in v's room ([`Calibration::annotated`], [`super::annotation`]). A negated phrase then
+//! curves are also fitted with what the building's annotation says of c at v
+//! ([`Calibration::annotated`], [`Placement`], [`super::annotation`]): whether its `.house`
+//! objects put c in v's room, how near and how large the nearest and the largest-looking of
+//! them are there; else whether one is in another room of v's level, and whether v has a
+//! panorama of that room in sight (the connectivity's lines of sight: the doorways a view
+//! looks through), and how near that panorama stands to it. A negated phrase then
 //! weighs a view by 1 − q ([`Logistic::log_absent`]), a structured yes by q
 //! ([`Logistic::log_present`]).
 //!
@@ -125,10 +129,12 @@ pub struct FittedOn {
     pub visibility_base_log_loss: f64,
 }
 
-/// q(c | v) = σ(a·s + r·[c in v's room] + b) over the score s of c's phrase against v and,
-/// for the curves that use the building's annotation, whether its `.house` objects put c in
-/// v's room (r = 0 for the curves of the score alone).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// q(c | v) = σ(a·s + b + w·x) over the score s of c's phrase against v and, for the curves
+/// that use the building's annotation, what its `.house` objects and lines of sight say of c
+/// at v ([`Placement::features`]: whether c is in v's room, how near and how large it looks
+/// there, whether it is elsewhere on v's level and in sight through a doorway); every weight
+/// of w is 0 for the curves of the score alone.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Logistic {
     /// Slope per unit of cosine.
@@ -142,46 +148,112 @@ pub struct Logistic {
     /// [`MAX_DISTANCE_M`] (0: not used; negative when nearer things are seen more often).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub distance: f64,
+    /// Weight of the apparent size of the largest-looking of them in the view's room
+    /// ([`apparent_size`]).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub size: f64,
+    /// Weight of "not in the view's room, but in another room on its level".
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub on_level: f64,
+    /// Weight of the apparent size of the largest-looking of those on the level.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub on_level_size: f64,
+    /// Weight of "the view sees a panorama of such a room" (the connectivity's `visible`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub in_sight: f64,
+    /// Weight per metre from such a thing to the nearest panorama of its room in sight,
+    /// capped at [`MAX_DISTANCE_M`].
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sight_distance: f64,
 }
 
 /// Distances to an annotated thing count up to this many metres: beyond, a thing in the same
 /// room is as (un)likely to be seen as at this distance.
 pub const MAX_DISTANCE_M: f64 = 10.0;
 
-/// What a building's annotation says about a thing at a view: whether it puts the thing in
-/// the view's room, and how far from the view the nearest of them is (0 for a room type: a
-/// person in the room is in it).
+/// The number of a curve's parameters: a, b and the weights of [`Placement::features`].
+const PARAMETERS: usize = 2 + FEATURES;
+
+/// The number of [`Placement::features`].
+const FEATURES: usize = 7;
+
+/// What a building's annotation says about a thing at a view ([`super::annotation`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Placement {
     /// The annotation puts the thing in the view's room.
     pub in_room: bool,
     /// Metres (horizontal) from the view to the nearest of them in its room; 0 when not in
-    /// it.
+    /// it (and for a room type: a person in the room is in it).
     pub distance_m: f64,
+    /// [`apparent_size`] of the largest-looking of them in the view's room or, when none is
+    /// there, on its level; 0 when neither.
+    pub apparent: f64,
+    /// Not in the view's room, but in another room on the view's level.
+    pub on_level: bool,
+    /// Of those, the metres from one to the nearest panorama of its room that the view has
+    /// in sight, the least such; `None` when the view sees none of their rooms' panoramas.
+    pub in_sight_m: Option<f64>,
 }
 
 impl Placement {
-    /// Not in the view's room (or: no annotation to tell).
+    /// Not in the view's room nor on its level (or: no annotation to tell).
     pub const OUTSIDE: Placement = Placement {
         in_room: false,
         distance_m: 0.0,
+        apparent: 0.0,
+        on_level: false,
+        in_sight_m: None,
     };
 
-    /// In the view's room, the nearest `distance_m` away.
+    /// In the view's room, the nearest `distance_m` away, of apparent size 0 (a room type,
+    /// and curves fitted before sizes were).
     pub fn inside(distance_m: f64) -> Placement {
         Placement {
             in_room: true,
             distance_m,
+            ..Placement::OUTSIDE
         }
     }
 
-    /// The curve's inputs beside the score: [in room, capped distance when in room].
-    fn features(&self) -> [f64; 2] {
+    /// The curve's inputs beside the score, in the order of [`Logistic`]'s weights.
+    fn features(&self) -> [f64; FEATURES] {
+        let capped = |d: f64| d.clamp(0.0, MAX_DISTANCE_M);
         if self.in_room {
-            [1.0, self.distance_m.clamp(0.0, MAX_DISTANCE_M)]
+            [
+                1.0,
+                capped(self.distance_m),
+                self.apparent,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]
+        } else if self.on_level {
+            let (seen, metres) = self.in_sight_m.map_or((0.0, 0.0), |d| (1.0, capped(d)));
+            [0.0, 0.0, 0.0, 1.0, self.apparent, seen, metres]
         } else {
-            [0.0, 0.0]
+            [0.0; FEATURES]
         }
+    }
+}
+
+/// The smallest and largest [`apparent_size`]: a box with no extent, or one seen from inside.
+pub const APPARENT_SIZE_RANGE: (f64, f64) = (-12.0, 4.0);
+
+/// How large a box of half extents `half_extents` looks from `metres` away, as the log of
+/// the sum of its three faces' areas over the squared distance (a solid angle, up to a
+/// constant the curve's weights absorb), the distance at least half a metre: the
+/// renderer of a panorama draws what covers enough of its sphere, and so does a camera.
+pub fn apparent_size(half_extents: [f64; 3], metres: f64) -> f64 {
+    let [x, y, z] = half_extents;
+    let faces = 4.0 * (x * y + y * z + x * z);
+    let d = metres.max(0.5);
+    let (lo, hi) = APPARENT_SIZE_RANGE;
+    let size = (faces / (d * d)).ln();
+    if size.is_nan() {
+        lo
+    } else {
+        size.clamp(lo, hi)
     }
 }
 
@@ -192,17 +264,53 @@ fn is_zero(x: &f64) -> bool {
 impl Logistic {
     /// The curve a·s + b of the score alone.
     pub fn of_score(a: f64, b: f64) -> Logistic {
+        Logistic::from_parameters([a, b, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    }
+
+    /// (a, b, then the features' weights).
+    fn parameters(&self) -> [f64; PARAMETERS] {
+        [
+            self.a,
+            self.b,
+            self.room,
+            self.distance,
+            self.size,
+            self.on_level,
+            self.on_level_size,
+            self.in_sight,
+            self.sight_distance,
+        ]
+    }
+
+    fn from_parameters(w: [f64; PARAMETERS]) -> Logistic {
+        let [
+            a,
+            b,
+            room,
+            distance,
+            size,
+            on_level,
+            on_level_size,
+            in_sight,
+            sight_distance,
+        ] = w;
         Logistic {
             a,
             b,
-            room: 0.0,
-            distance: 0.0,
+            room,
+            distance,
+            size,
+            on_level,
+            on_level_size,
+            in_sight,
+            sight_distance,
         }
     }
 
     fn logit(&self, s: f64, at: Placement) -> f64 {
-        let [in_room, distance] = at.features();
-        self.a * s + self.room * in_room + self.distance * distance + self.b
+        let w = self.parameters();
+        let x = inputs(s, &at);
+        w.iter().zip(x).map(|(w, x)| w * x).sum()
     }
 
     /// q at score `s`, where the annotation places the thing `at`.
@@ -219,6 +327,15 @@ impl Logistic {
     pub fn log_present(&self, s: f64, at: Placement) -> f64 {
         -softplus(-self.logit(s, at))
     }
+}
+
+/// A curve's inputs in the order of its parameters: the score, 1, the features.
+fn inputs(s: f64, at: &Placement) -> [f64; PARAMETERS] {
+    let mut x = [0.0; PARAMETERS];
+    x[0] = s;
+    x[1] = 1.0;
+    x[2..].copy_from_slice(&at.features());
+    x
 }
 
 /// One fitting example: a phrase's score against a view, whether the building's annotation
@@ -301,12 +418,12 @@ pub fn softplus(z: f64) -> f64 {
     }
 }
 
-/// The standard deviations of the Gaussian prior on a curve's (a, b, room, distance): wide next to what
-/// the data fit (slopes of a few to a few tens per unit of cosine, an annotation weight of a
-/// few), so that with 30 or more pairs of each kind the data decide, yet finite when the pairs
-/// are separable (a thing annotated in exactly the rooms where it is seen), where the
-/// maximum-likelihood curve is infinitely steep.
-const PRIOR_SD: [f64; 4] = [100.0, 10.0, 10.0, 10.0];
+/// The standard deviations of the Gaussian prior on a curve's parameters (a, b, then the
+/// features' weights): wide next to what the data fit (slopes of a few to a few tens per unit
+/// of cosine, an annotation weight of a few), so that with 30 or more pairs of each kind the
+/// data decide, yet finite when the pairs are separable (a thing annotated in exactly the
+/// rooms where it is seen), where the maximum-likelihood curve is infinitely steep.
+const PRIOR_SD: [f64; PARAMETERS] = [100.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0];
 
 /// The largest curve parameter a calibration may carry: the prior keeps fitted ones far
 /// below it, so a larger one is a damaged file (or a fit by another tool) and is refused.
@@ -322,17 +439,14 @@ pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
         return None;
     }
     let n = pairs.len() as f64;
-    let dims = if with_room { 4 } else { 2 };
+    let dims = if with_room { PARAMETERS } else { 2 };
     let precision = PRIOR_SD.map(|sd| 1.0 / (sd * sd));
-    let features = |p: &Pair| {
-        let [in_room, distance] = p.at.features();
-        [p.score, 1.0, in_room, distance]
-    };
-    let objective = |w: &[f64; 4]| -> f64 {
+    let features: Vec<[f64; PARAMETERS]> = pairs.iter().map(|p| inputs(p.score, &p.at)).collect();
+    let objective = |w: &[f64; PARAMETERS]| -> f64 {
         let fit: f64 = pairs
             .iter()
-            .map(|p| {
-                let x = features(p);
+            .zip(&features)
+            .map(|(p, x)| {
                 let z: f64 = (0..dims).map(|k| w[k] * x[k]).sum();
                 // ln σ(z) or ln(1 − σ(z)), without overflow.
                 if p.visible {
@@ -346,19 +460,19 @@ pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
             .map(|k| 0.5 * precision[k] * w[k] * w[k])
             .sum::<f64>()
     };
-    // Weights (a, b, room, distance); start at the base rate with no slope.
+    // Start at the base rate with no slope and no weights.
     let rate = positives as f64 / n;
-    let mut w = [0.0, (rate / (1.0 - rate)).ln(), 0.0, 0.0];
+    let mut w = [0.0; PARAMETERS];
+    w[1] = (rate / (1.0 - rate)).ln();
     let mut current = objective(&w);
     for _ in 0..100 {
-        let mut grad = [0.0; 4];
-        let mut hess = [[0.0; 4]; 4];
+        let mut grad = [0.0; PARAMETERS];
+        let mut hess = [[0.0; PARAMETERS]; PARAMETERS];
         for k in 0..dims {
             grad[k] = -precision[k] * w[k];
             hess[k][k] = precision[k];
         }
-        for p in pairs {
-            let x = features(p);
+        for (p, x) in pairs.iter().zip(&features) {
             let z: f64 = (0..dims).map(|k| w[k] * x[k]).sum();
             let q = sigmoid(z);
             let r = f64::from(u8::from(p.visible)) - q;
@@ -395,19 +509,14 @@ pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
             break;
         }
     }
-    let curve = Logistic {
-        a: w[0],
-        b: w[1],
-        room: w[2],
-        distance: w[3],
-    };
+    let curve = Logistic::from_parameters(w);
     curve.is_sane().then_some(curve)
 }
 
 impl Logistic {
     /// Finite, and no parameter over [`MAX_CURVE_PARAMETER`] in size.
     pub fn is_sane(&self) -> bool {
-        [self.a, self.b, self.room, self.distance]
+        self.parameters()
             .iter()
             .all(|x| x.is_finite() && x.abs() <= MAX_CURVE_PARAMETER)
     }
@@ -415,11 +524,16 @@ impl Logistic {
 
 /// The solution x of H x = g for the leading `dims` × `dims` block (Gaussian elimination with
 /// partial pivoting); `None` when it is singular.
-fn solve(h: &[[f64; 4]; 4], g: &[f64; 4], dims: usize) -> Option<[f64; 4]> {
-    let mut m = [[0.0; 5]; 4];
+fn solve(
+    h: &[[f64; PARAMETERS]; PARAMETERS],
+    g: &[f64; PARAMETERS],
+    dims: usize,
+) -> Option<[f64; PARAMETERS]> {
+    const COLUMNS: usize = PARAMETERS + 1;
+    let mut m = [[0.0; COLUMNS]; PARAMETERS];
     for i in 0..dims {
         m[i][..dims].copy_from_slice(&h[i][..dims]);
-        m[i][4] = g[i];
+        m[i][PARAMETERS] = g[i];
     }
     for col in 0..dims {
         let pivot = (col..dims).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
@@ -437,9 +551,9 @@ fn solve(h: &[[f64; 4]; 4], g: &[f64; 4], dims: usize) -> Option<[f64; 4]> {
             }
         }
     }
-    let mut x = [0.0; 4];
+    let mut x = [0.0; PARAMETERS];
     for i in 0..dims {
-        x[i] = m[i][4] / m[i][i];
+        x[i] = m[i][PARAMETERS] / m[i][i];
     }
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
@@ -535,6 +649,7 @@ mod tests {
             b: -4.0,
             room: 3.0,
             distance: -0.5,
+            ..Logistic::default()
         };
         let mut pairs = Vec::new();
         for i in 0..=40 {

@@ -512,6 +512,7 @@ mod tests {
                     b: -2.0,
                     room: 4.0,
                     distance: -0.5,
+                    ..Logistic::default()
                 },
                 categories: Default::default(),
             }),

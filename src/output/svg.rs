@@ -407,6 +407,7 @@ mod tests {
             levels: vec![],
             regions: vec![],
             objects: Vec::new(),
+            sight: Vec::new(),
             region_source: None,
         };
         let mut out = Vec::new();
@@ -472,6 +473,7 @@ mod tests {
             levels: vec![],
             regions: vec![],
             objects: Vec::new(),
+            sight: Vec::new(),
             region_source: None,
         };
         assert_eq!(view_levels(&scan), vec![0, 1, 0]);

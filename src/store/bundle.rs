@@ -200,6 +200,9 @@ pub struct ScanRecord {
     pub regions: Vec<RegionRecord>,
     /// Annotated objects.
     pub objects: Vec<ObjectRecord>,
+    /// Lines of sight as `[a, b]` view indices, `a < b` (absent in bundles from before them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sight: Vec<(usize, usize)>,
     /// The region file read, if any.
     pub region_source: Option<String>,
 }
@@ -248,6 +251,9 @@ pub struct ObjectRecord {
     pub mpcat40: Option<String>,
     /// Centre.
     pub position: [f64; 3],
+    /// Box radii, where the `.house` record had them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub half_extents: Option<[f64; 3]>,
 }
 
 impl ScanRecord {
@@ -292,8 +298,10 @@ impl ScanRecord {
                     name: o.name.clone(),
                     mpcat40: o.mpcat40.clone(),
                     position: o.position,
+                    half_extents: o.half_extents,
                 })
                 .collect(),
+            sight: scan.sight.clone(),
             region_source: scan.region_source.as_ref().map(|p| p.display().to_string()),
         }
     }
@@ -310,6 +318,21 @@ impl ScanRecord {
             return Err(format!(
                 "an object names region {:?}, which does not exist",
                 o.region
+            ));
+        }
+        if let Some(o) = self.objects.iter().find(|o| {
+            o.half_extents
+                .is_some_and(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
+        }) {
+            return Err(format!(
+                "an object has box radii {:?}, not finite and non-negative",
+                o.half_extents
+            ));
+        }
+        if let Some(p) = self.sight.iter().find(|p| p.0 >= p.1 || p.1 >= views) {
+            return Err(format!(
+                "line of sight {}-{} does not join two of the scan's {views} views",
+                p.0, p.1
             ));
         }
         if let Some(e) = self.edges.iter().find(|e| e.0 >= views || e.1 >= views) {
@@ -378,8 +401,10 @@ impl ScanRecord {
                     name: o.name.clone(),
                     mpcat40: o.mpcat40.clone(),
                     position: o.position,
+                    half_extents: o.half_extents,
                 })
                 .collect(),
+            sight: self.sight.clone(),
             region_source: self.region_source.as_ref().map(PathBuf::from),
         })
     }

@@ -139,6 +139,9 @@ pub(crate) const OLDEST_READABLE: i64 = 3;
 /// The first schema with the `phrase_vectors` table.
 pub(crate) const PHRASE_VECTORS_SINCE: i64 = 4;
 
+/// The first schema with objects' sizes and the `sight` table.
+const SIGHT_SINCE: i64 = 5;
+
 impl Catalog {
     /// Opens (creating if needed) a catalog file and brings its schema up to date.
     pub fn open(path: &Path) -> Result<Catalog, CatalogError> {
@@ -416,20 +419,30 @@ impl Catalog {
             .map_err(s)?
             .collect::<Result<Vec<_>, _>>()
             .map_err(s)?;
+        let with_sight = self.user_version()? >= SIGHT_SINCE;
         let mut stmt = self
             .conn
-            .prepare(
-                "SELECT region_index, name, mpcat40, x, y, z FROM objects WHERE scan = ?1 ORDER BY ord",
-            )
+            .prepare(if with_sight {
+                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz FROM objects
+                 WHERE scan = ?1 ORDER BY ord"
+            } else {
+                "SELECT region_index, name, mpcat40, x, y, z, NULL, NULL, NULL FROM objects
+                 WHERE scan = ?1 ORDER BY ord"
+            })
             .map_err(s)?;
         let objects = stmt
             .query_map([id], |r| {
                 let region_index: Option<i64> = r.get(0)?;
+                let radii: [Option<f64>; 3] = [r.get(6)?, r.get(7)?, r.get(8)?];
                 Ok(ScanObject {
                     region: region_index.and_then(|ri| regions.iter().position(|g| g.index == ri)),
                     name: r.get(1)?,
                     mpcat40: r.get(2)?,
                     position: [r.get(3)?, r.get(4)?, r.get(5)?],
+                    half_extents: match radii {
+                        [Some(x), Some(y), Some(z)] => Some([x, y, z]),
+                        _ => None,
+                    },
                 })
             })
             .map_err(s)?
@@ -468,6 +481,20 @@ impl Catalog {
             .map_err(s)?
             .collect::<Result<Vec<_>, _>>()
             .map_err(s)?;
+        let sight = if with_sight {
+            let mut stmt = self
+                .conn
+                .prepare("SELECT a, b FROM sight WHERE scan = ?1 ORDER BY a, b")
+                .map_err(s)?;
+            stmt.query_map([id], |r| {
+                Ok((r.get::<_, i64>(0)? as usize, r.get::<_, i64>(1)? as usize))
+            })
+            .map_err(s)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(s)?
+        } else {
+            Vec::new()
+        };
         Ok(Some(Scan {
             id: id.to_string(),
             records: records as usize,
@@ -476,6 +503,7 @@ impl Catalog {
             levels,
             regions,
             objects,
+            sight,
             region_source: region_source.map(PathBuf::from),
         }))
     }
@@ -1129,15 +1157,20 @@ fn insert_scan(
         ])?;
     }
     let mut stmt = tx.prepare(
-        "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+        "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z, rx, ry, rz)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
     )?;
     for (ord, o) in scan.objects.iter().enumerate() {
         let [x, y, z] = o.position;
+        let [rx, ry, rz] = o.half_extents.map_or([None; 3], |r| r.map(Some));
         let region = o.region.map(|i| scan.regions[i].index);
         stmt.execute(params![
-            scan.id, ord as i64, region, o.name, o.mpcat40, x, y, z
+            scan.id, ord as i64, region, o.name, o.mpcat40, x, y, z, rx, ry, rz
         ])?;
+    }
+    let mut stmt = tx.prepare("INSERT INTO sight (scan, a, b) VALUES (?1, ?2, ?3)")?;
+    for &(a, b) in &scan.sight {
+        stmt.execute(params![scan.id, a as i64, b as i64])?;
     }
     let mut stmt = tx.prepare(
         "INSERT INTO views (scan, ord, view, record, x, y, z, height, region_index)
@@ -1223,6 +1256,21 @@ pub fn content_hash(scan: &Scan) -> String {
         put(o.mpcat40.as_deref().unwrap_or("\0").as_bytes());
         for x in o.position {
             put(&x.to_bits().to_le_bytes());
+        }
+        // Likewise sizes and lines of sight, which schema 5 added: a scan stored before
+        // them, read back without them, keeps its hash.
+        if let Some(r) = o.half_extents {
+            put(b"size");
+            for x in r {
+                put(&x.to_bits().to_le_bytes());
+            }
+        }
+    }
+    if !scan.sight.is_empty() {
+        put(b"sight");
+        for &(a, b) in &scan.sight {
+            put(&(a as u64).to_le_bytes());
+            put(&(b as u64).to_le_bytes());
         }
     }
     hex::encode(h.finalize())
@@ -1416,7 +1464,7 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         // A reader reads a catalog of the schema before the table, which has none.
         drop(c);
         let c = Catalog::open(&path).unwrap();
-        c.conn.execute_batch("DROP TABLE phrase_vectors").unwrap();
+        c.conn.execute_batch(SCHEMA_4_TO_3).unwrap();
         c.conn.pragma_update(None, "user_version", 3).unwrap();
         drop(c);
         let r = Catalog::open_read_only(&path).unwrap();
@@ -1428,6 +1476,49 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         assert_eq!(c.user_version().unwrap(), schema_version());
         c.store_phrase_vectors(fp, &v).unwrap();
         assert_eq!(c.phrase_vectors(fp, 2, &asked).unwrap().len(), 1);
+    }
+
+    /// Undoes migration 5.
+    const SCHEMA_5_TO_4: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
+        ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;";
+
+    /// Undoes migrations 5 and 4.
+    const SCHEMA_4_TO_3: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
+        ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;
+        DROP TABLE phrase_vectors;";
+
+    #[test]
+    fn a_catalog_from_before_sizes_and_sight_reads_without_them_and_upgrades() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let scan = example_scan();
+        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        let mut c = Catalog::open(&path).unwrap();
+        c.ingest_scan(&scan, &d).unwrap();
+        // As schema 4 stored it: without them, and hashed without them.
+        let mut stripped = scan.clone();
+        stripped.sight.clear();
+        stripped
+            .objects
+            .iter_mut()
+            .for_each(|o| o.half_extents = None);
+        c.conn.execute_batch(SCHEMA_5_TO_4).unwrap();
+        c.conn
+            .execute(
+                "UPDATE scans SET content_hash = ?1",
+                [content_hash(&stripped)],
+            )
+            .unwrap();
+        c.conn.pragma_update(None, "user_version", 4).unwrap();
+        drop(c);
+        let r = Catalog::open_read_only(&path).unwrap();
+        let back = r.load_scan("EXAMPLE0000").unwrap().unwrap();
+        assert_eq!(back, stripped);
+        drop(r);
+        let mut c = Catalog::open(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Replaced);
+        assert_eq!(c.load_scan("EXAMPLE0000").unwrap().unwrap(), scan);
     }
 
     #[test]
@@ -1456,7 +1547,27 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         assert_eq!(back.objects[0].region, Some(1));
         assert_eq!(back.objects[0].name.as_deref(), Some("coffee table"));
         assert_eq!(back.objects[1].mpcat40, None);
+        assert_eq!(back.objects[0].half_extents, Some([0.7, 0.4, 0.5]));
+        assert_eq!(
+            back.sight,
+            vec![(0, 1)],
+            "the excluded record's sight is left out"
+        );
         assert_eq!(c.distances("EXAMPLE0000").unwrap().unwrap(), d);
+        let mut blind = scan.clone();
+        blind.sight.clear();
+        assert_ne!(
+            content_hash(&blind),
+            content_hash(&scan),
+            "sight is content"
+        );
+        let mut sizeless = scan.clone();
+        sizeless.objects[0].half_extents = None;
+        assert_ne!(
+            content_hash(&sizeless),
+            content_hash(&scan),
+            "sizes are content"
+        );
         let mut bare = scan.clone();
         bare.objects.clear();
         assert_ne!(

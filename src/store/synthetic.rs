@@ -81,6 +81,7 @@ pub fn chain_scan(id: &str, n: usize, z: f64, view_id: impl Fn(usize) -> String)
         levels: vec![],
         regions: vec![],
         objects: Vec::new(),
+        sight: Vec::new(),
         region_source: None,
     }
 }

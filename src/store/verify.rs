@@ -707,6 +707,19 @@ impl Verifier<'_> {
                 catalog_views.get(at).unwrap_or(&"none"),
             ));
         }
+        let n = scan.views.len();
+        let joins = |a: usize, b: usize| a != b && a < n && b < n;
+        if let Some(e) = scan.edges.iter().find(|e| !joins(e.a, e.b)) {
+            self.consistency(format!(
+                "scan {scan_id}: edge {}-{} does not join two of its {n} views",
+                e.a, e.b
+            ));
+        }
+        if let Some((a, b)) = scan.sight.iter().find(|(a, b)| !joins(*a, *b)) {
+            self.consistency(format!(
+                "scan {scan_id}: line of sight {a}-{b} does not join two of its {n} views"
+            ));
+        }
         match catalog.distances(scan_id) {
             Ok(Some(d)) if d.len() == scan.views.len() => {}
             Ok(Some(d)) => self.consistency(format!(

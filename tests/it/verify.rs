@@ -203,13 +203,17 @@ fn a_damaged_phrase_vector_is_reported_and_the_previous_schema_is_a_warning() {
     assert_eq!(r.problems, 1, "{:#?}", r.findings);
 
     // A catalog of the schema before phrase vectors is read as it is: a warning.
-    sql(&idx, "DROP TABLE phrase_vectors; PRAGMA user_version = 3;");
+    sql(
+        &idx,
+        "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx; ALTER TABLE objects DROP COLUMN ry;
+         ALTER TABLE objects DROP COLUMN rz; DROP TABLE phrase_vectors; PRAGMA user_version = 3;",
+    );
     let r = expect(
         &idx,
         0,
         "catalog-schema",
         "catalog.sqlite",
-        "schema version 3, older than this vlloc's (4): readers read it as it is",
+        "schema version 3, older than this vlloc's (5): readers read it as it is",
     );
     assert_eq!((r.problems, r.warnings), (0, 1), "{:#?}", r.findings);
 }
@@ -332,6 +336,20 @@ fn a_view_missing_from_the_catalog_is_reported() {
         "catalog-consistency",
         "catalog.sqlite",
         &format!("scan {scan} has 10 in views"),
+    );
+}
+
+#[test]
+fn a_line_of_sight_to_a_view_that_does_not_exist_is_reported() {
+    let (_dir, idx) = index_copy();
+    let scan = SMALL_SCANS[1];
+    sql(&idx, &format!("INSERT INTO sight VALUES ('{scan}', 3, 99)"));
+    expect(
+        &idx,
+        1,
+        "catalog-consistency",
+        "catalog.sqlite",
+        &format!("scan {scan}: line of sight 3-99 does not join two of its"),
     );
 }
 

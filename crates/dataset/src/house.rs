@@ -66,6 +66,9 @@ pub struct Object {
     pub mpcat40: Option<String>,
     /// Its centre, metres.
     pub position: [f64; 3],
+    /// Its oriented box's radii (half the box's extent along its three axes, metres), where
+    /// the record has them (Matterport3D's do: tokens 13 to 15).
+    pub half_extents: Option<[f64; 3]>,
 }
 
 /// What vlloc uses from a `.house` file.
@@ -117,7 +120,8 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
     let mut house = House::default();
     // C records by category_index: (raw name, mpcat40 name); O records resolve them after.
     let mut categories: BTreeMap<i64, (Option<String>, Option<String>)> = BTreeMap::new();
-    let mut objects: Vec<(usize, Option<i64>, i64, [f64; 3])> = Vec::new();
+    // (line, category index, the object without its names yet): a C record may follow.
+    let mut objects: Vec<(usize, i64, Object)> = Vec::new();
     let mut p_lines_seen = 0usize;
     for (n, line) in lines {
         let tokens: Vec<&str> = line.split_whitespace().collect();
@@ -192,12 +196,30 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                 let region = fields.int(2).map_err(|p| bad(n, p))?;
                 let category = fields.int(3).map_err(|p| bad(n, p))?;
                 let position = fields.floats::<3>(4).map_err(|p| bad(n, p))?;
-                objects.push((n, (region >= 0).then_some(region), category, position));
+                // The box's axes (tokens 7 to 12) are left out: a size is all the
+                // conversation needs, and a box seen from around a room has no one face.
+                let half_extents = if fields.tokens.len() >= 16 {
+                    let r = fields.floats::<3>(13).map_err(|p| bad(n, p))?;
+                    if r.iter().any(|x| *x < 0.0) {
+                        return Err(bad(n, format!("an object's box radii {r:?} are negative")));
+                    }
+                    Some(r)
+                } else {
+                    None
+                };
+                let object = Object {
+                    region: (region >= 0).then_some(region),
+                    name: None,
+                    mpcat40: None,
+                    position,
+                    half_extents,
+                };
+                objects.push((n, category, object));
             }
             _ => {}
         }
     }
-    for (n, region, category, position) in objects {
+    for (n, category, mut object) in objects {
         let (name, mpcat40) = match categories.get(&category) {
             Some(names) => names.clone(),
             None if category < 0 => (None, None),
@@ -208,12 +230,8 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                 ));
             }
         };
-        house.objects.push(Object {
-            region,
-            name,
-            mpcat40,
-            position,
-        });
+        (object.name, object.mpcat40) = (name, mpcat40);
+        house.objects.push(object);
     }
     let Some(counts) = counts else {
         return Err(DatasetError::malformed(path, "no H header record"));
@@ -454,6 +472,7 @@ O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
             ]
         );
         assert_eq!(h.objects[1].position, [4.0, 0.5, 0.6]);
+        assert_eq!(h.objects[1].half_extents, Some([0.7, 0.4, 0.5]));
         assert!(
             parse_house(EXAMPLE, Path::new("s.house"))
                 .unwrap()
@@ -475,6 +494,20 @@ O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         assert!(e.contains("category index 0 appears twice"), "{e}");
         let e = err(&with_objects().replace("O  2 -1 -1  1 1 1", "O  2 -1 -1  1 x 1"));
         assert!(e.contains("expected a number"), "{e}");
+        let e = err(&with_objects().replace("0.7 0.4 0.5", "0.7 -0.4 0.5"));
+        assert!(e.contains("line 12") && e.contains("negative"), "{e}");
+    }
+
+    #[test]
+    fn an_object_record_without_its_box_has_no_size() {
+        let short = with_objects().replace(
+            "O  1 1 1  4 0.5 0.6  1 0 0  0 1 0  0.7 0.4 0.5  0 0 0 0 0 0 0 0",
+            "O  1 1 1  4 0.5 0.6",
+        );
+        let h = parse_house(&short, Path::new("s.house")).unwrap();
+        assert_eq!(h.objects[1].position, [4.0, 0.5, 0.6]);
+        assert_eq!(h.objects[1].half_extents, None);
+        assert_eq!(h.objects[0].half_extents, Some([0.5, 0.5, 0.2]));
     }
 
     #[test]

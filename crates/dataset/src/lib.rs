@@ -109,6 +109,10 @@ pub struct Scan {
     pub regions: Vec<house::Region>,
     /// Annotated objects from the `.house` file (empty without one, or none annotated).
     pub objects: Vec<ScanObject>,
+    /// Lines of sight between included views, from the connectivity file's `visible`: pairs
+    /// `(a, b)` of view indices, `a < b`, sorted, where either record says it sees the other.
+    /// Empty where the file has no `visible` lists.
+    pub sight: Vec<(usize, usize)>,
     /// Which region file was read, if any.
     pub region_source: Option<PathBuf>,
 }
@@ -124,6 +128,8 @@ pub struct ScanObject {
     pub mpcat40: Option<String>,
     /// Its centre, metres.
     pub position: [f64; 3],
+    /// Its box's radii (half extents along its axes, metres), where the record has them.
+    pub half_extents: Option<[f64; 3]>,
 }
 
 impl Scan {
@@ -189,6 +195,7 @@ impl Scan {
                     name: o.name,
                     mpcat40: o.mpcat40,
                     position: o.position,
+                    half_extents: o.half_extents,
                 })
                 .collect();
             levels = house.levels;
@@ -203,9 +210,27 @@ impl Scan {
             levels,
             regions,
             objects,
+            sight: lines_of_sight(records, &view_of_record),
             region_source,
         }
     }
+}
+
+/// The pairs of included views either of whose records sees the other (`visible`), as view
+/// indices `a < b`, sorted.
+fn lines_of_sight(records: &[ViewRecord], view_of_record: &[Option<usize>]) -> Vec<(usize, usize)> {
+    let mut pairs = std::collections::BTreeSet::new();
+    for (i, r) in records.iter().enumerate() {
+        let Some(a) = view_of_record[i] else { continue };
+        for (j, seen) in r.visible.iter().enumerate() {
+            if let (true, Some(Some(b))) = (*seen, view_of_record.get(j))
+                && a != *b
+            {
+                pairs.insert((a.min(*b), a.max(*b)));
+            }
+        }
+    }
+    pairs.into_iter().collect()
 }
 
 /// A dataset directory in the Matterport3D layout.
