@@ -9,9 +9,11 @@
 //! another room mostly through a doorway, which the annotation has no record of, but the
 //! lines of sight do: a view that sees a panorama of the other room looks into it, and the
 //! nearer that panorama stands to the thing, the likelier the thing is in view too.
+use std::collections::HashMap;
+
 use crate::dataset::{Scan, ScanObject, View};
 
-use super::calibration::{Placement, Visibility, apparent_size};
+use super::calibration::{Placement, Visibility, apparent_size_of, faces_over_squared_distance};
 
 /// The box assumed for an object whose record gives no size (half a metre across: a chair),
 /// and for every object of an index stored before sizes were (schema 4 and older).
@@ -27,11 +29,8 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     if scan.objects.is_empty() {
         return None;
     }
-    let names = Visibility::candidates(phrase);
-    let matches = |name: &str| {
-        let name = name.to_lowercase().replace('_', " ");
-        names.contains(&name)
-    };
+    let candidates = Visibility::candidates(phrase);
+    let matches = |name: &str| candidates.iter().any(|c| names(name, c));
     let room_type: Vec<bool> = (0..scan.regions.len())
         .map(|r| matches(scan.regions[r].name()))
         .collect();
@@ -42,7 +41,32 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
             o.name.as_deref().is_some_and(matches) || o.mpcat40.as_deref().is_some_and(matches)
         })
         .collect();
-    let in_sight = sight_lists(scan);
+    // Per region, its objects of the category; per view, the nearest of them in its own
+    // room: what a view that has it in sight would look at.
+    let mut in_region: Vec<Vec<&ScanObject>> = vec![Vec::new(); scan.regions.len()];
+    for o in &named {
+        if let Some(r) = o.region.filter(|&r| r < in_region.len()) {
+            in_region[r].push(o);
+        }
+    }
+    let nearest_in_own_room: Vec<Option<f64>> = scan
+        .views
+        .iter()
+        .map(|view| {
+            let here = &in_region[view.region?];
+            (!here.is_empty()).then(|| nearest(here, view))
+        })
+        .collect();
+    let mut on_each_level: HashMap<Option<i64>, Vec<&ScanObject>> = HashMap::new();
+    for o in &named {
+        if let Some(r) = o.region.filter(|&r| r < scan.regions.len()) {
+            on_each_level
+                .entry(scan.regions[r].level)
+                .or_default()
+                .push(o);
+        }
+    }
+    let in_sight = SightLists::of(scan);
     Some(
         scan.views
             .iter()
@@ -54,41 +78,31 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
                 if room_type[r] {
                     return Placement::inside(0.0);
                 }
-                let here: Vec<&ScanObject> = named
-                    .iter()
-                    .copied()
-                    .filter(|o| o.region == Some(r))
-                    .collect();
+                let here = &in_region[r];
                 if !here.is_empty() {
                     return Placement {
                         in_room: true,
-                        distance_m: nearest(&here, view),
-                        apparent: largest_looking(&here, view),
+                        distance_m: nearest(here, view),
+                        apparent: largest_looking(here, view),
                         ..Placement::OUTSIDE
                     };
                 }
                 let level = scan.regions[r].level;
-                let elsewhere: Vec<&ScanObject> = named
-                    .iter()
-                    .copied()
-                    .filter(|o| o.region.is_some_and(|or| scan.regions[or].level == level))
-                    .collect();
-                if elsewhere.is_empty() {
+                let on_level = |region: usize| scan.regions[region].level == level;
+                let Some(elsewhere) = on_each_level.get(&level) else {
                     return Placement::OUTSIDE;
-                }
-                let in_sight_m = elsewhere
+                };
+                // No object of it is in r, so a panorama in sight that has one in its own
+                // room is in another room.
+                let in_sight_m = in_sight
+                    .of_view(v)
                     .iter()
-                    .flat_map(|o| {
-                        in_sight[v]
-                            .iter()
-                            .map(|&j| &scan.views[j])
-                            .filter(|seen| seen.region == o.region)
-                            .map(|seen| horizontal(o, seen))
-                    })
+                    .filter(|&&j| scan.views[j].region.is_some_and(on_level))
+                    .filter_map(|&j| nearest_in_own_room[j])
                     .min_by(f64::total_cmp);
                 Placement {
                     on_level: true,
-                    apparent: largest_looking(&elsewhere, view),
+                    apparent: largest_looking(elsewhere, view),
                     in_sight_m,
                     ..Placement::OUTSIDE
                 }
@@ -97,16 +111,39 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     )
 }
 
-/// Each view's views in sight ([`Scan::sight`], both ways).
-fn sight_lists(scan: &Scan) -> Vec<Vec<usize>> {
-    let mut lists = vec![Vec::new(); scan.views.len()];
-    for &(a, b) in &scan.sight {
-        if a < lists.len() && b < lists.len() {
-            lists[a].push(b);
-            lists[b].push(a);
+/// Each view's views in sight ([`Scan::sight`], both ways), as one list: view v's are
+/// `views[starts[v]..starts[v + 1]]`.
+struct SightLists {
+    starts: Vec<usize>,
+    views: Vec<usize>,
+}
+
+impl SightLists {
+    fn of(scan: &Scan) -> SightLists {
+        let n = scan.views.len();
+        let pairs = || scan.sight.iter().filter(|&&(a, b)| a < n && b < n);
+        let mut starts = vec![0; n + 1];
+        for &(a, b) in pairs() {
+            starts[a + 1] += 1;
+            starts[b + 1] += 1;
         }
+        for v in 0..n {
+            starts[v + 1] += starts[v];
+        }
+        let mut next = starts.clone();
+        let mut views = vec![0; starts[n]];
+        for &(a, b) in pairs() {
+            views[next[a]] = b;
+            next[a] += 1;
+            views[next[b]] = a;
+            next[b] += 1;
+        }
+        SightLists { starts, views }
     }
-    lists
+
+    fn of_view(&self, v: usize) -> &[usize] {
+        &self.views[self.starts[v]..self.starts[v + 1]]
+    }
 }
 
 /// Metres from an object's centre to a panorama, horizontally.
@@ -125,16 +162,33 @@ fn nearest(objects: &[&ScanObject], view: &View) -> f64 {
 /// The [`apparent_size`] of the largest-looking of `objects` (not empty) from `view`'s
 /// camera, in three dimensions.
 fn largest_looking(objects: &[&ScanObject], view: &View) -> f64 {
-    objects
+    let largest = objects
         .iter()
         .map(|o| {
-            let metres = (0..3)
+            let squared: f64 = (0..3)
                 .map(|k| (o.position[k] - view.position[k]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            apparent_size(o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS), metres)
+                .sum();
+            faces_over_squared_distance(o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS), squared)
         })
-        .fold(f64::NEG_INFINITY, f64::max)
+        .fold(f64::NEG_INFINITY, f64::max);
+    apparent_size_of(largest)
+}
+
+/// Whether an annotation's `name` ("Coffee_Table") is the category `candidate` ("coffee
+/// table", as [`Visibility::candidates`] gives it: lower case), underscores read as spaces.
+fn names(name: &str, candidate: &str) -> bool {
+    let mut a = name
+        .chars()
+        .flat_map(char::to_lowercase)
+        .map(|c| if c == '_' { ' ' } else { c });
+    let mut b = candidate.chars();
+    loop {
+        match (a.next(), b.next()) {
+            (None, None) => return true,
+            (Some(x), Some(y)) if x == y => {}
+            _ => return false,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -245,11 +245,21 @@ pub const APPARENT_SIZE_RANGE: (f64, f64) = (-12.0, 4.0);
 /// constant the curve's weights absorb), the distance at least half a metre: the
 /// renderer of a panorama draws what covers enough of its sphere, and so does a camera.
 pub fn apparent_size(half_extents: [f64; 3], metres: f64) -> f64 {
+    apparent_size_of(faces_over_squared_distance(half_extents, metres * metres))
+}
+
+/// The sum of a box's three faces' areas over the squared distance `squared_m` (at least a
+/// quarter of a square metre), before [`apparent_size`] takes its log: monotonic in it, so
+/// the largest-looking of several boxes is the one of the largest ratio.
+pub fn faces_over_squared_distance(half_extents: [f64; 3], squared_m: f64) -> f64 {
     let [x, y, z] = half_extents;
-    let faces = 4.0 * (x * y + y * z + x * z);
-    let d = metres.max(0.5);
+    4.0 * (x * y + y * z + x * z) / squared_m.max(0.25)
+}
+
+/// [`apparent_size`] of a [`faces_over_squared_distance`] ratio.
+pub fn apparent_size_of(ratio: f64) -> f64 {
     let (lo, hi) = APPARENT_SIZE_RANGE;
-    let size = (faces / (d * d)).ln();
+    let size = ratio.ln();
     if size.is_nan() {
         lo
     } else {
