@@ -1200,10 +1200,52 @@ mod tests {
         assert!(w.finish().unwrap().is_empty());
     }
 
+    /// A chain of three views that see each other, with one sized object in no room.
+    fn seeing_scan() -> Scan {
+        let mut a = chain_scan("A", 3, 1.5, |i| format!("a{i}"));
+        a.sight = vec![(0, 1), (0, 2)];
+        a.objects = vec![ScanObject {
+            region: None,
+            name: Some("piano".into()),
+            mpcat40: Some("furniture".into()),
+            position: [1.0, 0.5, 0.6],
+            half_extents: Some([0.8, 0.3, 0.5]),
+        }];
+        a
+    }
+
+    #[test]
+    fn a_scan_record_refuses_lines_of_sight_and_sizes_that_cannot_be() {
+        let good = ScanRecord::of(&seeing_scan());
+        assert_eq!(good.to_scan().unwrap(), seeing_scan());
+        for (pair, says) in [((1, 1), "line of sight 1-1"), ((2, 3), "line of sight 2-3")] {
+            let mut bad = good.clone();
+            bad.sight.push(pair);
+            let e = bad.to_scan().unwrap_err();
+            assert!(e.contains(says) && e.contains("3 views"), "{e}");
+        }
+        for radii in [[0.5, -0.1, 0.5], [f64::NAN, 0.1, 0.1]] {
+            let mut bad = good.clone();
+            bad.objects[0].half_extents = Some(radii);
+            let e = bad.to_scan().unwrap_err();
+            assert!(e.contains("box radii"), "{e}");
+        }
+        // A record from before lines of sight and sizes (neither field) reads as none.
+        let mut old = serde_json::to_value(&good).unwrap();
+        old.as_object_mut().unwrap().remove("sight");
+        old["objects"][0]
+            .as_object_mut()
+            .unwrap()
+            .remove("half_extents");
+        let old: ScanRecord = serde_json::from_value(old).unwrap();
+        let scan = old.to_scan().unwrap();
+        assert!(scan.sight.is_empty() && scan.objects[0].half_extents.is_none());
+    }
+
     #[test]
     fn a_bundle_reads_back_what_was_written() {
         let dir = tempfile::tempdir().unwrap();
-        let a = chain_scan("A", 3, 1.5, |i| format!("a{i}"));
+        let a = seeing_scan();
         write_bundle(dir.path(), std::slice::from_ref(&a));
         let b = Bundle::open(dir.path()).unwrap();
         assert_eq!(b.config(), &config());

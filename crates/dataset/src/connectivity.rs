@@ -205,6 +205,29 @@ mod tests {
     }
 
     #[test]
+    fn lines_of_sight_join_included_views_either_record_names() {
+        // Record 1 sees record 0 only; record 0 sees 1 and the excluded 2.
+        let records = parse(EXAMPLE).unwrap();
+        let scan = crate::Scan::from_records("x", &records, None);
+        assert_eq!(scan.sight, vec![(0, 1)]);
+        // One direction is enough.
+        let one_way = EXAMPLE.replacen(
+            r#""visible":[false,true,true]"#,
+            r#""visible":[false,false,false]"#,
+            1,
+        );
+        let scan = crate::Scan::from_records("x", &parse(&one_way).unwrap(), None);
+        assert_eq!(scan.sight, vec![(0, 1)]);
+        let none = one_way.replacen(
+            r#""visible":[true,false,false],"unobstructed":[true,false,true]"#,
+            r#""visible":[false,false,false],"unobstructed":[true,false,true]"#,
+            1,
+        );
+        let scan = crate::Scan::from_records("x", &parse(&none).unwrap(), None);
+        assert!(scan.sight.is_empty());
+    }
+
+    #[test]
     fn integer_literals_in_pose_are_accepted() {
         let records = parse(EXAMPLE).unwrap();
         assert_eq!(records[0].pose[15], 1.0);
