@@ -651,6 +651,50 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_curve_fitted_before_sizes_and_sight_reads_them_as_nothing() {
+        let old: Logistic =
+            serde_json::from_str(r#"{"a":10,"b":-2,"room":4,"distance":-0.5}"#).unwrap();
+        assert_eq!((old.size, old.on_level, old.in_sight), (0.0, 0.0, 0.0));
+        let seen_through_a_door = Placement {
+            on_level: true,
+            apparent: -1.0,
+            in_sight_m: Some(1.0),
+            ..Placement::OUTSIDE
+        };
+        assert_eq!(
+            old.probability(0.2, seen_through_a_door),
+            old.probability(0.2, Placement::OUTSIDE)
+        );
+        let large = Placement {
+            apparent: 2.0,
+            ..Placement::inside(3.0)
+        };
+        assert_eq!(
+            old.probability(0.2, large),
+            old.probability(0.2, Placement::inside(3.0))
+        );
+        // And a curve without them writes none of them.
+        let text = serde_json::to_string(&old).unwrap();
+        assert_eq!(text, r#"{"a":10.0,"b":-2.0,"room":4.0,"distance":-0.5}"#);
+    }
+
+    #[test]
+    fn apparent_size_grows_with_the_box_and_falls_with_distance_within_its_range() {
+        let chair = [0.25; 3];
+        assert!(apparent_size(chair, 1.0) > apparent_size(chair, 3.0));
+        assert!(apparent_size([0.5; 3], 3.0) > apparent_size(chair, 3.0));
+        assert_eq!(
+            apparent_size(chair, 0.1),
+            apparent_size(chair, 0.5),
+            "at least 0.5 m"
+        );
+        let (lo, hi) = APPARENT_SIZE_RANGE;
+        assert_eq!(apparent_size([0.0; 3], 2.0), lo, "no extent");
+        assert_eq!(apparent_size([1e6; 3], 1.0), hi);
+        assert_eq!(apparent_size([f64::NAN; 3], 1.0), lo);
+    }
+
+    #[test]
     fn the_fitted_curve_recovers_the_curve_that_drew_the_labels() {
         // Labels drawn deterministically at the curve's own rates: a fraction q(s) of the
         // pairs at each score are visible.
@@ -659,15 +703,33 @@ mod tests {
             b: -4.0,
             room: 3.0,
             distance: -0.5,
-            ..Logistic::default()
+            size: 0.8,
+            on_level: 0.5,
+            on_level_size: 0.6,
+            in_sight: 2.0,
+            sight_distance: -0.4,
         };
+        let inside = |distance_m, apparent| Placement {
+            apparent,
+            ..Placement::inside(distance_m)
+        };
+        let elsewhere = |apparent, in_sight_m| Placement {
+            on_level: true,
+            apparent,
+            in_sight_m,
+            ..Placement::OUTSIDE
+        };
+        let mut placements = vec![Placement::OUTSIDE];
+        for d in [0.0, 2.0, 4.0, 8.0] {
+            placements.extend([-3.0, -1.0, 1.0].map(|size| inside(d, size)));
+        }
+        for size in [-4.0, -2.0] {
+            placements.extend([None, Some(1.0), Some(4.0)].map(|m| elsewhere(size, m)));
+        }
         let mut pairs = Vec::new();
-        for i in 0..=40 {
+        for i in (0..=40).step_by(2) {
             let score = f64::from(i) / 100.0;
-            let placements = [Placement::OUTSIDE]
-                .into_iter()
-                .chain([0.0, 2.0, 4.0, 8.0].map(Placement::inside));
-            for at in placements {
+            for &at in &placements {
                 let visible = (truth.probability(score, at) * 200.0).round() as usize;
                 for k in 0..200 {
                     pairs.push(Pair {
@@ -683,6 +745,15 @@ mod tests {
         assert!((fit.b - truth.b).abs() < 0.15, "{fit:?}");
         assert!((fit.room - truth.room).abs() < 0.15, "{fit:?}");
         assert!((fit.distance - truth.distance).abs() < 0.05, "{fit:?}");
+        for (got, want) in [
+            (fit.size, truth.size),
+            (fit.on_level, truth.on_level),
+            (fit.on_level_size, truth.on_level_size),
+            (fit.in_sight, truth.in_sight),
+            (fit.sight_distance, truth.sight_distance),
+        ] {
+            assert!((got - want).abs() < 0.15, "{fit:?}");
+        }
         assert!(log_loss(&fit, &pairs) <= log_loss(&truth, &pairs) + 1e-6);
         let plain = fit_logistic(&pairs, false).expect("both kinds");
         assert_eq!((plain.room, plain.distance), (0.0, 0.0));
