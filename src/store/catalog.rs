@@ -130,9 +130,10 @@ pub fn schema_version() -> i64 {
     migrations().last().map_or(0, |m| m.0)
 }
 
-/// The oldest schema a reader reads as it is. The migrations after it only add tables of
-/// derived data a reader does without (migration 4's phrase vectors: suggestions then
-/// encode their phrases), so an index built by the previous release stays readable on
+/// The oldest schema a reader reads as it is. The migrations after it only add data a
+/// reader does without (migration 4's phrase vectors: suggestions then encode their phrases;
+/// migration 5's object sizes and lines of sight: the visibility curves then weigh only a
+/// thing's room and distance), so an index built by an earlier release stays readable on
 /// read-only storage; an older one needs a writer to upgrade it.
 pub(crate) const OLDEST_READABLE: i64 = 3;
 
