@@ -292,28 +292,18 @@ impl Logistic {
         ]
     }
 
+    /// The curve of [`Logistic::parameters`].
     fn from_parameters(w: [f64; PARAMETERS]) -> Logistic {
-        let [
-            a,
-            b,
-            room,
-            distance,
-            size,
-            on_level,
-            on_level_size,
-            in_sight,
-            sight_distance,
-        ] = w;
         Logistic {
-            a,
-            b,
-            room,
-            distance,
-            size,
-            on_level,
-            on_level_size,
-            in_sight,
-            sight_distance,
+            a: w[0],
+            b: w[1],
+            room: w[2],
+            distance: w[3],
+            size: w[4],
+            on_level: w[5],
+            on_level_size: w[6],
+            in_sight: w[7],
+            sight_distance: w[8],
         }
     }
 

@@ -1555,27 +1555,16 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
             "the excluded record's sight is left out"
         );
         assert_eq!(c.distances("EXAMPLE0000").unwrap().unwrap(), d);
-        let mut blind = scan.clone();
-        blind.sight.clear();
-        assert_ne!(
-            content_hash(&blind),
-            content_hash(&scan),
-            "sight is content"
-        );
-        let mut sizeless = scan.clone();
-        sizeless.objects[0].half_extents = None;
-        assert_ne!(
-            content_hash(&sizeless),
-            content_hash(&scan),
-            "sizes are content"
-        );
-        let mut bare = scan.clone();
-        bare.objects.clear();
-        assert_ne!(
-            content_hash(&bare),
-            content_hash(&scan),
-            "objects are content"
-        );
+        let without = |what: fn(&mut Scan)| {
+            let mut other = scan.clone();
+            what(&mut other);
+            content_hash(&other)
+        };
+        let hash = content_hash(&scan);
+        assert_ne!(without(|s| s.sight.clear()), hash, "sight is content");
+        let sizeless = without(|s| s.objects[0].half_extents = None);
+        assert_ne!(sizeless, hash, "sizes are content");
+        assert_ne!(without(|s| s.objects.clear()), hash, "objects are content");
         let mut changed = scan.clone();
         changed.views[0].position[0] += 1.0;
         assert_eq!(c.ingest_scan(&changed, &d).unwrap(), Ingested::Replaced);
