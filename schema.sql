@@ -174,13 +174,14 @@ CREATE TABLE phrase_vectors (
 -- object's size (its O record's box radii, metres; NULL where the record has none) and the
 -- connectivity file's lines of sight between panoramas (`visible`), which say through which
 -- doorways a view looks into another room. A catalog of an older schema has neither; its
--- readers do without them.
+-- readers do without them (the curves then weigh only whether a thing is in the view's
+-- room, how near, and how large a default box looks).
 ALTER TABLE objects ADD COLUMN rx REAL;
 ALTER TABLE objects ADD COLUMN ry REAL;
 ALTER TABLE objects ADD COLUMN rz REAL;
 CREATE TABLE sight (
     scan TEXT NOT NULL REFERENCES scans(scan) ON DELETE CASCADE,
-    a INTEGER NOT NULL,             -- view ords, a < b
-    b INTEGER NOT NULL,
+    a INTEGER NOT NULL CHECK (a >= 0),  -- view ords
+    b INTEGER NOT NULL CHECK (b > a),
     PRIMARY KEY (scan, a, b)
 ) STRICT, WITHOUT ROWID;

@@ -84,6 +84,10 @@ pub struct Calibrated {
     /// read beside the curves that use the score. Not part of `calibration.json`; None
     /// without annotated objects.
     pub annotation_alone_log_loss: Option<f64>,
+    /// What the fit could not use: annotated buildings stored without their lines of sight
+    /// or object sizes (an index from before schema 5), whose curves' weights for them are
+    /// then fitted on nothing.
+    pub warnings: Vec<String>,
 }
 
 /// Fits a calibration (see the module docs).
@@ -137,7 +141,32 @@ pub fn calibrate(run: &CalibrateRun) -> Result<Calibrated, CalibrateError> {
         calibration,
         model_dir: model.path().to_path_buf(),
         annotation_alone_log_loss: annotation_alone_log_loss(&all_annotated),
+        warnings: missing_annotation(&snapshot),
     })
+}
+
+/// A warning per annotated building of `snapshot` stored without lines of sight or sizes.
+fn missing_annotation(snapshot: &Snapshot) -> Vec<String> {
+    snapshot
+        .scans
+        .iter()
+        .filter(|(_, slice)| !slice.scan.objects.is_empty())
+        .filter_map(|(id, slice)| {
+            let scan = &slice.scan;
+            let sizeless = scan.objects.iter().all(|o| o.half_extents.is_none());
+            (scan.sight.is_empty() || sizeless).then(|| {
+                format!(
+                    "scan {id} has annotated objects but {}: the curves' weights for them are \
+                     fitted without it (re-index it with this vlloc)",
+                    match (scan.sight.is_empty(), sizeless) {
+                        (true, true) => "no lines of sight and no object sizes",
+                        (true, false) => "no lines of sight",
+                        _ => "no object sizes",
+                    }
+                )
+            })
+        })
+        .collect()
 }
 
 /// The log-loss of the shared curve fitted to `pairs` with every score set to 0: the
@@ -149,16 +178,18 @@ fn annotation_alone_log_loss(pairs: &[Pair]) -> Option<f64> {
 
 /// The shared curve over every category's pairs and one per category with enough of each
 /// kind; `None` when no pairs have both kinds.
-fn fit_visibility(pairs: &PairsByCategory, with_room: bool) -> Option<Visibility> {
+fn fit_visibility(pairs: &PairsByCategory, with_annotation: bool) -> Option<Visibility> {
     let all: Vec<Pair> = pairs.values().flatten().copied().collect();
-    let shared = fit_logistic(&all, with_room)?;
+    let shared = fit_logistic(&all, with_annotation)?;
     let categories = pairs
         .iter()
         .filter(|(_, pairs)| {
             let visible = pairs.iter().filter(|p| p.visible).count();
             visible >= MIN_PAIRS_PER_CLASS && pairs.len() - visible >= MIN_PAIRS_PER_CLASS
         })
-        .filter_map(|(c, pairs)| fit_logistic(pairs, with_room).map(|curve| (c.clone(), curve)))
+        .filter_map(|(c, pairs)| {
+            fit_logistic(pairs, with_annotation).map(|curve| (c.clone(), curve))
+        })
         .collect();
     Some(Visibility { shared, categories })
 }

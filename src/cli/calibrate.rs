@@ -48,6 +48,9 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| fitted.model_dir.join(CALIBRATION_FILE));
+    for warning in &fitted.warnings {
+        eprintln!("vlloc: warning: {warning}");
+    }
     let c = &fitted.calibration;
     let mut text = serde_json::to_string_pretty(c)?;
     text.push('\n');
@@ -89,8 +92,8 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
                  {:+.2} [in the view's room] {:+.2} [its metres from the view there, at most {}] \
                  {:+.2} [its apparent size there] {:+.2} [elsewhere on the view's level] {:+.2} \
                  [its apparent size there] {:+.2} [a panorama of its room in sight] {:+.2} [its \
-                 metres from that panorama]), log-loss {loss:.3}; {} categories with curves of \
-                 their own",
+                 metres from that panorama, at most {}]), log-loss {loss:.3}; {} categories \
+                 with curves of their own",
                 w.a,
                 w.b,
                 w.room,
@@ -101,6 +104,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
                 w.on_level_size,
                 w.in_sight,
                 w.sight_distance,
+                vlloc::conversation::calibration::MAX_DISTANCE_M,
                 a.categories.len()
             )?
         }

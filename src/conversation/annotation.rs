@@ -23,14 +23,15 @@ pub const UNKNOWN_HALF_EXTENTS: [f64; 3] = [0.25; 3];
 /// ([`Placement`]): in the view's room when an object of that category (its raw name or its
 /// mpcat40 category) is in the view's region, or when the region is of that room type (0 m:
 /// the person is in it); else on the view's level when one is in another room of it, and in
-/// sight when the view sees a panorama of such a room. `None` when the scan has no annotated
-/// objects (its annotation cannot tell).
+/// sight when the view sees a panorama of such a room (in a scan with lines of sight; without
+/// them, only in the view's room or not). `None` when the scan has no annotated objects (its
+/// annotation cannot tell).
 pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     if scan.objects.is_empty() {
         return None;
     }
     let candidates = Visibility::candidates(phrase);
-    let matches = |name: &str| candidates.iter().any(|c| names(name, c));
+    let matches = |name: &str| candidates.iter().any(|c| is_category(name, c));
     let room_type: Vec<bool> = (0..scan.regions.len())
         .map(|r| matches(scan.regions[r].name()))
         .collect();
@@ -57,13 +58,15 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
             (!here.is_empty()).then(|| nearest(here, view))
         })
         .collect();
-    let mut on_each_level: HashMap<Option<i64>, Vec<&ScanObject>> = HashMap::new();
+    // Regions of no known level are on no level: nothing tells that they share a floor.
+    let mut on_each_level: HashMap<i64, Vec<&ScanObject>> = HashMap::new();
     for o in &named {
-        if let Some(r) = o.region.filter(|&r| r < scan.regions.len()) {
-            on_each_level
-                .entry(scan.regions[r].level)
-                .or_default()
-                .push(o);
+        if let Some(level) = o
+            .region
+            .and_then(|r| scan.regions.get(r))
+            .and_then(|region| region.level)
+        {
+            on_each_level.entry(level).or_default().push(o);
         }
     }
     let in_sight = SightLists::of(scan);
@@ -76,7 +79,7 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
                     return Placement::OUTSIDE;
                 };
                 if room_type[r] {
-                    return Placement::inside(0.0);
+                    return Placement::in_the_room();
                 }
                 let here = &in_region[r];
                 if !here.is_empty() {
@@ -87,13 +90,22 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
                         ..Placement::OUTSIDE
                     };
                 }
-                let level = scan.regions[r].level;
-                let on_level = |region: usize| scan.regions[region].level == level;
+                // Without lines of sight (an index stored before them, a connectivity file
+                // without `visible`), "none in sight" would be a claim, not an absence of
+                // knowledge: the thing is only not in the room, as the curve also knows it.
+                if scan.sight.is_empty() {
+                    return Placement::OUTSIDE;
+                }
+                let Some(level) = scan.regions[r].level else {
+                    return Placement::OUTSIDE;
+                };
+                let on_level = |region: usize| scan.regions[region].level == Some(level);
                 let Some(elsewhere) = on_each_level.get(&level) else {
                     return Placement::OUTSIDE;
                 };
                 // No object of it is in r, so a panorama in sight that has one in its own
-                // room is in another room.
+                // room is in another room; one on another floor (up a stairwell) is left
+                // out, as its things are.
                 let in_sight_m = in_sight
                     .of_view(v)
                     .iter()
@@ -147,7 +159,7 @@ impl SightLists {
 }
 
 /// Metres from an object's centre to a panorama, horizontally.
-fn horizontal(o: &ScanObject, view: &View) -> f64 {
+fn horizontal_distance(o: &ScanObject, view: &View) -> f64 {
     (o.position[0] - view.position[0]).hypot(o.position[1] - view.position[1])
 }
 
@@ -155,7 +167,7 @@ fn horizontal(o: &ScanObject, view: &View) -> f64 {
 fn nearest(objects: &[&ScanObject], view: &View) -> f64 {
     objects
         .iter()
-        .map(|o| horizontal(o, view))
+        .map(|o| horizontal_distance(o, view))
         .fold(f64::INFINITY, f64::min)
 }
 
@@ -176,7 +188,7 @@ fn largest_looking(objects: &[&ScanObject], view: &View) -> f64 {
 
 /// Whether an annotation's `name` ("Coffee_Table") is the category `candidate` ("coffee
 /// table", as [`Visibility::candidates`] gives it: lower case), underscores read as spaces.
-fn names(name: &str, candidate: &str) -> bool {
+fn is_category(name: &str, candidate: &str) -> bool {
     let mut a = name
         .chars()
         .flat_map(char::to_lowercase)
@@ -250,13 +262,19 @@ mod tests {
         let origin = scan.views[0].position;
         let expected = (3.0 - origin[0]).hypot(4.0 - origin[1]);
         assert!((at[0].distance_m - expected).abs() < 1e-12, "{:?}", at[0]);
+        // View 2, in the kitchen on the piano's level: a scan without lines of sight does
+        // not tell whether it sees into the piano's room, so the piano is only not there.
+        assert_eq!(at[2], Placement::OUTSIDE);
+        assert_eq!(at[3], Placement::OUTSIDE, "a view in no room");
+        // With lines of sight, none of which reach the piano's room: on the level, not in
+        // sight.
+        scan.sight = vec![(0, 1)];
+        let at = placements(&scan, "a piano").unwrap();
+        assert!(at[2].on_level && !at[2].in_room && at[2].in_sight_m.is_none());
         assert_eq!(
             placements(&scan, "a kitchen").unwrap()[2],
-            Placement::inside(0.0)
+            Placement::in_the_room()
         );
-        // View 2, in the kitchen on the piano's level, sees no panorama of the piano's room.
-        assert!(at[2].on_level && !at[2].in_room && at[2].in_sight_m.is_none());
-        assert_eq!(at[3], Placement::OUTSIDE, "a view in no room");
     }
 
     #[test]

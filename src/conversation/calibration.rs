@@ -131,7 +131,7 @@ pub struct FittedOn {
 
 /// q(c | v) = σ(a·s + b + w·x) over the score s of c's phrase against v and, for the curves
 /// that use the building's annotation, what its `.house` objects and lines of sight say of c
-/// at v ([`Placement::features`]: whether c is in v's room, how near and how large it looks
+/// at v ([`Placement`]: whether c is in v's room, how near and how large it looks
 /// there, whether it is elsewhere on v's level and in sight through a doorway); every weight
 /// of w is 0 for the curves of the score alone.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -171,10 +171,10 @@ pub struct Logistic {
 /// room is as (un)likely to be seen as at this distance.
 pub const MAX_DISTANCE_M: f64 = 10.0;
 
-/// The number of a curve's parameters: a, b and the weights of [`Placement::features`].
+/// The number of a curve's parameters: a, b and the weights of the placement's features.
 const PARAMETERS: usize = 2 + FEATURES;
 
-/// The number of [`Placement::features`].
+/// The number of a placement's features (`Placement::features`).
 const FEATURES: usize = 7;
 
 /// What a building's annotation says about a thing at a view ([`super::annotation`]).
@@ -205,13 +205,22 @@ impl Placement {
         in_sight_m: None,
     };
 
-    /// In the view's room, the nearest `distance_m` away, of apparent size 0 (a room type,
-    /// and curves fitted before sizes were).
+    /// In the view's room, the nearest `distance_m` away, of apparent size 0 (about a chair
+    /// 0.9 m away; for tests and for curves fitted before sizes were, which do not weigh it).
     pub fn inside(distance_m: f64) -> Placement {
         Placement {
             in_room: true,
             distance_m,
             ..Placement::OUTSIDE
+        }
+    }
+
+    /// The room itself, for a room type the person is in: 0 m away and as large as anything
+    /// looks (the top of [`APPARENT_SIZE_RANGE`], a box seen from inside).
+    pub fn in_the_room() -> Placement {
+        Placement {
+            apparent: APPARENT_SIZE_RANGE.1,
+            ..Placement::inside(0.0)
         }
     }
 
@@ -338,8 +347,8 @@ fn inputs(s: f64, at: &Placement) -> [f64; PARAMETERS] {
     x
 }
 
-/// One fitting example: a phrase's score against a view, whether the building's annotation
-/// puts the thing in the view's room, and whether the view shows it.
+/// One fitting example: a phrase's score against a view, where the building's annotation
+/// places the thing there ([`Placement`]), and whether the view shows it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pair {
     /// The phrase's cosine with the view.
@@ -429,17 +438,17 @@ const PRIOR_SD: [f64; PARAMETERS] = [100.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 
 /// below it, so a larger one is a damaged file (or a fit by another tool) and is refused.
 pub const MAX_CURVE_PARAMETER: f64 = 1e4;
 
-/// The maximum a-posteriori logistic curve over pairs, of the score alone or (`with_room`) of
+/// The maximum a-posteriori logistic curve over pairs, of the score alone or (`with_annotation`) of
 /// the score and the annotation, under the Gaussian prior [`PRIOR_SD`]: Newton's method with
 /// step halving, the penalised log-likelihood being strictly concave. `None` without pairs of
 /// both kinds.
-pub fn fit_logistic(pairs: &[Pair], with_room: bool) -> Option<Logistic> {
+pub fn fit_logistic(pairs: &[Pair], with_annotation: bool) -> Option<Logistic> {
     let positives = pairs.iter().filter(|p| p.visible).count();
     if positives == 0 || positives == pairs.len() {
         return None;
     }
     let n = pairs.len() as f64;
-    let dims = if with_room { PARAMETERS } else { 2 };
+    let dims = if with_annotation { PARAMETERS } else { 2 };
     let precision = PRIOR_SD.map(|sd| 1.0 / (sd * sd));
     let features: Vec<[f64; PARAMETERS]> = pairs.iter().map(|p| inputs(p.score, &p.at)).collect();
     let objective = |w: &[f64; PARAMETERS]| -> f64 {

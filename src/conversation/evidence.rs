@@ -298,9 +298,9 @@ impl Term {
         })
     }
 
-    /// For a phrase with an annotated curve, whether the scan's annotation puts it in each
-    /// view's room and how near ([`super::annotation::placements`]); None otherwise (or when
-    /// the scan has no annotated objects).
+    /// For a phrase with an annotated curve, where the scan's annotation places its thing at
+    /// each view ([`super::annotation::placements`]); None otherwise (or when the scan has no
+    /// annotated objects).
     pub fn annotated(&self, scan: &crate::dataset::Scan) -> Option<Vec<Placement>> {
         match self {
             Term::Visible {

@@ -335,6 +335,13 @@ impl ScanRecord {
                 p.0, p.1
             ));
         }
+        // Sorted and each once, as a scan's are: its content hash is over them in order.
+        if let Some(w) = self.sight.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(format!(
+                "lines of sight are not in order, each once: {}-{} before {}-{}",
+                w[0].0, w[0].1, w[1].0, w[1].1
+            ));
+        }
         if let Some(e) = self.edges.iter().find(|e| e.0 >= views || e.1 >= views) {
             return Err(format!(
                 "edge {}-{} names a view that does not exist",
@@ -1223,6 +1230,12 @@ mod tests {
             bad.sight.push(pair);
             let e = bad.to_scan().unwrap_err();
             assert!(e.contains(says) && e.contains("3 views"), "{e}");
+        }
+        for sight in [vec![(0, 2), (0, 1)], vec![(0, 1), (0, 1)]] {
+            let mut bad = good.clone();
+            bad.sight = sight;
+            let e = bad.to_scan().unwrap_err();
+            assert!(e.contains("not in order, each once"), "{e}");
         }
         for radii in [[0.5, -0.1, 0.5], [f64::NAN, 0.1, 0.1]] {
             let mut bad = good.clone();

@@ -132,8 +132,9 @@ pub fn schema_version() -> i64 {
 
 /// The oldest schema a reader reads as it is. The migrations after it only add data a
 /// reader does without (migration 4's phrase vectors: suggestions then encode their phrases;
-/// migration 5's object sizes and lines of sight: the visibility curves then weigh only a
-/// thing's room and distance), so an index built by an earlier release stays readable on
+/// migration 5's object sizes and lines of sight: the visibility curves then weigh only
+/// whether a thing is in the view's room, how near, and how large a default box looks), so
+/// an index built by an earlier release stays readable on
 /// read-only storage; an older one needs a writer to upgrade it.
 pub(crate) const OLDEST_READABLE: i64 = 3;
 
@@ -487,12 +488,16 @@ impl Catalog {
                 .conn
                 .prepare("SELECT a, b FROM sight WHERE scan = ?1 ORDER BY a, b")
                 .map_err(s)?;
-            stmt.query_map([id], |r| {
-                Ok((r.get::<_, i64>(0)? as usize, r.get::<_, i64>(1)? as usize))
-            })
-            .map_err(s)?
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(s)?
+            // The table's CHECKs keep ords non-negative; a damaged file is an error, not a
+            // wrapped index.
+            let ord = |r: &rusqlite::Row, i: usize| -> rusqlite::Result<usize> {
+                let x: i64 = r.get(i)?;
+                usize::try_from(x).map_err(|_| rusqlite::Error::IntegralValueOutOfRange(i, x))
+            };
+            stmt.query_map([id], |r| Ok((ord(r, 0)?, ord(r, 1)?)))
+                .map_err(s)?
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(s)?
         } else {
             Vec::new()
         };
@@ -1465,7 +1470,7 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         // A reader reads a catalog of the schema before the table, which has none.
         drop(c);
         let c = Catalog::open(&path).unwrap();
-        c.conn.execute_batch(SCHEMA_4_TO_3).unwrap();
+        c.conn.execute_batch(SCHEMA_5_TO_3).unwrap();
         c.conn.pragma_update(None, "user_version", 3).unwrap();
         drop(c);
         let r = Catalog::open_read_only(&path).unwrap();
@@ -1484,7 +1489,7 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;";
 
     /// Undoes migrations 5 and 4.
-    const SCHEMA_4_TO_3: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
+    const SCHEMA_5_TO_3: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
         ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;
         DROP TABLE phrase_vectors;";
 

@@ -24,7 +24,8 @@ pub struct ViewRecord {
     pub pose: [f64; 16],
     /// Whether the simulator's graph contains this view (overlapping duplicates are not).
     pub included: bool,
-    /// Which other views can be seen from here (informational; not used for navigation).
+    /// Which other views can be seen from here (not used for navigation; the lines of sight
+    /// of [`crate::Scan::sight`]).
     #[serde(default)]
     pub visible: Vec<bool>,
     /// Which other views can be walked to directly.

@@ -198,14 +198,28 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                 let position = fields.floats::<3>(4).map_err(|p| bad(n, p))?;
                 // The box's axes (tokens 7 to 12) are left out: a size is all the
                 // conversation needs, and a box seen from around a room has no one face.
-                let half_extents = if fields.tokens.len() >= 16 {
-                    let r = fields.floats::<3>(13).map_err(|p| bad(n, p))?;
-                    if r.iter().any(|x| *x < 0.0) {
-                        return Err(bad(n, format!("an object's box radii {r:?} are negative")));
+                let half_extents = match fields.tokens.len() {
+                    ..=7 => None,
+                    8..16 => {
+                        return Err(bad(
+                            n,
+                            format!(
+                                "O record has {} tokens: its box stops short of its radii \
+                                 (tokens 13 to 15)",
+                                fields.tokens.len()
+                            ),
+                        ));
                     }
-                    Some(r)
-                } else {
-                    None
+                    _ => {
+                        let r = fields.floats::<3>(13).map_err(|p| bad(n, p))?;
+                        if r.iter().any(|x| *x < 0.0) {
+                            return Err(bad(
+                                n,
+                                format!("an object's box radii {r:?} are negative"),
+                            ));
+                        }
+                        Some(r)
+                    }
                 };
                 let object = Object {
                     region: (region >= 0).then_some(region),
@@ -496,6 +510,12 @@ O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         assert!(e.contains("expected a number"), "{e}");
         let e = err(&with_objects().replace("0.7 0.4 0.5", "0.7 -0.4 0.5"));
         assert!(e.contains("line 12") && e.contains("negative"), "{e}");
+        let cut = "O  1 1 1  4 0.5 0.6  1 0 0  0 1 0  0.7 0.4";
+        let e = err(&with_objects().replace(
+            "O  1 1 1  4 0.5 0.6  1 0 0  0 1 0  0.7 0.4 0.5  0 0 0 0 0 0 0 0",
+            cut,
+        ));
+        assert!(e.contains("line 12") && e.contains("15 tokens"), "{e}");
     }
 
     #[test]
