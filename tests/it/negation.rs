@@ -118,6 +118,35 @@ pub(crate) fn scan_of(data: &Path) -> String {
 }
 
 #[test]
+fn calibrating_on_an_index_without_lines_of_sight_says_so() {
+    let dir = tempdir();
+    let (data, index, _model) = calibrated_setup(dir.path());
+    let scan = scan_of(&data);
+    let conn = rusqlite::Connection::open(index.join("catalog.sqlite")).unwrap();
+    conn.execute("DELETE FROM sight", []).unwrap();
+    drop(conn);
+    let facts = data.join("facts.jsonl");
+    let queries = data.join("queries.jsonl");
+    let out = crate::util::run(&[
+        "calibrate",
+        "--index",
+        index.to_str().unwrap(),
+        "--facts",
+        facts.to_str().unwrap(),
+        "--queries",
+        queries.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "warning: scan {scan} has annotated objects but no lines of sight:"
+        )),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn a_calibrated_model_weighs_a_phrase_said_to_be_absent_by_one_minus_q() {
     let dir = tempdir();
     let (data, index, model) = calibrated_setup(dir.path());

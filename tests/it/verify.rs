@@ -354,6 +354,41 @@ fn a_line_of_sight_to_a_view_that_does_not_exist_is_reported() {
 }
 
 #[test]
+fn impossible_box_radii_are_reported_and_an_annotation_without_sight_or_sizes_is_a_warning() {
+    let (_dir, idx) = index_copy();
+    let scan = SMALL_SCANS[1];
+    let object = |radii: &str| {
+        format!(
+            "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z, rx, ry, rz) \
+             VALUES ('{scan}', 0, NULL, 'piano', 'furniture', 1, 2, 1, {radii})"
+        )
+    };
+    sql(&idx, &object("0.5, -1, 0.5"));
+    expect(
+        &idx,
+        1,
+        "catalog-consistency",
+        "catalog.sqlite",
+        &format!("scan {scan}: object 0 has box radii [0.5, -1.0, 0.5]"),
+    );
+    sql(&idx, "DELETE FROM objects");
+    sql(&idx, &object("NULL, NULL, NULL"));
+    sql(&idx, &format!("DELETE FROM sight WHERE scan = '{scan}'"));
+    let r = expect(
+        &idx,
+        0,
+        "catalog-consistency",
+        "catalog.sqlite",
+        &format!("scan {scan} has annotated objects but no lines of sight and no object sizes"),
+    );
+    assert!(
+        r.findings.iter().all(|f| f.severity == "warning"),
+        "{:#?}",
+        r.findings
+    );
+}
+
+#[test]
 fn a_damaged_or_deleted_graph_file_is_reported() {
     let (_dir, idx) = index_copy();
     let g2 = idx.join("hnsw/g2");
