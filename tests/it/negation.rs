@@ -39,6 +39,11 @@ pub(crate) fn calibrated_setup(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
 }
 
 pub(crate) fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
+    crate::util::stdout_of_success(calibrate_output(data, index, extra), "vlloc calibrate")
+}
+
+/// What `vlloc calibrate` on `data`'s facts and queries over `index` printed, and how it ended.
+fn calibrate_output(data: &Path, index: &Path, extra: &[&str]) -> std::process::Output {
     let facts = data.join("facts.jsonl");
     let queries = data.join("queries.jsonl");
     let mut args = vec![
@@ -51,7 +56,7 @@ pub(crate) fn calibrate(data: &Path, index: &Path, extra: &[&str]) -> String {
         queries.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
-    run_ok(&args)
+    crate::util::run(&args)
 }
 
 pub(crate) fn locate_json(index: &Path, scan: &str, turns: &[&str]) -> (Value, String) {
@@ -125,17 +130,7 @@ fn calibrating_on_an_index_without_lines_of_sight_says_so() {
     let conn = rusqlite::Connection::open(index.join("catalog.sqlite")).unwrap();
     conn.execute("DELETE FROM sight", []).unwrap();
     drop(conn);
-    let facts = data.join("facts.jsonl");
-    let queries = data.join("queries.jsonl");
-    let out = crate::util::run(&[
-        "calibrate",
-        "--index",
-        index.to_str().unwrap(),
-        "--facts",
-        facts.to_str().unwrap(),
-        "--queries",
-        queries.to_str().unwrap(),
-    ]);
+    let out = calibrate_output(&data, &index, &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(

@@ -40,10 +40,14 @@ pub fn run(args: &[&str]) -> Output {
 
 /// Runs `vlloc ARGS` and asserts success, returning stdout.
 pub fn run_ok(args: &[&str]) -> String {
-    let out = run(args);
+    stdout_of_success(run(args), &format!("vlloc {args:?}"))
+}
+
+/// The stdout of a run (`what`, in the message) that must have succeeded.
+pub fn stdout_of_success(out: Output, what: &str) -> String {
     assert!(
         out.status.success(),
-        "vlloc {args:?} failed ({}):\n{}",
+        "{what} failed ({}):\n{}",
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
