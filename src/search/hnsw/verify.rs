@@ -129,6 +129,11 @@ fn check_graph(dir: &Path, live: Option<&LiveGeneration>, findings: &mut Finding
 fn bad_link(index: &HnswIndex) -> Option<String> {
     let rows = index.manifest.rows;
     let dim = index.manifest.dim;
+    // A graph of no points (an index none of whose views has a vector) has no entry point,
+    // and hnsw_rs's point iterator unwraps one.
+    if rows == 0 || index.hnsw.get_nb_point() == 0 {
+        return None;
+    }
     for point in index.hnsw.get_point_indexation() {
         let id = point.get_origin_id();
         if id >= rows {
