@@ -510,7 +510,8 @@ fn facts_path(config: &EvalRun) -> Result<PathBuf, EvalRunError> {
         Ok(beside)
     } else {
         Err(EvalRunError::Ask(format!(
-            "--protocol {}: the simulated person answers from facts.jsonl, and there is none              beside {} (give one with --facts)",
+            "--protocol {}: the simulated person answers from facts.jsonl, and there is none \
+             beside {} (give one with --facts)",
             config.protocol,
             config.queries.display()
         )))
