@@ -150,21 +150,12 @@ fn missing_annotation(snapshot: &Snapshot) -> Vec<String> {
     snapshot
         .scans
         .iter()
-        .filter(|(_, slice)| !slice.scan.objects.is_empty())
         .filter_map(|(id, slice)| {
-            let scan = &slice.scan;
-            let sizeless = scan.objects.iter().all(|o| o.half_extents.is_none());
-            (scan.sight.is_empty() || sizeless).then(|| {
-                format!(
-                    "scan {id} has annotated objects but {}: the curves' weights for them are \
-                     fitted without it (re-index it with this vlloc)",
-                    match (scan.sight.is_empty(), sizeless) {
-                        (true, true) => "no lines of sight and no object sizes",
-                        (true, false) => "no lines of sight",
-                        _ => "no object sizes",
-                    }
-                )
-            })
+            let missing = slice.scan.missing_visibility_data()?;
+            Some(format!(
+                "scan {id} has annotated objects but {missing}: the curves' weights for them \
+                 are fitted without it (re-index it with this vlloc)"
+            ))
         })
         .collect()
 }

@@ -89,23 +89,22 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
             writeln!(
                 out,
                 "with the buildings' annotated objects: shared curve q = sigmoid({:.2} s {:+.2} \
-                 {:+.2} [in the view's room] {:+.2} [its metres from the view there, at most {}] \
-                 {:+.2} [its apparent size there] {:+.2} [elsewhere on the view's level] {:+.2} \
-                 [its apparent size there] {:+.2} [a panorama of its room in sight] {:+.2} [its \
-                 metres from that panorama, at most {}]), log-loss {loss:.3}; {} categories \
-                 with curves of their own",
+                 {:+.2} [in the view's room] {:+.2} [its metres from the view there, at most \
+                 {max}] {:+.2} [its apparent size there] {:+.2} [elsewhere on the view's level] \
+                 {:+.2} [its apparent size there] {:+.2} [a panorama of its room in sight] \
+                 {:+.2} [its metres from that panorama, at most {max}]), log-loss {loss:.3}; {} \
+                 categories with curves of their own",
                 w.a,
                 w.b,
                 w.room,
                 w.distance,
-                vlloc::conversation::calibration::MAX_DISTANCE_M,
                 w.size,
                 w.on_level,
                 w.on_level_size,
                 w.in_sight,
                 w.sight_distance,
-                vlloc::conversation::calibration::MAX_DISTANCE_M,
-                a.categories.len()
+                a.categories.len(),
+                max = vlloc::conversation::calibration::MAX_DISTANCE_M,
             )?
         }
         _ => writeln!(

@@ -320,15 +320,6 @@ impl ScanRecord {
                 o.region
             ));
         }
-        if let Some(o) = self.objects.iter().find(|o| {
-            o.half_extents
-                .is_some_and(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
-        }) {
-            return Err(format!(
-                "an object has box radii {:?}, not finite and non-negative",
-                o.half_extents
-            ));
-        }
         if let Some(p) = self.sight.iter().find(|p| p.0 >= p.1 || p.1 >= views) {
             return Err(format!(
                 "line of sight {}-{} does not join two of the scan's {views} views",
@@ -361,7 +352,7 @@ impl ScanRecord {
                 }
             }
         }
-        Ok(Scan {
+        let scan = Scan {
             id: self.id.clone(),
             records: self.records,
             views: self
@@ -413,7 +404,17 @@ impl ScanRecord {
                 .collect(),
             sight: self.sight.clone(),
             region_source: self.region_source.as_ref().map(PathBuf::from),
-        })
+        };
+        if let Some(r) = scan
+            .objects
+            .iter()
+            .find_map(ScanObject::impossible_half_extents)
+        {
+            return Err(format!(
+                "an object has box radii {r:?}, not finite and non-negative"
+            ));
+        }
+        Ok(scan)
     }
 }
 

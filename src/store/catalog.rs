@@ -1470,7 +1470,9 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         // A reader reads a catalog of the schema before the table, which has none.
         drop(c);
         let c = Catalog::open(&path).unwrap();
-        c.conn.execute_batch(SCHEMA_5_TO_3).unwrap();
+        // Undoes migrations 5 and 4.
+        c.conn.execute_batch(SCHEMA_5_TO_4).unwrap();
+        c.conn.execute_batch("DROP TABLE phrase_vectors").unwrap();
         c.conn.pragma_update(None, "user_version", 3).unwrap();
         drop(c);
         let r = Catalog::open_read_only(&path).unwrap();
@@ -1487,11 +1489,6 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
     /// Undoes migration 5.
     const SCHEMA_5_TO_4: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
         ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;";
-
-    /// Undoes migrations 5 and 4.
-    const SCHEMA_5_TO_3: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
-        ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;
-        DROP TABLE phrase_vectors;";
 
     #[test]
     fn a_catalog_from_before_sizes_and_sight_reads_without_them_and_upgrades() {

@@ -720,36 +720,22 @@ impl Verifier<'_> {
                 "scan {scan_id}: line of sight {a}-{b} does not join two of its {n} views"
             ));
         }
-        let impossible = |r: &[f64; 3]| r.iter().any(|x| !x.is_finite() || *x < 0.0);
         if let Some((k, r)) = scan
             .objects
             .iter()
             .enumerate()
-            .find_map(|(k, o)| o.half_extents.filter(impossible).map(|r| (k, r)))
+            .find_map(|(k, o)| o.impossible_half_extents().map(|r| (k, r)))
         {
             self.consistency(format!(
                 "scan {scan_id}: object {k} has box radii {r:?}, not finite and non-negative"
             ));
         }
-        if !scan.objects.is_empty() {
-            let missing: Vec<&str> = [
-                (scan.sight.is_empty(), "lines of sight"),
-                (
-                    scan.objects.iter().all(|o| o.half_extents.is_none()),
-                    "object sizes",
-                ),
-            ]
-            .into_iter()
-            .filter_map(|(absent, what)| absent.then_some(what))
-            .collect();
-            if !missing.is_empty() {
-                self.consistency_warning(format!(
-                    "scan {scan_id} has annotated objects but no {}: stored before schema 5, \
-                     or its files have none; questions and denials about it weigh less than \
-                     they could (`vlloc index` stores them)",
-                    missing.join(" and no ")
-                ));
-            }
+        if let Some(missing) = scan.missing_visibility_data() {
+            self.consistency_warning(format!(
+                "scan {scan_id} has annotated objects but {missing}: stored before schema 5, or \
+                 its files have none; questions and denials about it weigh less than they could \
+                 (`vlloc index` stores them)"
+            ));
         }
         match catalog.distances(scan_id) {
             Ok(Some(d)) if d.len() == scan.views.len() => {}

@@ -132,6 +132,15 @@ pub struct ScanObject {
     pub half_extents: Option<[f64; 3]>,
 }
 
+impl ScanObject {
+    /// Its box radii when they cannot be (not finite, or negative): stored data that no
+    /// reader of a `.house` file would have given.
+    pub fn impossible_half_extents(&self) -> Option<[f64; 3]> {
+        self.half_extents
+            .filter(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
+    }
+}
+
 impl Scan {
     /// Records that are not part of the graph (`included: false`).
     pub fn excluded(&self) -> usize {
@@ -141,6 +150,22 @@ impl Scan {
     /// Index of a view by id.
     pub fn view_index(&self, id: &str) -> Option<usize> {
         self.views.iter().position(|v| v.id == id)
+    }
+
+    /// What an annotated scan lacks of what tells whether a thing is in view ("no lines of
+    /// sight", "no object sizes", or both): a scan stored before them, or whose files have
+    /// none. `None` when it has both, or no annotated objects at all.
+    pub fn missing_visibility_data(&self) -> Option<&'static str> {
+        if self.objects.is_empty() {
+            return None;
+        }
+        let sizeless = self.objects.iter().all(|o| o.half_extents.is_none());
+        match (self.sight.is_empty(), sizeless) {
+            (true, true) => Some("no lines of sight and no object sizes"),
+            (true, false) => Some("no lines of sight"),
+            (false, true) => Some("no object sizes"),
+            (false, false) => None,
+        }
     }
 
     /// Builds a scan from connectivity records and optional region data.
