@@ -185,3 +185,16 @@ CREATE TABLE sight (
     b INTEGER NOT NULL CHECK (b > a),
     PRIMARY KEY (scan, a, b)
 ) STRICT, WITHOUT ROWID;
+
+-- migration 6
+-- Which way each object's box faces: its O record's first two axes (unit vectors; the
+-- third is their cross product), along which its radii run. A flat thing on a wall (a
+-- picture, a window) looks large from across the room and is a sliver from beside it. NULL
+-- where the record has no radii or its axes span no plane; a catalog of an older schema
+-- has none, and its readers take every box as aligned with the building's x, y and z.
+ALTER TABLE objects ADD COLUMN a0x REAL;
+ALTER TABLE objects ADD COLUMN a0y REAL;
+ALTER TABLE objects ADD COLUMN a0z REAL;
+ALTER TABLE objects ADD COLUMN a1x REAL;
+ALTER TABLE objects ADD COLUMN a1y REAL;
+ALTER TABLE objects ADD COLUMN a1z REAL;

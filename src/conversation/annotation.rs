@@ -13,7 +13,9 @@ use std::collections::HashMap;
 
 use crate::dataset::{Scan, ScanObject, View};
 
-use super::calibration::{Placement, Visibility, apparent_size_of, faces_over_squared_distance};
+use super::calibration::{
+    Placement, Visibility, apparent_size_of, projected_over_squared_distance,
+};
 
 /// The box assumed for an object whose record gives no size (half a metre across: a chair),
 /// and for every object of an index stored before sizes were (schema 4 and older).
@@ -172,15 +174,17 @@ fn nearest(objects: &[&ScanObject], view: &View) -> f64 {
 }
 
 /// The [`apparent_size`] of the largest-looking of `objects` (not empty) from `view`'s
-/// camera, in three dimensions.
+/// camera, in three dimensions, each box turned as its axes say.
 fn largest_looking(objects: &[&ScanObject], view: &View) -> f64 {
     let largest = objects
         .iter()
         .map(|o| {
-            let squared: f64 = (0..3)
-                .map(|k| (o.position[k] - view.position[k]).powi(2))
-                .sum();
-            faces_over_squared_distance(o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS), squared)
+            let offset = [0, 1, 2].map(|k| o.position[k] - view.position[k]);
+            projected_over_squared_distance(
+                o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS),
+                o.axes,
+                offset,
+            )
         })
         .fold(f64::NEG_INFINITY, f64::max);
     apparent_size_of(largest)
@@ -234,6 +238,7 @@ mod tests {
                 mpcat40: Some("furniture".into()),
                 position: [3.0, 4.0, 1.0],
                 half_extents: Some([0.8, 0.3, 0.5]),
+                axes: None,
             },
             ScanObject {
                 region: Some(1),
@@ -241,6 +246,7 @@ mod tests {
                 mpcat40: Some("chest_of_drawers".into()),
                 position: [0.0; 3],
                 half_extents: None,
+                axes: None,
             },
         ];
         let in_room = |p| -> Vec<bool> {
@@ -291,6 +297,7 @@ mod tests {
             mpcat40: None,
             position: [0.0, 2.0, 1.0],
             half_extents: Some([0.8, 0.3, 0.5]),
+            axes: None,
         };
         scan.objects = vec![piano.clone()];
         // View 2 (the kitchen) sees view 1 (the piano's room) and view 3 (upstairs).

@@ -237,6 +237,7 @@ mod tests {
             mpcat40: Some("misc".into()),
             position: [0.0; 3],
             half_extents: None,
+            axes: None,
         };
         let mut scan = Scan {
             id: "S".into(),

@@ -249,23 +249,48 @@ impl Placement {
 /// The smallest and largest [`apparent_size`]: a box with no extent, or one seen from inside.
 pub const APPARENT_SIZE_RANGE: (f64, f64) = (-12.0, 4.0);
 
-/// How large a box of half extents `half_extents` looks from `metres` away, as the log of
-/// the sum of its three faces' areas over the squared distance (a solid angle, up to a
-/// constant the curve's weights absorb), the distance at least half a metre: the
-/// renderer of a panorama draws what covers enough of its sphere, and so does a camera.
-pub fn apparent_size(half_extents: [f64; 3], metres: f64) -> f64 {
-    apparent_size_of(faces_over_squared_distance(half_extents, metres * metres))
+/// How large a box looks from a camera `offset` from its centre (metres, camera to box), as
+/// the log of its projected area over the squared distance (a solid angle, up to a constant
+/// the curve's weights absorb), the distance at least half a metre: the renderer of a
+/// panorama draws what covers enough of its sphere, and so does a camera. The box has radii
+/// `half_extents` along `axes` (its first two; `None`: the building's x and y), so a flat
+/// thing on a wall is large face on and a sliver from beside it.
+pub fn apparent_size(half_extents: [f64; 3], axes: Option<[[f64; 3]; 2]>, offset: [f64; 3]) -> f64 {
+    apparent_size_of(projected_over_squared_distance(half_extents, axes, offset))
 }
 
-/// The sum of a box's three faces' areas over the squared distance `squared_m` (at least a
-/// quarter of a square metre), before [`apparent_size`] takes its log: monotonic in it, so
-/// the largest-looking of several boxes is the one of the largest ratio.
-pub fn faces_over_squared_distance(half_extents: [f64; 3], squared_m: f64) -> f64 {
+/// The area of a box (radii `half_extents` along `axes`) projected along `offset`, over the
+/// squared length of `offset` (at least a quarter of a square metre), before
+/// [`apparent_size`] takes its log: monotonic in it, so the largest-looking of several boxes
+/// is the one of the largest ratio. A convex box's projection is the sum of its faces' areas
+/// times the cosines of the angles they make with the line of sight; from its very centre
+/// every face counts whole.
+pub fn projected_over_squared_distance(
+    half_extents: [f64; 3],
+    axes: Option<[[f64; 3]; 2]>,
+    offset: [f64; 3],
+) -> f64 {
+    let [a0, a1] = axes.unwrap_or([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+    let a2 = [
+        a0[1] * a1[2] - a0[2] * a1[1],
+        a0[2] * a1[0] - a0[0] * a1[2],
+        a0[0] * a1[1] - a0[1] * a1[0],
+    ];
+    let squared: f64 = offset.iter().map(|x| x * x).sum();
+    let length = squared.sqrt();
+    let cosine = |axis: [f64; 3]| {
+        if length > 1e-9 {
+            (axis[0] * offset[0] + axis[1] * offset[1] + axis[2] * offset[2]).abs() / length
+        } else {
+            1.0
+        }
+    };
     let [x, y, z] = half_extents;
-    4.0 * (x * y + y * z + x * z) / squared_m.max(0.25)
+    // The face across axis k is 2 r_i by 2 r_j.
+    4.0 * (cosine(a0) * y * z + cosine(a1) * x * z + cosine(a2) * x * y) / squared.max(0.25)
 }
 
-/// [`apparent_size`] of a [`faces_over_squared_distance`] ratio.
+/// [`apparent_size`] of a [`projected_over_squared_distance`] ratio.
 pub fn apparent_size_of(ratio: f64) -> f64 {
     let (lo, hi) = APPARENT_SIZE_RANGE;
     let size = ratio.ln();
@@ -680,17 +705,33 @@ mod tests {
     #[test]
     fn apparent_size_grows_with_the_box_and_falls_with_distance_within_its_range() {
         let chair = [0.25; 3];
-        assert!(apparent_size(chair, 1.0) > apparent_size(chair, 3.0));
-        assert!(apparent_size([0.5; 3], 3.0) > apparent_size(chair, 3.0));
-        assert_eq!(
-            apparent_size(chair, 0.1),
-            apparent_size(chair, 0.5),
-            "at least 0.5 m"
-        );
+        let away = |m: f64| [m, 0.0, 0.0];
+        let size = |r, m| apparent_size(r, None, away(m));
+        assert!(size(chair, 1.0) > size(chair, 3.0));
+        assert!(size([0.5; 3], 3.0) > size(chair, 3.0));
+        assert_eq!(size(chair, 0.1), size(chair, 0.5), "at least 0.5 m");
         let (lo, hi) = APPARENT_SIZE_RANGE;
-        assert_eq!(apparent_size([0.0; 3], 2.0), lo, "no extent");
-        assert_eq!(apparent_size([1e6; 3], 1.0), hi);
-        assert_eq!(apparent_size([f64::NAN; 3], 1.0), lo);
+        assert_eq!(size([0.0; 3], 2.0), lo, "no extent");
+        assert_eq!(size([1e6; 3], 1.0), hi);
+        assert_eq!(size([f64::NAN; 3], 1.0), lo);
+    }
+
+    #[test]
+    fn a_flat_box_looks_large_face_on_and_thin_from_beside_it() {
+        // A picture 1 m wide and 0.8 m high, 2 cm deep, its face across the x axis.
+        let picture = [0.01, 0.5, 0.4];
+        let face_on = apparent_size(picture, None, [3.0, 0.0, 0.0]);
+        let beside = apparent_size(picture, None, [0.0, 3.0, 0.0]);
+        assert!(face_on > beside + 3.0, "{face_on} {beside}");
+        // Face on, it covers its face's area (1 x 0.8 m) over 9 m².
+        assert!((face_on - (0.8f64 / 9.0).ln()).abs() < 1e-12);
+        // The same picture turned a quarter about z, its axes given: face on from y.
+        let turned = Some([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]);
+        assert!((apparent_size(picture, turned, [0.0, 3.0, 0.0]) - face_on).abs() < 1e-12);
+        // A cube looks the same size whichever way it turns.
+        let diagonal = Some([[0.6, 0.8, 0.0], [-0.8, 0.6, 0.0]]);
+        let cube = |axes| apparent_size([0.3; 3], axes, [2.0, 0.0, 0.0]);
+        assert!((cube(None) - cube(diagonal)).abs() < 0.5);
     }
 
     #[test]

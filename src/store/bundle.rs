@@ -254,6 +254,9 @@ pub struct ObjectRecord {
     /// Box radii, where the `.house` record had them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub half_extents: Option<[f64; 3]>,
+    /// Box axes (the first two, unit vectors), where the `.house` record had them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axes: Option<[[f64; 3]; 2]>,
 }
 
 impl ScanRecord {
@@ -299,6 +302,7 @@ impl ScanRecord {
                     mpcat40: o.mpcat40.clone(),
                     position: o.position,
                     half_extents: o.half_extents,
+                    axes: o.axes,
                 })
                 .collect(),
             sight: scan.sight.clone(),
@@ -400,6 +404,7 @@ impl ScanRecord {
                     mpcat40: o.mpcat40.clone(),
                     position: o.position,
                     half_extents: o.half_extents,
+                    axes: o.axes,
                 })
                 .collect(),
             sight: self.sight.clone(),
@@ -412,6 +417,11 @@ impl ScanRecord {
         {
             return Err(format!(
                 "an object has box radii {r:?}, not finite and non-negative"
+            ));
+        }
+        if let Some(a) = scan.objects.iter().find_map(ScanObject::impossible_axes) {
+            return Err(format!(
+                "an object has box axes {a:?}, not two unit vectors that span a plane"
             ));
         }
         Ok(scan)
@@ -1218,6 +1228,7 @@ mod tests {
             mpcat40: Some("furniture".into()),
             position: [1.0, 0.5, 0.6],
             half_extents: Some([0.8, 0.3, 0.5]),
+            axes: None,
         }];
         a
     }
@@ -1244,6 +1255,22 @@ mod tests {
             let e = bad.to_scan().unwrap_err();
             assert!(e.contains("box radii"), "{e}");
         }
+        for axes in [
+            [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+            [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            [[f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]],
+        ] {
+            let mut bad = good.clone();
+            bad.objects[0].axes = Some(axes);
+            let e = bad.to_scan().unwrap_err();
+            assert!(e.contains("box axes"), "{e}");
+        }
+        let mut turned = good.clone();
+        turned.objects[0].axes = Some([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]);
+        assert_eq!(
+            turned.to_scan().unwrap().objects[0].axes,
+            turned.objects[0].axes
+        );
         // A record from before lines of sight and sizes (neither field) reads as none.
         let mut old = serde_json::to_value(&good).unwrap();
         old.as_object_mut().unwrap().remove("sight");

@@ -133,9 +133,10 @@ pub fn schema_version() -> i64 {
 /// The oldest schema a reader reads as it is. The migrations after it only add data a
 /// reader does without (migration 4's phrase vectors: suggestions then encode their phrases;
 /// migration 5's object sizes and lines of sight: the visibility curves then weigh only
-/// whether a thing is in the view's room, how near, and how large a default box looks), so
-/// an index built by an earlier release stays readable on
-/// read-only storage; an older one needs a writer to upgrade it.
+/// whether a thing is in the view's room, how near, and how large a default box looks;
+/// migration 6's box axes: every box is then taken as aligned with the building's axes), so
+/// an index built by an earlier release stays readable on read-only storage; an older one
+/// needs a writer to upgrade it.
 pub(crate) const OLDEST_READABLE: i64 = 3;
 
 /// The first schema with the `phrase_vectors` table.
@@ -143,6 +144,9 @@ pub(crate) const PHRASE_VECTORS_SINCE: i64 = 4;
 
 /// The first schema with objects' sizes and the `sight` table.
 const SIGHT_SINCE: i64 = 5;
+
+/// The first schema with objects' box axes.
+const AXES_SINCE: i64 = 6;
 
 impl Catalog {
     /// Opens (creating if needed) a catalog file and brings its schema up to date.
@@ -421,14 +425,21 @@ impl Catalog {
             .map_err(s)?
             .collect::<Result<Vec<_>, _>>()
             .map_err(s)?;
-        let with_sight = self.user_version()? >= SIGHT_SINCE;
+        let version = self.user_version()?;
+        let with_sight = version >= SIGHT_SINCE;
         let mut stmt = self
             .conn
-            .prepare(if with_sight {
-                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz FROM objects
+            .prepare(if version >= AXES_SINCE {
+                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz,
+                        a0x, a0y, a0z, a1x, a1y, a1z FROM objects
+                 WHERE scan = ?1 ORDER BY ord"
+            } else if with_sight {
+                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz,
+                        NULL, NULL, NULL, NULL, NULL, NULL FROM objects
                  WHERE scan = ?1 ORDER BY ord"
             } else {
-                "SELECT region_index, name, mpcat40, x, y, z, NULL, NULL, NULL FROM objects
+                "SELECT region_index, name, mpcat40, x, y, z, NULL, NULL, NULL,
+                        NULL, NULL, NULL, NULL, NULL, NULL FROM objects
                  WHERE scan = ?1 ORDER BY ord"
             })
             .map_err(s)?;
@@ -436,6 +447,14 @@ impl Catalog {
             .query_map([id], |r| {
                 let region_index: Option<i64> = r.get(0)?;
                 let radii: [Option<f64>; 3] = [r.get(6)?, r.get(7)?, r.get(8)?];
+                let axes: [Option<f64>; 6] = [
+                    r.get(9)?,
+                    r.get(10)?,
+                    r.get(11)?,
+                    r.get(12)?,
+                    r.get(13)?,
+                    r.get(14)?,
+                ];
                 Ok(ScanObject {
                     region: region_index.and_then(|ri| regions.iter().position(|g| g.index == ri)),
                     name: r.get(1)?,
@@ -443,6 +462,12 @@ impl Catalog {
                     position: [r.get(3)?, r.get(4)?, r.get(5)?],
                     half_extents: match radii {
                         [Some(x), Some(y), Some(z)] => Some([x, y, z]),
+                        _ => None,
+                    },
+                    axes: match axes {
+                        [Some(a), Some(b), Some(c), Some(d), Some(e), Some(f)] => {
+                            Some([[a, b, c], [d, e, f]])
+                        }
                         _ => None,
                     },
                 })
@@ -1163,15 +1188,17 @@ fn insert_scan(
         ])?;
     }
     let mut stmt = tx.prepare(
-        "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z, rx, ry, rz)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
+        "INSERT INTO objects (scan, ord, region_index, name, mpcat40, x, y, z, rx, ry, rz,
+                              a0x, a0y, a0z, a1x, a1y, a1z)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)",
     )?;
     for (ord, o) in scan.objects.iter().enumerate() {
         let [x, y, z] = o.position;
         let [rx, ry, rz] = o.half_extents.map_or([None; 3], |r| r.map(Some));
+        let [[a, b, c], [d, e, f]] = o.axes.map_or([[None; 3]; 2], |a| a.map(|v| v.map(Some)));
         let region = o.region.map(|i| scan.regions[i].index);
         stmt.execute(params![
-            scan.id, ord as i64, region, o.name, o.mpcat40, x, y, z, rx, ry, rz
+            scan.id, ord as i64, region, o.name, o.mpcat40, x, y, z, rx, ry, rz, a, b, c, d, e, f
         ])?;
     }
     let mut stmt = tx.prepare("INSERT INTO sight (scan, a, b) VALUES (?1, ?2, ?3)")?;
@@ -1268,6 +1295,13 @@ pub fn content_hash(scan: &Scan) -> String {
         if let Some(r) = o.half_extents {
             put(b"size");
             for x in r {
+                put(&x.to_bits().to_le_bytes());
+            }
+        }
+        // And schema 6's box axes.
+        if let Some(axes) = o.axes {
+            put(b"axes");
+            for x in axes.iter().flatten() {
                 put(&x.to_bits().to_le_bytes());
             }
         }
@@ -1470,7 +1504,8 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         // A reader reads a catalog of the schema before the table, which has none.
         drop(c);
         let c = Catalog::open(&path).unwrap();
-        // Undoes migrations 5 and 4.
+        // Undoes migrations 6, 5 and 4.
+        c.conn.execute_batch(SCHEMA_6_TO_5).unwrap();
         c.conn.execute_batch(SCHEMA_5_TO_4).unwrap();
         c.conn.execute_batch("DROP TABLE phrase_vectors").unwrap();
         c.conn.pragma_update(None, "user_version", 3).unwrap();
@@ -1485,6 +1520,12 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         c.store_phrase_vectors(fp, &v).unwrap();
         assert_eq!(c.phrase_vectors(fp, 2, &asked).unwrap().len(), 1);
     }
+
+    /// Undoes migration 6.
+    const SCHEMA_6_TO_5: &str = "ALTER TABLE objects DROP COLUMN a0x;
+        ALTER TABLE objects DROP COLUMN a0y; ALTER TABLE objects DROP COLUMN a0z;
+        ALTER TABLE objects DROP COLUMN a1x; ALTER TABLE objects DROP COLUMN a1y;
+        ALTER TABLE objects DROP COLUMN a1z;";
 
     /// Undoes migration 5.
     const SCHEMA_5_TO_4: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
@@ -1501,10 +1542,11 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         // As schema 4 stored it: without them, and hashed without them.
         let mut stripped = scan.clone();
         stripped.sight.clear();
-        stripped
-            .objects
-            .iter_mut()
-            .for_each(|o| o.half_extents = None);
+        stripped.objects.iter_mut().for_each(|o| {
+            o.half_extents = None;
+            o.axes = None;
+        });
+        c.conn.execute_batch(SCHEMA_6_TO_5).unwrap();
         c.conn.execute_batch(SCHEMA_5_TO_4).unwrap();
         c.conn
             .execute(
@@ -1517,6 +1559,35 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         let r = Catalog::open_read_only(&path).unwrap();
         let back = r.load_scan("EXAMPLE0000").unwrap().unwrap();
         assert_eq!(back, stripped);
+        drop(r);
+        let mut c = Catalog::open(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Replaced);
+        assert_eq!(c.load_scan("EXAMPLE0000").unwrap().unwrap(), scan);
+    }
+
+    #[test]
+    fn a_catalog_from_before_box_axes_reads_every_box_aligned_and_upgrades() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let scan = example_scan();
+        assert!(scan.objects.iter().all(|o| o.axes.is_some()));
+        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        let mut c = Catalog::open(&path).unwrap();
+        c.ingest_scan(&scan, &d).unwrap();
+        let mut stripped = scan.clone();
+        stripped.objects.iter_mut().for_each(|o| o.axes = None);
+        c.conn.execute_batch(SCHEMA_6_TO_5).unwrap();
+        c.conn
+            .execute(
+                "UPDATE scans SET content_hash = ?1",
+                [content_hash(&stripped)],
+            )
+            .unwrap();
+        c.conn.pragma_update(None, "user_version", 5).unwrap();
+        drop(c);
+        let r = Catalog::open_read_only(&path).unwrap();
+        assert_eq!(r.load_scan("EXAMPLE0000").unwrap().unwrap(), stripped);
         drop(r);
         let mut c = Catalog::open(&path).unwrap();
         assert_eq!(c.user_version().unwrap(), schema_version());
@@ -1566,6 +1637,12 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         assert_ne!(without(|s| s.sight.clear()), hash, "sight is content");
         let sizeless = without(|s| s.objects[0].half_extents = None);
         assert_ne!(sizeless, hash, "sizes are content");
+        let unturned = without(|s| s.objects[0].axes = None);
+        assert_ne!(unturned, hash, "axes are content");
+        assert_eq!(
+            back.objects[0].axes,
+            Some([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        );
         assert_ne!(without(|s| s.objects.clear()), hash, "objects are content");
         let mut changed = scan.clone();
         changed.views[0].position[0] += 1.0;

@@ -730,6 +730,17 @@ impl Verifier<'_> {
                 "scan {scan_id}: object {k} has box radii {r:?}, not finite and non-negative"
             ));
         }
+        if let Some((k, a)) = scan
+            .objects
+            .iter()
+            .enumerate()
+            .find_map(|(k, o)| o.impossible_axes().map(|a| (k, a)))
+        {
+            self.consistency(format!(
+                "scan {scan_id}: object {k} has box axes {a:?}, not two unit vectors that span \
+                 a plane"
+            ));
+        }
         if let Some(missing) = scan.missing_visibility_data() {
             self.consistency_warning(format!(
                 "scan {scan_id} has annotated objects but {missing}: stored before schema 5, or \

@@ -205,7 +205,10 @@ fn a_damaged_phrase_vector_is_reported_and_the_previous_schema_is_a_warning() {
     // A catalog of the schema before phrase vectors is read as it is: a warning.
     sql(
         &idx,
-        "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx; ALTER TABLE objects DROP COLUMN ry;
+        "ALTER TABLE objects DROP COLUMN a0x; ALTER TABLE objects DROP COLUMN a0y;
+         ALTER TABLE objects DROP COLUMN a0z; ALTER TABLE objects DROP COLUMN a1x;
+         ALTER TABLE objects DROP COLUMN a1y; ALTER TABLE objects DROP COLUMN a1z;
+         DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx; ALTER TABLE objects DROP COLUMN ry;
          ALTER TABLE objects DROP COLUMN rz; DROP TABLE phrase_vectors; PRAGMA user_version = 3;",
     );
     let r = expect(
@@ -213,7 +216,7 @@ fn a_damaged_phrase_vector_is_reported_and_the_previous_schema_is_a_warning() {
         0,
         "catalog-schema",
         "catalog.sqlite",
-        "schema version 3, older than this vlloc's (5): readers read it as it is",
+        "schema version 3, older than this vlloc's (6): readers read it as it is",
     );
     assert_eq!((r.problems, r.warnings), (0, 1), "{:#?}", r.findings);
 }
@@ -370,6 +373,19 @@ fn impossible_box_radii_are_reported_and_an_annotation_without_sight_or_sizes_is
         "catalog-consistency",
         "catalog.sqlite",
         &format!("scan {scan}: object 0 has box radii [0.5, -1.0, 0.5]"),
+    );
+    sql(&idx, "DELETE FROM objects");
+    sql(&idx, &object("0.5, 1, 0.5"));
+    sql(
+        &idx,
+        "UPDATE objects SET a0x = 1, a0y = 0, a0z = 0, a1x = 2, a1y = 0, a1z = 0",
+    );
+    expect(
+        &idx,
+        1,
+        "catalog-consistency",
+        "catalog.sqlite",
+        &format!("scan {scan}: object 0 has box axes [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]"),
     );
     sql(&idx, "DELETE FROM objects");
     sql(&idx, &object("NULL, NULL, NULL"));

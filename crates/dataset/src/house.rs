@@ -69,6 +69,12 @@ pub struct Object {
     /// Its oriented box's radii (half the box's extent along its three axes, metres), where
     /// the record has them (Matterport3D's do: tokens 13 to 15).
     pub half_extents: Option<[f64; 3]>,
+    /// The box's first two axes (tokens 7 to 12, normalised; the third is their cross
+    /// product), which the radii run along; `None` without radii, or where the two do not
+    /// span a plane (a zero axis, or two parallel ones), when the box is taken as aligned
+    /// with the building's x, y and z. A token that is not a finite number is an error, as
+    /// everywhere in the record.
+    pub axes: Option<[[f64; 3]; 2]>,
 }
 
 /// What vlloc uses from a `.house` file.
@@ -196,10 +202,8 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                 let region = fields.int(2).map_err(|p| bad(n, p))?;
                 let category = fields.int(3).map_err(|p| bad(n, p))?;
                 let position = fields.floats::<3>(4).map_err(|p| bad(n, p))?;
-                // The box's axes (tokens 7 to 12) are left out: a size is all the
-                // conversation needs, and a box seen from around a room has no one face.
-                let half_extents = match fields.tokens.len() {
-                    ..=7 => None,
+                let (half_extents, axes) = match fields.tokens.len() {
+                    ..=7 => (None, None),
                     8..16 => {
                         return Err(bad(
                             n,
@@ -218,7 +222,9 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                                 format!("an object's box radii {r:?} are negative"),
                             ));
                         }
-                        Some(r)
+                        let a0 = fields.floats::<3>(7).map_err(|p| bad(n, p))?;
+                        let a1 = fields.floats::<3>(10).map_err(|p| bad(n, p))?;
+                        (Some(r), box_axes(a0, a1))
                     }
                 };
                 let object = Object {
@@ -227,6 +233,7 @@ pub fn parse_house(text: &str, path: &Path) -> Result<House, DatasetError> {
                     mpcat40: None,
                     position,
                     half_extents,
+                    axes,
                 };
                 objects.push((n, category, object));
             }
@@ -425,6 +432,22 @@ pub fn parse_panorama_to_region(text: &str, path: &Path) -> Result<House, Datase
     Ok(house)
 }
 
+/// Two box axes normalised, or `None` when they do not span a plane ([`Object::axes`]).
+pub fn box_axes(a0: [f64; 3], a1: [f64; 3]) -> Option<[[f64; 3]; 2]> {
+    let unit = |a: [f64; 3]| {
+        let length = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+        (length.is_finite() && length > 0.0).then(|| a.map(|x| x / length))
+    };
+    let (a0, a1) = (unit(a0)?, unit(a1)?);
+    let cross = [
+        a0[1] * a1[2] - a0[2] * a1[1],
+        a0[2] * a1[0] - a0[0] * a1[2],
+        a0[0] * a1[1] - a0[1] * a1[0],
+    ];
+    let sine = cross.iter().map(|x| x * x).sum::<f64>().sqrt();
+    (sine > 1e-6).then_some([a0, a1])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -527,7 +550,36 @@ O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
         let h = parse_house(&short, Path::new("s.house")).unwrap();
         assert_eq!(h.objects[1].position, [4.0, 0.5, 0.6]);
         assert_eq!(h.objects[1].half_extents, None);
+        assert_eq!(h.objects[1].axes, None);
         assert_eq!(h.objects[0].half_extents, Some([0.5, 0.5, 0.2]));
+    }
+
+    #[test]
+    fn an_object_box_faces_along_its_axes_normalised_or_the_buildings_when_they_span_no_plane() {
+        let turned = with_objects().replace(
+            "O  1 1 1  4 0.5 0.6  1 0 0  0 1 0",
+            "O  1 1 1  4 0.5 0.6  0 2 0  -3 0 0",
+        );
+        let h = parse_house(&turned, Path::new("s.house")).unwrap();
+        assert_eq!(h.objects[1].axes, Some([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]));
+        assert_eq!(h.objects[0].axes, Some([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]));
+        for degenerate in ["0 0 0  0 1 0", "1 0 0  2 0 0", "1 1 0  -2 -2 0"] {
+            let text = with_objects().replace(
+                "O  1 1 1  4 0.5 0.6  1 0 0  0 1 0",
+                &format!("O  1 1 1  4 0.5 0.6  {degenerate}"),
+            );
+            let h = parse_house(&text, Path::new("s.house")).unwrap();
+            assert_eq!(h.objects[1].axes, None, "{degenerate}");
+            assert_eq!(
+                h.objects[1].half_extents,
+                Some([0.7, 0.4, 0.5]),
+                "{degenerate}"
+            );
+        }
+        let e =
+            err(&with_objects()
+                .replace("O  1 1 1  4 0.5 0.6  1 0 0", "O  1 1 1  4 0.5 0.6  nan 0 0"));
+        assert!(e.contains("line 12") && e.contains("non-finite"), "{e}");
     }
 
     #[test]

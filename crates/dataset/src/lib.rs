@@ -130,6 +130,9 @@ pub struct ScanObject {
     pub position: [f64; 3],
     /// Its box's radii (half extents along its axes, metres), where the record has them.
     pub half_extents: Option<[f64; 3]>,
+    /// Its box's first two axes, unit vectors (the third is their cross product); `None`:
+    /// aligned with the building's x, y and z ([`house::Object::axes`]).
+    pub axes: Option<[[f64; 3]; 2]>,
 }
 
 impl ScanObject {
@@ -138,6 +141,14 @@ impl ScanObject {
     pub fn impossible_half_extents(&self) -> Option<[f64; 3]> {
         self.half_extents
             .filter(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
+    }
+
+    /// Its box axes when they cannot be (not unit vectors, not finite, or parallel): stored
+    /// data that no reader of a `.house` file would have given.
+    pub fn impossible_axes(&self) -> Option<[[f64; 3]; 2]> {
+        let unit = |a: &[f64; 3]| (a.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6;
+        self.axes
+            .filter(|&[a0, a1]| !(unit(&a0) && unit(&a1)) || house::box_axes(a0, a1).is_none())
     }
 }
 
@@ -221,6 +232,7 @@ impl Scan {
                     mpcat40: o.mpcat40,
                     position: o.position,
                     half_extents: o.half_extents,
+                    axes: o.axes,
                 })
                 .collect();
             levels = house.levels;
