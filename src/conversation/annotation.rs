@@ -1,7 +1,7 @@
 //! What a building's own annotation says about a named thing ("a piano", "the kitchen") at
-//! each of its views: its `.house` objects (category names, region, centre and box size), its
-//! regions' room types and levels, and the connectivity file's lines of sight between
-//! panoramas. The visibility curves of a calibration that has them weigh this beside the
+//! each of its views: its `.house` objects (category names, region, centre, box size and the
+//! way the box faces), its regions' room types and levels, and the connectivity file's lines
+//! of sight between panoramas. The visibility curves of a calibration that has them weigh this beside the
 //! phrase's CLIP score ([`super::calibration`]); it is the building's knowledge, which real
 //! Matterport3D scans have too, not a guess of the model's.
 //!
@@ -13,9 +13,7 @@ use std::collections::HashMap;
 
 use crate::dataset::{Scan, ScanObject, View};
 
-use super::calibration::{
-    Placement, Visibility, apparent_size_of, projected_over_squared_distance,
-};
+use super::calibration::{BoxFaces, Placement, Visibility, apparent_size_of};
 
 /// The box assumed for an object whose record gives no size (half a metre across: a chair),
 /// and for every object of an index stored before sizes were (schema 4 and older).
@@ -37,18 +35,25 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
     let room_type: Vec<bool> = (0..scan.regions.len())
         .map(|r| matches(scan.regions[r].name()))
         .collect();
-    let named: Vec<&ScanObject> = scan
+    let named: Vec<Named> = scan
         .objects
         .iter()
         .filter(|o| {
             o.name.as_deref().is_some_and(matches) || o.mpcat40.as_deref().is_some_and(matches)
         })
+        .map(|object| Named {
+            object,
+            faces: BoxFaces::new(
+                object.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS),
+                object.axes,
+            ),
+        })
         .collect();
     // Per region, its objects of the category; per view, the nearest of them in its own
     // room: what a view that has it in sight would look at.
-    let mut in_region: Vec<Vec<&ScanObject>> = vec![Vec::new(); scan.regions.len()];
+    let mut in_region: Vec<Vec<&Named>> = vec![Vec::new(); scan.regions.len()];
     for o in &named {
-        if let Some(r) = o.region.filter(|&r| r < in_region.len()) {
+        if let Some(r) = o.object.region.filter(|&r| r < in_region.len()) {
             in_region[r].push(o);
         }
     }
@@ -61,9 +66,10 @@ pub fn placements(scan: &Scan, phrase: &str) -> Option<Vec<Placement>> {
         })
         .collect();
     // Regions of no known level are on no level: nothing tells that they share a floor.
-    let mut on_each_level: HashMap<i64, Vec<&ScanObject>> = HashMap::new();
+    let mut on_each_level: HashMap<i64, Vec<&Named>> = HashMap::new();
     for o in &named {
         if let Some(level) = o
+            .object
             .region
             .and_then(|r| scan.regions.get(r))
             .and_then(|region| region.level)
@@ -160,31 +166,33 @@ impl SightLists {
     }
 }
 
+/// An object of the phrase's category, with its box's faces.
+struct Named<'a> {
+    object: &'a ScanObject,
+    faces: BoxFaces,
+}
+
 /// Metres from an object's centre to a panorama, horizontally.
 fn horizontal_distance(o: &ScanObject, view: &View) -> f64 {
     (o.position[0] - view.position[0]).hypot(o.position[1] - view.position[1])
 }
 
 /// The horizontal distance from `view` to the nearest of `objects` (not empty).
-fn nearest(objects: &[&ScanObject], view: &View) -> f64 {
+fn nearest(objects: &[&Named], view: &View) -> f64 {
     objects
         .iter()
-        .map(|o| horizontal_distance(o, view))
+        .map(|o| horizontal_distance(o.object, view))
         .fold(f64::INFINITY, f64::min)
 }
 
 /// The [`apparent_size`] of the largest-looking of `objects` (not empty) from `view`'s
 /// camera, in three dimensions, each box turned as its axes say.
-fn largest_looking(objects: &[&ScanObject], view: &View) -> f64 {
+fn largest_looking(objects: &[&Named], view: &View) -> f64 {
     let largest = objects
         .iter()
         .map(|o| {
-            let offset = [0, 1, 2].map(|k| o.position[k] - view.position[k]);
-            projected_over_squared_distance(
-                o.half_extents.unwrap_or(UNKNOWN_HALF_EXTENTS),
-                o.axes,
-                offset,
-            )
+            let offset = [0, 1, 2].map(|k| o.object.position[k] - view.position[k]);
+            o.faces.projected_over_squared_distance(offset)
         })
         .fold(f64::NEG_INFINITY, f64::max);
     apparent_size_of(largest)

@@ -256,41 +256,62 @@ pub const APPARENT_SIZE_RANGE: (f64, f64) = (-12.0, 4.0);
 /// `half_extents` along `axes` (its first two; `None`: the building's x and y), so a flat
 /// thing on a wall is large face on and a sliver from beside it.
 pub fn apparent_size(half_extents: [f64; 3], axes: Option<[[f64; 3]; 2]>, offset: [f64; 3]) -> f64 {
-    apparent_size_of(projected_over_squared_distance(half_extents, axes, offset))
+    apparent_size_of(BoxFaces::new(half_extents, axes).projected_over_squared_distance(offset))
 }
 
-/// The area of a box (radii `half_extents` along `axes`) projected along `offset`, over the
-/// squared length of `offset` (at least a quarter of a square metre), before
-/// [`apparent_size`] takes its log: monotonic in it, so the largest-looking of several boxes
-/// is the one of the largest ratio. A convex box's projection is the sum of its faces' areas
-/// times the cosines of the angles they make with the line of sight; from its very centre
-/// every face counts whole.
-pub fn projected_over_squared_distance(
-    half_extents: [f64; 3],
-    axes: Option<[[f64; 3]; 2]>,
-    offset: [f64; 3],
-) -> f64 {
-    let [a0, a1] = axes.unwrap_or([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
-    let a2 = [
-        a0[1] * a1[2] - a0[2] * a1[1],
-        a0[2] * a1[0] - a0[0] * a1[2],
-        a0[0] * a1[1] - a0[1] * a1[0],
-    ];
-    let squared: f64 = offset.iter().map(|x| x * x).sum();
-    let length = squared.sqrt();
-    let cosine = |axis: [f64; 3]| {
-        if length > 1e-9 {
-            (axis[0] * offset[0] + axis[1] * offset[1] + axis[2] * offset[2]).abs() / length
-        } else {
-            1.0
+/// A box's three axes and the areas of its faces across them, for
+/// [`BoxFaces::projected_over_squared_distance`] from many cameras.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxFaces {
+    axes: [[f64; 3]; 3],
+    areas: [f64; 3],
+}
+
+impl BoxFaces {
+    /// The box of radii `half_extents` along `axes` (the first two, unit vectors; `None`: the
+    /// building's x and y); the third axis is their cross product.
+    pub fn new(half_extents: [f64; 3], axes: Option<[[f64; 3]; 2]>) -> BoxFaces {
+        let [a0, a1] = axes.unwrap_or([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
+        let a2 = [
+            a0[1] * a1[2] - a0[2] * a1[1],
+            a0[2] * a1[0] - a0[0] * a1[2],
+            a0[0] * a1[1] - a0[1] * a1[0],
+        ];
+        let [x, y, z] = half_extents;
+        // The face across axis k is 2 r_i by 2 r_j.
+        BoxFaces {
+            axes: [a0, a1, a2],
+            areas: [4.0 * y * z, 4.0 * x * z, 4.0 * x * y],
         }
-    };
-    let [x, y, z] = half_extents;
-    // The face across axis k is 2 r_i by 2 r_j.
-    4.0 * (cosine(a0) * y * z + cosine(a1) * x * z + cosine(a2) * x * y) / squared.max(0.25)
+    }
+
+    /// The box's area projected along `offset` (camera to centre), over the squared length
+    /// of `offset` (at least a quarter of a square metre), before [`apparent_size`] takes its
+    /// log: monotonic in it, so the largest-looking of several boxes is the one of the
+    /// largest ratio. A convex box's projection is the sum of its faces' areas times the
+    /// cosines of the angles they make with the line of sight; from its very centre every
+    /// face counts whole.
+    pub fn projected_over_squared_distance(&self, offset: [f64; 3]) -> f64 {
+        let squared: f64 = offset.iter().map(|x| x * x).sum();
+        let length = squared.sqrt();
+        let projected: f64 = self
+            .axes
+            .iter()
+            .zip(self.areas)
+            .map(|(axis, area)| {
+                let cosine = if length > 1e-9 {
+                    (axis[0] * offset[0] + axis[1] * offset[1] + axis[2] * offset[2]).abs() / length
+                } else {
+                    1.0
+                };
+                cosine * area
+            })
+            .sum();
+        projected / squared.max(0.25)
+    }
 }
 
-/// [`apparent_size`] of a [`projected_over_squared_distance`] ratio.
+/// [`apparent_size`] of a [`BoxFaces::projected_over_squared_distance`] ratio.
 pub fn apparent_size_of(ratio: f64) -> f64 {
     let (lo, hi) = APPARENT_SIZE_RANGE;
     let size = ratio.ln();
