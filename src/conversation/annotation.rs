@@ -192,10 +192,10 @@ fn largest_looking(objects: &[&Named], view: &View) -> f64 {
         .iter()
         .map(|o| {
             let offset = [0, 1, 2].map(|k| o.object.position[k] - view.position[k]);
-            o.faces.projected_over_squared_distance(offset)
+            o.faces.squared_ratio(offset)
         })
         .fold(f64::NEG_INFINITY, f64::max);
-    apparent_size_of(largest)
+    apparent_size_of(largest.sqrt())
 }
 
 /// Whether an annotation's `name` ("Coffee_Table") is the category `candidate` ("coffee

@@ -292,22 +292,26 @@ impl BoxFaces {
     /// cosines of the angles they make with the line of sight; from its very centre every
     /// face counts whole.
     pub fn projected_over_squared_distance(&self, offset: [f64; 3]) -> f64 {
+        self.squared_ratio(offset).sqrt()
+    }
+
+    /// The square of [`BoxFaces::projected_over_squared_distance`], which needs no square
+    /// root: the largest-looking of many boxes is found on it, and one root taken.
+    pub fn squared_ratio(&self, offset: [f64; 3]) -> f64 {
         let squared: f64 = offset.iter().map(|x| x * x).sum();
-        let length = squared.sqrt();
-        let projected: f64 = self
+        if squared <= 1e-18 {
+            let whole: f64 = self.areas.iter().sum::<f64>() / 0.25;
+            return whole * whole;
+        }
+        // Σ |a_k · offset| A_k is the projection times the offset's length.
+        let scaled: f64 = self
             .axes
             .iter()
             .zip(self.areas)
-            .map(|(axis, area)| {
-                let cosine = if length > 1e-9 {
-                    (axis[0] * offset[0] + axis[1] * offset[1] + axis[2] * offset[2]).abs() / length
-                } else {
-                    1.0
-                };
-                cosine * area
-            })
+            .map(|(a, area)| (a[0] * offset[0] + a[1] * offset[1] + a[2] * offset[2]).abs() * area)
             .sum();
-        projected / squared.max(0.25)
+        let floor = squared.max(0.25);
+        scaled * scaled / (squared * floor * floor)
     }
 }
 
