@@ -1531,14 +1531,43 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
     const SCHEMA_5_TO_4: &str = "DROP TABLE sight; ALTER TABLE objects DROP COLUMN rx;
         ALTER TABLE objects DROP COLUMN ry; ALTER TABLE objects DROP COLUMN rz;";
 
-    #[test]
-    fn a_catalog_from_before_sizes_and_sight_reads_without_them_and_upgrades() {
+    /// Stores `scan`, turns the catalog back into schema `version` with `undo` (the stored
+    /// hash rehashed as that schema hashed `as_stored`), then checks that it reads as
+    /// `as_stored` and that the next writer upgrades it and stores all of `scan` again.
+    fn reads_as_an_older_schema_then_upgrades(
+        scan: &Scan,
+        as_stored: &Scan,
+        undo: &[&str],
+        version: u32,
+    ) {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("catalog.sqlite");
-        let scan = example_scan();
         let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
         let mut c = Catalog::open(&path).unwrap();
-        c.ingest_scan(&scan, &d).unwrap();
+        c.ingest_scan(scan, &d).unwrap();
+        for sql in undo {
+            c.conn.execute_batch(sql).unwrap();
+        }
+        c.conn
+            .execute(
+                "UPDATE scans SET content_hash = ?1",
+                [content_hash(as_stored)],
+            )
+            .unwrap();
+        c.conn.pragma_update(None, "user_version", version).unwrap();
+        drop(c);
+        let r = Catalog::open_read_only(&path).unwrap();
+        assert_eq!(&r.load_scan("EXAMPLE0000").unwrap().unwrap(), as_stored);
+        drop(r);
+        let mut c = Catalog::open(&path).unwrap();
+        assert_eq!(c.user_version().unwrap(), schema_version());
+        assert_eq!(c.ingest_scan(scan, &d).unwrap(), Ingested::Replaced);
+        assert_eq!(&c.load_scan("EXAMPLE0000").unwrap().unwrap(), scan);
+    }
+
+    #[test]
+    fn a_catalog_from_before_sizes_and_sight_reads_without_them_and_upgrades() {
+        let scan = example_scan();
         // As schema 4 stored it: without them, and hashed without them.
         let mut stripped = scan.clone();
         stripped.sight.clear();
@@ -1546,53 +1575,21 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
             o.half_extents = None;
             o.axes = None;
         });
-        c.conn.execute_batch(SCHEMA_6_TO_5).unwrap();
-        c.conn.execute_batch(SCHEMA_5_TO_4).unwrap();
-        c.conn
-            .execute(
-                "UPDATE scans SET content_hash = ?1",
-                [content_hash(&stripped)],
-            )
-            .unwrap();
-        c.conn.pragma_update(None, "user_version", 4).unwrap();
-        drop(c);
-        let r = Catalog::open_read_only(&path).unwrap();
-        let back = r.load_scan("EXAMPLE0000").unwrap().unwrap();
-        assert_eq!(back, stripped);
-        drop(r);
-        let mut c = Catalog::open(&path).unwrap();
-        assert_eq!(c.user_version().unwrap(), schema_version());
-        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Replaced);
-        assert_eq!(c.load_scan("EXAMPLE0000").unwrap().unwrap(), scan);
+        reads_as_an_older_schema_then_upgrades(
+            &scan,
+            &stripped,
+            &[SCHEMA_6_TO_5, SCHEMA_5_TO_4],
+            4,
+        );
     }
 
     #[test]
     fn a_catalog_from_before_box_axes_reads_every_box_aligned_and_upgrades() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("catalog.sqlite");
         let scan = example_scan();
         assert!(scan.objects.iter().all(|o| o.axes.is_some()));
-        let d = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
-        let mut c = Catalog::open(&path).unwrap();
-        c.ingest_scan(&scan, &d).unwrap();
         let mut stripped = scan.clone();
         stripped.objects.iter_mut().for_each(|o| o.axes = None);
-        c.conn.execute_batch(SCHEMA_6_TO_5).unwrap();
-        c.conn
-            .execute(
-                "UPDATE scans SET content_hash = ?1",
-                [content_hash(&stripped)],
-            )
-            .unwrap();
-        c.conn.pragma_update(None, "user_version", 5).unwrap();
-        drop(c);
-        let r = Catalog::open_read_only(&path).unwrap();
-        assert_eq!(r.load_scan("EXAMPLE0000").unwrap().unwrap(), stripped);
-        drop(r);
-        let mut c = Catalog::open(&path).unwrap();
-        assert_eq!(c.user_version().unwrap(), schema_version());
-        assert_eq!(c.ingest_scan(&scan, &d).unwrap(), Ingested::Replaced);
-        assert_eq!(c.load_scan("EXAMPLE0000").unwrap().unwrap(), scan);
+        reads_as_an_older_schema_then_upgrades(&scan, &stripped, &[SCHEMA_6_TO_5], 5);
     }
 
     #[test]
