@@ -152,14 +152,17 @@ fn request_of(args: &LocateArgs, turns: Vec<String>) -> LocateRequest {
     }
 }
 
-/// Prints an answer as `locate` does, in-process or warm: the engine's warnings, the cut
-/// parts and the views without vectors on stderr, then the JSON or the table.
+/// Prints an answer as `locate` does, in-process, warm or served: the engine's warnings, the
+/// cut parts and the views without vectors on stderr, then the JSON or the table (with a
+/// scan column when `across_scans`). An answer without a single result is an error on every
+/// path, a served one too.
 fn print_answer(
     out: &mut impl Write,
     args: &LocateArgs,
     doc: &LocateJson,
     warnings: &[String],
     views_without_vectors: usize,
+    across_scans: bool,
 ) -> Result<()> {
     for warning in warnings {
         eprintln!("vlloc: warning: {warning}");
@@ -177,7 +180,7 @@ fn print_answer(
         serde_json::to_writer(&mut *out, doc)?;
         writeln!(out)?;
     } else {
-        print_table(out, doc, args.scan.is_none())?;
+        print_table(out, doc, across_scans)?;
     }
     Ok(())
 }
@@ -210,6 +213,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
                 &answer.locate,
                 &answer.warnings,
                 answer.views_without_vectors,
+                args.scan.is_none(),
             );
         }
     }
@@ -240,6 +244,7 @@ pub fn run(args: LocateArgs) -> Result<()> {
         &doc,
         &result.warnings,
         result.views_without_vectors,
+        args.scan.is_none(),
     )?;
     let mut note = None;
     if let (Some(scan), Some(t)) = (&args.scan, target) {
@@ -328,14 +333,10 @@ fn run_remote(server: &str, args: &LocateArgs) -> Result<()> {
         answers: (!args.answers.is_empty()).then(|| args.answers.clone()),
     };
     let answer = post_locate(server, &body)?;
+    // serve's document carries neither the engine's warnings nor the count of views without
+    // vectors; the cut parts are in its turns.
     let mut out = std::io::stdout().lock();
-    if args.output.json {
-        serde_json::to_writer(&mut out, &answer.locate)?;
-        writeln!(out)?;
-    } else {
-        print_table(&mut out, &answer.locate, args.scan.is_none())?;
-    }
-    Ok(())
+    print_answer(&mut out, args, &answer.locate, &[], 0, args.scan.is_none())
 }
 
 /// `--asked`: the question the last of `turns` turns replies to.
@@ -404,13 +405,7 @@ fn run_session(server: &str, session: &str, args: &LocateArgs) -> Result<()> {
         return Ok(());
     };
     let mut out = std::io::stdout().lock();
-    if args.output.json {
-        serde_json::to_writer(&mut out, &answer.locate)?;
-        writeln!(out)?;
-    } else {
-        print_table(&mut out, &answer.locate, false)?;
-    }
-    Ok(())
+    print_answer(&mut out, args, &answer.locate, &[], 0, false)
 }
 
 /// The most bytes `--turns FILE` may have: [`MAX_TURNS`] turns of the longest accepted

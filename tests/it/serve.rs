@@ -552,3 +552,64 @@ fn serve_keeps_text_vectors_and_says_so_in_health() {
     let refused = crate::util::run_err(&["serve", "--index", i, "--text-cache", "99999999"]);
     assert!(refused.contains("--text-cache"), "{refused}");
 }
+
+/// An index none of whose views has a vector (the real graphs alone, without panoramas):
+/// `locate` says so and fails the same way in-process, through `--server` and in a
+/// session, instead of printing an empty table.
+#[test]
+fn locate_without_a_single_vector_fails_alike_in_process_and_through_serve() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(data.join("connectivity")).unwrap();
+    let name = format!("{}_connectivity.json", SMALL_SCANS[0]);
+    std::fs::copy(
+        crate::util::mp3d_dir().join("connectivity").join(&name),
+        data.join("connectivity").join(&name),
+    )
+    .unwrap();
+    let idx = dir.path().join("index");
+    let model = tiny_model();
+    let indexed = crate::util::run(&crate::util::index_args(&data, &idx, &model, &[]));
+    assert_eq!(indexed.status.code(), Some(1), "{indexed:?}");
+    let i = idx.to_str().unwrap();
+    let server = start(i);
+    let (status, answer) = post(
+        &server.url,
+        &format!(r#"{{"text": "a bed", "scan": "{}"}}"#, SMALL_SCANS[0]),
+    );
+    assert_eq!(status, 200, "{answer}");
+    assert_eq!(answer["results"], serde_json::json!([]), "{answer}");
+    let scan = SMALL_SCANS[0];
+    for args in [
+        vec!["locate", "--index", i, "--scan", scan, "a bed"],
+        vec!["locate", "--server", &server.url, "--scan", scan, "a bed"],
+        vec![
+            "locate",
+            "--server",
+            &server.url,
+            "--scan",
+            scan,
+            "--json",
+            "a bed",
+        ],
+        vec![
+            "locate",
+            "--server",
+            &server.url,
+            "--session",
+            "new",
+            "--scan",
+            scan,
+            "a bed",
+        ],
+    ] {
+        let out = crate::util::run(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("no view of the index has a vector to rank"),
+            "{args:?}: {stderr}"
+        );
+        assert!(out.stdout.is_empty(), "{args:?}: {:?}", out.stdout);
+    }
+}
