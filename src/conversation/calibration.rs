@@ -278,10 +278,11 @@ impl BoxFaces {
             a0[0] * a1[1] - a0[1] * a1[0],
         ];
         let [x, y, z] = half_extents;
-        // The face across axis k is 2 r_i by 2 r_j.
+        // The face across axis k is 2 r_i by 2 r_j; kept finite, so that a box too large to
+        // measure, seen square on (its side faces at cosine 0), looks the largest, not NaN.
         BoxFaces {
             axes: [a0, a1, a2],
-            areas: [4.0 * y * z, 4.0 * x * z, 4.0 * x * y],
+            areas: [4.0 * y * z, 4.0 * x * z, 4.0 * x * y].map(|a| a.clamp(0.0, f64::MAX)),
         }
     }
 
@@ -753,10 +754,25 @@ mod tests {
         // The same picture turned a quarter about z, its axes given: face on from y.
         let turned = Some([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]);
         assert!((apparent_size(picture, turned, [0.0, 3.0, 0.0]) - face_on).abs() < 1e-12);
-        // A cube looks the same size whichever way it turns.
+        // A cube turned about z shows two faces from x, at cosines 0.6 and 0.8 to the line of
+        // sight: 1.4 times the one face it shows square on.
         let diagonal = Some([[0.6, 0.8, 0.0], [-0.8, 0.6, 0.0]]);
         let cube = |axes| apparent_size([0.3; 3], axes, [2.0, 0.0, 0.0]);
-        assert!((cube(None) - cube(diagonal)).abs() < 0.5);
+        assert!((cube(diagonal) - cube(None) - 1.4f64.ln()).abs() < 1e-12);
+        // Radii run along the given axes and the third axis is their cross product: the
+        // picture stood with its thin side along a0 x a1 = x faces x again.
+        let stood = [0.5, 0.4, 0.01];
+        let axes = Some([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+        assert!((apparent_size(stood, axes, [3.0, 0.0, 0.0]) - face_on).abs() < 1e-12);
+        assert!((apparent_size(stood, axes, [0.0, 3.0, 0.0]) - beside).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_box_too_large_to_measure_still_looks_the_largest() {
+        let huge = BoxFaces::new([1e200; 3], None);
+        let ratio = huge.squared_ratio([3.0, 0.0, 0.0]);
+        assert!(!ratio.is_nan(), "{ratio}");
+        assert_eq!(apparent_size_of(ratio.sqrt()), APPARENT_SIZE_RANGE.1);
     }
 
     #[test]

@@ -421,7 +421,7 @@ impl ScanRecord {
         }
         if let Some(a) = scan.objects.iter().find_map(ScanObject::impossible_axes) {
             return Err(format!(
-                "an object has box axes {a:?}, not two unit vectors that span a plane"
+                "an object has box axes {a:?}, not two unit vectors at right angles"
             ));
         }
         Ok(scan)
@@ -1259,6 +1259,14 @@ mod tests {
             [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
             [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
             [[f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            [
+                [1.0, 0.0, 0.0],
+                [
+                    std::f64::consts::FRAC_1_SQRT_2,
+                    std::f64::consts::FRAC_1_SQRT_2,
+                    0.0,
+                ],
+            ],
         ] {
             let mut bad = good.clone();
             bad.objects[0].axes = Some(axes);

@@ -737,8 +737,8 @@ impl Verifier<'_> {
             .find_map(|(k, o)| o.impossible_axes().map(|a| (k, a)))
         {
             self.consistency(format!(
-                "scan {scan_id}: object {k} has box axes {a:?}, not two unit vectors that span \
-                 a plane"
+                "scan {scan_id}: object {k} has box axes {a:?}, not two unit vectors at right \
+                 angles"
             ));
         }
         if let Some(missing) = scan.missing_visibility_data() {

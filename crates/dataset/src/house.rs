@@ -69,8 +69,8 @@ pub struct Object {
     /// Its oriented box's radii (half the box's extent along its three axes, metres), where
     /// the record has them (Matterport3D's do: tokens 13 to 15).
     pub half_extents: Option<[f64; 3]>,
-    /// The box's first two axes (tokens 7 to 12, normalised; the third is their cross
-    /// product), which the radii run along; `None` without radii, or where the two do not
+    /// The box's first two axes (tokens 7 to 12, made unit vectors at right angles; the third
+    /// is their cross product), which the radii run along; `None` without radii, or where the two do not
     /// span a plane (a zero axis, or two parallel ones), when the box is taken as aligned
     /// with the building's x, y and z. A token that is not a finite number is an error, as
     /// everywhere in the record.
@@ -432,24 +432,33 @@ pub fn parse_panorama_to_region(text: &str, path: &Path) -> Result<House, Datase
     Ok(house)
 }
 
-/// Two box axes normalised, or `None` when they do not span a plane ([`Object::axes`]).
+/// Two box axes made orthonormal (the second's part along the first taken out: a box's axes
+/// are at right angles), or `None` when they do not span a plane ([`Object::axes`]).
 pub fn box_axes(a0: [f64; 3], a1: [f64; 3]) -> Option<[[f64; 3]; 2]> {
-    let unit = |a: [f64; 3]| {
-        let length = a.iter().map(|x| x * x).sum::<f64>().sqrt();
-        (length.is_finite() && length > 0.0).then(|| a.map(|x| x / length))
-    };
     let (a0, a1) = (unit(a0)?, unit(a1)?);
-    let cross = [
-        a0[1] * a1[2] - a0[2] * a1[1],
-        a0[2] * a1[0] - a0[0] * a1[2],
-        a0[0] * a1[1] - a0[1] * a1[0],
-    ];
-    let sine = cross.iter().map(|x| x * x).sum::<f64>().sqrt();
-    (sine > 1e-6).then_some([a0, a1])
+    let along: f64 = (0..3).map(|k| a0[k] * a1[k]).sum();
+    let across = [0, 1, 2].map(|k| a1[k] - along * a0[k]);
+    // The sine of the angle between the two.
+    let sine = across.iter().map(|x| x * x).sum::<f64>().sqrt();
+    (sine > 1e-6).then(|| [a0, across.map(|x| x / sine)])
+}
+
+/// `a` over its length, taken on `a` over its largest component so that vectors too small
+/// or too large to square keep their precision; `None` for a zero or non-finite vector.
+fn unit(a: [f64; 3]) -> Option<[f64; 3]> {
+    let largest = a.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    if !largest.is_finite() || largest == 0.0 {
+        return None;
+    }
+    let scaled = a.map(|x| x / largest);
+    let length = scaled.iter().map(|x| x * x).sum::<f64>().sqrt();
+    Some(scaled.map(|x| x / length))
 }
 
 #[cfg(test)]
 mod tests {
+    use std::f64::consts::FRAC_1_SQRT_2;
+
     use super::*;
 
     const EXAMPLE: &str = "ASCII 1.1
@@ -580,6 +589,33 @@ O  2 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
             err(&with_objects()
                 .replace("O  1 1 1  4 0.5 0.6  1 0 0", "O  1 1 1  4 0.5 0.6  nan 0 0"));
         assert!(e.contains("line 12") && e.contains("non-finite"), "{e}");
+    }
+
+    #[test]
+    fn box_axes_come_out_at_right_angles_and_of_unit_length_whatever_their_scale() {
+        // Skewed by 45 degrees: the second axis loses its part along the first.
+        let h = FRAC_1_SQRT_2;
+        assert_eq!(
+            box_axes([1.0, 0.0, 0.0], [1.0, 1.0, 0.0]),
+            Some([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        );
+        let [a0, a1] = box_axes([1.0, 1.0, 0.0], [0.0, 1.0, 0.0]).unwrap();
+        assert!((a0[0] - h).abs() < 1e-15 && (a0[1] - h).abs() < 1e-15);
+        assert!((a1[0] + h).abs() < 1e-15 && (a1[1] - h).abs() < 1e-15);
+        // Vectors too small or too large to square keep their direction exactly.
+        for scale in [1e-160, 1e-310, 1e160] {
+            assert_eq!(
+                box_axes([scale, 0.0, 0.0], [0.0, 0.0, -scale]),
+                Some([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]),
+                "{scale}"
+            );
+        }
+        for [a0, a1] in [
+            [[1.0, 0.0, 0.0], [1.0, 1e-9, 0.0]],
+            [[f64::MAX, f64::MAX, 0.0], [1.0, 1.0, 0.0]],
+        ] {
+            assert_eq!(box_axes(a0, a1), None, "{a0:?} {a1:?}");
+        }
     }
 
     #[test]

@@ -143,12 +143,14 @@ impl ScanObject {
             .filter(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
     }
 
-    /// Its box axes when they cannot be (not unit vectors, not finite, or parallel): stored
-    /// data that no reader of a `.house` file would have given.
+    /// Its box axes when they cannot be (not unit vectors at right angles, or not finite):
+    /// stored data that no reader of a `.house` file would have given.
     pub fn impossible_axes(&self) -> Option<[[f64; 3]; 2]> {
         let unit = |a: &[f64; 3]| (a.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6;
+        let square =
+            |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| a[k] * b[k]).sum::<f64>().abs() < 1e-6;
         self.axes
-            .filter(|&[a0, a1]| !(unit(&a0) && unit(&a1)) || house::box_axes(a0, a1).is_none())
+            .filter(|[a0, a1]| !(unit(a0) && unit(a1) && square(a0, a1)))
     }
 }
 
