@@ -143,10 +143,10 @@ pub(crate) const OLDEST_READABLE: i64 = 3;
 pub(crate) const PHRASE_VECTORS_SINCE: i64 = 4;
 
 /// The first schema with objects' sizes and the `sight` table.
-const SIGHT_SINCE: i64 = 5;
+pub(crate) const SIGHT_SINCE: i64 = 5;
 
 /// The first schema with objects' box axes.
-const AXES_SINCE: i64 = 6;
+pub(crate) const AXES_SINCE: i64 = 6;
 
 impl Catalog {
     /// Opens (creating if needed) a catalog file and brings its schema up to date.

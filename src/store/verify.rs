@@ -342,6 +342,15 @@ impl Verifier<'_> {
             let rows = self.read("read table phrase_vectors", catalog.all_phrase_vectors())?;
             self.check_phrase_vectors(&rows, c);
         }
+        let half = self.read("read table objects", catalog.half_stored_boxes())?;
+        if let Some((scan, ord)) = half.first() {
+            self.consistency(format!(
+                "{} object(s) have part of their box radii or axes stored, the rest NULL (first: \
+                 scan {scan}, object {ord}), which vlloc never writes; they are read as no box \
+                 or a building-aligned one",
+                half.len()
+            ));
+        }
         let live_generation = self.check_generations(&generations, config.as_ref());
         let mut views: BTreeMap<i64, Vec<SegmentViewRow>> = BTreeMap::new();
         for v in segment_views {

@@ -387,6 +387,24 @@ fn impossible_box_radii_are_reported_and_an_annotation_without_sight_or_sizes_is
         "catalog.sqlite",
         &format!("scan {scan}: object 0 has box axes [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]"),
     );
+    // Part of a box stored, the rest NULL: read as no box (or aligned), and reported.
+    for half in [
+        "UPDATE objects SET a0x = NULL, a0y = NULL, a0z = NULL, a1x = NULL, a1y = NULL, a1z = NULL, ry = NULL",
+        "UPDATE objects SET a0x = 1, a0y = 0, a0z = 0, a1x = 0, a1y = 1, a1z = NULL",
+    ] {
+        sql(&idx, "DELETE FROM objects");
+        sql(&idx, &object("0.5, 1, 0.5"));
+        sql(&idx, half);
+        expect(
+            &idx,
+            1,
+            "catalog-consistency",
+            "catalog.sqlite",
+            &format!(
+                "1 object(s) have part of their box radii or axes stored, the rest NULL (first: scan {scan}, object 0)"
+            ),
+        );
+    }
     sql(&idx, "DELETE FROM objects");
     sql(&idx, &object("NULL, NULL, NULL"));
     sql(&idx, &format!("DELETE FROM sight WHERE scan = '{scan}'"));

@@ -8,7 +8,8 @@ use std::path::Path;
 use rusqlite::{Connection, OpenFlags};
 
 use super::{
-    Catalog, CatalogError, PHRASE_VECTORS_SINCE, immutable_uri, le_floats, sqlite, wal_files_exist,
+    AXES_SINCE, Catalog, CatalogError, PHRASE_VECTORS_SINCE, SIGHT_SINCE, immutable_uri, le_floats,
+    sqlite, wal_files_exist,
 };
 
 /// A row of `generations`.
@@ -183,6 +184,43 @@ impl Catalog {
         .map_err(s)?
         .collect::<Result<_, _>>()
         .map_err(s)
+    }
+
+    /// The objects (scan, ord) whose box radii or axes are only partly stored: some of the
+    /// columns NULL, others not, which vlloc's writer never leaves and its reader takes as
+    /// no box (radii) or a building-aligned one (axes).
+    pub(crate) fn half_stored_boxes(&self) -> Result<Vec<(String, i64)>, CatalogError> {
+        let version = self.user_version()?;
+        let mut groups = Vec::new();
+        if version >= SIGHT_SINCE {
+            groups.push(["rx", "ry", "rz"].as_slice());
+        }
+        if version >= AXES_SINCE {
+            groups.push(["a0x", "a0y", "a0z", "a1x", "a1y", "a1z"].as_slice());
+        }
+        if groups.is_empty() {
+            return Ok(Vec::new());
+        }
+        // A group is half stored when its count of NULLs is neither none nor all.
+        let half = groups
+            .iter()
+            .map(|g| {
+                let nulls: Vec<String> = g.iter().map(|c| format!("({c} IS NULL)")).collect();
+                format!("({}) NOT IN (0, {})", nulls.join(" + "), g.len())
+            })
+            .collect::<Vec<_>>()
+            .join(" OR ");
+        let s = |e| sqlite(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare(&format!(
+                "SELECT scan, ord FROM objects WHERE {half} ORDER BY scan, ord"
+            ))
+            .map_err(s)?;
+        stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(s)?
+            .collect::<Result<_, _>>()
+            .map_err(s)
     }
 
     /// Every phrase vector, by model and phrase; none in a catalog older than the table.
