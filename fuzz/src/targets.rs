@@ -12,7 +12,7 @@ use vlloc_dataset::connectivity::{navigable_edges, parse_connectivity};
 use vlloc_dataset::house::{House, parse_house, parse_panorama_to_region};
 use vlloc_dataset::queries::parse_queries;
 use vlloc_dataset::way::parse_way;
-use vlloc_dataset::{Scan, region_name};
+use vlloc_dataset::{Scan, ScanObject, region_name};
 
 use crate::driver::{Outcome, Target};
 
@@ -66,6 +66,11 @@ pub const HOUSE: Target = Target {
         b"\nL ",
         b"\nR ",
         b"\nP ",
+        b"\nO ",
+        b"\nC ",
+        b"  1 0 0  0 1 0 ",
+        b" 1e-310 ",
+        b" 1e300 ",
         b" - ",
         b" -1 ",
         b" 0 ",
@@ -302,6 +307,21 @@ fn check_house(house: &House, levels_known: bool) {
         if let Some(region) = p.region {
             assert!(region >= 0 && regions.contains(&region), "region {region}");
         }
+    }
+    for o in &house.objects {
+        assert!(o.position.iter().all(|x| x.is_finite()), "{o:?}");
+        assert!(o.axes.is_none() || o.half_extents.is_some(), "{o:?}");
+        // What the parser gives, verify and the bundle reader accept.
+        let stored = ScanObject {
+            region: None,
+            name: None,
+            mpcat40: None,
+            position: o.position,
+            half_extents: o.half_extents,
+            axes: o.axes,
+        };
+        assert_eq!(stored.impossible_half_extents(), None, "{o:?}");
+        assert_eq!(stored.impossible_axes(), None, "{o:?}");
     }
 }
 

@@ -69,11 +69,11 @@ pub struct Object {
     /// Its oriented box's radii (half the box's extent along its three axes, metres), where
     /// the record has them (Matterport3D's do: tokens 13 to 15).
     pub half_extents: Option<[f64; 3]>,
-    /// The box's first two axes (tokens 7 to 12, made unit vectors at right angles; the third
-    /// is their cross product), which the radii run along; `None` without radii, or where the two do not
-    /// span a plane (a zero axis, or two parallel ones), when the box is taken as aligned
-    /// with the building's x, y and z. A token that is not a finite number is an error, as
-    /// everywhere in the record.
+    /// The box's first two axes (tokens 7 to 12, made unit vectors at right angles; the
+    /// third is their cross product), which the radii run along; `None` without radii, or
+    /// where the two do not span a plane (a zero axis, or two parallel ones), when the box is
+    /// taken as aligned with the building's x, y and z. A token that is not a finite number
+    /// is an error, as everywhere in the record.
     pub axes: Option<[[f64; 3]; 2]>,
 }
 
