@@ -20,7 +20,8 @@ pub struct DistMatrix {
 }
 
 impl DistMatrix {
-    /// All-pairs shortest paths over `edges` between `n` views.
+    /// All-pairs shortest paths over `edges` between `n` views. An edge of negative or NaN
+    /// length (no reader gives one) joins nothing: Dijkstra's search would never end on it.
     pub fn shortest_paths(n: usize, edges: &[Edge]) -> DistMatrix {
         let adjacency = adjacency(n, edges);
         let mut data = vec![f32::INFINITY; n * n];
@@ -78,7 +79,7 @@ impl DistMatrix {
 
 fn adjacency(n: usize, edges: &[Edge]) -> Vec<Vec<(usize, f64)>> {
     let mut adj = vec![Vec::new(); n];
-    for e in edges {
+    for e in edges.iter().filter(|e| e.length >= 0.0) {
         adj[e.a].push((e.b, e.length));
         adj[e.b].push((e.a, e.length));
     }
@@ -162,6 +163,14 @@ mod tests {
         assert_eq!(d.get(0, 2), Some(2.0));
         assert_eq!(d.get(2, 0), Some(2.0));
         assert_eq!(d.get(1, 1), Some(0.0));
+    }
+
+    #[test]
+    fn an_edge_of_negative_or_nan_length_joins_nothing_and_the_search_ends() {
+        let edges = [edge(0, 1, -1.0), edge(1, 2, f64::NAN), edge(0, 2, 2.0)];
+        let d = DistMatrix::shortest_paths(3, &edges);
+        assert_eq!(d.get(0, 1), None);
+        assert_eq!(d.get(0, 2), Some(2.0));
     }
 
     #[test]

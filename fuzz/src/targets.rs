@@ -27,6 +27,7 @@ pub const ALL: &[Target] = &[
     WAY,
     UTTERANCE,
     CALIBRATION,
+    SCAN_RECORD,
 ];
 
 /// Punctuation, literals and numbers every JSON target gets.
@@ -179,6 +180,29 @@ pub const CALIBRATION: Target = Target {
         b"\"fitted_on\"",
         b"1e308",
         b"2.5",
+    ),
+    max_len: 64 << 10,
+};
+
+/// A scan's record in a bundle manifest (`vlloc index --bundle`, from another machine of a
+/// Ray job), through to the scan `vlloc merge` stores.
+pub const SCAN_RECORD: Target = Target {
+    name: "scan_record",
+    run: scan_record,
+    tokens: json_tokens!(
+        b"\"views\"",
+        b"\"edges\"",
+        b"\"regions\"",
+        b"\"objects\"",
+        b"\"sight\"",
+        b"\"axes\"",
+        b"\"half_extents\"",
+        b"\"region\"",
+        b"[0,1]",
+        b"[[1,0,0],[0,1,0]]",
+        b"0.7071067811865476",
+        b"1e-310",
+        b"1e300",
     ),
     max_len: 64 << 10,
 };
@@ -448,6 +472,30 @@ fn calibration(data: &[u8]) -> Outcome {
             }
         }
     }
+    Ok(())
+}
+
+fn scan_record(data: &[u8]) -> Outcome {
+    use vlloc::store::bundle::ScanRecord;
+    use vlloc::store::catalog::content_hash;
+    let Ok(record) = serde_json::from_slice::<ScanRecord>(data) else {
+        return Ok(());
+    };
+    let scan = record.to_scan()?;
+    // What merge stores is what the bundle said: the record of the scan reads back as the
+    // same scan, under the same content hash.
+    let again = ScanRecord::of(&scan).to_scan().expect("its own record");
+    assert_eq!(again, scan);
+    assert_eq!(content_hash(&again), content_hash(&scan));
+    for o in &scan.objects {
+        assert_eq!(o.impossible_half_extents(), None, "{o:?}");
+        assert_eq!(o.impossible_axes(), None, "{o:?}");
+        assert!(o.region.is_none_or(|r| r < scan.regions.len()), "{o:?}");
+    }
+    let n = scan.views.len();
+    assert!(scan.sight.iter().all(|&(a, b)| a < b && b < n));
+    assert!(scan.edges.iter().all(|e| e.a < n && e.b < n));
+    DistMatrix::shortest_paths(n, &scan.edges);
     Ok(())
 }
 

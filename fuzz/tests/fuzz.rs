@@ -71,3 +71,8 @@ fn utterance() {
 fn calibration() {
     check(&targets::CALIBRATION);
 }
+
+#[test]
+fn scan_record() {
+    check(&targets::SCAN_RECORD);
+}

@@ -343,6 +343,12 @@ impl ScanRecord {
                 e.0, e.1
             ));
         }
+        if let Some(e) = self.edges.iter().find(|e| !(e.2.is_finite() && e.2 >= 0.0)) {
+            return Err(format!(
+                "edge {}-{} has length {}, not a distance",
+                e.0, e.1, e.2
+            ));
+        }
         let mut code = Vec::with_capacity(regions);
         for r in &self.regions {
             let mut chars = r.code.chars();
@@ -1248,6 +1254,12 @@ mod tests {
             bad.sight = sight;
             let e = bad.to_scan().unwrap_err();
             assert!(e.contains("not in order, each once"), "{e}");
+        }
+        for length in [-1.0, f64::NAN, f64::INFINITY] {
+            let mut bad = good.clone();
+            bad.edges[0].2 = length;
+            let e = bad.to_scan().unwrap_err();
+            assert!(e.contains("not a distance"), "{e}");
         }
         for radii in [[0.5, -0.1, 0.5], [f64::NAN, 0.1, 0.1]] {
             let mut bad = good.clone();
