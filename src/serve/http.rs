@@ -21,6 +21,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
+use crate::serve::slots::Held;
+
 /// The largest refused body that is still read (and dropped) before the 413 goes out.
 const DRAIN_LIMIT: usize = 1 << 20;
 
@@ -153,8 +155,8 @@ where
         let spawned = std::thread::Builder::new()
             .name("vlloc-serve-connection".into())
             .spawn(move || {
+                let _open = Held::taken(&count);
                 serve_connection(stream, &limits, handle.as_ref());
-                count.fetch_sub(1, Ordering::AcqRel);
             });
         if spawned.is_err() {
             active.fetch_sub(1, Ordering::AcqRel);

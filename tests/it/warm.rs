@@ -2,6 +2,7 @@
 //! a dead socket replaced, a foreign or loose one never used, one process for concurrent
 //! first calls, idle exit, a new generation picked up, `serve --status` and `--stop`. Each
 //! test has its own runtime directory (`VLLOC_RUNTIME_DIR`) and stops its processes.
+use std::io::{Read, Write};
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::os::unix::net::UnixListener;
 use std::path::{Path, PathBuf};
@@ -448,6 +449,33 @@ fn a_process_of_another_build_or_a_changed_model_is_replaced() {
         .is_some()));
     let pid = warm.pid().unwrap();
     assert_ne!(pid, other.id());
+
+    // A request this build cannot read (an op of a later one): from a client expecting
+    // another identity it is a mismatch, so that client replaces the process; without an
+    // identity it is an error.
+    let later_op = |expect: &str| {
+        let body = format!(r#"{{{expect}"op": {{"translate": {{"to": "fr"}}}}}}"#);
+        let mut stream = std::os::unix::net::UnixStream::connect(warm.socket()).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(30)))
+            .unwrap();
+        stream
+            .write_all(&(body.len() as u32).to_be_bytes())
+            .unwrap();
+        stream.write_all(body.as_bytes()).unwrap();
+        let mut len = [0u8; 4];
+        stream.read_exact(&mut len).unwrap();
+        let mut reply = vec![0u8; u32::from_be_bytes(len) as usize];
+        stream.read_exact(&mut reply).unwrap();
+        String::from_utf8(reply).unwrap()
+    };
+    let other_build =
+        r#""expect": {"protocol": 99, "build": "later", "index": "/x", "model": null}, "#;
+    let reply = later_op(other_build);
+    assert!(reply.starts_with(r#"{"mismatch":"#), "{reply}");
+    let reply = later_op("");
+    assert!(reply.starts_with(r#"{"error":"#), "{reply}");
+    assert_eq!(warm.pid(), Some(pid), "still answering");
 
     // The model's files change (same bytes, a new modification time): the process is
     // stale, exits, and a new one answers.

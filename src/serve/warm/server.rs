@@ -27,7 +27,7 @@ use anyhow::{Context, Result, bail};
 use super::frame;
 use super::runtime::{self, Paths};
 use crate::serve::live::Live;
-use crate::serve::slots::Slots;
+use crate::serve::slots::{Held, Slots};
 use vlloc::conversation::calibration::CALIBRATION_FILE;
 use vlloc::model::identity::stat_signature;
 use vlloc::store::index_dir::CATALOG_FILE;
@@ -229,21 +229,32 @@ impl Warm {
         }
         let _ = stream.set_read_timeout(Some(READ_TIMEOUT));
         let _ = stream.set_write_timeout(Some(READ_TIMEOUT));
+        let identity = serde_json::to_value(&self.identity).expect("an identity is JSON");
         for _ in 0..MAX_REQUESTS {
-            let request: WarmRequest = match frame::read(&mut stream, frame::MAX_REQUEST) {
-                Ok(Some(r)) => r,
+            let value: serde_json::Value = match frame::read(&mut stream, frame::MAX_REQUEST) {
+                Ok(Some(v)) => v,
                 Ok(None) => return,
                 Err(e) => {
                     let _ = frame::write(&mut stream, &WarmReply::Error(e.to_string()));
                     return;
                 }
             };
-            if let Some(expected) = &request.expect
-                && *expected != self.identity
+            // The identity first, as JSON: a client of another build is told so even when
+            // this build cannot read the rest of its request (a new field, a new op), and
+            // replaces this process instead of answering every call in-process.
+            if let Some(expected) = value.get("expect")
+                && *expected != identity
             {
                 let _ = frame::write(&mut stream, &WarmReply::Mismatch(self.identity.clone()));
                 continue;
             }
+            let request: WarmRequest = match serde_json::from_value(value) {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = frame::write(&mut stream, &WarmReply::Error(e.to_string()));
+                    return;
+                }
+            };
             let reply = match request.op {
                 WarmOp::Status => WarmReply::Status(self.status()),
                 WarmOp::Stop => {
@@ -251,7 +262,7 @@ impl Warm {
                     self.exit("asked to stop");
                 }
                 op @ (WarmOp::Locate(_) | WarmOp::Embed(_)) => {
-                    self.in_flight.fetch_add(1, Ordering::SeqCst);
+                    let busy = Held::take(&self.in_flight);
                     *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
                     let reply = match op {
                         WarmOp::Locate(wire) => self.locate(wire),
@@ -259,7 +270,7 @@ impl Warm {
                         _ => unreachable!("matched above"),
                     };
                     *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
-                    self.in_flight.fetch_sub(1, Ordering::SeqCst);
+                    drop(busy);
                     if let WarmReply::Stale(why) = &reply {
                         let _ = frame::write(&mut stream, &reply);
                         self.exit(&format!("stale: {why}"));
@@ -369,8 +380,8 @@ pub fn run(options: Options, ready: impl FnOnce(&Path)) -> Result<()> {
         }
         let warm = Arc::clone(&warm);
         std::thread::spawn(move || {
+            let _open = Held::taken(&warm.connections);
             warm.serve(stream);
-            warm.connections.fetch_sub(1, Ordering::SeqCst);
         });
     }
     Ok(())
