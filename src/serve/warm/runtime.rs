@@ -27,7 +27,8 @@ const MAX_SOCKET_PATH: usize = 107;
 
 /// This process's user id.
 pub fn uid() -> u32 {
-    rustix::process::getuid().as_raw()
+    // SAFETY: getuid takes nothing and cannot fail.
+    unsafe { libc::getuid() }
 }
 
 /// The runtime directory (created if missing), or why there is none to use.
@@ -175,16 +176,50 @@ pub fn file_id(path: &Path) -> Option<(u64, u64)> {
         .map(|m| (m.dev(), m.ino()))
 }
 
-/// The uid and pid of the process at the other end of a Unix socket.
+/// The uid and pid of the process at the other end of a Unix socket (`SO_PEERCRED`; the pid
+/// is 0 for a peer in another PID namespace).
 pub fn peer(stream: &std::os::unix::net::UnixStream) -> std::io::Result<(u32, u32)> {
-    let cred = rustix::net::sockopt::socket_peercred(stream)?;
-    Ok((cred.uid.as_raw(), cred.pid.as_raw_nonzero().get() as u32))
+    use std::os::fd::AsRawFd;
+    let mut cred = libc::ucred {
+        pid: 0,
+        uid: 0,
+        gid: 0,
+    };
+    let size = std::mem::size_of::<libc::ucred>();
+    let mut len = size as libc::socklen_t;
+    // SAFETY: the kernel writes at most `len` bytes into `cred`, which lives through the call
+    // and has that size; any bytes are a valid ucred of plain integers.
+    let done = unsafe {
+        libc::getsockopt(
+            stream.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            (&raw mut cred).cast(),
+            &mut len,
+        )
+    };
+    if done != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    if len as usize != size {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("SO_PEERCRED gave {len} bytes, not {size}"),
+        ));
+    }
+    Ok((cred.uid, cred.pid as u32))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn the_peer_of_a_socket_pair_is_this_process() {
+        let (a, _b) = std::os::unix::net::UnixStream::pair().unwrap();
+        assert_eq!(peer(&a).unwrap(), (uid(), std::process::id()));
+    }
 
     #[test]
     fn a_private_dir_is_made_0700_and_a_loose_or_linked_one_refused() {
