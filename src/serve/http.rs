@@ -10,9 +10,12 @@
 //!   kept-alive connection may idle for [`Limits::idle_timeout`]: a client that sends one byte
 //!   a second holds one connection thread for seconds, never the server;
 //! - at most [`Limits::max_connections`] connections are served at once (each on its own
-//!   thread); one more gets 503 and is closed.
+//!   thread); one more gets 503 and is closed;
+//! - a response must be taken whole within [`Limits::request_timeout`] too: a client that
+//!   reads a large answer (a map, a panorama) a window at a time is cut off then, though each
+//!   write made progress.
 //!
-//! A response is written in one `write_all` on a socket with `TCP_NODELAY`, and requests are
+//! A response is written from one buffer on a socket with `TCP_NODELAY`, and requests are
 //! acknowledged at once (`TCP_QUICKACK`), so a kept-alive exchange never waits on Nagle's
 //! algorithm and a delayed ACK, on either side.
 use std::io::{ErrorKind, Read, Write};
@@ -33,7 +36,8 @@ pub struct Limits {
     pub max_head: usize,
     /// Largest request body, bytes.
     pub max_body: usize,
-    /// Time for a whole request (head and body) to arrive, from its first byte.
+    /// Time for a whole request (head and body) to arrive, from its first byte, and for its
+    /// whole response to be taken.
     pub request_timeout: Duration,
     /// Time a kept-alive connection may wait for its next request.
     pub idle_timeout: Duration,
@@ -142,11 +146,11 @@ where
             continue;
         };
         if active.load(Ordering::Acquire) >= limits.max_connections {
-            let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
             let _ = write_response(
                 &mut stream,
                 &Response::error(503, "too many connections"),
                 true,
+                Duration::from_secs(1),
             );
             continue;
         }
@@ -166,19 +170,26 @@ where
 
 fn serve_connection(mut stream: TcpStream, limits: &Limits, handle: &dyn Fn(&Request) -> Response) {
     let _ = stream.set_nodelay(true);
-    let _ = stream.set_write_timeout(Some(limits.request_timeout));
+    let within = limits.request_timeout;
     let mut pending: Vec<u8> = Vec::new();
     loop {
         match read_request(&mut stream, &mut pending, limits) {
             Ok((request, keep_alive)) => {
                 let response = handle(&request);
-                if write_response(&mut stream, &response, !keep_alive).is_err() || !keep_alive {
+                if write_response(&mut stream, &response, !keep_alive, within).is_err()
+                    || !keep_alive
+                {
                     return;
                 }
             }
             Err(ReadError::Closed) => return,
             Err(ReadError::Refuse(status, message)) => {
-                let _ = write_response(&mut stream, &Response::error(status, &message), true);
+                let _ = write_response(
+                    &mut stream,
+                    &Response::error(status, &message),
+                    true,
+                    within,
+                );
                 return;
             }
         }
@@ -405,7 +416,13 @@ fn reason(status: u16) -> &'static str {
 }
 
 /// Writes the whole response in one call.
-fn write_response(stream: &mut TcpStream, response: &Response, close: bool) -> std::io::Result<()> {
+/// Writes `response` within `within` in all.
+fn write_response(
+    stream: &mut TcpStream,
+    response: &Response,
+    close: bool,
+    within: Duration,
+) -> std::io::Result<()> {
     let extra: String = response
         .headers
         .iter()
@@ -430,8 +447,31 @@ fn write_response(stream: &mut TcpStream, response: &Response, close: bool) -> s
     let mut out = Vec::with_capacity(head.len() + response.body.len());
     out.extend_from_slice(head.as_bytes());
     out.extend_from_slice(&response.body);
-    stream.write_all(&out)?;
-    stream.flush()
+    write_within(stream, &out, within)
+}
+
+/// Writes all of `bytes` by `within` from now. A socket's write timeout bounds each write
+/// alone, and a slow reader lets every write through a little: the deadline is for them all.
+fn write_within(stream: &mut TcpStream, bytes: &[u8], within: Duration) -> std::io::Result<()> {
+    let deadline = Instant::now() + within;
+    let mut rest = bytes;
+    while !rest.is_empty() {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(std::io::Error::new(
+                ErrorKind::TimedOut,
+                "the client took the answer too slowly",
+            ));
+        }
+        stream.set_write_timeout(Some(left))?;
+        match stream.write(rest) {
+            Ok(0) => return Err(ErrorKind::WriteZero.into()),
+            Ok(n) => rest = &rest[n..],
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
 }
 
 /// Whether a request's Host header names this loopback server (DNS rebinding: a page of
@@ -474,6 +514,47 @@ pub fn origin_is_local(origin: Option<&str>, addr: SocketAddr) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_client_that_takes_a_large_answer_too_slowly_is_cut_off() {
+        const BODY: usize = 32 << 20;
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let limits = Limits {
+            request_timeout: Duration::from_millis(500),
+            ..Limits::default()
+        };
+        std::thread::spawn(move || {
+            run(listener, limits, |_| {
+                Response::bytes(200, "application/octet-stream", vec![7; BODY])
+            })
+        });
+        // Reads 16 KiB every 20 ms (each of the server's writes gets through) for `slowly`,
+        // then the rest as fast as it comes: the bytes it got in all.
+        let get = |slowly: Duration| {
+            let mut s = TcpStream::connect(addr).unwrap();
+            s.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+                .unwrap();
+            let started = Instant::now();
+            let mut got = Vec::new();
+            let mut chunk = [0u8; 16 << 10];
+            while started.elapsed() < slowly {
+                match s.read(&mut chunk) {
+                    Ok(0) | Err(_) => return got.len(),
+                    Ok(n) => got.extend_from_slice(&chunk[..n]),
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = s.read_to_end(&mut got);
+            got.len()
+        };
+        assert!(
+            get(Duration::ZERO) > BODY,
+            "a client that reads takes it all"
+        );
+        let slow = get(Duration::from_secs(2));
+        assert!(slow < BODY, "{slow} bytes: not cut off");
+    }
 
     #[test]
     fn local_hosts_and_origins() {
