@@ -618,6 +618,12 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
             m.model.dim
         ));
     }
+    if !(m.model.logit_scale.is_finite() && m.model.logit_scale > 0.0) {
+        return Err(format!(
+            "logit_scale {} is not a positive number",
+            m.model.logit_scale
+        ));
+    }
     if let Some(s) = m.shard
         && (s.count == 0 || s.index >= s.count)
     {
@@ -782,6 +788,15 @@ impl Bundle {
             ));
         }
         let width = c.model.dim * c.dtype.size();
+        if let Some((k, norm)) = first_non_unit_row(body, c.model.dim, c.dtype) {
+            return Err(bundle_error(
+                &vec_path,
+                format!(
+                    "row {k} of the segment is not a unit vector of finite values (norm {norm}): \
+                     not what an encoder writes"
+                ),
+            ));
+        }
         let mut row = 0usize;
         let views = e
             .views
@@ -812,12 +827,65 @@ impl Bundle {
             .collect();
         let distances = DistMatrix::from_raw(scan.views.len(), values)
             .ok_or_else(|| bundle_error(&dist_path, "not an n x n matrix"))?;
+        // The matrix is the scan's shortest paths, which merge can compute itself: one that
+        // says otherwise (negative, NaN, another graph's) is refused, not committed.
+        let own = DistMatrix::shortest_paths(scan.views.len(), &scan.edges);
+        if let Some((a, b)) = first_disagreement(&distances, &own) {
+            return Err(bundle_error(
+                &dist_path,
+                format!(
+                    "the distance from view {a} to view {b} is {:?} m, its edges give {:?} m",
+                    distances.get(a, b),
+                    own.get(a, b)
+                ),
+            ));
+        }
         Ok(LoadedScan {
             scan,
             distances,
             views,
         })
     }
+}
+
+/// The first row of `body` (rows of `dim` values of `dtype`) that is not an L2-normalised
+/// vector of finite values, with its norm. f16 rows hold the norm to about 1e-3.
+fn first_non_unit_row(body: &[u8], dim: usize, dtype: Dtype) -> Option<(usize, f32)> {
+    let width = dim * dtype.size();
+    let tolerance = match dtype {
+        Dtype::F32 => 1e-3,
+        Dtype::F16 => 1e-2,
+    };
+    body.chunks_exact(width.max(1))
+        .enumerate()
+        .find_map(|(k, row)| {
+            let values: Vec<f32> = match dtype {
+                Dtype::F32 => row
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
+                Dtype::F16 => row
+                    .chunks_exact(2)
+                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                    .collect(),
+            };
+            let norm = values.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let unit = values.iter().all(|x| x.is_finite()) && (norm - 1.0).abs() <= tolerance;
+            (!unit).then_some((k, norm))
+        })
+}
+
+/// The first pair of views whose distances differ by more than f32 rounding (both
+/// unreachable agrees).
+fn first_disagreement(given: &DistMatrix, own: &DistMatrix) -> Option<(usize, usize)> {
+    let n = own.len();
+    (0..n)
+        .flat_map(|a| (0..n).map(move |b| (a, b)))
+        .find(|&(a, b)| match (given.get(a, b), own.get(a, b)) {
+            (Some(x), Some(y)) => (x - y).abs() > 1e-4 * y.max(1.0),
+            (None, None) => false,
+            _ => true,
+        })
 }
 
 fn check_record(path: &Path, record: &FileRecord, len: u64, sum: &str) -> Result<(), StoreError> {
@@ -1205,11 +1273,17 @@ mod tests {
         }
     }
 
+    /// View `i`'s vector: of norm 1, as an encoder's.
+    fn unit(i: usize) -> [f32; 2] {
+        let angle = i as f32 * 0.5;
+        [angle.cos(), angle.sin()]
+    }
+
     fn entries(scan: &Scan) -> Vec<ViewEntry> {
         (0..scan.views.len())
             .map(|i| ViewEntry {
                 content_hash: Some(format!("h{i}")),
-                vectors: ViewVectors::Encoded(vec![1.0, i as f32]),
+                vectors: ViewVectors::Encoded(unit(i).to_vec()),
             })
             .collect()
     }
@@ -1304,6 +1378,46 @@ mod tests {
     }
 
     #[test]
+    fn rows_that_are_not_unit_vectors_distances_its_edges_do_not_give_and_a_bad_scale_are_refused()
+    {
+        let a = seeing_scan();
+        let d = DistMatrix::shortest_paths(a.views.len(), &a.edges);
+        let load = |entries: Vec<ViewEntry>, distances: DistMatrix, config: IndexConfig| {
+            let dir = tempfile::tempdir().unwrap();
+            let mut w = BundleWriter::begin(dir.path(), config, None, None).unwrap();
+            w.write_scan(&a, distances, entries).unwrap();
+            w.finish().unwrap();
+            Bundle::open(dir.path()).and_then(|b| b.load_scan(0).map(|_| ()))
+        };
+        load(entries(&a), d.clone(), config()).unwrap();
+        for bad in [[1.0, 1.0], [f32::NAN, 0.0], [0.0, 0.0]] {
+            let mut rows = entries(&a);
+            rows[1].vectors = ViewVectors::Encoded(bad.to_vec());
+            let e = load(rows, d.clone(), config()).unwrap_err().to_string();
+            assert!(
+                e.contains("row 1 of the segment is not a unit vector"),
+                "{e}"
+            );
+        }
+        let mut stretched = a.edges.clone();
+        stretched[0].length *= 3.0;
+        let other = DistMatrix::shortest_paths(a.views.len(), &stretched);
+        let e = load(entries(&a), other, config()).unwrap_err().to_string();
+        assert!(e.contains("its edges give"), "{e}");
+        // (An infinite one is written as null, which no manifest reads as a number.)
+        for (scale, says) in [
+            (0.0, "logit_scale 0"),
+            (-1.0, "logit_scale -1"),
+            (f32::INFINITY, "null"),
+        ] {
+            let mut c = config();
+            c.model.logit_scale = scale;
+            let e = load(entries(&a), d.clone(), c).unwrap_err().to_string();
+            assert!(e.contains(says), "{scale}: {e}");
+        }
+    }
+
+    #[test]
     fn a_bundle_reads_back_what_was_written() {
         let dir = tempfile::tempdir().unwrap();
         let a = seeing_scan();
@@ -1318,7 +1432,7 @@ mod tests {
             ViewVectors::Stored(bytes) => bytemuck::cast_slice(bytes),
             other => panic!("{other:?}"),
         };
-        assert_eq!(row, &[1.0, 2.0]);
+        assert_eq!(row, &unit(2));
         assert!(!dir.path().join(PARTIAL).exists());
         let e = BundleWriter::begin(dir.path(), config(), None, None)
             .err()
@@ -1386,7 +1500,7 @@ mod tests {
         );
         assert_eq!(
             w.stored_vectors("h1").unwrap().unwrap(),
-            bytemuck::cast_slice::<f32, u8>(&[1.0, 1.0])
+            bytemuck::cast_slice::<f32, u8>(&unit(1))
         );
         assert_eq!(
             w.write_scan(&a, d.clone(), entries(&a)).unwrap(),

@@ -568,6 +568,22 @@ fn check_config(
             given.dtype.name().into(),
         ));
     }
+    // The same fingerprint with another shape is a damaged record (a bundle's, say): its rows
+    // would be unreadable beside the index's, its scores scaled otherwise.
+    if existing.model.dim != given.model.dim {
+        return Err(differ(
+            "model dimension",
+            existing.model.dim.to_string(),
+            given.model.dim.to_string(),
+        ));
+    }
+    if existing.model.logit_scale != given.model.logit_scale {
+        return Err(differ(
+            "model logit scale",
+            existing.model.logit_scale.to_string(),
+            given.model.logit_scale.to_string(),
+        ));
+    }
     Ok(())
 }
 
@@ -989,6 +1005,15 @@ mod tests {
         other_mode.view_mode = "squash".into();
         let e = Writer::begin(root, other_mode).err().unwrap().to_string();
         assert!(e.contains("view mode pano"), "{e}");
+        // The same fingerprint with another shape or scale: a damaged record, refused.
+        let mut other_dim = config(1);
+        other_dim.model.dim += 1;
+        let e = Writer::begin(root, other_dim).err().unwrap().to_string();
+        assert!(e.contains("model dimension"), "{e}");
+        let mut other_scale = config(1);
+        other_scale.model.logit_scale *= 2.0;
+        let e = Writer::begin(root, other_scale).err().unwrap().to_string();
+        assert!(e.contains("model logit scale"), "{e}");
     }
 
     #[test]
