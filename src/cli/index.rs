@@ -88,7 +88,12 @@ pub fn run(args: IndexArgs) -> Result<()> {
     let scans = if args.all {
         Dataset::open(&args.data)?.scan_ids()?
     } else {
-        args.scans.clone()
+        // `--scans A,A` is scan A: written twice, its second segment would replace the first
+        // under the same name, then fail the commit.
+        let mut seen = std::collections::HashSet::new();
+        let mut scans = args.scans.clone();
+        scans.retain(|s| seen.insert(s.clone()));
+        scans
     };
     if scans.is_empty() {
         bail!("{}: no scans to index", args.data.display());

@@ -31,9 +31,7 @@ use crate::store::bundle::{Bundle, BundleWriter};
 use crate::store::catalog::content_hash;
 use crate::store::index_dir::{Failure, IndexConfig};
 
-/// The most shards a job may be split into (one per building of a very large portfolio; far
-/// more than there are machines to run them).
-pub const MAX_SHARDS: u32 = 65_536;
+pub use crate::store::bundle::MAX_SHARDS;
 
 /// Parses `I/N`: shard I (0-based) of N, with 1 <= N <= [`MAX_SHARDS`] and I < N.
 pub fn parse_shard(s: &str) -> Result<Shard, String> {

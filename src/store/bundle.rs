@@ -59,6 +59,10 @@ const VECTORS: &str = "vectors";
 const DISTANCES: &str = "distances";
 const PARTIAL: &str = "partial";
 
+/// The most shards a job may be split into (one per building of a very large portfolio; far
+/// more than there are machines to run them), on the command line and in a manifest.
+pub const MAX_SHARDS: u32 = 65_536;
+
 /// Which of `count` shards a bundle holds (0-based `index`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -625,9 +629,9 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
         ));
     }
     if let Some(s) = m.shard
-        && (s.count == 0 || s.index >= s.count)
+        && (!(1..=MAX_SHARDS).contains(&s.count) || s.index >= s.count)
     {
-        return Err(format!("shard {s} is not a shard"));
+        return Err(format!("shard {s} is not a shard of 1 to {MAX_SHARDS}"));
     }
     let mut seen = HashSet::new();
     for e in &m.scans {
@@ -957,15 +961,19 @@ impl BundleWriter {
         shard: Option<Shard>,
         location: Option<ModelLocation>,
     ) -> Result<BundleWriter, StoreError> {
-        if root.join(MANIFEST_FILE).exists() {
-            return Err(bundle_error(
-                root,
-                "already a finished bundle (it has a manifest.json); bundles are immutable: merge it, or write to another --bundle directory",
-            ));
+        let finished = || {
+            root.join(MANIFEST_FILE).exists().then(|| {
+                bundle_error(
+                    root,
+                    "already a finished bundle (it has a manifest.json); bundles are immutable: merge it, or write to another --bundle directory",
+                )
+            })
+        };
+        if let Some(e) = finished() {
+            return Err(e);
         }
         for dir in [VECTORS, DISTANCES, PARTIAL] {
-            let d = root.join(dir);
-            std::fs::create_dir_all(&d).map_err(|e| StoreError::io(&d, e))?;
+            fs::create_dir_durably(&root.join(dir))?;
         }
         let lock = fs::lock_writer(root).map_err(|e| match e {
             StoreError::Locked { path } => bundle_error(
@@ -974,6 +982,10 @@ impl BundleWriter {
             ),
             other => other,
         })?;
+        // Again under the lock: a run that held it may have finished the bundle meanwhile.
+        if let Some(e) = finished() {
+            return Err(e);
+        }
         let fingerprint = fingerprint_bytes(&config.model.fingerprint)?;
         let mut w = BundleWriter {
             root: root.to_path_buf(),
@@ -1461,6 +1473,15 @@ mod tests {
             (
                 "not a shard",
                 Box::new(|m| m.shard = Some(Shard { index: 2, count: 2 })),
+            ),
+            (
+                "not a shard of 1 to 65536",
+                Box::new(|m| {
+                    m.shard = Some(Shard {
+                        index: 0,
+                        count: u32::MAX,
+                    })
+                }),
             ),
             (
                 "listed twice",

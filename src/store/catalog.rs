@@ -663,23 +663,28 @@ impl Catalog {
     }
 
     /// The newest segment rows of a view with this content hash and this many rows: the
-    /// segment file and the rows in it.
+    /// segment file, the rows in it, and the checksum recorded for the file. Rows a damaged
+    /// catalog gives negative or past the end of numbers are none.
     pub fn stored_rows(
         &self,
         content_hash: &str,
         row_count: usize,
-    ) -> Result<Option<(String, Range<usize>)>, CatalogError> {
-        let hit: Option<(String, i64, i64)> = self
+    ) -> Result<Option<(String, Range<usize>, u32)>, CatalogError> {
+        let hit: Option<(String, i64, i64, i64)> = self
             .conn
             .query_row(
-                "SELECT s.file, v.row_start, v.row_count FROM segment_views v JOIN segments s USING (segment)
+                "SELECT s.file, v.row_start, v.row_count, s.checksum FROM segment_views v JOIN segments s USING (segment)
                  WHERE v.content_hash = ?1 AND v.row_count = ?2 ORDER BY s.segment DESC LIMIT 1",
                 params![content_hash, row_count as i64],
-                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
             )
             .optional()
             .map_err(|e| sqlite(&self.path, e))?;
-        Ok(hit.map(|(file, start, count)| (file, start as usize..(start + count) as usize)))
+        Ok(hit.and_then(|(file, start, count, checksum)| {
+            let start = usize::try_from(start).ok()?;
+            let end = start.checked_add(usize::try_from(count).ok()?)?;
+            Some((file, start..end, u32::try_from(checksum).ok()?))
+        }))
     }
 
     /// Records a durable segment file of `scan` written by `generation` and its views (in

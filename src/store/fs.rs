@@ -68,6 +68,19 @@ pub fn sync_dir(path: &Path) -> Result<(), StoreError> {
         .map_err(|e| StoreError::io(dir, e))
 }
 
+/// Creates `path` and any missing parents, and fsyncs the directory holding each one it
+/// made, so that after a power loss a new index or bundle directory is still there with
+/// whatever was committed in it.
+pub fn create_dir_durably(path: &Path) -> Result<(), StoreError> {
+    let missing: Vec<&Path> = path.ancestors().take_while(|p| !p.exists()).collect();
+    std::fs::create_dir_all(path).map_err(|e| StoreError::io(path, e))?;
+    // Outermost first: each new directory's entry in the one above it.
+    for dir in missing.iter().rev() {
+        sync_dir(dir)?;
+    }
+    Ok(())
+}
+
 /// Renames `from` (already written and fsynced) to `to` and fsyncs the directory holding
 /// `to`, so that after a crash `to` is either absent or complete. Works for directories too.
 pub fn rename_durably(from: &Path, to: &Path) -> Result<(), StoreError> {
@@ -78,6 +91,21 @@ pub fn rename_durably(from: &Path, to: &Path) -> Result<(), StoreError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_durable_directory_is_made_with_its_parents_and_again_is_a_no_op() {
+        let tmp = tempfile::tempdir().unwrap();
+        let deep = tmp.path().join("a/b/c");
+        create_dir_durably(&deep).unwrap();
+        assert!(deep.is_dir());
+        create_dir_durably(&deep).unwrap();
+        // Under a file: an error naming the path.
+        std::fs::write(tmp.path().join("f"), b"").unwrap();
+        let e = create_dir_durably(&tmp.path().join("f/x"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("f/x"), "{e}");
+    }
 
     #[test]
     fn an_atomic_write_replaces_the_file_and_leaves_no_temporary() {

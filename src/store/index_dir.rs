@@ -160,7 +160,7 @@ impl Writer {
     /// Takes the lock of `root` (creating the directory), checks `config` against the index,
     /// and starts a new generation.
     pub fn begin(root: &Path, config: IndexConfig) -> Result<Writer, StoreError> {
-        std::fs::create_dir_all(root.join(VECTORS_DIR)).map_err(|e| StoreError::io(root, e))?;
+        fs::create_dir_durably(&root.join(VECTORS_DIR))?;
         let lock = fs::lock_writer(root)?;
         let mut catalog = Catalog::open(&root.join(CATALOG_FILE))?;
         if let Some(existing) = read_config(&catalog)? {
@@ -246,23 +246,29 @@ impl Writer {
     }
 
     /// The vectors already stored (by this or an earlier, perhaps killed, run) for an image
-    /// with this content hash, as encoded bytes. A segment whose file fails its checksum is
-    /// never reused.
+    /// with this content hash, as encoded bytes. A segment whose file fails its checksum, is
+    /// not the file the catalog recorded, is of another model, dimension or dtype, or lacks
+    /// the rows, is never reused: the image is encoded again.
     pub fn stored_vectors(&mut self, content_hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
         let hit = self
             .catalog
             .stored_rows(content_hash, self.config.vectors_per_view)?;
-        let Some((file, rows)) = hit else {
+        let Some((file, rows, recorded)) = hit else {
             return Ok(None);
         };
-        let root = self.root.clone();
+        let (root, config, fingerprint) = (&self.root, &self.config, self.fingerprint);
         let vectors = self.open_files.entry(file.clone()).or_insert_with(|| {
             let f = VectorFile::open(&root.join(&file)).ok()?;
-            f.verify().ok()?;
-            Some(Arc::new(f))
+            let h = f.header();
+            let ours = h.checksum == recorded
+                && h.fingerprint == fingerprint
+                && h.dim == config.model.dim
+                && h.dtype == config.dtype;
+            (ours && f.verify().is_ok()).then(|| Arc::new(f))
         });
         Ok(vectors
             .as_ref()
+            .filter(|f| rows.end <= f.rows())
             .map(|f| f.encoded_rows(rows.start, rows.end).to_vec()))
     }
 
@@ -1014,6 +1020,38 @@ mod tests {
         other_scale.model.logit_scale *= 2.0;
         let e = Writer::begin(root, other_scale).err().unwrap().to_string();
         assert!(e.contains("model logit scale"), "{e}");
+    }
+
+    #[test]
+    fn a_segment_file_swapped_for_another_is_never_reused() {
+        let dir = tempfile::tempdir().unwrap();
+        let (root, other) = (dir.path().join("index"), dir.path().join("other"));
+        let mut w = Writer::begin(&root, config(1)).unwrap();
+        write(&mut w, &scan("A", 3), 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        let mut w = Writer::begin(&other, config(1)).unwrap();
+        write(&mut w, &scan("A", 1), 5.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        assert!(
+            Writer::begin(&root, config(1))
+                .unwrap()
+                .stored_vectors("A-2-0")
+                .unwrap()
+                .is_some()
+        );
+        // A valid segment of one row in place of the three-row one: its own CRC holds, but
+        // it is not the file the catalog recorded, and lacks row 2 (reading it panicked).
+        let file = vec_files(&root).pop().unwrap();
+        std::fs::copy(
+            other
+                .join(VECTORS_DIR)
+                .join(vec_files(&other).pop().unwrap()),
+            root.join(VECTORS_DIR).join(file),
+        )
+        .unwrap();
+        let mut w = Writer::begin(&root, config(1)).unwrap();
+        assert!(w.stored_vectors("A-2-0").unwrap().is_none());
+        assert!(w.stored_vectors("A-0-0").unwrap().is_none());
     }
 
     #[test]

@@ -657,3 +657,26 @@ fn thread_and_worker_counts_out_of_range_are_refused() {
         }
     }
 }
+
+#[test]
+fn a_scan_named_twice_in_scans_is_indexed_once() {
+    let dir = tempdir();
+    let data = image_dataset(&dir.path().join("data"), &SMALL_SCANS[..2], 1);
+    let idx = dir.path().join("index");
+    let (d, i, m) = (data.to_str().unwrap(), idx.to_str().unwrap(), tiny_model());
+    let twice = format!("{0},{1},{0}", SMALL_SCANS[0], SMALL_SCANS[1]);
+    let out = run_ok(&[
+        "index",
+        "--data",
+        d,
+        "--scans",
+        &twice,
+        "--model",
+        m.to_str().unwrap(),
+        "--index",
+        i,
+        "--json",
+    ]);
+    let summary: Summary = serde_json::from_str(&out).unwrap();
+    assert_eq!((summary.generation, summary.scans), (1, 2));
+}
