@@ -55,6 +55,11 @@ const MAX_ENTRY_BYTES: u64 = 64 << 20;
 const MAX_VECTORS_PER_VIEW: usize = 64;
 /// The largest embedding dimension a manifest may declare.
 const MAX_DIM: usize = 1 << 16;
+
+/// The most views a bundle's scan may have: its distance matrix is read whole (256 MiB at
+/// this bound). A connectivity file within its 64 MiB bound holds fewer than 4,000 views, since
+/// each record lists every other view's line of sight.
+pub const MAX_VIEWS_PER_SCAN: usize = 8192;
 const VECTORS: &str = "vectors";
 const DISTANCES: &str = "distances";
 const PARTIAL: &str = "partial";
@@ -638,6 +643,12 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
         let id = &e.scan.id;
         let bad = |what: String| format!("scan {id}: {what}");
         check_scan_id(id)?;
+        if e.scan.views.len() > MAX_VIEWS_PER_SCAN {
+            return Err(bad(format!(
+                "{} views, over the {MAX_VIEWS_PER_SCAN} a scan may have",
+                e.scan.views.len()
+            )));
+        }
         if !seen.insert(id.clone()) {
             return Err(bad("listed twice".into()));
         }
@@ -680,6 +691,15 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
             return Err(bad(format!(
                 "a distance matrix of {} bytes for {n} views",
                 e.distances.bytes
+            )));
+        }
+        // Bounded above: rows, dim and the value size all are.
+        let segment =
+            super::vectors::HEADER_LEN as u64 + (e.rows * m.model.dim * config.dtype.size()) as u64;
+        if e.vectors.bytes != segment {
+            return Err(bad(format!(
+                "a segment of {} bytes for {} rows of {} values ({segment} bytes)",
+                e.vectors.bytes, e.rows, m.model.dim
             )));
         }
     }
@@ -1488,6 +1508,14 @@ mod tests {
                 Box::new(|m| m.scans.push(m.scans[0].clone())),
             ),
             ("out of range", Box::new(|m| m.vectors_per_view = 65)),
+            (
+                "over the 8192 a scan may have",
+                Box::new(|m| {
+                    let view = m.scans[0].scan.views[0].clone();
+                    m.scans[0].scan.views = vec![view; MAX_VIEWS_PER_SCAN + 1];
+                }),
+            ),
+            ("a segment of", Box::new(|m| m.scans[0].vectors.bytes += 4)),
         ];
         for (says, lie) in cases {
             let mut bad = m.clone();
