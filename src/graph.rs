@@ -35,7 +35,7 @@ impl DistMatrix {
 
     /// Wraps a row-major matrix (e.g. read back from the catalog).
     pub fn from_raw(n: usize, data: Vec<f32>) -> Option<DistMatrix> {
-        (data.len() == n * n).then_some(DistMatrix { n, data })
+        (n.checked_mul(n) == Some(data.len())).then_some(DistMatrix { n, data })
     }
 
     /// Number of views.

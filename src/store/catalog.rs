@@ -553,15 +553,16 @@ impl Catalog {
         let Some((n, bytes)) = row else {
             return Ok(None);
         };
-        let n = n as usize;
+        // A damaged row's n may be negative or too large to square: no matrix has its bytes.
+        let n = usize::try_from(n).unwrap_or(usize::MAX);
         DistMatrix::from_raw(n, le_floats(&bytes))
             .map(Some)
             .ok_or_else(|| CatalogError::Corrupt {
                 path: self.path.clone(),
                 reason: format!(
-                    "distance matrix of scan {id} has {} bytes, expected {}",
+                    "distance matrix of scan {id} has {} bytes, not the {}^2 x 4 of its views",
                     bytes.len(),
-                    n * n * 4
+                    n
                 ),
             })
     }
@@ -775,10 +776,22 @@ impl Catalog {
             .map_err(s)?
             .collect::<Result<_, _>>()
             .map_err(s)?;
-        Ok(rows
-            .into_iter()
-            .map(|(view, start, count)| (view, start as usize..(start + count) as usize))
-            .collect())
+        rows.into_iter()
+            .map(|(view, start, count)| {
+                let range = usize::try_from(start).ok().and_then(|start| {
+                    let end = start.checked_add(usize::try_from(count).ok()?)?;
+                    Some(start..end)
+                });
+                range
+                    .map(|r| (view.clone(), r))
+                    .ok_or_else(|| CatalogError::Corrupt {
+                        path: self.path.clone(),
+                        reason: format!(
+                            "segment {segment}: view {view} has rows {start} + {count}, not a range"
+                        ),
+                    })
+            })
+            .collect()
     }
 
     /// Starts a write transaction that takes SQLite's write lock at once (`BEGIN
@@ -1630,6 +1643,15 @@ O  1 -1 -1  1 1 1  1 0 0  0 1 0  0.1 0.1 0.1  0 0 0 0 0 0 0 0
             "the excluded record's sight is left out"
         );
         assert_eq!(c.distances("EXAMPLE0000").unwrap().unwrap(), d);
+        // A damaged n (negative, too large to square) is a corrupt row, not a panic.
+        for n in [-1i64, i64::MAX] {
+            c.conn.execute("UPDATE distances SET n = ?1", [n]).unwrap();
+            let e = c.distances("EXAMPLE0000").unwrap_err().to_string();
+            assert!(e.contains("distance matrix of scan EXAMPLE0000"), "{e}");
+        }
+        c.conn
+            .execute("UPDATE distances SET n = ?1", [d.len() as i64])
+            .unwrap();
         let without = |what: fn(&mut Scan)| {
             let mut other = scan.clone();
             what(&mut other);

@@ -1055,6 +1055,33 @@ mod tests {
     }
 
     #[test]
+    fn rows_a_damaged_catalog_gives_as_no_range_are_an_error_not_a_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let mut w = Writer::begin(root, config(1)).unwrap();
+        write(&mut w, &scan("A", 3), 0.0);
+        w.commit(&serde_json::json!({})).unwrap();
+        let db = rusqlite::Connection::open(root.join(CATALOG_FILE)).unwrap();
+        for (start, count) in [(-5, 1), (0, -1), (i64::MAX, 1)] {
+            db.execute(
+                "UPDATE segment_views SET row_start = ?1, row_count = ?2 WHERE ord = 1",
+                [start, count],
+            )
+            .unwrap();
+            let e = IndexReader::open(root)
+                .unwrap()
+                .snapshot(None)
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(
+                e.contains("not a range") || e.contains("rows"),
+                "{start} {count}: {e}"
+            );
+        }
+    }
+
+    #[test]
     fn orphan_files_are_removed_after_a_commit() {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path();
