@@ -244,6 +244,11 @@ impl Catalog {
             .conn
             .pragma_update(None, "journal_mode", "WAL")
             .map_err(s)?;
+        // Said, not left to the build's default: a commit is on disk when it returns.
+        catalog
+            .conn
+            .pragma_update(None, "synchronous", "FULL")
+            .map_err(s)?;
         catalog
             .conn
             .pragma_update(None, "foreign_keys", "ON")

@@ -559,18 +559,7 @@ fn serve_keeps_text_vectors_and_says_so_in_health() {
 #[test]
 fn locate_without_a_single_vector_fails_alike_in_process_and_through_serve() {
     let dir = tempdir();
-    let data = dir.path().join("data");
-    std::fs::create_dir_all(data.join("connectivity")).unwrap();
-    let name = format!("{}_connectivity.json", SMALL_SCANS[0]);
-    std::fs::copy(
-        crate::util::mp3d_dir().join("connectivity").join(&name),
-        data.join("connectivity").join(&name),
-    )
-    .unwrap();
-    let idx = dir.path().join("index");
-    let model = tiny_model();
-    let indexed = crate::util::run(&crate::util::index_args(&data, &idx, &model, &[]));
-    assert_eq!(indexed.status.code(), Some(1), "{indexed:?}");
+    let idx = crate::util::index_without_vectors(dir.path());
     let i = idx.to_str().unwrap();
     let server = start(i);
     let (status, answer) = post(

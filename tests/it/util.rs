@@ -138,6 +138,23 @@ pub fn index_tiny(data: &str, index: &str) {
     index_with(data, tiny_model().to_str().unwrap(), index);
 }
 
+/// An index under `dir` of one real graph (SMALL_SCANS[0]) and no panoramas, so that no view
+/// has a vector; `vlloc index` commits it and exits 1 to say so.
+pub fn index_without_vectors(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    std::fs::create_dir_all(data.join("connectivity")).unwrap();
+    let name = format!("{}_connectivity.json", SMALL_SCANS[0]);
+    std::fs::copy(
+        mp3d_dir().join("connectivity").join(&name),
+        data.join("connectivity").join(&name),
+    )
+    .unwrap();
+    let idx = dir.join("index");
+    let out = run(&index_args(&data, &idx, &tiny_model(), &[]));
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    idx
+}
+
 /// `vlloc index --data DATA --all --model MODEL --index INDEX -q`, asserting success.
 /// `vlloc index --data DATA --all --model MODEL --index IDX -q EXTRA...`.
 pub fn index_args<'a>(

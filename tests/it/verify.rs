@@ -426,19 +426,7 @@ fn impossible_box_radii_are_reported_and_an_annotation_without_sight_or_sizes_is
 fn an_index_without_a_single_vector_verifies_without_a_panic() {
     // The real graphs alone: every view lacks its panorama, so the HNSW graph has no point.
     let dir = tempdir();
-    let data = dir.path().join("data");
-    std::fs::create_dir_all(data.join("connectivity")).unwrap();
-    let name = format!("{}_connectivity.json", SMALL_SCANS[0]);
-    std::fs::copy(
-        crate::util::mp3d_dir().join("connectivity").join(&name),
-        data.join("connectivity").join(&name),
-    )
-    .unwrap();
-    let idx = dir.path().join("index");
-    let model = crate::util::tiny_model();
-    // It commits, and exits 1 to say that no view has a vector.
-    let out = crate::util::run(&crate::util::index_args(&data, &idx, &model, &[]));
-    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let idx = crate::util::index_without_vectors(dir.path());
     assert!(idx.join("hnsw/g1/manifest.json").exists());
     let (status, r) = report(&idx);
     assert!(
