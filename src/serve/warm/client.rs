@@ -207,13 +207,44 @@ pub fn embed(
 ) -> Option<Vec<WarmEmbedding>> {
     let target = target_or_warn(index, model)?;
     let mut all = Vec::with_capacity(texts.len());
-    for chunk in texts.chunks(MAX_WARM_EMBED) {
+    for chunk in embed_chunks(texts) {
         match ask(&target, WarmOp::Embed(chunk.to_vec()), start)? {
             WarmReply::Embedded(rows) if rows.len() == chunk.len() => all.extend(rows),
             _ => return None,
         }
     }
     Some(all)
+}
+
+/// `texts` in order, cut into requests the warm process reads: whole batches of 32 (the
+/// batches `vlloc embed` encodes, so that the vectors are the same), at most
+/// [`MAX_WARM_EMBED`] descriptions, and within a request frame as JSON (256 long descriptions
+/// of multi-byte characters are over one, which the process would refuse unread; 32 of the
+/// longest, escaped six bytes a character, still fit).
+fn embed_chunks(texts: &[String]) -> Vec<&[String]> {
+    const BATCH: usize = MAX_WARM_EMBED / 8;
+    const BUDGET: usize = frame::MAX_REQUEST - (64 << 10);
+    let json_bytes = |batch: &[String]| -> usize {
+        batch
+            .iter()
+            .map(|t| serde_json::to_string(t).map_or(BUDGET, |s| s.len() + 1))
+            .sum()
+    };
+    let mut chunks = Vec::new();
+    let (mut start, mut end, mut bytes) = (0, 0, 0);
+    for batch in texts.chunks(BATCH) {
+        let size = json_bytes(batch);
+        if end > start && (end - start + batch.len() > MAX_WARM_EMBED || bytes + size > BUDGET) {
+            chunks.push(&texts[start..end]);
+            (start, bytes) = (end, 0);
+        }
+        end += batch.len();
+        bytes += size;
+    }
+    if start < texts.len() {
+        chunks.push(&texts[start..]);
+    }
+    chunks
 }
 
 /// The target, or None with a warning; silently None for what is not an index, so that the
@@ -492,4 +523,40 @@ pub fn stop(target: &Target) -> Result<Found, String> {
         Found::None | Found::Refused(_) => {}
     }
     Ok(found)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embed_requests_stay_within_a_frame_and_keep_every_text_in_order() {
+        // 256 of the longest descriptions, in two-byte characters that JSON keeps as they are,
+        // and a batch in control characters it escapes six bytes each.
+        let mut texts = vec!["é".repeat(4096); MAX_WARM_EMBED];
+        texts.extend(std::iter::repeat_n("\u{1}".repeat(4096), 32));
+        texts.extend((0..300).map(|i| format!("a kitchen {i}")));
+        let chunks = embed_chunks(&texts);
+        for chunk in &chunks {
+            assert!(!chunk.is_empty() && chunk.len() <= MAX_WARM_EMBED);
+            let request = WarmRequest {
+                expect: None,
+                op: WarmOp::Embed(chunk.to_vec()),
+            };
+            let bytes = serde_json::to_vec(&request).unwrap().len();
+            assert!(bytes <= frame::MAX_REQUEST, "{bytes} bytes");
+        }
+        assert_eq!(chunks.concat(), texts);
+        // Every cut falls between the batches of 32 that `vlloc embed` encodes.
+        let mut at = 0;
+        for chunk in &chunks[..chunks.len() - 1] {
+            at += chunk.len();
+            assert_eq!(at % 32, 0, "{at}");
+        }
+        assert!(chunks.len() > 2, "the long ones are split");
+        assert!(embed_chunks(&[]).is_empty());
+        let short: Vec<String> = (0..600).map(|i| i.to_string()).collect();
+        let counts: Vec<usize> = embed_chunks(&short).iter().map(|c| c.len()).collect();
+        assert_eq!(counts, [256, 256, 88]);
+    }
 }
