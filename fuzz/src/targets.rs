@@ -344,8 +344,9 @@ fn check_house(house: &House, levels_known: bool) {
             half_extents: o.half_extents,
             axes: o.axes,
         };
-        assert_eq!(stored.impossible_half_extents(), None, "{o:?}");
-        assert_eq!(stored.impossible_axes(), None, "{o:?}");
+        for check in ScanObject::BOX_CHECKS {
+            assert_eq!(check(&stored), None, "{o:?}");
+        }
     }
 }
 
@@ -488,8 +489,9 @@ fn scan_record(data: &[u8]) -> Outcome {
     assert_eq!(again, scan);
     assert_eq!(content_hash(&again), content_hash(&scan));
     for o in &scan.objects {
-        assert_eq!(o.impossible_half_extents(), None, "{o:?}");
-        assert_eq!(o.impossible_axes(), None, "{o:?}");
+        for check in ScanObject::BOX_CHECKS {
+            assert_eq!(check(o), None, "{o:?}");
+        }
         assert!(o.region.is_none_or(|r| r < scan.regions.len()), "{o:?}");
     }
     let n = scan.views.len();

@@ -425,19 +425,10 @@ impl ScanRecord {
             sight: self.sight.clone(),
             region_source: self.region_source.as_ref().map(PathBuf::from),
         };
-        if let Some(r) = scan
-            .objects
-            .iter()
-            .find_map(ScanObject::impossible_half_extents)
-        {
-            return Err(format!(
-                "an object has box radii {r:?}, not finite and non-negative"
-            ));
-        }
-        if let Some(a) = scan.objects.iter().find_map(ScanObject::impossible_axes) {
-            return Err(format!(
-                "an object has box axes {a:?}, not two unit vectors at right angles"
-            ));
+        for check in ScanObject::BOX_CHECKS {
+            if let Some(why) = scan.objects.iter().find_map(check) {
+                return Err(format!("an object has {why}"));
+            }
         }
         Ok(scan)
     }

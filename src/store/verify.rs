@@ -32,6 +32,7 @@ use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, is_unit, schema_ver
 use super::error::StoreError;
 use super::index_dir::{CATALOG_FILE, VECTORS_DIR};
 use super::vectors::{Dtype, Header, VectorFile};
+use crate::dataset::ScanObject;
 
 /// How serious a finding is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
@@ -729,26 +730,12 @@ impl Verifier<'_> {
                 "scan {scan_id}: line of sight {a}-{b} does not join two of its {n} views"
             ));
         }
-        if let Some((k, r)) = scan
-            .objects
-            .iter()
-            .enumerate()
-            .find_map(|(k, o)| o.impossible_half_extents().map(|r| (k, r)))
-        {
-            self.consistency(format!(
-                "scan {scan_id}: object {k} has box radii {r:?}, not finite and non-negative"
-            ));
-        }
-        if let Some((k, a)) = scan
-            .objects
-            .iter()
-            .enumerate()
-            .find_map(|(k, o)| o.impossible_axes().map(|a| (k, a)))
-        {
-            self.consistency(format!(
-                "scan {scan_id}: object {k} has box axes {a:?}, not two unit vectors at right \
-                 angles"
-            ));
+        for check in ScanObject::BOX_CHECKS {
+            if let Some((k, why)) =
+                (scan.objects.iter().enumerate()).find_map(|(k, o)| check(o).map(|why| (k, why)))
+            {
+                self.consistency(format!("scan {scan_id}: object {k} has {why}"));
+            }
         }
         if let Some(missing) = scan.missing_visibility_data() {
             self.consistency_warning(format!(

@@ -136,21 +136,29 @@ pub struct ScanObject {
 }
 
 impl ScanObject {
-    /// Its box radii when they cannot be (not finite, or negative): stored data that no
-    /// reader of a `.house` file would have given.
-    pub fn impossible_half_extents(&self) -> Option<[f64; 3]> {
+    /// The checks of a stored box that no reader of a `.house` file would have given, each
+    /// saying in words what is wrong ("box radii [..], not finite and non-negative"): what
+    /// `vlloc verify` reports and the bundle reader refuses, radii first.
+    pub const BOX_CHECKS: [fn(&ScanObject) -> Option<String>; 2] = [
+        ScanObject::impossible_half_extents,
+        ScanObject::impossible_axes,
+    ];
+
+    /// Its box radii when they cannot be (not finite, or negative).
+    fn impossible_half_extents(&self) -> Option<String> {
         self.half_extents
             .filter(|r| r.iter().any(|x| !x.is_finite() || *x < 0.0))
+            .map(|r| format!("box radii {r:?}, not finite and non-negative"))
     }
 
-    /// Its box axes when they cannot be (not unit vectors at right angles, or not finite):
-    /// stored data that no reader of a `.house` file would have given.
-    pub fn impossible_axes(&self) -> Option<[[f64; 3]; 2]> {
+    /// Its box axes when they cannot be (not unit vectors at right angles, or not finite).
+    fn impossible_axes(&self) -> Option<String> {
         let unit = |a: &[f64; 3]| (a.iter().map(|x| x * x).sum::<f64>() - 1.0).abs() < 1e-6;
         let square =
             |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|k| a[k] * b[k]).sum::<f64>().abs() < 1e-6;
         self.axes
             .filter(|[a0, a1]| !(unit(a0) && unit(a1) && square(a0, a1)))
+            .map(|a| format!("box axes {a:?}, not two unit vectors at right angles"))
     }
 }
 
