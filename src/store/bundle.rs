@@ -28,7 +28,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::catalog::{SegmentView, content_hash};
+use super::catalog::{SegmentView, content_hash, is_unit_within, le_floats, norm};
 use super::error::StoreError;
 use super::fs;
 use super::index_dir::{
@@ -836,11 +836,7 @@ impl Bundle {
             .collect();
         let dist_path = self.root.join(&e.distances.file);
         let raw = read_checked(&dist_path, &e.distances)?;
-        let values = raw
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        let distances = DistMatrix::from_raw(scan.views.len(), values)
+        let distances = DistMatrix::from_raw(scan.views.len(), le_floats(&raw))
             .ok_or_else(|| bundle_error(&dist_path, "not an n x n matrix"))?;
         // The matrix is the scan's shortest paths, which merge can compute itself: one that
         // says otherwise (negative, NaN, another graph's) is refused, not committed.
@@ -866,27 +862,21 @@ impl Bundle {
 /// The first row of `body` (rows of `dim` values of `dtype`) that is not an L2-normalised
 /// vector of finite values, with its norm. f16 rows hold the norm to about 1e-3.
 fn first_non_unit_row(body: &[u8], dim: usize, dtype: Dtype) -> Option<(usize, f32)> {
-    let width = dim * dtype.size();
     let tolerance = match dtype {
         Dtype::F32 => 1e-3,
         Dtype::F16 => 1e-2,
     };
-    body.chunks_exact(width.max(1))
+    body.chunks_exact((dim * dtype.size()).max(1))
         .enumerate()
         .find_map(|(k, row)| {
             let values: Vec<f32> = match dtype {
-                Dtype::F32 => row
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect(),
+                Dtype::F32 => le_floats(row),
                 Dtype::F16 => row
                     .chunks_exact(2)
                     .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
                     .collect(),
             };
-            let norm = values.iter().map(|x| x * x).sum::<f32>().sqrt();
-            let unit = values.iter().all(|x| x.is_finite()) && (norm - 1.0).abs() <= tolerance;
-            (!unit).then_some((k, norm))
+            (!is_unit_within(&values, tolerance)).then(|| (k, norm(&values)))
         })
 }
 

@@ -1383,12 +1383,21 @@ pub(crate) fn immutable_uri(path: &Path) -> Result<String, CatalogError> {
 /// Every value finite and the norm 1 (to 1e-3): an L2-normalised vector as the encoder
 /// gives it.
 pub(crate) fn is_unit(vector: &[f32]) -> bool {
-    let norm = vector.iter().map(|x| x * x).sum::<f32>().sqrt();
-    vector.iter().all(|x| x.is_finite()) && (norm - 1.0).abs() <= 1e-3
+    is_unit_within(vector, 1e-3)
+}
+
+/// [`is_unit`] to `tolerance` (f16 rows hold the norm to about 1e-3 only).
+pub(crate) fn is_unit_within(vector: &[f32], tolerance: f32) -> bool {
+    vector.iter().all(|x| x.is_finite()) && (norm(vector) - 1.0).abs() <= tolerance
+}
+
+/// The L2 norm of `vector`.
+pub(crate) fn norm(vector: &[f32]) -> f32 {
+    vector.iter().map(|x| x * x).sum::<f32>().sqrt()
 }
 
 /// `bytes` as little-endian f32s (a trailing partial float is dropped).
-fn le_floats(bytes: &[u8]) -> Vec<f32> {
+pub(crate) fn le_floats(bytes: &[u8]) -> Vec<f32> {
     bytes
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))

@@ -28,7 +28,7 @@ use serde::Serialize;
 use super::catalog::inspect::{
     GenerationRow, GenerationScanRow, PhraseVectorRow, SegmentRow, SegmentViewRow,
 };
-use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, is_unit, schema_version};
+use super::catalog::{Catalog, CatalogError, OLDEST_READABLE, is_unit, norm, schema_version};
 use super::error::StoreError;
 use super::index_dir::{CATALOG_FILE, VECTORS_DIR};
 use super::vectors::{Dtype, Header, VectorFile};
@@ -623,8 +623,7 @@ impl Verifier<'_> {
                 } else if is_unit(&r.vector) {
                     return None;
                 } else {
-                    let norm = r.vector.iter().map(|x| x * x).sum::<f32>().sqrt();
-                    format!("norm {norm:.4}, not 1")
+                    format!("norm {:.4}, not 1", norm(&r.vector))
                 };
                 Some(format!("{:?}: {why}", r.phrase))
             })
