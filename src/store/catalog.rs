@@ -148,6 +148,11 @@ pub(crate) const SIGHT_SINCE: i64 = 5;
 /// The first schema with objects' box axes.
 pub(crate) const AXES_SINCE: i64 = 6;
 
+/// The `objects` columns of a box's radii (migration 5) and of its first two axes
+/// (migration 6), in the order they are read.
+pub(crate) const RADII_COLUMNS: [&str; 3] = ["rx", "ry", "rz"];
+pub(crate) const AXES_COLUMNS: [&str; 6] = ["a0x", "a0y", "a0z", "a1x", "a1y", "a1z"];
+
 impl Catalog {
     /// Opens (creating if needed) a catalog file and brings its schema up to date.
     pub fn open(path: &Path) -> Result<Catalog, CatalogError> {
@@ -432,21 +437,24 @@ impl Catalog {
             .map_err(s)?;
         let version = self.user_version()?;
         let with_sight = version >= SIGHT_SINCE;
+        // A schema from before a group of columns reads NULL in their place.
+        let columns = |names: &[&str], since: i64| {
+            let read = |name| if version >= since { name } else { "NULL" };
+            names
+                .iter()
+                .copied()
+                .map(read)
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
         let mut stmt = self
             .conn
-            .prepare(if version >= AXES_SINCE {
-                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz,
-                        a0x, a0y, a0z, a1x, a1y, a1z FROM objects
-                 WHERE scan = ?1 ORDER BY ord"
-            } else if with_sight {
-                "SELECT region_index, name, mpcat40, x, y, z, rx, ry, rz,
-                        NULL, NULL, NULL, NULL, NULL, NULL FROM objects
-                 WHERE scan = ?1 ORDER BY ord"
-            } else {
-                "SELECT region_index, name, mpcat40, x, y, z, NULL, NULL, NULL,
-                        NULL, NULL, NULL, NULL, NULL, NULL FROM objects
-                 WHERE scan = ?1 ORDER BY ord"
-            })
+            .prepare(&format!(
+                "SELECT region_index, name, mpcat40, x, y, z, {}, {} FROM objects
+                 WHERE scan = ?1 ORDER BY ord",
+                columns(&RADII_COLUMNS, SIGHT_SINCE),
+                columns(&AXES_COLUMNS, AXES_SINCE)
+            ))
             .map_err(s)?;
         let objects = stmt
             .query_map([id], |r| {
@@ -687,9 +695,11 @@ impl Catalog {
             .optional()
             .map_err(|e| sqlite(&self.path, e))?;
         Ok(hit.and_then(|(file, start, count, checksum)| {
-            let start = usize::try_from(start).ok()?;
-            let end = start.checked_add(usize::try_from(count).ok()?)?;
-            Some((file, start..end, u32::try_from(checksum).ok()?))
+            Some((
+                file,
+                row_range(start, count)?,
+                u32::try_from(checksum).ok()?,
+            ))
         }))
     }
 
@@ -783,11 +793,7 @@ impl Catalog {
             .map_err(s)?;
         rows.into_iter()
             .map(|(view, start, count)| {
-                let range = usize::try_from(start).ok().and_then(|start| {
-                    let end = start.checked_add(usize::try_from(count).ok()?)?;
-                    Some(start..end)
-                });
-                range
+                row_range(start, count)
                     .map(|r| (view.clone(), r))
                     .ok_or_else(|| CatalogError::Corrupt {
                         path: self.path.clone(),
@@ -1409,6 +1415,13 @@ fn sqlite(path: &Path, source: rusqlite::Error) -> CatalogError {
         path: path.to_path_buf(),
         source,
     }
+}
+
+/// The rows `start..start + count` of a segment_views row; `None` for numbers no writer
+/// stores (negative, or past the end of numbers).
+fn row_range(start: i64, count: i64) -> Option<Range<usize>> {
+    let start = usize::try_from(start).ok()?;
+    Some(start..start.checked_add(usize::try_from(count).ok()?)?)
 }
 
 #[cfg(test)]

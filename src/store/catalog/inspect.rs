@@ -8,8 +8,8 @@ use std::path::Path;
 use rusqlite::{Connection, OpenFlags};
 
 use super::{
-    AXES_SINCE, Catalog, CatalogError, PHRASE_VECTORS_SINCE, SIGHT_SINCE, immutable_uri, le_floats,
-    sqlite, wal_files_exist,
+    AXES_COLUMNS, AXES_SINCE, Catalog, CatalogError, PHRASE_VECTORS_SINCE, RADII_COLUMNS,
+    SIGHT_SINCE, immutable_uri, le_floats, sqlite, wal_files_exist,
 };
 
 /// A row of `generations`.
@@ -193,10 +193,10 @@ impl Catalog {
         let version = self.user_version()?;
         let mut groups = Vec::new();
         if version >= SIGHT_SINCE {
-            groups.push(["rx", "ry", "rz"].as_slice());
+            groups.push(RADII_COLUMNS.as_slice());
         }
         if version >= AXES_SINCE {
-            groups.push(["a0x", "a0y", "a0z", "a1x", "a1y", "a1z"].as_slice());
+            groups.push(AXES_COLUMNS.as_slice());
         }
         if groups.is_empty() {
             return Ok(Vec::new());
