@@ -260,11 +260,10 @@ impl Writer {
         let vectors = self.open_files.entry(file.clone()).or_insert_with(|| {
             let f = VectorFile::open(&root.join(&file)).ok()?;
             let h = f.header();
-            let ours = h.checksum == recorded
-                && h.fingerprint == fingerprint
+            let ours = h.fingerprint == fingerprint
                 && h.dim == config.model.dim
                 && h.dtype == config.dtype;
-            (ours && f.verify().is_ok()).then(|| Arc::new(f))
+            (ours && verify_once(&f, recorded).is_ok()).then(|| Arc::new(f))
         });
         Ok(vectors
             .as_ref()
