@@ -1,9 +1,9 @@
 //! What a building's own annotation says about a named thing ("a piano", "the kitchen") at
 //! each of its views: its `.house` objects (category names, region, centre, box size and the
 //! way the box faces), its regions' room types and levels, and the connectivity file's lines
-//! of sight between panoramas. The visibility curves of a calibration that has them weigh this beside the
-//! phrase's CLIP score ([`super::calibration`]); it is the building's knowledge, which real
-//! Matterport3D scans have too, not a guess of the model's.
+//! of sight between panoramas. The visibility curves of a calibration that has them weigh
+//! this beside the phrase's CLIP score ([`super::calibration`]); it is the building's
+//! knowledge, which real Matterport3D scans have too, not a guess of the model's.
 //!
 //! A thing in the view's room is seen more often the nearer and the larger it looks; one in
 //! another room mostly through a doorway, which the annotation has no record of, but the
