@@ -19,6 +19,9 @@ use crate::store::index_dir::{IndexReader, ScanSlice, Snapshot};
 /// reaches layer l with probability M^−l, so the top layers stay empty in practice.
 const MAX_LAYER: usize = 16;
 
+/// Points inserted one at a time before the rest go in parallel (see [`HnswIndex::build`]).
+const SEQUENTIAL_SEED: usize = 256;
+
 impl HnswIndex {
     /// Builds the graph over every row of `snapshot` (which must hold every scan of its
     /// generation), inserting in parallel on rayon's pool.
@@ -78,8 +81,15 @@ impl HnswIndex {
             )));
         }
         let mut hnsw = new_graph(params, rows);
-        if !points.is_empty() {
-            hnsw.parallel_insert_slice(&points);
+        // The first points go in one at a time: inserted all at once into an empty graph,
+        // a few of them can end up linked from nowhere (seen on a 4-point graph, about one
+        // build in 40), and a search never reaches them. Later ones find a graph to join.
+        let seeded = points.len().min(SEQUENTIAL_SEED);
+        for &point in &points[..seeded] {
+            hnsw.insert_slice(point);
+        }
+        if seeded < points.len() {
+            hnsw.parallel_insert_slice(&points[seeded..].to_vec());
         }
         hnsw.set_searching_mode(true);
         let scan_names = scans.iter().map(|s| s.scan.clone()).collect();
