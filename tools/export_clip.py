@@ -24,6 +24,8 @@ the real projection differs. The text tower pools at the first EOS token (`eos_t
 tokenizer; the legacy value 2 of old configs, which made transformers pool at argmax(input_ids),
 is replaced by the real EOS id: the same token for every input the tokenizer produces).
 
+The text tower's self-attention is then fused, one ONNX Runtime Attention node a layer
+(tools/fuse_attention.py; checked against the tower as exported; --no-fuse-attention skips it).
 After writing, the ONNX towers are run with onnxruntime and compared with the PyTorch model
 (unpadded, padded to the maximum length, several batch sizes); the export fails if they differ.
 
@@ -49,6 +51,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import fuse_attention  # noqa: E402  (standard library at import time; onnx only when used)
 import quantize_model  # noqa: E402  (standard library at import time; onnxruntime only when used)
 
 LAYOUT_FORMAT = "vlloc-clip-onnx"
@@ -374,7 +377,8 @@ def _features(out):
 
 
 def export(checkpoint: str, out: Path, random_init: bool = False, seed: int = 0, name: str | None = None,
-           verify_export: bool = True, source: str | None = None, device: str = "cpu") -> dict:
+           verify_export: bool = True, source: str | None = None, device: str = "cpu",
+           fuse_text_attention: bool = True) -> dict:
     import torch
     import transformers
 
@@ -424,6 +428,11 @@ def export(checkpoint: str, out: Path, random_init: bool = False, seed: int = 0,
         "exported_with": {"torch": torch.__version__.split("+")[0], "transformers": transformers.__version__},
     }
     (out / "config.json").write_text(json.dumps(info, indent=2) + "\n")
+    # Checked against the tower as exported (with the tokenizer and config just written), then
+    # against transformers by verify below.
+    if fuse_text_attention and fuse_attention.fuse_tower(out, out / "text_model.onnx", out / "text_model.onnx"):
+        info["text_attention"] = "fused"
+        (out / "config.json").write_text(json.dumps(info, indent=2) + "\n")
     if verify_export:
         info["verify"] = verify(model, tokenizer, out, image_size)
         print(f"export_clip: verified against transformers: {info['verify']}")
@@ -445,16 +454,17 @@ def main() -> int:
                          "(default %(default)s); the ONNX files run on any device")
     ap.add_argument("--quantize", choices=quantize_model.PRECISIONS,
                     help="write reduced-precision towers (tools/quantize_model.py; settings below)")
+    fuse_attention.add_argument(ap)
     quantize_model.add_arguments(ap.add_argument_group("quantisation (with --quantize)"))
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
     if not args.quantize:
         export(args.checkpoint, args.out, args.random_init, args.seed, args.name, not args.no_verify,
-               device=args.device)
+               device=args.device, fuse_text_attention=args.fuse_attention)
         return 0
     with tempfile.TemporaryDirectory(prefix="export_clip-fp32-") as tmp:
         export(args.checkpoint, Path(tmp), args.random_init, args.seed, args.name, not args.no_verify,
-               device=args.device)
+               device=args.device, fuse_text_attention=args.fuse_attention)
         quantize_model.quantize_model_dir(Path(tmp), args.out, args.quantize, **quantize_model.settings_from(args))
     return 0
 

@@ -10,10 +10,14 @@ text_model.onnx and vision_model.onnx quantised, tokenizer.json and preprocessor
 copied, config.json copied with "precision": "int8" and a "quantization" record (settings,
 onnxruntime version, the source model's name) added; vlloc ignores both fields.
 
+An fp32 text tower as torch exports it has its attention fused first, one Attention node a layer
+(tools/fuse_attention.py: the same outputs, fewer and larger nodes), which quantize_dynamic turns
+into QAttention; --no-fuse-attention quantises it as it is.
+
 Each tower is first pre-processed as ONNX Runtime recommends (quant_pre_process: symbolic shape
 inference, ORT graph optimisation, ONNX shape inference), then quantised with quantize_dynamic:
 weights int8 (signed, symmetric), activations uint8 computed per run, i.e. the u8s8 kernels that
-VNNI (and AMX) accelerate. Defaults: MatMul and Gather (the token embedding) quantised, per-channel
+VNNI (and AMX) accelerate. Defaults: MatMul, Attention and Gather (the token embedding) quantised, per-channel
 weight scales, reduce_range on (7-bit weights). reduce_range is what ONNX Runtime's documentation
 prescribes against the saturation of its u8s8 kernels on x86 CPUs without VNNI (VPMADDUBSW adds two
 u8 x s8 products into a saturating int16; with 7-bit weights the pair cannot overflow), so the
@@ -39,6 +43,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import fuse_attention as fuse_attention_tool
+
 TEXT_MODEL = "text_model.onnx"
 VISION_MODEL = "vision_model.onnx"
 COPIED = ("tokenizer.json", "preprocessor_config.json")
@@ -46,7 +52,7 @@ CONFIG = "config.json"
 CALIBRATION = "calibration.json"
 PRECISIONS = ("int8",)
 
-DEFAULT_OP_TYPES = ("MatMul", "Gather")
+DEFAULT_OP_TYPES = ("MatMul", "Gather", "Attention")
 DEFAULT_MIN_COSINE = 0.98
 
 CHECK_TEXTS = [
@@ -75,9 +81,9 @@ def quantisable_nodes(path: Path, op_types=DEFAULT_OP_TYPES) -> dict[str, list[s
 
     model = onnx.load(str(path))
     weights = {i.name for i in model.graph.initializer}
-    # The weight is MatMul's second input and Gather's first (its table): a Gather of a shape
-    # by a constant index is not quantised.
-    weight_input = {"MatMul": 1, "Gather": 0}
+    # The weight is MatMul's and Attention's second input and Gather's first (its table): a
+    # Gather of a shape by a constant index is not quantised.
+    weight_input = {"MatMul": 1, "Attention": 1, "Gather": 0}
     groups: dict[str, list[str]] = {}
     for node in model.graph.node:
         k = weight_input.get(node.op_type)
@@ -204,7 +210,7 @@ def compare(src_dir: Path, out_dir: Path, texts=CHECK_TEXTS, threads: int = 2) -
 def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=DEFAULT_OP_TYPES,
                        per_channel: bool = True, weight_type: str = "QInt8", reduce_range: bool = True,
                        preprocess: bool = True, min_cosine: float | None = DEFAULT_MIN_COSINE,
-                       check: bool = True, keep_fp32=()) -> dict:
+                       check: bool = True, keep_fp32=(), fuse_attention: bool = True) -> dict:
     """SRC (a vlloc model directory) -> OUT, the same layout with int8 towers. Returns config.json."""
     import onnxruntime
 
@@ -223,10 +229,18 @@ def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=D
     settings = {"method": "onnxruntime.quantization.quantize_dynamic", "weight_type": weight_type,
                 "activation_type": "QUInt8", "per_channel": per_channel, "reduce_range": reduce_range,
                 "op_types": list(op_types), "pre_process": preprocess, "keep_fp32": list(keep_fp32),
+                "fuse_attention": fuse_attention,
                 "onnxruntime": onnxruntime.__version__}
-    for tower, name in (("text", TEXT_MODEL), ("vision", VISION_MODEL)):
-        quantize_tower(src / name, out / name, op_types, per_channel, weight_type, reduce_range, preprocess,
-                       keep_groups=sorted(groups_for(tower, keep_fp32)))
+    with tempfile.TemporaryDirectory() as tmp:
+        text = src / TEXT_MODEL
+        if fuse_attention and fuse_attention_tool.has_eager_attention(text):
+            # One Attention node a layer, which quantize_dynamic makes a QAttention (see fuse_attention.py).
+            if fuse_attention_tool.fuse_tower(src, text, Path(tmp) / TEXT_MODEL):
+                text = Path(tmp) / TEXT_MODEL
+                config["text_attention"] = "fused"
+        for tower, tower_src, name in (("text", text, TEXT_MODEL), ("vision", src / VISION_MODEL, VISION_MODEL)):
+            quantize_tower(tower_src, out / name, op_types, per_channel, weight_type, reduce_range, preprocess,
+                           keep_groups=sorted(groups_for(tower, keep_fp32)))
     for name in COPIED:
         shutil.copyfile(src / name, out / name)
     # The rest of the directory (the demo model's view_mode, clip_config.json) goes along; not
@@ -279,7 +293,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def settings_from(args) -> dict:
     return dict(op_types=tuple(t for t in args.op_types.split(",") if t), per_channel=args.per_channel,
                 weight_type=args.weight_type, reduce_range=args.reduce_range, preprocess=not args.no_pre_process,
-                min_cosine=args.min_cosine, keep_fp32=tuple(g for g in args.keep_fp32.split(",") if g))
+                min_cosine=args.min_cosine, keep_fp32=tuple(g for g in args.keep_fp32.split(",") if g),
+                fuse_attention=getattr(args, "fuse_attention", True))
 
 
 def main() -> int:
@@ -288,6 +303,7 @@ def main() -> int:
     ap.add_argument("src", type=Path, help="vlloc model directory (fp32)")
     ap.add_argument("out", type=Path, help="output model directory")
     ap.add_argument("--precision", choices=PRECISIONS, default="int8")
+    fuse_attention_tool.add_argument(ap)
     add_arguments(ap)
     args = ap.parse_args()
     quantize_model_dir(args.src, args.out, args.precision, **settings_from(args))
