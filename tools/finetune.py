@@ -249,12 +249,28 @@ def vlloc_tokenizer(model_dir: Path):
                                    unk_token="<|endoftext|>", model_max_length=77)
 
 
+def _unpacked_attention(file: Path, node, inits) -> dict:
+    """The q, k and v projections of a fused Attention node (tools/fuse_attention.py packs their
+    transposed weights side by side, and their biases end to end), named by its layer's module."""
+    parts = node.name.strip("/").split("/")
+    weight, bias = (inits.get(i) for i in node.input[1:3])
+    if len(parts) < 3 or parts[0] != "m" or weight is None or bias is None or weight.shape[1] != 3 * weight.shape[0]:
+        raise SystemExit(f"finetune: {file}: cannot unpack the projections of fused attention node {node.name!r}")
+    module, hidden = ".".join(parts[1:-1]), weight.shape[0]
+    state = {}
+    for i, k in enumerate("qkv"):
+        state[f"{module}.{k}_proj.weight"] = weight[:, i * hidden:(i + 1) * hidden].T
+        state[f"{module}.{k}_proj.bias"] = bias[i * hidden:(i + 1) * hidden]
+    return state
+
+
 def model_from_vlloc_dir(model_dir: Path):
     """The CLIPModel whose towers a vlloc model directory holds, rebuilt from its ONNX files.
 
     Needs model_dir/clip_config.json (the CLIPConfig; finetune.py's export writes it). Named
     initializers are the parameters themselves; the anonymous MatMul weights (nn.Linear weights,
-    transposed by the exporter) are named by the module path of the MatMul node that reads them.
+    transposed by the exporter) are named by the module path of the MatMul node that reads them,
+    and a fused text tower's packed attention projections by its Attention node's (unpacked).
     Every parameter must be recovered exactly, or this fails.
     """
     import numpy as np
@@ -285,6 +301,8 @@ def model_from_vlloc_dir(model_dir: Path):
                 if len(parts) < 3 or parts[0] != "m":
                     raise SystemExit(f"finetune: {model_dir / file}: cannot name the weight of node {node.name!r}")
                 state[".".join(parts[1:-1]) + ".weight"] = inits[node.input[1]].T
+            if node.op_type == "Attention" and node.domain == "com.microsoft":
+                state.update(_unpacked_attention(model_dir / file, node, inits))
     params = dict(model.named_parameters())
     missing = [k for k in params if k not in state and k != "logit_scale"]
     unknown = [k for k in state if k not in params]

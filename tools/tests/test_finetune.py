@@ -136,6 +136,7 @@ def test_small_run_lowers_the_loss_resumes_and_exports(data, tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["format"] == "vlloc-clip-onnx" and cfg["projection_dim"] == 16
     assert (out / "view_mode").read_text() == "squash\n"
+    assert cfg["text_attention"] == "fused"  # so the --init below unpacks the fused projections
     for f in ("text_model.onnx", "vision_model.onnx", "tokenizer.json", "preprocessor_config.json", "clip_config.json"):
         assert (out / f).is_file(), f
     # The exported directory is a valid --init: the PyTorch model is rebuilt from the ONNX weights, exactly.
