@@ -253,7 +253,8 @@ def fuse_tower(model_dir: Path, src: Path, out: Path) -> int:
         diff = largest_difference(model_dir, src, candidate)
         if diff > TOLERANCE:
             raise SystemExit(f"fuse_attention: the fused {src} differs from it by {diff:.2e} of its scale "
-                             f"(at most {TOLERANCE} allowed); nothing written")
+                             f"(at most {TOLERANCE} allowed); nothing written "
+                             "(--no-fuse-attention leaves it as exported)")
         shutil.copyfile(candidate, out)
     return fused
 
