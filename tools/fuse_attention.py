@@ -20,12 +20,18 @@ own tokenizer (single descriptions and a padded batch), and nothing is written u
 agree to within 1e-5 of their scale (on ONNX Runtime 1.31 they are bit-identical: the same MLAS
 products and softmax run in both). A layer whose nodes are not the eager pattern (other names,
 weights that are not constants, a scale other than 1/sqrt(head size)) is left as it is.
+
+One difference is left by design: a query row that may see no key at all (an all-zero mask, or a
+left-padded batch pooled on a padding token) attends evenly to every key in the eager tower and
+only to the past in the fused one. vlloc pads on the right and its first token is always seen, so
+it never meets such a row (the check's padded batch is vlloc's layout).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import sys
@@ -260,21 +266,34 @@ def fuse_tower(model_dir: Path, src: Path, out: Path) -> int:
 
 
 def fuse_model_dir(src: Path, out: Path) -> int:
+    """SRC -> OUT (new, or an empty directory), written whole or not at all; returns the layers fused."""
     src, out = Path(src), Path(out)
     if src.resolve() == out.resolve():
         raise SystemExit("fuse_attention: SRC and OUT must differ")
-    if not (src / CONFIG).is_file() or not (src / TEXT_MODEL).is_file():
-        raise SystemExit(f"fuse_attention: {src} is not a vlloc model directory (needs {CONFIG} and {TEXT_MODEL})")
-    out.mkdir(parents=True, exist_ok=True)
-    # Not a calibration: it is fitted to the source's fingerprint, which the new tower changes.
-    for f in sorted(src.iterdir()):
-        if f.is_file() and f.name not in (TEXT_MODEL, CONFIG, CALIBRATION):
-            shutil.copyfile(f, out / f.name)
-    fused = fuse_tower(src, src / TEXT_MODEL, out / TEXT_MODEL)
-    config = json.loads((src / CONFIG).read_text())
-    if fused:
-        config["text_attention"] = "fused"
-    (out / CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+    missing = [f for f in (CONFIG, TEXT_MODEL, "tokenizer.json") if not (src / f).is_file()]
+    if missing:
+        raise SystemExit(f"fuse_attention: {src} is not a vlloc model directory (missing {', '.join(missing)})")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SystemExit(f"fuse_attention: {out} exists and is not an empty directory; nothing written")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)  # a directory as mkdir makes it, not mkdtemp's 0700
+    try:
+        # Not a calibration: it is fitted to the source's fingerprint, which the new tower changes.
+        for f in sorted(src.iterdir()):
+            if f.is_file() and f.name not in (TEXT_MODEL, CONFIG, CALIBRATION):
+                shutil.copyfile(f, staging / f.name)
+        fused = fuse_tower(src, src / TEXT_MODEL, staging / TEXT_MODEL)
+        config = json.loads((src / CONFIG).read_text())
+        if fused:
+            config["text_attention"] = "fused"
+        (staging / CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+        os.replace(staging, out)  # rename(2) takes the place of an empty directory too
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return fused
 
 

@@ -12,7 +12,7 @@ onnxruntime version, the source model's name) added; vlloc ignores both fields.
 
 An fp32 text tower as torch exports it has its attention fused first, one Attention node a layer
 (tools/fuse_attention.py: the same outputs, fewer and larger nodes), which quantize_dynamic turns
-into QAttention; --no-fuse-attention quantises it as it is.
+into QAttention; --no-fuse-attention, or --op-types without Attention, quantises it as it is.
 
 Each tower is first pre-processed as ONNX Runtime recommends (quant_pre_process: symbolic shape
 inference, ORT graph optimisation, ONNX shape inference), then quantised with quantize_dynamic:
@@ -229,13 +229,17 @@ def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=D
     settings = {"method": "onnxruntime.quantization.quantize_dynamic", "weight_type": weight_type,
                 "activation_type": "QUInt8", "per_channel": per_channel, "reduce_range": reduce_range,
                 "op_types": list(op_types), "pre_process": preprocess, "keep_fp32": list(keep_fp32),
-                "fuse_attention": fuse_attention,
                 "onnxruntime": onnxruntime.__version__}
+    # Fused only when Attention is quantised: op types without it (an older recipe's MatMul,Gather)
+    # then quantise the q, k and v products as before instead of leaving a float Attention.
+    fuse = fuse_attention and "Attention" in op_types
+    fused = 0
     with tempfile.TemporaryDirectory() as tmp:
         text = src / TEXT_MODEL
-        if fuse_attention and fuse_attention_tool.has_eager_attention(text):
+        if fuse and fuse_attention_tool.has_eager_attention(text):
             # One Attention node a layer, which quantize_dynamic makes a QAttention (see fuse_attention.py).
-            if fuse_attention_tool.fuse_tower(src, text, Path(tmp) / TEXT_MODEL):
+            fused = fuse_attention_tool.fuse_tower(src, text, Path(tmp) / TEXT_MODEL)
+            if fused:
                 text = Path(tmp) / TEXT_MODEL
                 config["text_attention"] = "fused"
         for tower, tower_src, name in (("text", text, TEXT_MODEL), ("vision", src / VISION_MODEL, VISION_MODEL)):
@@ -252,6 +256,8 @@ def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=D
         print(f"quantize_model: {CALIBRATION} not copied (fitted for the fp32 model): refit it with "
               "vlloc calibrate on validation buildings indexed with the int8 model")
     config["precision"] = precision
+    # What was done, not only what was asked: layers fused here (0: none matched, or already fused).
+    settings["fuse_attention"] = {"asked": fuse_attention, "layers_fused": fused}
     config["quantization"] = dict(settings, source_model=config.get("name") or config.get("source") or src.name)
     if config.get("name"):
         config["name"] = f"{config['name']}-{precision}"

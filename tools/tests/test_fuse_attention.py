@@ -95,6 +95,51 @@ def test_a_layer_off_the_pattern_stays_as_exported():
     assert any(n.op_type == "Softmax" and "layers.0/" in n.name for n in model.graph.node)
 
 
+def test_the_head_count_is_read_when_the_export_names_it():
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(TINY / "text_model.onnx"))
+    g = fuse_attention._Graph(model.graph)
+    prefix = "/m/text_model/encoder/layers.0/self_attn/"
+    concat = g.producer[g.by_name[prefix + "Reshape"].input[1]]
+    # Older exports give view(batch, sequence, heads, head_size) the heads, not -1.
+    assert int(g.constant(concat.input[2]).reshape(-1)[0]) == -1
+    explicit = numpy_helper.from_array(np.array([2], dtype=np.int64), prefix + "heads")
+    model.graph.initializer.append(explicit)
+    concat.input[2] = explicit.name
+    assert fuse_attention._heads(fuse_attention._Graph(model.graph), prefix, 32) == 2
+    assert fuse_attention.fuse(model) == 2
+    heads = {n.name: n.attribute[0].i for n in model.graph.node if n.op_type == "Attention"}
+    assert set(heads.values()) == {2}
+
+
+def test_the_check_catches_a_wrong_rewrite(fused, tmp_path):
+    import onnx
+
+    # The real comparison, not a stub: the fused tower with one head, and without the causal mask.
+    for attribute, value in (("num_heads", 1), ("unidirectional", 0)):
+        model = onnx.load(str(fused / "text_model.onnx"))
+        node = next(n for n in model.graph.node if n.op_type == "Attention")
+        next(a for a in node.attribute if a.name == attribute).i = value
+        wrong = tmp_path / f"{attribute}.onnx"
+        onnx.save(model, str(wrong))
+        assert fuse_attention.largest_difference(TINY, TINY / "text_model.onnx", wrong) > 100 * fuse_attention.TOLERANCE
+
+
+def test_a_model_directory_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "keep.txt").write_text("mine")
+    with pytest.raises(SystemExit, match="exists and is not an empty directory"):
+        fuse_attention.fuse_model_dir(TINY, taken)
+    assert [f.name for f in taken.iterdir()] == ["keep.txt"]
+    monkeypatch.setattr(fuse_attention, "largest_difference", lambda *_: 1e-3)
+    with pytest.raises(SystemExit, match="nothing written"):
+        fuse_attention.fuse_model_dir(TINY, tmp_path / "new")
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["taken"]  # no OUT, no staging left behind
+
+
 def test_a_fusion_that_changes_the_outputs_is_refused_and_writes_nothing(tmp_path, monkeypatch):
     out = tmp_path / "text_model.onnx"
     monkeypatch.setattr(fuse_attention, "largest_difference", lambda *_: 1e-3)
@@ -105,12 +150,22 @@ def test_a_fusion_that_changes_the_outputs_is_refused_and_writes_nothing(tmp_pat
 
 def test_int8_quantises_the_fused_attention_and_can_leave_it_eager(tmp_path):
     config = quantize_model.quantize_model_dir(TINY, tmp_path / "int8", check=False)
-    assert config["text_attention"] == "fused" and config["quantization"]["fuse_attention"]
+    assert config["text_attention"] == "fused"
+    assert config["quantization"]["fuse_attention"] == {"asked": True, "layers_fused": 2}
     assert _ops(tmp_path / "int8" / "text_model.onnx")["QAttention"] == 2
     config = quantize_model.quantize_model_dir(TINY, tmp_path / "eager", check=False, fuse_attention=False)
     assert "text_attention" not in config
     ops = _ops(tmp_path / "eager" / "text_model.onnx")
     assert "QAttention" not in ops and ops["Softmax"] == 2
+    # QAttention keeps the padding mask and the causal order: its padded batch is the eager int8 tower's.
+    fused_int8, eager_int8 = (_session(tmp_path / d / "text_model.onnx") for d in ("int8", "eager"))
+    for feeds in fuse_attention._check_inputs(TINY):
+        a, b = (s.run(None, feeds)[0] for s in (fused_int8, eager_int8))
+        assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max()
+    # An older recipe's op types, without Attention: the q, k, v products quantised as before.
+    config = quantize_model.quantize_model_dir(TINY, tmp_path / "old", check=False, op_types=("MatMul", "Gather"))
+    assert "text_attention" not in config and config["quantization"]["fuse_attention"]["layers_fused"] == 0
+    assert "Attention" not in _ops(tmp_path / "old" / "text_model.onnx")
 
 
 @pytest.mark.skipif(vlloc_binary() is None, reason="no vlloc binary built (cargo build)")
