@@ -48,6 +48,10 @@ import tempfile
 import time
 from pathlib import Path
 
+# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
+# starts, unless this is set first (as the vlloc binary does for itself).
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+
 TOOLS = Path(__file__).resolve().parent
 ROOT = TOOLS.parent
 sys.path.insert(0, str(TOOLS))

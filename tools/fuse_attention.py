@@ -38,6 +38,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
+# starts, unless this is set first (as the vlloc binary does for itself).
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+
 TEXT_MODEL = "text_model.onnx"
 CONFIG = "config.json"
 CALIBRATION = "calibration.json"

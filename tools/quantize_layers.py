@@ -23,9 +23,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
+
+# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
+# starts, unless this is set first (as the vlloc binary does for itself).
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import quantize_model  # noqa: E402

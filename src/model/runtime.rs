@@ -215,6 +215,8 @@ fn device_error(device: Device, problem: String) -> ModelError {
 }
 
 /// Find, check and initialise ONNX Runtime once; later calls return the same environment.
+/// A program should set `ORT_DISABLE_TELEMETRY=1` before the first call, as the vlloc binary
+/// does: ONNX Runtime reads it when the environment is created.
 pub fn environment() -> Result<Environment> {
     init(Device::Cpu).map(|(env, _)| env)
 }
@@ -288,6 +290,9 @@ fn init(device: Device) -> Result<(Environment, RuntimeInfo)> {
             let env = ort::init_from(&path)
                 .map_err(|e| runtime_error(format!("cannot initialise {}: {e}", path.display())))?
                 .with_name("vlloc")
+                // Only what comes after creation: the environment's own event and device id
+                // need ORT_DISABLE_TELEMETRY=1 before it, which the vlloc binary sets and a
+                // program using this library must set itself.
                 .with_telemetry(false)
                 .build()
                 .map_err(|e| runtime_error(format!("cannot create the environment: {e}")))?;

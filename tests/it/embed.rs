@@ -262,3 +262,40 @@ fn a_model_json_file_is_read_within_a_bound() {
         "{stderr}"
     );
 }
+
+/// ONNX Runtime 1.31 writes a device id and a telemetry upload queue into the user's cache
+/// directory when its environment is created, unless `ORT_DISABLE_TELEMETRY=1`: the binary
+/// sets it, so a run leaves a home directory as it found it (its own `.ort` cache off here).
+#[test]
+fn the_runtime_writes_nothing_into_the_users_home() {
+    let dir = tempdir();
+    let home = dir.path().join("home");
+    std::fs::create_dir(&home).unwrap();
+    let out = vlloc()
+        .env("HOME", &home)
+        .env("XDG_CACHE_HOME", home.join(".cache"))
+        .env("VLLOC_ORT_CACHE", "off")
+        .env_remove("ORT_DISABLE_TELEMETRY")
+        .args(["embed", "--model", &model(), "--text", "a bedroom"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let written: Vec<_> = walk(&home);
+    assert!(written.is_empty(), "written under HOME: {written:?}");
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            found.extend(walk(&path));
+        }
+        found.push(path);
+    }
+    found
+}
