@@ -2,7 +2,7 @@
 use serde::Deserialize;
 
 use crate::model::{golden, golden_dir, tiny_clip};
-use crate::util::{run_err, run_ok, tempdir, vlloc};
+use crate::util::{run_err, run_ok, stdout_of_success, tempdir, vlloc};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -279,11 +279,7 @@ fn the_runtime_writes_nothing_into_the_users_home() {
         .args(["embed", "--model", &model(), "--text", "a bedroom"])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    stdout_of_success(out, "vlloc embed with an empty HOME");
     let written: Vec<_> = walk(&home);
     assert!(written.is_empty(), "written under HOME: {written:?}");
 }
