@@ -2,7 +2,7 @@
 use serde::Deserialize;
 
 use crate::model::{golden, golden_dir, tiny_clip};
-use crate::util::{run_err, run_ok, stdout_of_success, tempdir, vlloc};
+use crate::util::{paths_under, run_err, run_ok, stdout_of_success, tempdir, vlloc};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -280,18 +280,6 @@ fn the_runtime_writes_nothing_into_the_users_home() {
         .output()
         .unwrap();
     stdout_of_success(out, "vlloc embed with an empty HOME");
-    let written: Vec<_> = walk(&home);
+    let written = paths_under(&home);
     assert!(written.is_empty(), "written under HOME: {written:?}");
-}
-
-fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut found = Vec::new();
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.is_dir() {
-            found.extend(walk(&path));
-        }
-        found.push(path);
-    }
-    found
 }

@@ -75,6 +75,20 @@ pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().expect("temp dir")
 }
 
+/// Every file and directory under `dir`, at any depth, sorted.
+pub fn paths_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(paths_under(&path));
+        }
+        out.push(path);
+    }
+    out.sort();
+    out
+}
+
 /// The tiny random-weight CLIP fixture (real CLIP tokenizer and preprocessing).
 pub fn tiny_model() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-clip")
