@@ -200,13 +200,6 @@ def fuse(model) -> int:
     return len(layers)
 
 
-def has_eager_attention(path: Path) -> bool:
-    import onnx
-
-    model = onnx.load(str(path), load_external_data=False)
-    return any(_LAYER.match(n.name) for n in model.graph.node)
-
-
 def _check_inputs(model_dir: Path):
     """The model's own tokenizer on CHECK_TEXTS: each alone, and all three as one padded batch."""
     import numpy as np

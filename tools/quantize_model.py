@@ -241,11 +241,12 @@ def quantize_model_dir(src: Path, out: Path, precision: str = "int8", op_types=D
     fused = 0
     with tempfile.TemporaryDirectory() as tmp:
         text = src / TEXT_MODEL
-        if fuse and fuse_attention_tool.has_eager_attention(text):
-            # One Attention node a layer, which quantize_dynamic makes a QAttention (see fuse_attention.py).
-            fused = fuse_attention_tool.fuse_tower(src, text, Path(tmp) / TEXT_MODEL)
+        if fuse:
+            # One Attention node a layer, which quantize_dynamic makes a QAttention (see
+            # fuse_attention.py); a tower with none to fuse (already fused) is copied as it is.
+            text = Path(tmp) / TEXT_MODEL
+            fused = fuse_attention_tool.fuse_tower(src, src / TEXT_MODEL, text)
             if fused:
-                text = Path(tmp) / TEXT_MODEL
                 config["text_attention"] = "fused"
         for tower, tower_src, name in (("text", text, TEXT_MODEL), ("vision", src / VISION_MODEL, VISION_MODEL)):
             quantize_tower(tower_src, out / name, op_types, per_channel, weight_type, reduce_range, preprocess,

@@ -45,14 +45,16 @@ def fused(tmp_path_factory) -> Path:
     return out
 
 
-def test_every_layer_becomes_one_attention_node(fused):
+def test_every_layer_becomes_one_attention_node(fused, tmp_path):
     ops = _ops(fused / "text_model.onnx")
     assert ops["Attention"] == 2
     assert "Softmax" not in ops and "Transpose" not in ops
     assert sum(ops.values()) < sum(_ops(TINY / "text_model.onnx").values()) / 2
     assert json.loads((fused / "config.json").read_text())["text_attention"] == "fused"
-    assert fuse_attention.has_eager_attention(TINY / "text_model.onnx")
-    assert not fuse_attention.has_eager_attention(fused / "text_model.onnx")
+    # A fused tower has nothing left to fuse: fusing it again copies it as it is.
+    again = tmp_path / "again.onnx"
+    assert fuse_attention.fuse_tower(fused, fused / "text_model.onnx", again) == 0
+    assert again.read_bytes() == (fused / "text_model.onnx").read_bytes()
 
 
 def test_the_fused_tower_gives_the_outputs_of_the_exported_one_and_of_transformers(fused):
