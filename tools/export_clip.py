@@ -50,12 +50,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
-# starts, unless this is set first (as the vlloc binary does for itself).
-os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import fuse_attention  # noqa: E402  (standard library at import time; onnx only when used)
+import fuse_attention  # noqa: E402  (standard library at import time; turns ONNX Runtime's telemetry off)
 import quantize_model  # noqa: E402  (standard library at import time; onnxruntime only when used)
 
 LAYOUT_FORMAT = "vlloc-clip-onnx"

@@ -39,7 +39,9 @@ import tempfile
 from pathlib import Path
 
 # ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
-# starts, unless this is set first (as the vlloc binary does for itself).
+# starts, unless this is set first (as the vlloc binary does for itself). Set here, at import,
+# for the tools that import this module before they load onnxruntime (export_clip.py,
+# quantize_model.py and through it quantize_layers.py).
 os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 TEXT_MODEL = "text_model.onnx"

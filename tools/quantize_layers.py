@@ -23,17 +23,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
 
-# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
-# starts, unless this is set first (as the vlloc binary does for itself).
-os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import quantize_model  # noqa: E402
+import quantize_model  # noqa: E402  (through fuse_attention, ONNX Runtime's telemetry off)
 
 MEAN = (0.48145466, 0.4578275, 0.40821073)
 STD = (0.26862954, 0.26130258, 0.27577711)

@@ -37,18 +37,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import re
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 
-# ONNX Runtime 1.31 writes a telemetry device id and upload queue into the user's cache when it
-# starts, unless this is set first (as the vlloc binary does for itself).
-os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
-
-import fuse_attention as fuse_attention_tool  # noqa: E402 (after the setting above)
+import fuse_attention as fuse_attention_tool  # also turns ONNX Runtime's telemetry off
 
 TEXT_MODEL = "text_model.onnx"
 VISION_MODEL = "vision_model.onnx"
